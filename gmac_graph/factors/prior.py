@@ -1,0 +1,19 @@
+"""Prior factors: a weak pose prior on every non-reference camera, a tight gauge on the reference."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from gmac_graph.options import NoiseOptions
+
+
+def pose_prior_factor(key: int, T_ref_cam: gtsam.Pose3, noise: NoiseOptions) -> gtsam.PriorFactorPose3:
+    """Weak enough that the data wins: sigmas from ``NoiseOptions`` ([rot rad x3, trans m x3])."""
+    sig = np.array([np.radians(noise.prior_rot_sigma_deg)] * 3 + [noise.prior_trans_sigma_m] * 3)
+    return gtsam.PriorFactorPose3(key, T_ref_cam, gtsam.noiseModel.Diagonal.Sigmas(sig))
+
+
+def gauge_prior_factor(key: int, noise: NoiseOptions) -> gtsam.PriorFactorPose3:
+    """Pins the reference camera at the identity (without it the problem has no gauge)."""
+    return gtsam.PriorFactorPose3(key, gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, noise.gauge_sigma))

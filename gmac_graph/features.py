@@ -1,0 +1,61 @@
+"""Image features for the keypoint factor: ORB keypoints, mutual ratio-test matching, and a
+PnP-RANSAC check of each pair's matches against the lifted 3-D points (independent of any pose
+estimate, so a wrong prior cannot select wrong matches)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Features:
+    uv: FloatArray  # (N, 2) pixel positions
+    descriptors: NDArray[np.uint8] | None  # (N, 32) ORB descriptors
+
+
+def detect(image_bgr: NDArray[np.uint8], max_features: int) -> Features:
+    """ORB keypoints of one image."""
+    gray = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY) if image_bgr.ndim == 3 else image_bgr
+    orb = cv2.ORB_create(nfeatures=max_features, fastThreshold=10)
+    kps, desc = orb.detectAndCompute(gray, None)
+    uv = np.array([k.pt for k in kps], dtype=np.float64).reshape(-1, 2)
+    return Features(uv=uv, descriptors=desc)
+
+
+def match(a: Features, b: Features, ratio: float = 0.8) -> NDArray[np.int64]:
+    """Index pairs (M, 2) of mutual nearest neighbours that pass Lowe's ratio test both ways."""
+    if a.descriptors is None or b.descriptors is None or len(a.uv) < 2 or len(b.uv) < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+
+    def one_way(x: NDArray[np.uint8], y: NDArray[np.uint8]) -> dict[int, int]:
+        out = {}
+        for pair in bf.knnMatch(x, y, k=2):
+            if len(pair) == 2 and pair[0].distance < ratio * pair[1].distance:
+                out[pair[0].queryIdx] = pair[0].trainIdx
+        return out
+
+    ab = one_way(a.descriptors, b.descriptors)
+    ba = one_way(b.descriptors, a.descriptors)
+    pairs = [(i, j) for i, j in ab.items() if ba.get(j) == i]
+    return np.array(pairs, dtype=np.int64).reshape(-1, 2)
+
+
+def pnp_inliers(X_i: FloatArray, uv_j: FloatArray, K_j: FloatArray, threshold_px: float = 3.0) -> NDArray[np.bool_]:
+    """Matches consistent with one rigid motion (PnP with RANSAC on points of i and pixels of j)."""
+    mask = np.zeros(len(X_i), dtype=bool)
+    if len(X_i) < 6:
+        return mask
+    ok, _rvec, _tvec, inl = cv2.solvePnPRansac(
+        X_i.astype(np.float64), uv_j.astype(np.float64), K_j, None,
+        iterationsCount=300, reprojectionError=threshold_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP,
+    )
+    if ok and inl is not None:
+        mask[inl.reshape(-1)] = True
+    return mask

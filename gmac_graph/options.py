@@ -1,0 +1,83 @@
+"""Frozen option dataclasses: noise models, robust kernels and the solve schedule."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class NoiseOptions:
+    """How much each measurement is trusted.
+
+    The depth residual of a point is whitened by ``sqrt(s(z_i)^2 + s(z_j)^2)`` with the
+    structured-light model ``s(z) = a + b (z - z0)^2`` (metres), floored; the cycle residual by
+    ``cycle_sigma_px`` and weighted by ``lambda_cycle`` (eq. 12 of the paper); keypoints by
+    ``keypoint_sigma_px``. Robust kernels act on whitened residuals, per element (Scalar
+    reweighting), with thresholds in sigmas.
+    """
+
+    depth_sigma_a_m: float = 0.0012
+    depth_sigma_b_m: float = 0.0019
+    depth_sigma_z0_m: float = 0.4
+    depth_sigma_floor_m: float = 0.001
+    cycle_sigma_px: float = 1.0
+    lambda_cycle: float = 1.0
+    keypoint_sigma_px: float = 2.0
+    huber_k: float = 1.5
+    prior_rot_sigma_deg: float = 5.0
+    prior_trans_sigma_m: float = 0.25
+    gauge_sigma: float = 1e-6
+
+    def depth_sigma(self, z: FloatArray) -> FloatArray:
+        """Per-pixel depth noise (metres) at depth ``z`` (metres)."""
+        s = self.depth_sigma_a_m + self.depth_sigma_b_m * (np.asarray(z) - self.depth_sigma_z0_m) ** 2
+        out: FloatArray = np.maximum(s, self.depth_sigma_floor_m)
+        return out
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One level of the coarse-to-fine schedule."""
+
+    smooth_px: float  # depth smoothing for residuals and Jacobians (0 = raw depth)
+    gate_m: float  # association gate on |depth residual|
+    gate_sigmas: float  # ... or this many sigmas, whichever is larger
+    kernel: str  # "huber" or "cauchy"
+    keypoint_gate_px: float
+    outer_iterations: int
+
+
+COARSE_TO_FINE: tuple[Stage, ...] = (
+    Stage(smooth_px=8.0, gate_m=0.40, gate_sigmas=0.0, kernel="cauchy", keypoint_gate_px=80.0, outer_iterations=3),
+    Stage(smooth_px=3.0, gate_m=0.15, gate_sigmas=0.0, kernel="cauchy", keypoint_gate_px=30.0, outer_iterations=3),
+    Stage(smooth_px=0.0, gate_m=0.03, gate_sigmas=4.0, kernel="huber", keypoint_gate_px=8.0, outer_iterations=4),
+)
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """The batch solve: which factors, how many points, the schedule and LM's limits."""
+
+    noise: NoiseOptions = field(default_factory=NoiseOptions)
+    use_reprojection: bool = True
+    use_cycle: bool = True
+    use_keypoints: bool = True
+    points_per_frame: int = 800  # sampled pixels per camera and frame
+    cycle_points_per_triplet: int = 400
+    max_triplets_per_camera: int = 3
+    min_overlap: float = 0.05  # share of a camera's samples that must land on valid depth in the other
+    structure_weight: float = 0.5  # share of the sampling mass given to depth structure
+    max_keypoints: int = 1500
+    min_keypoint_matches: int = 12
+    schedule: str = "auto"  # "auto" | "fine" | "coarse"
+    rough_median_m: float = 0.02  # "auto": start coarse when the initial median |r| exceeds this
+    lm_max_iterations: int = 12
+    convergence_rot_deg: float = 0.002
+    convergence_trans_m: float = 0.0001
+    grad_sigma_px: float = 1.0  # smoothing of the depth copy that Jacobians read at the fine stage
+    seed: int = 0

@@ -1,0 +1,440 @@
+"""The batch solve: sample, associate, solve, repeat; coarse-to-fine when the start is rough.
+
+Association (which points and matches take part, and their gates) is decided at the current
+estimate *outside* LM, as ICP does: a mask inside the cost rewards the optimizer for pushing
+points out of it and stalls LM (design.md). Each outer iteration builds a fresh factor graph at
+the current estimate, runs LM with that set fixed, and re-associates.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+from gmac_graph.depth import DepthLevel, DepthStack
+from gmac_graph.factors.common import robust_unit
+from gmac_graph.factors.cycle import CycleMeasurement, cycle_factor, cycle_residual
+from gmac_graph.factors.keypoints import KeypointMeasurement, keypoint_factor, keypoint_residual
+from gmac_graph.factors.prior import gauge_prior_factor, pose_prior_factor
+from gmac_graph.factors.reprojection import DepthPairMeasurement, depth_pair_factor, depth_residual
+from gmac_graph.features import Features, detect, match, pnp_inliers
+from gmac_graph.geometry import (
+    backproject,
+    matrix_from_pose,
+    pose_from_matrix,
+    rotation_error_deg,
+    translation_error_mm,
+)
+from gmac_graph.options import COARSE_TO_FINE, SolveOptions, Stage
+from gmac_graph.sampling import sample_pixels, select_triplets
+from gmac_graph.scene import Scene
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+def pose_key(index: int) -> int:
+    return int(gtsam.symbol("x", index))
+
+
+@dataclass
+class RigBatch:
+    """A batch of synchronized frames: per camera its intrinsics, depth stack (None without
+    depth) and BGR images per frame (None without images)."""
+
+    camera_ids: list[str]
+    K: list[FloatArray]
+    reference: int
+    depths: list[DepthStack | None]
+    images: list[list[NDArray[np.uint8]] | None]
+    n_frames: int
+
+
+def batch_from_scene(scene: Scene, options: SolveOptions, frames: list[int] | None = None) -> RigBatch:
+    """Stack a scene's frames (all, or the listed ones) per camera."""
+    idx = list(range(len(scene.frames))) if frames is None else frames
+    depths: list[DepthStack | None] = []
+    images: list[list[NDArray[np.uint8]] | None] = []
+    for cam in scene.cameras:
+        maps = [scene.frames[f].depths.get(cam.id) for f in idx]
+        if all(m is not None for m in maps):
+            depths.append(DepthStack(raw=np.stack(maps), grad_sigma_px=options.grad_sigma_px))  # type: ignore[arg-type]
+        else:
+            depths.append(None)
+        imgs = [scene.frames[f].images.get(cam.id) for f in idx]
+        images.append(imgs if all(i is not None for i in imgs) else None)  # type: ignore[misc]
+    return RigBatch(
+        camera_ids=scene.camera_ids,
+        K=[c.K for c in scene.cameras],
+        reference=scene.camera_ids.index(scene.reference),
+        depths=depths,
+        images=images,
+        n_frames=len(idx),
+    )
+
+
+@dataclass
+class CameraSamples:
+    frame: IntArray  # (N,)
+    uv: FloatArray  # (N, 2)
+    X: FloatArray  # (N, 3)
+    sigma: FloatArray  # (N,) depth noise of the sample
+
+
+@dataclass
+class KeypointPair:
+    X_i: FloatArray
+    uv_j: FloatArray
+
+
+@dataclass
+class SolveResult:
+    T_ref_cam: list[FloatArray]
+    cov: list[FloatArray]
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+def draw_samples(batch: RigBatch, options: SolveOptions) -> list[CameraSamples | None]:
+    rng = np.random.default_rng(options.seed)
+    out: list[CameraSamples | None] = []
+    for c, stack in enumerate(batch.depths):
+        if stack is None:
+            out.append(None)
+            continue
+        frames, uvs = [], []
+        for f in range(stack.raw.shape[0]):
+            px = sample_pixels(stack.raw[f], options.points_per_frame, rng, options.structure_weight,
+                               jump_rel=stack.jump_rel, jump_abs=stack.jump_abs)
+            frames.append(np.full(len(px), f, dtype=np.int64))
+            uvs.append(px)
+        frame = np.concatenate(frames)
+        px = np.concatenate(uvs)
+        z = stack.raw[frame, px[:, 1], px[:, 0]]
+        uv = px.astype(np.float64)
+        out.append(CameraSamples(frame=frame, uv=uv, X=backproject(batch.K[c], uv, z),
+                                 sigma=options.noise.depth_sigma(z)))
+    return out
+
+
+def match_keypoints(batch: RigBatch, options: SolveOptions) -> dict[tuple[int, int], KeypointPair]:
+    """Per ordered pair (i, j): keypoints of i lifted with i's depth and their matches in j, over
+    all frames, kept only when PnP-RANSAC agrees (at least ``min_keypoint_matches``)."""
+    n = len(batch.camera_ids)
+    feats: list[list[Features] | None] = []
+    for imgs in batch.images:
+        feats.append([detect(im, options.max_keypoints) for im in imgs] if imgs is not None else None)
+    out: dict[tuple[int, int], KeypointPair] = {}
+    zero = np.zeros(0, dtype=np.int64)
+    for i in range(n):
+        for j in range(n):
+            fi, fj, stack = feats[i], feats[j], batch.depths[i]
+            if i == j or fi is None or fj is None or stack is None:
+                continue
+            Xs, uvs = [], []
+            for f in range(batch.n_frames):
+                pairs = match(fi[f], fj[f])
+                if len(pairs) == 0:
+                    continue
+                uv_i = fi[f].uv[pairs[:, 0]]
+                s = stack.sample(zero + f if False else np.full(len(uv_i), f, dtype=np.int64), uv_i)
+                ok = s.valid
+                if ok.sum() < 6:
+                    continue
+                X_i = backproject(batch.K[i], uv_i[ok], s.value[ok])
+                uv_j = fj[f].uv[pairs[ok, 1]]
+                inl = pnp_inliers(X_i, uv_j, batch.K[j])
+                Xs.append(X_i[inl])
+                uvs.append(uv_j[inl])
+            if Xs and sum(len(x) for x in Xs) >= options.min_keypoint_matches:
+                out[(i, j)] = KeypointPair(X_i=np.concatenate(Xs), uv_j=np.concatenate(uvs))
+    return out
+
+
+def _parts(T: FloatArray) -> tuple[FloatArray, FloatArray]:
+    return T[:3, :3], T[:3, 3]
+
+
+class _Problem:
+    """Everything bound to one batch: samples, matches, the depth levels, and the graph builder."""
+
+    def __init__(self, batch: RigBatch, options: SolveOptions, T_prior: list[FloatArray]) -> None:
+        self.batch = batch
+        self.opt = options
+        self.n = len(batch.camera_ids)
+        self.T_prior = T_prior
+        self.samples = draw_samples(batch, options) if (options.use_reprojection or options.use_cycle) else [
+            None
+        ] * self.n
+        self.keypoints = match_keypoints(batch, options) if options.use_keypoints else {}
+        self.counts: dict[str, int] = {}
+
+    def level(self, c: int, stage: Stage) -> DepthLevel | None:
+        stack = self.batch.depths[c]
+        return None if stack is None else stack.level(stage.smooth_px)
+
+    def depth_pairs(self, T: list[FloatArray], stage: Stage) -> tuple[
+        dict[tuple[int, int], DepthPairMeasurement], dict[tuple[int, int], float], list[FloatArray]
+    ]:
+        """Associate every ordered pair at estimate ``T``: the gated points, the overlap and the
+        residuals (metres) of the kept points."""
+        meas: dict[tuple[int, int], DepthPairMeasurement] = {}
+        overlap: dict[tuple[int, int], float] = {}
+        kept: list[FloatArray] = []
+        noise = self.opt.noise
+        for i in range(self.n):
+            s = self.samples[i]
+            if s is None or len(s.X) == 0:
+                continue
+            for j in range(self.n):
+                lvl = self.level(j, stage)
+                if i == j or lvl is None:
+                    continue
+                probe = DepthPairMeasurement(X_i=s.X, frame=s.frame, inv_sigma=np.ones(len(s.X)),
+                                             K_j=self.batch.K[j], depth_j=lvl)
+                res = depth_residual(*_parts(T[i]), *_parts(T[j]), probe, False)
+                z_j = s.X[:, 2] + res.raw_m  # approx. predicted depth in j (only for the noise model)
+                sigma = np.sqrt(s.sigma**2 + noise.depth_sigma(np.abs(z_j)) ** 2)
+                sigma = np.maximum(sigma, stage_sigma_floor(stage))
+                gate = np.maximum(stage.gate_m, stage.gate_sigmas * sigma)
+                ok = res.valid & (np.abs(res.raw_m) < gate)
+                overlap[(i, j)] = float(ok.sum()) / len(s.X)
+                if overlap[(i, j)] < self.opt.min_overlap or ok.sum() < 10:
+                    continue
+                meas[(i, j)] = DepthPairMeasurement(X_i=s.X[ok], frame=s.frame[ok], inv_sigma=1.0 / sigma[ok],
+                                                    K_j=self.batch.K[j], depth_j=lvl)
+                kept.append(res.raw_m[ok])
+        return meas, overlap, kept
+
+    def cycles(self, T: list[FloatArray], stage: Stage, overlap: dict[tuple[int, int], float],
+               rng: np.random.Generator) -> dict[tuple[int, int, int], CycleMeasurement]:
+        out: dict[tuple[int, int, int], CycleMeasurement] = {}
+        triplets = select_triplets(overlap, self.n, max(self.opt.min_overlap, 0.05),
+                                   self.opt.max_triplets_per_camera)
+        w = np.sqrt(self.opt.noise.lambda_cycle) / self.opt.noise.cycle_sigma_px
+        gate_px = cycle_gate_px(stage)
+        for i, j, k in triplets:
+            s = self.samples[i]
+            lj, lk = self.level(j, stage), self.level(k, stage)
+            if s is None or lj is None or lk is None:
+                continue
+            probe = CycleMeasurement(uv_i=s.uv, X_i=s.X, frame=s.frame, K_i=self.batch.K[i], K_j=self.batch.K[j],
+                                     K_k=self.batch.K[k], depth_j=lj, depth_k=lk, weight=1.0)
+            res = cycle_residual((_parts(T[i]), _parts(T[j]), _parts(T[k])), probe, False)
+            ok = np.flatnonzero(res.valid & (np.linalg.norm(res.raw_px, axis=1) < gate_px))
+            if len(ok) < 10:
+                continue
+            if len(ok) > self.opt.cycle_points_per_triplet:
+                ok = np.sort(rng.choice(ok, self.opt.cycle_points_per_triplet, replace=False))
+            out[(i, j, k)] = CycleMeasurement(
+                uv_i=s.uv[ok], X_i=s.X[ok], frame=s.frame[ok], K_i=self.batch.K[i], K_j=self.batch.K[j],
+                K_k=self.batch.K[k], depth_j=lj, depth_k=lk, weight=w,
+            )
+        return out
+
+    def keypoint_pairs(self, T: list[FloatArray], stage: Stage) -> dict[tuple[int, int], KeypointMeasurement]:
+        out: dict[tuple[int, int], KeypointMeasurement] = {}
+        inv = 1.0 / self.opt.noise.keypoint_sigma_px
+        for (i, j), kp in self.keypoints.items():
+            probe = KeypointMeasurement(X_i=kp.X_i, uv_j=kp.uv_j, K_j=self.batch.K[j], inv_sigma_px=inv)
+            res = keypoint_residual(*_parts(T[i]), *_parts(T[j]), probe, False)
+            ok = np.linalg.norm(res.raw_px, axis=1) < stage.keypoint_gate_px
+            if ok.sum() < self.opt.min_keypoint_matches // 2:
+                continue
+            out[(i, j)] = KeypointMeasurement(X_i=kp.X_i[ok], uv_j=kp.uv_j[ok], K_j=self.batch.K[j], inv_sigma_px=inv)
+        return out
+
+    def graph(self, T: list[FloatArray], stage: Stage, rng: np.random.Generator) -> tuple[
+        gtsam.NonlinearFactorGraph, dict[str, Any]
+    ]:
+        g = gtsam.NonlinearFactorGraph()
+        noise = self.opt.noise
+        info: dict[str, Any] = {"depth": 0, "cycle": 0, "keypoint": 0, "points": 0}
+        g.add(gauge_prior_factor(pose_key(self.batch.reference), noise))
+        for c in range(self.n):
+            if c != self.batch.reference:
+                g.add(pose_prior_factor(pose_key(c), pose_from_matrix(self.T_prior[c]), noise))
+        constrained = np.zeros(self.n, dtype=bool)
+        pairs, overlap, _ = self.depth_pairs(T, stage)
+        info["overlap"] = overlap
+        if self.opt.use_reprojection:
+            for (i, j), m in pairs.items():
+                g.add(depth_pair_factor(pose_key(i), pose_key(j), m, robust_unit(len(m.X_i), stage.kernel,
+                                                                                  noise.huber_k)))
+                info["depth"] += 1
+                info["points"] += len(m.X_i)
+                constrained[[i, j]] = True
+        if self.opt.use_cycle:
+            for (i, j, k), cm in self.cycles(T, stage, overlap, rng).items():
+                keys = (pose_key(i), pose_key(j), pose_key(k))
+                g.add(cycle_factor(keys, cm, robust_unit(2 * len(cm.X_i), stage.kernel, noise.huber_k)))
+                info["cycle"] += 1
+                constrained[[i, j, k]] = True
+        if self.opt.use_keypoints:
+            for (i, j), km in self.keypoint_pairs(T, stage).items():
+                g.add(keypoint_factor(pose_key(i), pose_key(j), km, robust_unit(2 * len(km.X_i), stage.kernel,
+                                                                                 noise.huber_k)))
+                info["keypoint"] += 1
+                constrained[[i, j]] = True
+        info["unconstrained"] = [self.batch.camera_ids[c] for c in range(self.n)
+                                 if not constrained[c] and c != self.batch.reference]
+        return g, info
+
+    def term_medians(self, T: list[FloatArray]) -> dict[str, float | None]:
+        """Median |residual| of each term at ``T`` on raw depth with a loose gate (for stats)."""
+        loose = Stage(smooth_px=0.0, gate_m=0.10, gate_sigmas=0.0, kernel="huber", keypoint_gate_px=50.0,
+                      outer_iterations=1)
+        out: dict[str, float | None] = {"depth_m": None, "cycle_px": None, "keypoint_px": None}
+        if any(s is not None for s in self.samples):
+            _, overlap, kept = self.depth_pairs(T, loose)
+            if kept:
+                out["depth_m"] = float(np.median(np.abs(np.concatenate(kept))))
+            cyc = self.cycles(T, loose, overlap, np.random.default_rng(0))
+            vals = [np.linalg.norm(cycle_residual((_parts(T[i]), _parts(T[j]), _parts(T[k])),
+                                                  m, False).raw_px, axis=1) for (i, j, k), m in cyc.items()]
+            if vals:
+                out["cycle_px"] = float(np.median(np.concatenate(vals)))
+        kvals = [np.linalg.norm(keypoint_residual(*_parts(T[i]), *_parts(T[j]), m, False).raw_px, axis=1)
+                 for (i, j), m in self.keypoint_pairs(T, loose).items()]
+        if kvals:
+            out["keypoint_px"] = float(np.median(np.concatenate(kvals)))
+        return out
+
+
+def stage_sigma_floor(stage: Stage) -> float:
+    """Coarse stages whiten by their own scale, not the sensor's: a residual of a few cm is then
+    an inlier of a smoothed surface instead of a 10-sigma outlier."""
+    return stage.gate_m / 4.0 if stage.smooth_px > 0 else 0.0
+
+
+def cycle_gate_px(stage: Stage) -> float:
+    return 60.0 if stage.smooth_px >= 8 else (25.0 if stage.smooth_px > 0 else 8.0)
+
+
+def choose_stages(problem: _Problem, T: list[FloatArray], options: SolveOptions) -> tuple[list[Stage], float | None]:
+    """``auto``: start at the fine stage from a good prior, coarser the larger the initial median
+    depth disagreement (measured with a wide 0.5 m gate)."""
+    if options.schedule == "fine":
+        return [COARSE_TO_FINE[-1]], None
+    if options.schedule == "coarse":
+        return list(COARSE_TO_FINE), None
+    wide = Stage(smooth_px=3.0, gate_m=0.5, gate_sigmas=0.0, kernel="huber", keypoint_gate_px=0, outer_iterations=1)
+    _, _, kept = problem.depth_pairs(T, wide)
+    if not kept:
+        return list(COARSE_TO_FINE[1:]), None
+    med = float(np.median(np.abs(np.concatenate(kept))))
+    if med > 2.5 * options.rough_median_m:
+        return list(COARSE_TO_FINE), med
+    if med > options.rough_median_m:
+        return list(COARSE_TO_FINE[1:]), med
+    return [COARSE_TO_FINE[-1]], med
+
+
+def _lm_params(options: SolveOptions) -> gtsam.LevenbergMarquardtParams:
+    p = gtsam.LevenbergMarquardtParams()
+    p.setMaxIterations(options.lm_max_iterations)
+    p.setDiagonalDamping(True)
+    p.setlambdaUpperBound(1e12)
+    p.setRelativeErrorTol(1e-5)
+    p.setAbsoluteErrorTol(1e-9)
+    return p
+
+
+def solve_batch(
+    batch: RigBatch,
+    T_init: list[FloatArray],
+    options: SolveOptions | None = None,
+    T_prior: list[FloatArray] | None = None,
+) -> SolveResult:
+    """Refine every camera's ``T_ref_cam`` (4x4, camera-to-reference) from ``T_init``.
+
+    ``T_prior`` (default ``T_init``) anchors the weak prior factors; the reference camera is held
+    at the identity. Returns poses, 6x6 marginal covariances ([rot, trans]) and stats.
+    """
+    opt = options or SolveOptions()
+    t0 = time.perf_counter()
+    n = len(batch.camera_ids)
+    if len(T_init) != n:
+        raise ValueError(f"T_init: expected {n} poses, got {len(T_init)}")
+    T_ref = np.linalg.inv(T_init[batch.reference])
+    T = [T_ref @ Ti for Ti in T_init]  # express in the reference camera's frame
+    prior = [T_ref @ Tp for Tp in (T_prior or T_init)]
+    problem = _Problem(batch, opt, prior)
+    rng = np.random.default_rng(opt.seed + 1)
+    before = problem.term_medians(T)
+    stages, start_median = choose_stages(problem, T, opt)
+    iterations = 0
+    outer = 0
+    final_error = float("nan")
+    graph: gtsam.NonlinearFactorGraph | None = None
+    info: dict[str, Any] = {}
+    values = gtsam.Values()
+    failures: list[str] = []
+    for stage in stages:
+        for _ in range(stage.outer_iterations):
+            outer += 1
+            graph, info = problem.graph(T, stage, rng)
+            values = gtsam.Values()
+            for c in range(n):
+                values.insert(pose_key(c), pose_from_matrix(T[c]))
+            optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params(opt))
+            try:
+                result = optimizer.optimize()
+            except RuntimeError as exc:  # an indeterminate system: keep the estimate we had
+                failures.append(str(exc).splitlines()[0])
+                break
+            iterations += optimizer.iterations()
+            final_error = float(graph.error(result))
+            T_new = [matrix_from_pose(result.atPose3(pose_key(c))) for c in range(n)]
+            d_rot = max(rotation_error_deg(a, b) for a, b in zip(T, T_new, strict=True))
+            d_trans = max(translation_error_mm(a, b) for a, b in zip(T, T_new, strict=True)) / 1000.0
+            T = T_new
+            values = result
+            if d_rot < opt.convergence_rot_deg and d_trans < opt.convergence_trans_m:
+                break
+    # marginals on the last stage's graph, re-associated at the final estimate
+    graph, info = problem.graph(T, stages[-1], rng)
+    values = gtsam.Values()
+    for c in range(n):
+        values.insert(pose_key(c), pose_from_matrix(T[c]))
+    covs = marginal_covariances(graph, values, n)
+    after = problem.term_medians(T)
+    stats: dict[str, Any] = {
+        "batches": 1,
+        "frames": batch.n_frames,
+        "factors": {"depth": info.get("depth", 0), "cycle": info.get("cycle", 0),
+                    "keypoint": info.get("keypoint", 0), "points": info.get("points", 0)},
+        "iterations": iterations,
+        "outer_iterations": outer,
+        "stages": [s.smooth_px for s in stages],
+        "start_median_depth_m": start_median,
+        "final_error": final_error,
+        "seconds": time.perf_counter() - t0,
+        "residual_medians_before": before,
+        "residual_medians_after": after,
+        "unconstrained": info.get("unconstrained", []),
+        "failures": failures,
+    }
+    return SolveResult(T_ref_cam=T, cov=covs, stats=stats)
+
+
+def marginal_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int) -> list[FloatArray]:
+    try:
+        marg = gtsam.Marginals(graph, values)
+        return [np.asarray(marg.marginalCovariance(pose_key(c))) for c in range(n)]
+    except RuntimeError:
+        return [np.full((6, 6), np.nan) for _ in range(n)]
+
+
+def sigmas_from_cov(cov: FloatArray) -> tuple[float, float]:
+    """1-sigma (largest axis) rotation in degrees and translation in metres of a 6x6 [rot, trans]
+    covariance."""
+    if not np.all(np.isfinite(cov)):
+        return float("nan"), float("nan")
+    rot = float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3]).max(), 0.0))))
+    trans = float(np.sqrt(max(np.linalg.eigvalsh(cov[3:, 3:]).max(), 0.0)))
+    return rot, trans
