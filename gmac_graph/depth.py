@@ -63,24 +63,19 @@ def jump_mask(depth: FloatArray, jump_rel: float, jump_abs: float) -> BoolArray:
 
 
 def smooth_depth(depth: FloatArray, sigma_px: float, jump_rel: float, jump_abs: float) -> FloatArray:
-    """Edge-aware Gaussian smoothing of one (H, W) map: a normalized convolution over measured
-    pixels that are not next to a depth jump, so the two sides of an occlusion edge never blend.
-    Pixels that were invalid stay 0."""
+    """Edge-preserving smoothing of one (H, W) map: a bilateral filter with spatial sigma
+    ``sigma_px`` and a range sigma of ``jump_abs + jump_rel * median depth`` (metres), so the two
+    sides of an occlusion edge do not blend (a plain Gaussian, even one that skips the jump
+    pixels, pulls each side towards the other and biases the poses). Invalid pixels stay 0."""
     if sigma_px <= 0:
         return depth.copy()
-    cells = jump_mask(depth, jump_rel, jump_abs)
-    # a pixel is "interior" when every cell touching it is a clean cell
-    interior = np.zeros(depth.shape, dtype=bool)
-    interior[:-1, :-1] = cells
-    interior[1:, 1:] &= cells
-    interior[:-1, 1:] &= cells
-    interior[1:, :-1] &= cells
-    w = interior.astype(np.float64)
-    ksize = int(2 * np.ceil(3 * sigma_px) + 1)
-    num = cv2.GaussianBlur(depth * w, (ksize, ksize), sigma_px, borderType=cv2.BORDER_CONSTANT)
-    den = cv2.GaussianBlur(w, (ksize, ksize), sigma_px, borderType=cv2.BORDER_CONSTANT)
-    out = np.where(den > 0.2, num / np.maximum(den, 1e-12), depth)
-    out[depth <= 0] = 0.0
+    valid = depth > 0
+    if not valid.any():
+        return depth.copy()
+    sigma_range = float(jump_abs + jump_rel * np.median(depth[valid]))
+    d = int(2 * np.ceil(2 * sigma_px) + 1)
+    out = cv2.bilateralFilter(depth.astype(np.float32), d, sigma_range, sigma_px).astype(np.float64)
+    out[~valid] = 0.0
     result: FloatArray = out
     return result
 
@@ -88,11 +83,33 @@ def smooth_depth(depth: FloatArray, sigma_px: float, jump_rel: float, jump_abs: 
 @dataclass
 class DepthLevel:
     """One smoothing level of a camera's depth stack: what residuals read (``values``), what
-    Jacobians read (``grad_values``) and where a bilinear sample is allowed (``cell_valid``)."""
+    Jacobians read (``grad_values``) and where a bilinear sample is allowed (``cell_valid``).
+
+    For speed the four corners of every cell are stored side by side (``corners``, float32,
+    NaN where the cell is not valid), so a bilinear lookup is one row gather per point."""
 
     values: FloatArray  # (F, H, W)
     grad_values: FloatArray  # (F, H, W)
     cell_valid: BoolArray  # (F, H-1, W-1)
+    corners: NDArray[np.float32] = field(init=False, repr=False)  # (F*H*W, 4): d00, d01, d10, d11
+    grad_corners: NDArray[np.float32] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.corners = _corner_table(self.values, self.cell_valid)
+        self.grad_corners = (
+            self.corners if self.grad_values is self.values else _corner_table(self.grad_values, self.cell_valid)
+        )
+
+
+def _corner_table(D: FloatArray, cells: BoolArray) -> NDArray[np.float32]:
+    F, H, W = D.shape
+    table = np.full((F, H, W, 4), np.nan, dtype=np.float32)
+    table[:, :-1, :-1, 0] = D[:, :-1, :-1]
+    table[:, :-1, :-1, 1] = D[:, :-1, 1:]
+    table[:, :-1, :-1, 2] = D[:, 1:, :-1]
+    table[:, :-1, :-1, 3] = D[:, 1:, 1:]
+    table[:, :-1, :-1][~cells] = np.nan
+    return table.reshape(F * H * W, 4)
 
 
 @dataclass
@@ -109,75 +126,94 @@ class DepthStack:
     """A camera's depth maps over the F frames of a batch, (F, H, W) in metres."""
 
     raw: FloatArray
-    jump_rel: float = 0.04
+    jump_rel: float = 0.02
     jump_abs: float = 0.01
     grad_sigma_px: float = 1.0
-    _levels: dict[float, DepthLevel] = field(default_factory=dict, repr=False)
+    _levels: dict[tuple[float, float], DepthLevel] = field(default_factory=dict, repr=False)
+    _smooth_cache: dict[float, FloatArray] = field(default_factory=dict, repr=False)
+    cells: BoolArray = field(init=False, repr=False)  # (F, H-1, W-1) clean cells of the raw maps
+    edge_distance: NDArray[np.float32] = field(init=False, repr=False)  # (F, H, W) pixels
 
     def __post_init__(self) -> None:
         if self.raw.ndim != 3:
             raise ValueError(f"depth stack: expected shape (F, H, W), got {self.raw.shape}")
+        self.cells = jump_mask(self.raw, self.jump_rel, self.jump_abs)
+        F, H, W = self.raw.shape
+        # distance (px) from each pixel to the nearest invalid cell, hole or depth jump: a point
+        # projected closer to an edge than the pose is uncertain may belong to the other side
+        self.edge_distance = np.zeros((F, H, W), dtype=np.float32)
+        for f in range(F):
+            clean = np.zeros((H, W), dtype=np.uint8)
+            clean[:-1, :-1] = self.cells[f]
+            self.edge_distance[f] = cv2.distanceTransform(clean, cv2.DIST_L2, 3)
 
     @property
     def shape(self) -> tuple[int, int]:
         return int(self.raw.shape[1]), int(self.raw.shape[2])
 
-    def level(self, sigma_px: float = 0.0) -> DepthLevel:
-        """The stack smoothed at ``sigma_px`` (0: raw values, gradients from a ``grad_sigma_px``
-        smoothed copy). Cached."""
-        key = float(sigma_px)
+    def level(self, sigma_px: float = 0.0, grad_sigma_px: float | None = None) -> DepthLevel:
+        """The stack smoothed at ``sigma_px`` for residuals (0: raw values), with gradients read
+        from a copy smoothed at ``max(sigma_px, grad_sigma_px)`` (default ``self.grad_sigma_px``).
+        Cached per pair of sigmas."""
+        gsig = max(float(sigma_px), self.grad_sigma_px if grad_sigma_px is None else float(grad_sigma_px))
+        key = (float(sigma_px), gsig)
         if key not in self._levels:
-            if key <= 0:
-                values = self.raw
-                gsig = self.grad_sigma_px
-                grad_values = np.stack([self._smooth(d, gsig) for d in self.raw]) if gsig > 0 else self.raw
-            else:
-                values = np.stack([self._smooth(d, key) for d in self.raw])
-                grad_values = values
-            cells = jump_mask(self.raw, self.jump_rel, self.jump_abs)
-            self._levels[key] = DepthLevel(values=values, grad_values=grad_values, cell_valid=cells)
+            values = self._smoothed(float(sigma_px))
+            grad_values = values if gsig == float(sigma_px) else self._smoothed(gsig)
+            self._levels[key] = DepthLevel(values=values, grad_values=grad_values, cell_valid=self.cells)
         return self._levels[key]
+
+    def _smoothed(self, sigma: float) -> FloatArray:
+        if sigma <= 0:
+            return self.raw
+        if sigma not in self._smooth_cache:
+            self._smooth_cache[sigma] = np.stack([self._smooth(d, sigma) for d in self.raw])
+        return self._smooth_cache[sigma]
 
     def _smooth(self, depth: FloatArray, sigma: float) -> FloatArray:
         return smooth_depth(depth, sigma, self.jump_rel, self.jump_abs)
 
+    def distance_to_edge(self, frame: NDArray[np.int64], uv: FloatArray) -> NDArray[np.float32]:
+        """Pixels from ``uv`` (N, 2) to the nearest edge or hole (0 outside the image)."""
+        F, H, W = self.raw.shape
+        c = np.round(np.nan_to_num(uv, nan=-1.0)).astype(np.int64)
+        inside = (c[:, 0] >= 0) & (c[:, 0] < W) & (c[:, 1] >= 0) & (c[:, 1] < H)
+        c = np.where(inside[:, None], c, 0)
+        out: NDArray[np.float32] = np.where(inside, self.edge_distance[frame, c[:, 1], c[:, 0]], 0.0).astype(
+            np.float32
+        )
+        return out
+
     def sample(self, frame: NDArray[np.int64], uv: FloatArray, sigma_px: float = 0.0) -> DepthSample:
-        """Sample frames ``frame`` (N,) at pixels ``uv`` (N, 2) bilinearly."""
-        lvl = self.level(sigma_px)
-        return sample_level(lvl, frame, uv)
+        """Sample frames ``frame`` (N,) at pixels ``uv`` (N, 2) bilinearly (values smoothed at
+        ``sigma_px``)."""
+        return sample_level(self.level(sigma_px), frame, uv)
 
 
-def sample_level(lvl: DepthLevel, frame: NDArray[np.int64], uv: FloatArray) -> DepthSample:
-    """Bilinear sample of a :class:`DepthLevel`; invalid samples get value 0 and gradient 0."""
+def sample_level(lvl: DepthLevel, frame: NDArray[np.int64], uv: FloatArray, want_grad: bool = True) -> DepthSample:
+    """Bilinear sample of a :class:`DepthLevel`; invalid samples get value 0 and gradient 0.
+    ``want_grad=False`` skips the gradient (returned as zeros)."""
     _, H, W = lvl.values.shape
     u = uv[:, 0]
     v = uv[:, 1]
-    finite = np.isfinite(u) & np.isfinite(v)
-    u = np.where(finite, u, -1.0)
-    v = np.where(finite, v, -1.0)
-    c0f = np.floor(u)
-    r0f = np.floor(v)
-    inside = finite & (c0f >= 0) & (c0f < W - 1) & (r0f >= 0) & (r0f < H - 1)
-    c0 = np.where(inside, c0f, 0).astype(np.int64)
-    r0 = np.where(inside, r0f, 0).astype(np.int64)
-    a = u - c0
-    b = v - r0
-    valid = inside & lvl.cell_valid[frame, r0, c0]
-    D = lvl.values
-    G = lvl.grad_values
-    d00 = D[frame, r0, c0]
-    d01 = D[frame, r0, c0 + 1]
-    d10 = D[frame, r0 + 1, c0]
-    d11 = D[frame, r0 + 1, c0 + 1]
-    value = (1 - a) * (1 - b) * d00 + a * (1 - b) * d01 + (1 - a) * b * d10 + a * b * d11
-    g00 = G[frame, r0, c0]
-    g01 = G[frame, r0, c0 + 1]
-    g10 = G[frame, r0 + 1, c0]
-    g11 = G[frame, r0 + 1, c0 + 1]
-    du = (1 - b) * (g01 - g00) + b * (g11 - g10)
-    dv = (1 - a) * (g10 - g00) + a * (g11 - g01)
-    valid &= value > 0
+    with np.errstate(invalid="ignore"):
+        inside = (u >= 0) & (u < W - 1) & (v >= 0) & (v < H - 1)  # False for NaN too
+    c0 = np.where(inside, u, 0.0).astype(np.int64)
+    r0 = np.where(inside, v, 0.0).astype(np.int64)
+    a = np.where(inside, u - c0, 0.0)
+    b = np.where(inside, v - r0, 0.0)
+    flat = (frame * H + r0) * W + c0
+    q = lvl.corners[flat].astype(np.float64)  # (N, 4), NaN where the cell is invalid
+    wa, wb = 1.0 - a, 1.0 - b
+    value = wb * (wa * q[:, 0] + a * q[:, 1]) + b * (wa * q[:, 2] + a * q[:, 3])
+    with np.errstate(invalid="ignore"):
+        valid = inside & (value > 0)  # NaN compares False
     value = np.where(valid, value, 0.0)
+    if not want_grad:
+        return DepthSample(value=value, grad=np.zeros((len(u), 2)), valid=valid)
+    g = q if lvl.grad_corners is lvl.corners else lvl.grad_corners[flat].astype(np.float64)
+    du = wb * (g[:, 1] - g[:, 0]) + b * (g[:, 3] - g[:, 2])
+    dv = wa * (g[:, 2] - g[:, 0]) + a * (g[:, 3] - g[:, 1])
     grad = np.where(valid[:, None], np.stack([du, dv], axis=1), 0.0)
     return DepthSample(value=value, grad=grad, valid=valid)
 

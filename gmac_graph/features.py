@@ -19,10 +19,10 @@ class Features:
     descriptors: NDArray[np.uint8] | None  # (N, 32) ORB descriptors
 
 
-def detect(image_bgr: NDArray[np.uint8], max_features: int) -> Features:
+def detect(image_bgr: NDArray[np.uint8], max_features: int, fast_threshold: int = 6) -> Features:
     """ORB keypoints of one image."""
     gray = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY) if image_bgr.ndim == 3 else image_bgr
-    orb = cv2.ORB_create(nfeatures=max_features, fastThreshold=10)
+    orb = cv2.ORB_create(nfeatures=max_features, fastThreshold=fast_threshold)
     kps, desc = orb.detectAndCompute(gray, None)
     uv = np.array([k.pt for k in kps], dtype=np.float64).reshape(-1, 2)
     return Features(uv=uv, descriptors=desc)

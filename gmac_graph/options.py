@@ -26,7 +26,7 @@ class NoiseOptions:
     depth_sigma_z0_m: float = 0.4
     depth_sigma_floor_m: float = 0.001
     cycle_sigma_px: float = 1.0
-    lambda_cycle: float = 1.0
+    lambda_cycle: float = 0.05
     keypoint_sigma_px: float = 2.0
     huber_k: float = 1.5
     prior_rot_sigma_deg: float = 5.0
@@ -44,18 +44,24 @@ class NoiseOptions:
 class Stage:
     """One level of the coarse-to-fine schedule."""
 
-    smooth_px: float  # depth smoothing for residuals and Jacobians (0 = raw depth)
+    smooth_px: float  # depth smoothing for residuals (0 = raw depth)
     gate_m: float  # association gate on |depth residual|
     gate_sigmas: float  # ... or this many sigmas, whichever is larger
     kernel: str  # "huber" or "cauchy"
     keypoint_gate_px: float
     outer_iterations: int
+    sigma_floor_m: float = 0.0  # coarse stages whiten by their own scale, not the sensor's
+    cycle_gate_px: float = 8.0
+    edge_margin_px: float = 12.0  # first association keeps this clear of the target's depth edges
 
 
 COARSE_TO_FINE: tuple[Stage, ...] = (
-    Stage(smooth_px=8.0, gate_m=0.40, gate_sigmas=0.0, kernel="cauchy", keypoint_gate_px=80.0, outer_iterations=3),
-    Stage(smooth_px=3.0, gate_m=0.15, gate_sigmas=0.0, kernel="cauchy", keypoint_gate_px=30.0, outer_iterations=3),
-    Stage(smooth_px=0.0, gate_m=0.03, gate_sigmas=4.0, kernel="huber", keypoint_gate_px=8.0, outer_iterations=4),
+    Stage(smooth_px=8.0, gate_m=0.40, gate_sigmas=0.0, kernel="cauchy", keypoint_gate_px=80.0, outer_iterations=4,
+          sigma_floor_m=0.05, cycle_gate_px=60.0, edge_margin_px=24.0),
+    Stage(smooth_px=4.0, gate_m=0.30, gate_sigmas=0.0, kernel="cauchy", keypoint_gate_px=40.0, outer_iterations=4,
+          sigma_floor_m=0.02, cycle_gate_px=25.0, edge_margin_px=16.0),
+    Stage(smooth_px=2.0, gate_m=0.30, gate_sigmas=4.0, kernel="cauchy", keypoint_gate_px=30.0, outer_iterations=8,
+          cycle_gate_px=12.0, edge_margin_px=12.0),
 )
 
 
@@ -72,12 +78,17 @@ class SolveOptions:
     max_triplets_per_camera: int = 3
     min_overlap: float = 0.05  # share of a camera's samples that must land on valid depth in the other
     structure_weight: float = 0.5  # share of the sampling mass given to depth structure
-    max_keypoints: int = 1500
+    max_keypoints: int = 2000
+    lift_smooth_px: float = 1.0  # sampled pixels are lifted with depth smoothed this much (edge-aware)
     min_keypoint_matches: int = 12
     schedule: str = "auto"  # "auto" | "fine" | "coarse"
-    rough_median_m: float = 0.02  # "auto": start coarse when the initial median |r| exceeds this
-    lm_max_iterations: int = 12
+    stages: tuple[Stage, ...] = COARSE_TO_FINE  # the schedule's levels, coarse to fine
+    rough_median_m: float = 0.05  # "auto": start coarse when the initial median |r| exceeds this
+    optimizer: str = "lm"  # "lm" (Levenberg-Marquardt) or "gn" (Gauss-Newton)
+    min_edge_margin_px: float = 3.0
+    lm_max_iterations: int = 5
+    lm_relative_tol: float = 1e-3
     convergence_rot_deg: float = 0.002
     convergence_trans_m: float = 0.0001
-    grad_sigma_px: float = 1.0  # smoothing of the depth copy that Jacobians read at the fine stage
+    grad_sigma_px: float = 0.0  # Jacobians read depth smoothed at least this much (edge-aware)
     seed: int = 0

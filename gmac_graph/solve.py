@@ -21,20 +21,27 @@ from gmac_graph.factors.common import robust_unit
 from gmac_graph.factors.cycle import CycleMeasurement, cycle_factor, cycle_residual
 from gmac_graph.factors.keypoints import KeypointMeasurement, keypoint_factor, keypoint_residual
 from gmac_graph.factors.prior import gauge_prior_factor, pose_prior_factor
-from gmac_graph.factors.reprojection import DepthPairMeasurement, depth_pair_factor, depth_residual
+from gmac_graph.factors.reprojection import (
+    DepthPairMeasurement,
+    DepthTargetMeasurement,
+    depth_residual,
+    depth_target_factor,
+)
 from gmac_graph.features import Features, detect, match, pnp_inliers
 from gmac_graph.geometry import (
     backproject,
+    project,
     matrix_from_pose,
     pose_from_matrix,
     rotation_error_deg,
     translation_error_mm,
 )
-from gmac_graph.options import COARSE_TO_FINE, SolveOptions, Stage
-from gmac_graph.sampling import sample_pixels, select_triplets
+from gmac_graph.options import SolveOptions, Stage
+from gmac_graph.sampling import interior_pixels, sample_pixels, select_triplets
 from gmac_graph.scene import Scene
 
 FloatArray = NDArray[np.float64]
+DEBUG = False
 IntArray = NDArray[np.int64]
 
 
@@ -114,44 +121,61 @@ def draw_samples(batch: RigBatch, options: SolveOptions) -> list[CameraSamples |
             uvs.append(px)
         frame = np.concatenate(frames)
         px = np.concatenate(uvs)
-        z = stack.raw[frame, px[:, 1], px[:, 0]]
+        z = stack.level(options.lift_smooth_px).values[frame, px[:, 1], px[:, 0]]
         uv = px.astype(np.float64)
         out.append(CameraSamples(frame=frame, uv=uv, X=backproject(batch.K[c], uv, z),
                                  sigma=options.noise.depth_sigma(z)))
     return out
 
 
-def match_keypoints(batch: RigBatch, options: SolveOptions) -> dict[tuple[int, int], KeypointPair]:
+def match_keypoints(
+    batch: RigBatch, options: SolveOptions, pairs: list[tuple[int, int]] | None = None
+) -> dict[tuple[int, int], KeypointPair]:
     """Per ordered pair (i, j): keypoints of i lifted with i's depth and their matches in j, over
-    all frames, kept only when PnP-RANSAC agrees (at least ``min_keypoint_matches``)."""
+    all frames, kept only when PnP-RANSAC agrees (at least ``min_keypoint_matches``). Images are
+    matched once per unordered pair (``pairs``, default all) and frame; both directions reuse it."""
     n = len(batch.camera_ids)
     feats: list[list[Features] | None] = []
     for imgs in batch.images:
         feats.append([detect(im, options.max_keypoints) for im in imgs] if imgs is not None else None)
-    out: dict[tuple[int, int], KeypointPair] = {}
-    zero = np.zeros(0, dtype=np.int64)
-    for i in range(n):
-        for j in range(n):
-            fi, fj, stack = feats[i], feats[j], batch.depths[i]
-            if i == j or fi is None or fj is None or stack is None:
+    interior = [
+        None if st is None else [interior_pixels(st.raw[f], st.jump_rel, st.jump_abs, margin=4)
+                                 for f in range(st.raw.shape[0])]
+        for st in batch.depths
+    ]
+    todo = pairs if pairs is not None else [(i, j) for i in range(n) for j in range(i + 1, n)]
+    lifted: dict[tuple[int, int], tuple[list[FloatArray], list[FloatArray]]] = {}
+    for a, b in todo:
+        fa, fb = feats[a], feats[b]
+        if fa is None or fb is None:
+            continue
+        for f in range(batch.n_frames):
+            idx = match(fa[f], fb[f])
+            if len(idx) < 6:
                 continue
-            Xs, uvs = [], []
-            for f in range(batch.n_frames):
-                pairs = match(fi[f], fj[f])
-                if len(pairs) == 0:
+            for i, j, col_i, col_j in ((a, b, 0, 1), (b, a, 1, 0)):
+                stack = batch.depths[i]
+                fi, fj = (fa, fb) if i == a else (fb, fa)
+                interior_i = interior[i]
+                if stack is None or interior_i is None:
                     continue
-                uv_i = fi[f].uv[pairs[:, 0]]
-                s = stack.sample(zero + f if False else np.full(len(uv_i), f, dtype=np.int64), uv_i)
-                ok = s.valid
-                if ok.sum() < 6:
+                uv_i = fi[f].uv[idx[:, col_i]]
+                s = stack.sample(np.full(len(uv_i), f, dtype=np.int64), uv_i, options.lift_smooth_px)
+                # a corner on a silhouette has no single depth: keep keypoints on smooth surfaces only
+                c = np.clip(np.round(uv_i).astype(np.int64), 0, [stack.shape[1] - 1, stack.shape[0] - 1])
+                good = s.valid & interior_i[f][c[:, 1], c[:, 0]]
+                if good.sum() < 6:
                     continue
-                X_i = backproject(batch.K[i], uv_i[ok], s.value[ok])
-                uv_j = fj[f].uv[pairs[ok, 1]]
+                X_i = backproject(batch.K[i], uv_i[good], s.value[good])
+                uv_j = fj[f].uv[idx[good, col_j]]
                 inl = pnp_inliers(X_i, uv_j, batch.K[j])
+                Xs, uvs = lifted.setdefault((i, j), ([], []))
                 Xs.append(X_i[inl])
                 uvs.append(uv_j[inl])
-            if Xs and sum(len(x) for x in Xs) >= options.min_keypoint_matches:
-                out[(i, j)] = KeypointPair(X_i=np.concatenate(Xs), uv_j=np.concatenate(uvs))
+    out: dict[tuple[int, int], KeypointPair] = {}
+    for key, (Xs, uvs) in lifted.items():
+        if sum(len(x) for x in Xs) >= options.min_keypoint_matches:
+            out[key] = KeypointPair(X_i=np.concatenate(Xs), uv_j=np.concatenate(uvs))
     return out
 
 
@@ -167,11 +191,27 @@ class _Problem:
         self.opt = options
         self.n = len(batch.camera_ids)
         self.T_prior = T_prior
+        self.edge_margin_px = options.stages[-1].edge_margin_px
+        self.last_scales: dict[tuple[int, int], float] = {}
         self.samples = draw_samples(batch, options) if (options.use_reprojection or options.use_cycle) else [
             None
         ] * self.n
-        self.keypoints = match_keypoints(batch, options) if options.use_keypoints else {}
-        self.counts: dict[str, int] = {}
+        self.focal = float(np.mean([K[0, 0] for K in batch.K]))
+        zs = [np.median(s.X[:, 2]) for s in self.samples if s is not None and len(s.X)]
+        self.depth_median = float(np.median(zs)) if zs else 2.0
+        self.keypoints: dict[tuple[int, int], KeypointPair] = {}
+        if options.use_keypoints:
+            self.keypoints = match_keypoints(batch, options, self.overlapping_pairs(T_prior))
+
+    def overlapping_pairs(self, T: list[FloatArray]) -> list[tuple[int, int]] | None:
+        """Unordered pairs whose depth overlaps at ``T`` (wide gate), or None (all) without depth."""
+        if all(s is None for s in self.samples):
+            return None
+        wide = Stage(smooth_px=3.0, gate_m=0.5, gate_sigmas=0.0, kernel="huber", keypoint_gate_px=0,
+                     outer_iterations=1)
+        _, overlap, _ = self.depth_pairs(T, wide)
+        return [(i, j) for i in range(self.n) for j in range(i + 1, self.n)
+                if max(overlap.get((i, j), 0.0), overlap.get((j, i), 0.0)) >= self.opt.min_overlap]
 
     def level(self, c: int, stage: Stage) -> DepthLevel | None:
         stack = self.batch.depths[c]
@@ -185,6 +225,8 @@ class _Problem:
         meas: dict[tuple[int, int], DepthPairMeasurement] = {}
         overlap: dict[tuple[int, int], float] = {}
         kept: list[FloatArray] = []
+        scales: dict[tuple[int, int], float] = {}
+        self.last_scales = scales
         noise = self.opt.noise
         for i in range(self.n):
             s = self.samples[i]
@@ -199,14 +241,28 @@ class _Problem:
                 res = depth_residual(*_parts(T[i]), *_parts(T[j]), probe, False)
                 z_j = s.X[:, 2] + res.raw_m  # approx. predicted depth in j (only for the noise model)
                 sigma = np.sqrt(s.sigma**2 + noise.depth_sigma(np.abs(z_j)) ** 2)
-                sigma = np.maximum(sigma, stage_sigma_floor(stage))
-                gate = np.maximum(stage.gate_m, stage.gate_sigmas * sigma)
-                ok = res.valid & (np.abs(res.raw_m) < gate)
+                sigma = np.maximum(sigma, stage.sigma_floor_m)
+                r_w = np.abs(res.raw_m) / sigma
+                cand = res.valid & (np.abs(res.raw_m) < stage.gate_m)
+                if self.edge_margin_px > 0:
+                    stack_j = self.batch.depths[j]
+                    assert stack_j is not None
+                    p_j = s.X @ (T[j][:3, :3].T @ T[i][:3, :3]).T + T[j][:3, :3].T @ (T[i][:3, 3] - T[j][:3, 3])
+                    uv_j = project(self.batch.K[j], p_j)
+                    cand &= stack_j.distance_to_edge(s.frame, uv_j) > self.edge_margin_px
+                if cand.sum() < 10:
+                    overlap[(i, j)] = float(cand.sum()) / len(s.X)
+                    continue
+                # adaptive scale (in sensor sigmas): wide while the pose is off, ~1 once it fits,
+                # so the gate and the kernel follow the residuals instead of a fixed threshold
+                scale = max(1.0, 1.4826 * float(np.median(r_w[cand])))
+                ok = cand & (r_w < max(stage.gate_sigmas, 3.0 * scale))
                 overlap[(i, j)] = float(ok.sum()) / len(s.X)
                 if overlap[(i, j)] < self.opt.min_overlap or ok.sum() < 10:
                     continue
                 meas[(i, j)] = DepthPairMeasurement(X_i=s.X[ok], frame=s.frame[ok], inv_sigma=1.0 / sigma[ok],
                                                     K_j=self.batch.K[j], depth_j=lvl)
+                scales[(i, j)] = scale
                 kept.append(res.raw_m[ok])
         return meas, overlap, kept
 
@@ -215,8 +271,7 @@ class _Problem:
         out: dict[tuple[int, int, int], CycleMeasurement] = {}
         triplets = select_triplets(overlap, self.n, max(self.opt.min_overlap, 0.05),
                                    self.opt.max_triplets_per_camera)
-        w = np.sqrt(self.opt.noise.lambda_cycle) / self.opt.noise.cycle_sigma_px
-        gate_px = cycle_gate_px(stage)
+        gate_px = stage.cycle_gate_px
         for i, j, k in triplets:
             s = self.samples[i]
             lj, lk = self.level(j, stage), self.level(k, stage)
@@ -225,27 +280,41 @@ class _Problem:
             probe = CycleMeasurement(uv_i=s.uv, X_i=s.X, frame=s.frame, K_i=self.batch.K[i], K_j=self.batch.K[j],
                                      K_k=self.batch.K[k], depth_j=lj, depth_k=lk, weight=1.0)
             res = cycle_residual((_parts(T[i]), _parts(T[j]), _parts(T[k])), probe, False)
-            ok = np.flatnonzero(res.valid & (np.linalg.norm(res.raw_px, axis=1) < gate_px))
+            err = np.linalg.norm(res.raw_px, axis=1)
+            cand = res.valid & (err < gate_px)
+            if cand.sum() < 10:
+                continue
+            # the cycle's pixel noise grows with depth noise and baseline: whiten by the larger of
+            # the nominal sigma and the robust spread seen at the current estimate
+            sigma_px = max(self.opt.noise.cycle_sigma_px, 1.4826 * float(np.median(err[cand])) / 1.1774)
+            ok = np.flatnonzero(cand & (err < 3.0 * sigma_px * 1.1774 + 1.0))
             if len(ok) < 10:
                 continue
             if len(ok) > self.opt.cycle_points_per_triplet:
                 ok = np.sort(rng.choice(ok, self.opt.cycle_points_per_triplet, replace=False))
             out[(i, j, k)] = CycleMeasurement(
                 uv_i=s.uv[ok], X_i=s.X[ok], frame=s.frame[ok], K_i=self.batch.K[i], K_j=self.batch.K[j],
-                K_k=self.batch.K[k], depth_j=lj, depth_k=lk, weight=w,
+                K_k=self.batch.K[k], depth_j=lj, depth_k=lk, weight=np.sqrt(self.opt.noise.lambda_cycle) / sigma_px,
             )
         return out
 
     def keypoint_pairs(self, T: list[FloatArray], stage: Stage) -> dict[tuple[int, int], KeypointMeasurement]:
         out: dict[tuple[int, int], KeypointMeasurement] = {}
-        inv = 1.0 / self.opt.noise.keypoint_sigma_px
         for (i, j), kp in self.keypoints.items():
-            probe = KeypointMeasurement(X_i=kp.X_i, uv_j=kp.uv_j, K_j=self.batch.K[j], inv_sigma_px=inv)
+            probe = KeypointMeasurement(X_i=kp.X_i, uv_j=kp.uv_j, K_j=self.batch.K[j], inv_sigma_px=1.0)
             res = keypoint_residual(*_parts(T[i]), *_parts(T[j]), probe, False)
-            ok = np.linalg.norm(res.raw_px, axis=1) < stage.keypoint_gate_px
+            err = np.linalg.norm(res.raw_px, axis=1)
+            cand = err < stage.keypoint_gate_px
+            if cand.sum() < self.opt.min_keypoint_matches // 2:
+                continue
+            # robust per-axis spread of the matches at this estimate (1.1774: median of a 2-D
+            # Gaussian's radius in sigmas)
+            sigma_px = max(self.opt.noise.keypoint_sigma_px, float(np.median(err[cand])) / 1.1774)
+            ok = cand & (err < 3.0 * sigma_px * 1.1774 + 1.0)
             if ok.sum() < self.opt.min_keypoint_matches // 2:
                 continue
-            out[(i, j)] = KeypointMeasurement(X_i=kp.X_i[ok], uv_j=kp.uv_j[ok], K_j=self.batch.K[j], inv_sigma_px=inv)
+            out[(i, j)] = KeypointMeasurement(X_i=kp.X_i[ok], uv_j=kp.uv_j[ok], K_j=self.batch.K[j],
+                                              inv_sigma_px=1.0 / sigma_px)
         return out
 
     def graph(self, T: list[FloatArray], stage: Stage, rng: np.random.Generator) -> tuple[
@@ -262,12 +331,24 @@ class _Problem:
         pairs, overlap, _ = self.depth_pairs(T, stage)
         info["overlap"] = overlap
         if self.opt.use_reprojection:
-            for (i, j), m in pairs.items():
-                g.add(depth_pair_factor(pose_key(i), pose_key(j), m, robust_unit(len(m.X_i), stage.kernel,
-                                                                                  noise.huber_k)))
-                info["depth"] += 1
-                info["points"] += len(m.X_i)
-                constrained[[i, j]] = True
+            # one factor per target camera carries all its pairs (same residuals, fewer lookups);
+            # each pair keeps its own adaptive kernel width via a per-point residual scaling
+            for j in range(self.n):
+                src = [i for i in range(self.n) if (i, j) in pairs]
+                if not src:
+                    continue
+                parts = []
+                for i in src:
+                    m = pairs[(i, j)]
+                    scale = self.last_scales.get((i, j), 1.0)
+                    parts.append(DepthPairMeasurement(X_i=m.X_i, frame=m.frame, inv_sigma=m.inv_sigma / scale,
+                                                      K_j=m.K_j, depth_j=m.depth_j))
+                    info["depth"] += 1
+                    info["points"] += len(m.X_i)
+                    constrained[[i, j]] = True
+                tm = DepthTargetMeasurement.concat(parts)
+                g.add(depth_target_factor(pose_key(j), [pose_key(i) for i in src], tm,
+                                          robust_unit(len(tm.X), stage.kernel, noise.huber_k)))
         if self.opt.use_cycle:
             for (i, j, k), cm in self.cycles(T, stage, overlap, rng).items():
                 keys = (pose_key(i), pose_key(j), pose_key(k))
@@ -305,33 +386,29 @@ class _Problem:
         return out
 
 
-def stage_sigma_floor(stage: Stage) -> float:
-    """Coarse stages whiten by their own scale, not the sensor's: a residual of a few cm is then
-    an inlier of a smoothed surface instead of a 10-sigma outlier."""
-    return stage.gate_m / 4.0 if stage.smooth_px > 0 else 0.0
-
-
-def cycle_gate_px(stage: Stage) -> float:
-    return 60.0 if stage.smooth_px >= 8 else (25.0 if stage.smooth_px > 0 else 8.0)
-
-
 def choose_stages(problem: _Problem, T: list[FloatArray], options: SolveOptions) -> tuple[list[Stage], float | None]:
     """``auto``: start at the fine stage from a good prior, coarser the larger the initial median
     depth disagreement (measured with a wide 0.5 m gate)."""
+    levels = options.stages
     if options.schedule == "fine":
-        return [COARSE_TO_FINE[-1]], None
+        return [levels[-1]], None
     if options.schedule == "coarse":
-        return list(COARSE_TO_FINE), None
+        return list(levels), None
     wide = Stage(smooth_px=3.0, gate_m=0.5, gate_sigmas=0.0, kernel="huber", keypoint_gate_px=0, outer_iterations=1)
     _, _, kept = problem.depth_pairs(T, wide)
     if not kept:
-        return list(COARSE_TO_FINE[1:]), None
+        return list(levels[-2:]), None
     med = float(np.median(np.abs(np.concatenate(kept))))
     if med > 2.5 * options.rough_median_m:
-        return list(COARSE_TO_FINE), med
+        return list(levels), med
     if med > options.rough_median_m:
-        return list(COARSE_TO_FINE[1:]), med
-    return [COARSE_TO_FINE[-1]], med
+        return list(levels[-2:]), med
+    return [levels[-1]], med
+
+
+def _step_pixels(T_a: FloatArray, T_b: FloatArray, focal: float, depth: float) -> float:
+    """How far (px) a change of a camera's pose moves the image of a point ``depth`` away."""
+    return focal * (np.radians(rotation_error_deg(T_a, T_b)) + translation_error_mm(T_a, T_b) / 1000.0 / depth)
 
 
 def _lm_params(options: SolveOptions) -> gtsam.LevenbergMarquardtParams:
@@ -339,9 +416,20 @@ def _lm_params(options: SolveOptions) -> gtsam.LevenbergMarquardtParams:
     p.setMaxIterations(options.lm_max_iterations)
     p.setDiagonalDamping(True)
     p.setlambdaUpperBound(1e12)
-    p.setRelativeErrorTol(1e-5)
+    # each inner solve is on a fixed association: once LM stops gaining 0.1%, re-associating
+    # does more good than more iterations
+    p.setRelativeErrorTol(options.lm_relative_tol)
     p.setAbsoluteErrorTol(1e-9)
     return p
+
+
+def _optimizer(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, options: SolveOptions) -> Any:
+    if options.optimizer == "gn":
+        p = gtsam.GaussNewtonParams()
+        p.setMaxIterations(options.lm_max_iterations)
+        p.setRelativeErrorTol(1e-4)
+        return gtsam.GaussNewtonOptimizer(graph, values, p)
+    return gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params(options))
 
 
 def solve_batch(
@@ -375,23 +463,30 @@ def solve_batch(
     values = gtsam.Values()
     failures: list[str] = []
     for stage in stages:
+        # a stage's first association stays well clear of depth edges: the pose may be off by
+        # several pixels; later ones follow the size of the last step
+        problem.edge_margin_px = stage.edge_margin_px
         for _ in range(stage.outer_iterations):
             outer += 1
             graph, info = problem.graph(T, stage, rng)
             values = gtsam.Values()
             for c in range(n):
                 values.insert(pose_key(c), pose_from_matrix(T[c]))
-            optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params(opt))
+            optimizer = _optimizer(graph, values, opt)
             try:
                 result = optimizer.optimize()
             except RuntimeError as exc:  # an indeterminate system: keep the estimate we had
                 failures.append(str(exc).splitlines()[0])
                 break
             iterations += optimizer.iterations()
+            if DEBUG: print("stage", stage.smooth_px, "iters", optimizer.iterations(), "err", round(graph.error(values)), "->", round(graph.error(result)), info["points"], round(time.perf_counter()-t0, 2), DEBUG([matrix_from_pose(result.atPose3(pose_key(c))) for c in range(n)]))
             final_error = float(graph.error(result))
             T_new = [matrix_from_pose(result.atPose3(pose_key(c))) for c in range(n)]
             d_rot = max(rotation_error_deg(a, b) for a, b in zip(T, T_new, strict=True))
             d_trans = max(translation_error_mm(a, b) for a, b in zip(T, T_new, strict=True)) / 1000.0
+            # the next association keeps points clear of j's edges by about the last step
+            step_px = max(_step_pixels(a, b, problem.focal, problem.depth_median) for a, b in zip(T, T_new, strict=True))
+            problem.edge_margin_px = float(np.clip(2.0 * step_px, opt.min_edge_margin_px, stage.edge_margin_px))
             T = T_new
             values = result
             if d_rot < opt.convergence_rot_deg and d_trans < opt.convergence_trans_m:

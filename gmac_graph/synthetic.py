@@ -12,12 +12,19 @@ adds information. Three rig kinds:
 * ``"outward"``: cameras on a ring of 0.1-0.2 m radius in the middle of a furnished room, facing
   outward with a 40-45 deg yaw step, so adjacent cameras share only 20-40 % of their fields.
 
-World frame: z up, floor at z = 0. Textures are blocky 3-D value noise (a hash of the cell index
-at 4, 12 and 40 cm) of the hit point in the object's own frame, times a per-object colour and a
-Lambertian shading by the surface normal: a function of the surface point and the object only, so
-every camera sees the same texture on the same surface. Depth is the z of the hit point in the
-camera frame (0 where nothing is hit or beyond ``max_range_m``), optionally with structured-light
-noise (:func:`depth_noise_sigma`) and dropped grazing-incidence pixels.
+World frame: z up, floor at z = 0. Textures are blocky value noise (a hash of the cell index at
+4, 12 and 40 cm) of the hit point in the object's own frame (the in-plane coordinates on flat faces
+and unrolled cylinders, 3-D on spheres), times a per-object colour and a Lambertian shading by the
+surface normal: a function of the surface point and the object only, so every camera sees the same
+texture on the same surface. Octaves too fine for a pixel's footprint on the surface fade to their
+mean, as a real pixel's area integration would, rather than aliasing into view-dependent patterns.
+Depth is the z of the hit point in the camera frame (0 where nothing is hit or beyond
+``max_range_m``), optionally with structured-light noise (:func:`depth_noise_sigma`) and with
+grazing-incidence pixels (|cos| < 0.1) dropped, as real sensors do.
+
+Rendering: every pixel's ray is intersected with every primitive whose projected bounding box
+covers it (slab test for yaw-rotated boxes, quadratics for spheres and cylinders, planes for the
+room), the nearest hit kept; the cameras of a frame render in parallel threads.
 
 Everything random comes from ``np.random.default_rng(seed)``, split into independent streams for
 the rig and objects, the priors and the depth noise: the same seed with ``depth_noise`` on or off
@@ -27,7 +34,10 @@ gives the same geometry and images.
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 from typing import Literal
 
 import cv2
@@ -45,9 +55,17 @@ _NOISE_SIGMA0_M = 0.0012
 _NOISE_SIGMA2_M = 0.0019  # per m^2 of (z - 0.4 m)
 _NOISE_Z0_M = 0.4
 _GRAZING_COS = 0.1
+# texture band limit (see _value_noise): octaves fade out between these cell sizes in pixels
+_AA_FULL = 3.0
+_AA_NONE = 1.5
+_AA_MIN_COS = 0.05
 _LIGHT = np.array([0.35, -0.45, 0.82]) / np.linalg.norm([0.35, -0.45, 0.82])
 # (cell size m, weight, grid offset in cells) of the value-noise octaves
-_OCTAVES: tuple[tuple[float, float, float], ...] = ((0.04, 0.30, 0.31), (0.12, 0.35, 0.57), (0.40, 0.35, 0.13))
+_OCTAVES: tuple[tuple[float, float, float], ...] = (
+    (0.04, 0.30, 0.31),
+    (0.12, 0.35, 0.57),
+    (0.40, 0.35, 0.13),
+)
 
 
 @dataclass(frozen=True)
@@ -77,101 +95,144 @@ def depth_noise_sigma(z: FloatArray) -> FloatArray:
 
 
 # --------------------------------------------------------------------------------------------
-# texture
+# texture (arrays of points are stored as (3, M): one row per coordinate, for fast numpy)
+
+_U32 = np.uint32
+_ROW_MUL = (_U32(0x9E3779B1), _U32(0x85EBCA77), _U32(0xC2B2AE3D))
+KeyArray = NDArray[np.uint32]
 
 
-def _hash_cells(cells: IntArray, key: int) -> FloatArray:
-    """Hash integer cell indices (M, 3) with an object key to uniform values in [0, 1)."""
-    u = cells.astype(np.uint64)
-    h = (
-        u[:, 0] * np.uint64(0x9E3779B97F4A7C15)
-        ^ u[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)
-        ^ u[:, 2] * np.uint64(0x165667B19E3779F9)
-        ^ np.uint64((key * 0x27D4EB2F165667C5) & 0xFFFFFFFFFFFFFFFF)
-    )
-    # splitmix64 finalizer
-    h ^= h >> np.uint64(30)
-    h *= np.uint64(0xBF58476D1CE4E5B9)
-    h ^= h >> np.uint64(27)
-    h *= np.uint64(0x94D049BB133111EB)
-    h ^= h >> np.uint64(31)
-    out: FloatArray = (h >> np.uint64(11)).astype(np.float64) * (1.0 / 2.0**53)
-    return out
+def _fmix32(h: KeyArray) -> KeyArray:
+    """MurmurHash3's 32-bit finalizer, in place."""
+    h ^= h >> _U32(16)
+    h *= _U32(0x85EBCA6B)
+    h ^= h >> _U32(13)
+    h *= _U32(0xC2B2AE35)
+    h ^= h >> _U32(16)
+    return h
 
 
-def _value_noise(P: FloatArray, key: int) -> FloatArray:
-    """Blocky multi-scale value noise of texture coordinates ``P`` (M, 3) in metres, in [0, 1]."""
-    out = np.zeros(P.shape[0])
+def _value_noise(tc: FloatArray, keys: KeyArray, footprint: FloatArray | None = None) -> FloatArray:
+    """Blocky multi-scale value noise in [0, 1] of texture coordinates ``tc`` (2 or 3, M) in
+    metres on surfaces identified by ``keys`` (M,): a hash of the cell index at every octave.
+
+    ``footprint`` (M,), the size in metres of the pixel on the surface, band-limits the result
+    as a camera's pixel area does: an octave whose cells span fewer than ``_AA_FULL`` pixels fades
+    to its mean (gone below ``_AA_NONE``) instead of aliasing into view-dependent patterns."""
+    out = np.zeros(tc.shape[1])
     for n, (size, weight, offset) in enumerate(_OCTAVES):
-        cells = np.floor(P / size + offset).astype(np.int64)
-        out += weight * _hash_cells(cells, key * 7 + n)
+        h = keys * _U32(0x27D4EB2F) + _U32(0x165667B1 * (n + 1) & 0xFFFFFFFF)
+        for r in range(tc.shape[0]):
+            cell = np.floor(tc[r] * (1.0 / size) + offset).astype(np.int32).view(np.uint32)
+            cell *= _ROW_MUL[r]
+            h ^= cell
+            h = _fmix32(h)
+        value = (h >> _U32(8)).astype(np.float64) * (1.0 / 2.0**24)
+        if footprint is not None:
+            fade = np.clip((size / footprint - _AA_NONE) * (1.0 / (_AA_FULL - _AA_NONE)), 0.0, 1.0)
+            value -= 0.5
+            value *= fade
+            value += 0.5
+        out += weight * value
     # stretch the contrast (a sum of octaves clusters around 0.5)
-    stretched: FloatArray = np.clip((out - 0.5) * 1.8 + 0.5, 0.0, 1.0)
+    out -= 0.5
+    out *= 1.8
+    out += 0.5
+    stretched: FloatArray = np.clip(out, 0.0, 1.0)
     return stretched
 
 
 # --------------------------------------------------------------------------------------------
-# primitives (world frame); ray directions need not be unit vectors, t is in units of |d|
+# primitives (world frame); ray directions d (3, M) need not be unit vectors, t is in units of |d|
+
+
+@dataclass
+class _Surface:
+    """What shading needs at M hit points."""
+
+    lambert: FloatArray | float  # n . light (M,) or one value for a plane
+    abs_nd: FloatArray  # |n . d| (M,): |cos incidence| times |d|
+    tc: FloatArray  # (2 or 3, M) texture coordinates in metres
+    keys: KeyArray  # (M,) surface keys (object and face)
 
 
 class _Primitive:
-    """A textured solid. ``intersect`` gives the ray parameter of the first hit (inf: none);
-    ``surface`` gives world normals, texture coordinates and face indices at hit points."""
+    """A textured solid of one colour. ``intersect`` gives the ray parameter of the first hit
+    (inf: none) of rays ``o + t d``; ``surface`` describes the hit points ``X`` (3, M)."""
 
     key: int
-    colors: FloatArray  # (n_faces, 3) BGR in [0, 1]
+    color: FloatArray  # (3,) BGR in [0, 1]
 
     def corners(self) -> FloatArray | None:
-        """World corners (8, 3) of a bounding box, or None when the primitive may fill the image."""
+        """World corners (N, 3) of a bounding box, or None when the primitive may fill the image."""
         return None
 
     def intersect(self, o: FloatArray, d: FloatArray) -> FloatArray:
         raise NotImplementedError
 
-    def surface(self, X: FloatArray) -> tuple[FloatArray, FloatArray, IntArray]:
+    def surface(self, X: FloatArray, d: FloatArray) -> _Surface:
         raise NotImplementedError
 
-
-def _box_faces(p: FloatArray, half: FloatArray) -> tuple[IntArray, FloatArray]:
-    """Axis and sign of the box face nearest each local point (M, 3)."""
-    axis = np.argmax(np.abs(p) / half, axis=1)
-    sign = np.sign(p[np.arange(p.shape[0]), axis])
-    sign[sign == 0] = 1.0
-    return axis.astype(np.int64), sign
+    def _keys(self, m: int, face: IntArray | int = 0) -> KeyArray:
+        return (np.zeros(m, dtype=np.uint32) + _U32(self.key * 8)) + np.asarray(face, dtype=np.uint32)
 
 
-def _planar_texcoords(p: FloatArray, axis: IntArray, face: IntArray) -> FloatArray:
-    """Texture coordinates on axis-aligned faces: the in-plane coordinates, with the coordinate
-    along the normal replaced by a per-face constant (so cells never straddle the face plane)."""
-    tc = p.copy()
-    tc[np.arange(p.shape[0]), axis] = 0.731 + 1.913 * face
-    return tc
+_PLANE_AXES = ((1, 2), (0, 2), (0, 1))  # in-plane axes of a plane of constant x, y, z
 
 
-class _Room(_Primitive):
-    """The interior of an axis-aligned box; rays start inside it."""
+class _RoomFace(_Primitive):
+    """One face of the room (floor, ceiling or a wall): the plane ``X[axis] = value`` seen from
+    inside, its normal (``sign`` along ``axis``) pointing into the room. Rays start inside the
+    room, so the nearest face a ray meets is where it leaves the room: no bounds test is needed."""
 
-    def __init__(self, lo: FloatArray, hi: FloatArray, key: int, colors: FloatArray) -> None:
-        self.lo = lo
-        self.hi = hi
+    def __init__(
+        self, lo: FloatArray, hi: FloatArray, axis: int, upper: bool, key: int, color: FloatArray
+    ) -> None:
+        self.axis = axis
+        self.value = float(hi[axis] if upper else lo[axis])
+        self.sign = -1.0 if upper else 1.0
         self.key = key
-        self.colors = colors
+        self.color = color
+        a, b = _PLANE_AXES[axis]
+        pts = []
+        for pa in (lo[a], hi[a]):
+            for pb in (lo[b], hi[b]):
+                p = np.zeros(3)
+                p[axis], p[a], p[b] = self.value, pa, pb
+                pts.append(p)
+        self._corners = np.array(pts)
+        normal = np.zeros(3)
+        normal[axis] = self.sign
+        self._lambert = float(normal @ _LIGHT)
+
+    def corners(self) -> FloatArray:
+        return self._corners
 
     def intersect(self, o: FloatArray, d: FloatArray) -> FloatArray:
+        da = d[self.axis]
+        gap = self.value - o[self.axis]
         with np.errstate(divide="ignore", invalid="ignore"):
-            t_hi = (self.hi - o) / d
-            t_lo = (self.lo - o) / d
-        tt = np.where(d > 0, t_hi, np.where(d < 0, t_lo, np.inf))
-        out: FloatArray = tt.min(axis=1)
+            t = gap / da
+        out: FloatArray = np.where(gap * da > 0, t, np.inf)
         return out
 
-    def surface(self, X: FloatArray) -> tuple[FloatArray, FloatArray, IntArray]:
-        dist = np.concatenate([X - self.lo, self.hi - X], axis=1)  # (M, 6)
-        face = np.argmin(dist, axis=1).astype(np.int64)
-        axis = face % 3
-        normal = np.zeros_like(X)
-        normal[np.arange(X.shape[0]), axis] = np.where(face < 3, 1.0, -1.0)  # pointing inward
-        return normal, _planar_texcoords(X, axis, face), face
+    def surface(self, X: FloatArray, d: FloatArray) -> _Surface:
+        a, b = _PLANE_AXES[self.axis]
+        return _Surface(self._lambert, np.abs(d[self.axis]), X[[a, b]], self._keys(X.shape[1]))
+
+
+def _room_faces(lo: FloatArray, hi: FloatArray, colors: FloatArray) -> list[_Primitive]:
+    return [
+        _RoomFace(lo, hi, axis, upper, key=1 + 3 * upper + axis, color=colors[3 * upper + axis])
+        for upper in (False, True)
+        for axis in range(3)
+    ]
+
+
+def _aabb_corners(center: FloatArray, half: FloatArray) -> FloatArray:
+    signs = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=np.float64)
+    out: FloatArray = signs * half + center
+    return out
 
 
 class _Box(_Primitive):
@@ -183,33 +244,42 @@ class _Box(_Primitive):
         c, s = math.cos(yaw), math.sin(yaw)
         self.R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])  # box -> world
         self.key = key
-        self.colors = color[None, :]
+        self.color = color
 
     def corners(self) -> FloatArray:
-        signs = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=np.float64)
-        out: FloatArray = (signs * self.half) @ self.R.T + self.center
+        out: FloatArray = (_aabb_corners(np.zeros(3), self.half) @ self.R.T) + self.center
         return out
 
     def intersect(self, o: FloatArray, d: FloatArray) -> FloatArray:
         o_l = self.R.T @ (o - self.center)
-        d_l = d @ self.R
-        d_l = np.where(np.abs(d_l) < 1e-12, 1e-12, d_l)
-        inv = 1.0 / d_l
-        t1 = (-self.half - o_l) * inv
-        t2 = (self.half - o_l) * inv
-        t_near = np.minimum(t1, t2).max(axis=1)
-        t_far = np.maximum(t1, t2).min(axis=1)
-        hit = (t_far >= t_near) & (t_near > 1e-9)
-        out: FloatArray = np.where(hit, t_near, np.inf)
+        d_l = self.R.T @ d
+        t_near = np.full(d.shape[1], -np.inf)
+        t_far = np.full(d.shape[1], np.inf)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for a in range(3):
+                inv = 1.0 / d_l[a]
+                t1 = (-self.half[a] - o_l[a]) * inv
+                t2 = (self.half[a] - o_l[a]) * inv
+                np.maximum(t_near, np.minimum(t1, t2), out=t_near)
+                np.minimum(t_far, np.maximum(t1, t2, out=t1), out=t_far)
+        out: FloatArray = np.where((t_far >= t_near) & (t_near > 1e-9), t_near, np.inf)
         return out
 
-    def surface(self, X: FloatArray) -> tuple[FloatArray, FloatArray, IntArray]:
-        p = (X - self.center) @ self.R
-        axis, sign = _box_faces(p, self.half)
-        n_l = np.zeros_like(p)
-        n_l[np.arange(p.shape[0]), axis] = sign
-        face = axis + 3 * (sign > 0)
-        return n_l @ self.R.T, _planar_texcoords(p, axis, face), np.zeros(p.shape[0], dtype=np.int64)
+    def surface(self, X: FloatArray, d: FloatArray) -> _Surface:
+        p = self.R.T @ (X - self.center[:, None])
+        rel = np.abs(p) / self.half[:, None]
+        # the face: the axis of the largest |p| / half
+        on_x = (rel[0] >= rel[1]) & (rel[0] >= rel[2])
+        on_y = ~on_x & (rel[1] >= rel[2])
+        on_z = ~on_x & ~on_y
+        sign = np.sign(p)
+        n_l = np.stack(
+            [np.where(on_x, sign[0], 0.0), np.where(on_y, sign[1], 0.0), np.where(on_z, sign[2], 0.0)]
+        )
+        normal = self.R @ n_l
+        tc = np.stack([np.where(on_x, p[1], p[0]), np.where(on_z, p[1], p[2])])
+        face = on_y.astype(np.int64) + 2 * on_z + 3 * (n_l.sum(axis=0) > 0)
+        return _Surface(_LIGHT @ normal, np.abs((normal * d).sum(axis=0)), tc, self._keys(p.shape[1], face))
 
 
 class _Sphere(_Primitive):
@@ -217,15 +287,15 @@ class _Sphere(_Primitive):
         self.center = center
         self.radius = radius
         self.key = key
-        self.colors = color[None, :]
+        self.color = color
 
     def corners(self) -> FloatArray:
-        return _Box(self.center, np.full(3, self.radius), 0.0, 0, self.colors[0]).corners()
+        return _aabb_corners(self.center, np.full(3, self.radius))
 
     def intersect(self, o: FloatArray, d: FloatArray) -> FloatArray:
         oc = o - self.center
-        a = np.einsum("ij,ij->i", d, d)
-        b = d @ oc
+        a = (d * d).sum(axis=0)
+        b = oc @ d
         c = float(oc @ oc) - self.radius**2
         disc = b * b - a * c
         ok = disc >= 0
@@ -233,74 +303,71 @@ class _Sphere(_Primitive):
         out: FloatArray = np.where(ok & (t > 1e-9), t, np.inf)
         return out
 
-    def surface(self, X: FloatArray) -> tuple[FloatArray, FloatArray, IntArray]:
-        p = X - self.center
-        return p / self.radius, p, np.zeros(p.shape[0], dtype=np.int64)
+    def surface(self, X: FloatArray, d: FloatArray) -> _Surface:
+        p = X - self.center[:, None]  # 3-D texture coordinates: no parametrization seams
+        normal = p / self.radius
+        return _Surface(_LIGHT @ normal, np.abs((normal * d).sum(axis=0)), p, self._keys(p.shape[1]))
 
 
 class _Cylinder(_Primitive):
     """A vertical solid cylinder of radius ``radius`` over ``z0 <= z <= z1`` at (x, y) ``xy``."""
 
-    def __init__(self, xy: FloatArray, radius: float, z0: float, z1: float, key: int, color: FloatArray) -> None:
+    def __init__(
+        self, xy: FloatArray, radius: float, z0: float, z1: float, key: int, color: FloatArray
+    ) -> None:
         self.xy = xy
         self.radius = radius
         self.z0 = z0
         self.z1 = z1
         self.key = key
-        self.colors = color[None, :]
+        self.color = color
 
     def corners(self) -> FloatArray:
         center = np.array([self.xy[0], self.xy[1], 0.5 * (self.z0 + self.z1)])
-        half = np.array([self.radius, self.radius, 0.5 * (self.z1 - self.z0)])
-        return _Box(center, half, 0.0, 0, self.colors[0]).corners()
+        return _aabb_corners(center, np.array([self.radius, self.radius, 0.5 * (self.z1 - self.z0)]))
 
     def intersect(self, o: FloatArray, d: FloatArray) -> FloatArray:
         r2 = self.radius**2
-        oc = o[:2] - self.xy
-        dxy = d[:, :2]
-        a = np.einsum("ij,ij->i", dxy, dxy)
-        b = dxy @ oc
-        c = float(oc @ oc) - r2
+        ox, oy = o[0] - self.xy[0], o[1] - self.xy[1]
+        dx, dy, dz = d[0], d[1], d[2]
+        a = dx * dx + dy * dy
+        b = ox * dx + oy * dy
+        c = ox * ox + oy * oy - r2
         disc = b * b - a * c
         ok = (disc >= 0) & (a > 1e-18)
         with np.errstate(divide="ignore", invalid="ignore"):
             t_side = (-b - np.sqrt(np.where(ok, disc, 0.0))) / a
-        z_side = o[2] + t_side * d[:, 2]
+        z_side = o[2] + t_side * dz
         best = np.where(ok & (t_side > 1e-9) & (z_side >= self.z0) & (z_side <= self.z1), t_side, np.inf)
         for zc, above in ((self.z1, True), (self.z0, False)):
             if (o[2] > zc) != above or o[2] == zc:
                 continue  # this cap faces away from the camera
             with np.errstate(divide="ignore", invalid="ignore"):
-                t_cap = (zc - o[2]) / d[:, 2]
-            q = oc + t_cap[:, None] * dxy
-            inside = (np.einsum("ij,ij->i", q, q) <= r2) & (t_cap > 1e-9)
-            best = np.where(inside & (t_cap < best), t_cap, best)
+                t_cap = (zc - o[2]) / dz
+            qx = ox + t_cap * dx
+            qy = oy + t_cap * dy
+            inside = (qx * qx + qy * qy <= r2) & (t_cap > 1e-9) & (t_cap < best)
+            best = np.where(inside, t_cap, best)
         out: FloatArray = best
         return out
 
-    def surface(self, X: FloatArray) -> tuple[FloatArray, FloatArray, IntArray]:
-        q = X[:, :2] - self.xy
-        z = X[:, 2]
-        h = self.z1 - self.z0
-        tol = 1e-7 * max(1.0, h)
+    def surface(self, X: FloatArray, d: FloatArray) -> _Surface:
+        qx = X[0] - self.xy[0]
+        qy = X[1] - self.xy[1]
+        z = X[2]
+        tol = 1e-7 * max(1.0, self.z1 - self.z0)
         top = np.abs(z - self.z1) < tol
-        bottom = np.abs(z - self.z0) < tol
-        cap = top | bottom
-        normal = np.zeros_like(X)
-        rq = np.maximum(np.linalg.norm(q, axis=1), 1e-12)
-        normal[:, :2] = q / rq[:, None]
-        normal[cap] = 0.0
-        normal[top, 2] = 1.0
-        normal[bottom, 2] = -1.0
-        tc = np.empty_like(X)
-        # side: unrolled (arc length, height); caps: (x, y) with a per-cap constant
-        tc[:, 0] = np.arctan2(q[:, 1], q[:, 0]) * self.radius
-        tc[:, 1] = z - self.z0
-        tc[:, 2] = 0.377
-        tc[cap, 0] = q[cap, 0]
-        tc[cap, 1] = q[cap, 1]
-        tc[cap, 2] = np.where(top[cap], 2.111, 4.222)
-        return normal, tc, np.zeros(X.shape[0], dtype=np.int64)
+        cap = top | (np.abs(z - self.z0) < tol)
+        rq = np.maximum(np.hypot(qx, qy), 1e-12)
+        nx = np.where(cap, 0.0, qx / rq)
+        ny = np.where(cap, 0.0, qy / rq)
+        nz = np.where(cap, np.where(top, 1.0, -1.0), 0.0)
+        lambert = _LIGHT[0] * nx + _LIGHT[1] * ny + _LIGHT[2] * nz
+        abs_nd = np.abs(nx * d[0] + ny * d[1] + nz * d[2])
+        # side: unrolled (arc length, height); caps: (x, y)
+        tc = np.stack([np.where(cap, qx, np.arctan2(qy, qx) * self.radius), np.where(cap, qy, z - self.z0)])
+        face = cap.astype(np.int64) + top
+        return _Surface(lambert, abs_nd, tc, self._keys(X.shape[1], face))
 
 
 # --------------------------------------------------------------------------------------------
@@ -315,18 +382,19 @@ class _View:
 
 
 def _pixel_rays(K: FloatArray, width: int, height: int) -> FloatArray:
-    """``K^-1 [c, r, 1]`` for every pixel: (H, W, 3), z = 1."""
+    """``K^-1 [c, r, 1]`` for every pixel: (3, H, W), z = 1."""
     cols, rows = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    uv1 = np.stack([cols, rows, np.ones_like(cols)], axis=-1)
-    out: FloatArray = uv1 @ np.linalg.inv(K).T
+    uv1 = np.stack([cols, rows, np.ones_like(cols)])
+    out: FloatArray = np.einsum("ij,jhw->ihw", np.linalg.inv(K), uv1)
     return out
 
 
 def _screen_rect(
     corners: FloatArray | None, T_world_cam: FloatArray, K: FloatArray, width: int, height: int
 ) -> tuple[int, int, int, int] | None:
-    """Pixel rectangle (r0, r1, c0, c1) that holds the projection of a bounding box, or None when
-    it is off screen. Conservative: the whole image when a corner is behind the camera."""
+    """Pixel rectangle (r0, r1, c0, c1) that holds the projection of the convex hull of
+    ``corners``, or None when it is off screen. Conservative: the whole image when a corner is
+    behind the camera."""
     if corners is None:
         return 0, height, 0, width
     Xc = (corners - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
@@ -346,43 +414,72 @@ def _screen_rect(
 
 
 def _render(
-    prims: list[_Primitive], T_world_cam: FloatArray, K: FloatArray, rays_cam: FloatArray
+    prims: list[_Primitive],
+    T_world_cam: FloatArray,
+    *,
+    K: FloatArray,
+    rays_cam: FloatArray,
+    ray_inv_norm: FloatArray,
 ) -> _View:
-    """Ray-cast every pixel against every primitive and shade the nearest hit."""
-    height, width = rays_cam.shape[:2]
+    """Ray-cast every pixel against every primitive and shade the nearest hit. ``rays_cam``
+    (3, H, W) are the pixel rays with z = 1, ``ray_inv_norm`` (H, W) their inverse lengths."""
+    height, width = rays_cam.shape[1:]
+    n_px = height * width
     R = T_world_cam[:3, :3]
     o = T_world_cam[:3, 3].copy()
-    d_world = rays_cam @ R.T  # (H, W, 3); camera z of o + t d is t
+    d_world = (R @ rays_cam.reshape(3, n_px)).reshape(3, height, width)  # the camera z of o + t d is t
     t_best = np.full((height, width), np.inf)
-    idx = np.full((height, width), -1, dtype=np.int64)
+    idx = np.full((height, width), -1, dtype=np.int16)
     for k, prim in enumerate(prims):
         rect = _screen_rect(prim.corners(), T_world_cam, K, width, height)
         if rect is None:
             continue
         r0, r1, c0, c1 = rect
-        t = prim.intersect(o, d_world[r0:r1, c0:c1].reshape(-1, 3)).reshape(r1 - r0, c1 - c0)
+        t = prim.intersect(o, d_world[:, r0:r1, c0:c1].reshape(3, -1)).reshape(r1 - r0, c1 - c0)
         tb = t_best[r0:r1, c0:c1]
         closer = t < tb
         tb[closer] = t[closer]
         idx[r0:r1, c0:c1][closer] = k
-    color = np.zeros((height, width, 3))
-    cos_inc = np.zeros((height, width))
-    for k in np.unique(idx):
-        if k < 0:
+    # shade primitive by primitive over the pixels sorted by what they hit (contiguous slices)
+    idx_flat = idx.ravel()
+    order = np.argsort(idx_flat, kind="stable")
+    counts = np.bincount(idx_flat.astype(np.int64) + 1, minlength=len(prims) + 1)
+    d_s = d_world.reshape(3, n_px)[:, order]
+    t_s = t_best.ravel()[order]
+    inv_s = ray_inv_norm.ravel()[order]
+    shade_s = np.zeros(n_px)
+    color_s = np.zeros((3, n_px))
+    cos_s = np.zeros(n_px)
+    start = int(counts[0])  # misses (none inside a closed room) come first
+    for k, prim in enumerate(prims):
+        stop = start + int(counts[k + 1])
+        if stop == start:
             continue
-        prim = prims[int(k)]
-        sel = idx == k
-        d = d_world[sel]
-        X = o + t_best[sel][:, None] * d
-        normal, tc, face = prim.surface(X)
-        value = _value_noise(tc, prim.key)
-        shade = 0.5 + 0.5 * np.clip(normal @ _LIGHT, 0.0, 1.0)
-        color[sel] = prim.colors[face] * ((0.22 + 0.78 * value) * shade)[:, None]
-        cos_inc[sel] = np.abs(np.einsum("ij,ij->i", normal, d)) / np.linalg.norm(d, axis=1)
-    img = np.clip(np.round(color * 255.0), 0, 255).astype(np.uint8)
+        d = d_s[:, start:stop]
+        X = t_s[start:stop] * d
+        X += o[:, None]
+        srf = prim.surface(X, d)
+        # the pixel's size on the surface: range / fx, stretched by 1 / cos(incidence)
+        cos = np.maximum(srf.abs_nd * inv_s[start:stop], _AA_MIN_COS)
+        footprint = t_s[start:stop] * (1.0 / K[0, 0]) / (inv_s[start:stop] * cos)
+        shade = _value_noise(srf.tc, srf.keys, footprint)
+        shade *= 0.78
+        shade += 0.22
+        shade *= 0.5 + 0.5 * np.clip(srf.lambert, 0.0, 1.0)
+        shade_s[start:stop] = shade
+        color_s[:, start:stop] = prim.color[:, None]
+        cos_s[start:stop] = srf.abs_nd
+        start = stop
+    color_s *= shade_s * 255.0
+    color = np.empty((3, n_px))
+    color[:, order] = color_s
+    cos_inc = np.empty(n_px)
+    cos_inc[order] = cos_s
+    np.clip(color, 0.0, 255.0, out=color)
+    sharp = np.ascontiguousarray(np.rint(color).astype(np.uint8).reshape(3, height, width).transpose(1, 2, 0))
     # a slight lens blur, as real optics give (also tames aliasing of the finest texture cells)
-    img = cv2.GaussianBlur(img, (3, 3), 0.6)
-    return _View(depth=t_best, image=img, cos_incidence=cos_inc)
+    img = np.asarray(cv2.GaussianBlur(sharp, (3, 3), 0.6), dtype=np.uint8)
+    return _View(depth=t_best, image=img, cos_incidence=cos_inc.reshape(height, width) * ray_inv_norm)
 
 
 # --------------------------------------------------------------------------------------------
@@ -436,12 +533,12 @@ class _Layout:
 
 def _inward_layout(n: int, rng: np.random.Generator) -> _Layout:
     centre = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3)])
-    half = np.array([rng.uniform(3.2, 3.8), rng.uniform(3.2, 3.8)])
+    half = np.array([rng.uniform(4.6, 5.2), rng.uniform(4.6, 5.2)])
     height = float(rng.uniform(2.6, 3.0))
     radius = float(rng.uniform(2.0, 2.5))
     span = _deg(rng, 120.0, 180.0)
     a0 = float(rng.uniform(0.0, 2.0 * math.pi))
-    target_z = float(rng.uniform(0.3, 0.5))
+    target_z = float(rng.uniform(0.0, 0.15))
     poses = []
     for k in range(n):
         az = a0 + span * (k / (n - 1) - 0.5) + _deg(rng, -3.0, 3.0)
@@ -449,12 +546,14 @@ def _inward_layout(n: int, rng: np.random.Generator) -> _Layout:
         eye = np.array([centre[0] + r * math.cos(az), centre[1] + r * math.sin(az), rng.uniform(1.2, 1.6)])
         target = np.array([centre[0], centre[1], target_z]) + rng.normal(0.0, 0.06, size=3)
         poses.append(_pose(_look_rotation(target - eye, _deg(rng, -2.0, 2.0)), eye))
-    # a cluster of objects within ~0.9 m of the centre, on a jittered hexagonal pattern
-    slots: list[tuple[float, float, float, float]] = [(float(centre[0]), float(centre[1]), 0.28, 0.9)]
+    # a cluster of objects within ~0.9 m of the centre (one in the middle, n_ring around it), low
+    # enough that cameras on opposite sides still share much of the floor and the tops
+    slots: list[tuple[float, float, float, float]] = [(float(centre[0]), float(centre[1]), 0.26, 0.5)]
     rot = float(rng.uniform(0.0, 2.0 * math.pi))
-    for j in range(6):
-        a = rot + j * math.pi / 3.0
-        slots.append((centre[0] + 0.68 * math.cos(a), centre[1] + 0.68 * math.sin(a), 0.22, 0.9))
+    n_ring = 5
+    for j in range(n_ring):
+        a = rot + j * 2.0 * math.pi / n_ring
+        slots.append((centre[0] + 0.65 * math.cos(a), centre[1] + 0.65 * math.sin(a), 0.2, 0.5))
     return _Layout(
         room_lo=np.array([centre[0] - half[0], centre[1] - half[1], 0.0]),
         room_hi=np.array([centre[0] + half[0], centre[1] + half[1], height]),
@@ -482,7 +581,12 @@ def _bar_layout(n: int, rng: np.random.Generator) -> _Layout:
         poses.append(_pose(_look_rotation(forward, _deg(rng, -1.5, 1.5)), np.array([x, 0.0, bar_z])))
     # objects 1-4 m in front, spread across the (widening) field of view
     slots: list[tuple[float, float, float, float]] = []
-    for y, xs in ((1.3, (-0.45, 0.45)), (2.1, (-0.9, 0.0, 0.9)), (3.0, (-1.3, -0.2, 0.9)), (3.8, (-0.7, 0.6))):
+    for y, xs in (
+        (1.3, (-0.45, 0.45)),
+        (2.1, (-0.9, 0.0, 0.9)),
+        (3.0, (-1.3, -0.2, 0.9)),
+        (3.8, (-0.7, 0.6)),
+    ):
         for x in xs:
             slots.append((x, y, 0.16 + 0.05 * y, 0.5 + 0.3 * y))
     return _Layout(
@@ -551,10 +655,13 @@ def _random_color(rng: np.random.Generator) -> FloatArray:
 
 
 def _objects(layout: _Layout, rng: np.random.Generator, key0: int) -> list[_Primitive]:
-    """One frame's objects: each slot gets a box, a sphere or a cylinder (or stays empty)."""
+    """One frame's objects: each slot gets a box, a sphere or a cylinder (up to a quarter of the
+    slots, ~12 % on average, stay empty)."""
     prims: list[_Primitive] = []
+    n_slots = len(layout.slots)
+    empty = set(rng.choice(n_slots, size=min(int(rng.binomial(n_slots, 0.12)), n_slots // 4), replace=False))
     for n, (x, y, size, max_h) in enumerate(layout.slots):
-        if rng.uniform() < 0.12:
+        if n in empty:
             continue
         xy = np.array([x, y]) + rng.normal(0.0, layout.place_jitter, size=2)
         key = key0 + n
@@ -607,7 +714,7 @@ def make_rig(opts: SyntheticOptions) -> Scene:
     layouts = {"inward": _inward_layout, "bar": _bar_layout, "outward": _outward_layout}
     layout = layouts[opts.kind](n, rng_rig)
     room_colors = np.stack([_random_color(rng_rig) for _ in range(6)])
-    room = _Room(layout.room_lo, layout.room_hi, key=1, colors=room_colors)
+    room = _room_faces(layout.room_lo, layout.room_hi, room_colors)
 
     K = np.array(
         [[opts.fx, 0.0, (opts.width - 1) / 2.0], [0.0, opts.fx, (opts.height - 1) / 2.0], [0.0, 0.0, 1.0]]
@@ -623,26 +730,31 @@ def make_rig(opts: SyntheticOptions) -> Scene:
         priors[cid] = perturb(ground_truth[cid], opts.prior_rot_deg, opts.prior_trans_m, rng_prior)
 
     rays_cam = _pixel_rays(K, opts.width, opts.height)
+    ray_inv_norm = 1.0 / np.linalg.norm(rays_cam, axis=0)
     frames: list[Frame] = []
-    for f in range(opts.n_frames):
-        prims: list[_Primitive] = [room, *_objects(layout, rng_rig, key0=100 * (f + 1))]
-        images: dict[str, NDArray[np.uint8]] = {}
-        depths: dict[str, FloatArray] = {}
-        for cid, T_world_cam in zip(ids, layout.T_world_cams, strict=True):
-            view = _render(prims, T_world_cam, K, rays_cam)
-            z = view.depth
-            valid = np.isfinite(z) & (z > 0) & (z <= opts.max_range_m)
-            z = np.where(valid, z, 0.0)
-            # always draw the noise, so the stream does not depend on what was hit
-            noise = rng_noise.standard_normal(z.shape)
-            if opts.depth_noise:
-                z = np.where(valid, z + noise * depth_noise_sigma(z), 0.0)
-                z[(view.cos_incidence < _GRAZING_COS) | (z <= 0)] = 0.0
-            images[cid] = view.image
-            depths[cid] = z
-        frames.append(Frame(t=float(f), images=images, depths=depths))
+    # rendering is pure numpy (which releases the GIL), so the cameras of a frame render in
+    # parallel threads; the noise is drawn afterwards in camera order, which keeps it deterministic
+    workers = max(1, min(n, os.cpu_count() or 1, 8))
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        for f in range(opts.n_frames):
+            prims = [*room, *_objects(layout, rng_rig, key0=100 * (f + 1))]
+            render = partial(_render, prims, K=K, rays_cam=rays_cam, ray_inv_norm=ray_inv_norm)
+            views = list(pool.map(render, layout.T_world_cams))
+            images: dict[str, NDArray[np.uint8]] = {}
+            depths: dict[str, FloatArray] = {}
+            for cid, view in zip(ids, views, strict=True):
+                z = view.depth
+                valid = np.isfinite(z) & (z > 0) & (z <= opts.max_range_m)
+                z = np.where(valid, z, 0.0)
+                noise = rng_noise.standard_normal(z.shape)  # always drawn: the stream never depends on hits
+                if opts.depth_noise:
+                    z = np.where(valid, z + noise * depth_noise_sigma(z), 0.0)
+                    z[(view.cos_incidence < _GRAZING_COS) | (z <= 0) | (z > opts.max_range_m)] = 0.0
+                images[cid] = view.image
+                depths[cid] = z
+            frames.append(Frame(t=float(f), images=images, depths=depths))
 
-    noise = "with structured-light depth noise" if opts.depth_noise else "noise-free depth"
+    noise_text = "with structured-light depth noise" if opts.depth_noise else "noise-free depth"
     return Scene(
         reference=ids[0],
         depth_scale=float(opts.depth_scale),
@@ -653,7 +765,7 @@ def make_rig(opts: SyntheticOptions) -> Scene:
         extra={
             "description": (
                 f"synthetic {layout.description}; {opts.n_frames} frame(s) at {opts.width}x{opts.height}, "
-                f"fx={opts.fx:g}, {noise}, seed {opts.seed}"
+                f"fx={opts.fx:g}, {noise_text}, seed {opts.seed}"
             )
         },
     )

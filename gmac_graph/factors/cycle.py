@@ -64,11 +64,11 @@ def cycle_residual(
     R_ik, t_ik = relative_rotation(R_k, t_k, R_i, t_i)
     p_j = m.X_i @ R_ji.T + t_ji
     u_j = project(m.K_j, p_j)
-    s_j = sample_level(m.depth_j, m.frame, u_j)
+    s_j = sample_level(m.depth_j, m.frame, u_j, want_jacobians)
     Xh_j = np.concatenate([u_j, np.ones((len(u_j), 1))], axis=1) @ np.linalg.inv(m.K_j).T * s_j.value[:, None]
     p_k = Xh_j @ R_kj.T + t_kj
     u_k = project(m.K_k, p_k)
-    s_k = sample_level(m.depth_k, m.frame, u_k)
+    s_k = sample_level(m.depth_k, m.frame, u_k, want_jacobians)
     Xh_k = np.concatenate([u_k, np.ones((len(u_k), 1))], axis=1) @ np.linalg.inv(m.K_k).T * s_k.value[:, None]
     p_i = Xh_k @ R_ik.T + t_ik
     u_i = project(m.K_i, p_i)

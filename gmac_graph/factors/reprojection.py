@@ -57,7 +57,7 @@ def depth_residual(
     p_j = m.X_i @ R_j_i.T + t_j_i
     front = p_j[:, 2] > 1e-3
     uv = project(m.K_j, p_j)
-    s = sample_level(m.depth_j, m.frame, uv)
+    s = sample_level(m.depth_j, m.frame, uv, want_jacobians)
     valid = front & s.valid
     raw = np.where(valid, p_j[:, 2] - s.value, 0.0)
     r = raw * m.inv_sigma
@@ -91,3 +91,75 @@ def depth_pair_factor(
 ) -> gtsam.CustomFactor:
     """One ``CustomFactor`` carrying every point of the pair as one residual vector."""
     return gtsam.CustomFactor(noise, [key_i, key_j], partial(_error, key_i, key_j, m))
+
+
+@dataclass(frozen=True)
+class DepthTargetMeasurement:
+    """Every pair (i, j) that shares the target camera j, concatenated so that one lookup in j's
+    depth serves them all: ``source[n]`` says which entry of the factor's source keys point n
+    came from."""
+
+    X: FloatArray  # (N, 3) points, each in its own source camera's axes
+    source: IntArray  # (N,) index into the factor's source keys
+    frame: IntArray  # (N,)
+    inv_sigma: FloatArray  # (N,)
+    K_j: FloatArray
+    depth_j: DepthLevel
+
+    @staticmethod
+    def concat(parts: list[DepthPairMeasurement]) -> DepthTargetMeasurement:
+        return DepthTargetMeasurement(
+            X=np.concatenate([p.X_i for p in parts]),
+            source=np.concatenate([np.full(len(p.X_i), n, dtype=np.int64) for n, p in enumerate(parts)]),
+            frame=np.concatenate([p.frame for p in parts]),
+            inv_sigma=np.concatenate([p.inv_sigma for p in parts]),
+            K_j=parts[0].K_j,
+            depth_j=parts[0].depth_j,
+        )
+
+
+def depth_target_residual(
+    sources: list[tuple[FloatArray, FloatArray]],
+    target: tuple[FloatArray, FloatArray],
+    m: DepthTargetMeasurement,
+    want_jacobians: bool,
+) -> tuple[FloatArray, NDArray[np.bool_], FloatArray | None, FloatArray | None]:
+    """The pair residual of :func:`depth_residual` for many sources at once. Returns
+    (r (N,), valid (N,), J_source (N, 6) w.r.t. each row's own source, J_target (N, 6))."""
+    R_j, t_j = target
+    R_ji = np.stack([R_j.T @ R_i for R_i, _ in sources])  # (S, 3, 3)
+    t_ji = np.stack([R_j.T @ (t_i - t_j) for _, t_i in sources])  # (S, 3)
+    Rn = R_ji[m.source]
+    p_j = np.einsum("nab,nb->na", Rn, m.X) + t_ji[m.source]
+    front = p_j[:, 2] > 1e-3
+    s = sample_level(m.depth_j, m.frame, project(m.K_j, p_j), want_jacobians)
+    valid = front & s.valid
+    r = np.where(valid, p_j[:, 2] - s.value, 0.0) * m.inv_sigma
+    if not want_jacobians:
+        return r, valid, None, None
+    P = project_jacobian(m.K_j, p_j)
+    g_p = -np.einsum("nk,nkl->nl", s.grad, P)
+    g_p[:, 2] += 1.0
+    g_p *= (m.inv_sigma * valid)[:, None]
+    g_X = np.einsum("na,nab->nb", g_p, Rn)
+    return r, valid, source_jacobian(m.X, g_X), target_jacobian(p_j, g_p)
+
+
+def _target_error(key_j: int, source_keys: list[int], m: DepthTargetMeasurement, this: gtsam.CustomFactor,
+                  values: gtsam.Values, H: list[FloatArray] | None) -> FloatArray:
+    sources = [pose_parts(values, k) for k in source_keys]
+    r, _valid, J_s, J_t = depth_target_residual(sources, pose_parts(values, key_j), m, H is not None)
+    if H is not None:
+        assert J_s is not None and J_t is not None
+        H[0] = J_t
+        for n in range(len(source_keys)):
+            H[n + 1] = np.where((m.source == n)[:, None], J_s, 0.0)
+    return r
+
+
+def depth_target_factor(
+    key_j: int, source_keys: list[int], m: DepthTargetMeasurement, noise: gtsam.noiseModel.Base
+) -> gtsam.CustomFactor:
+    """One ``CustomFactor`` for every pair into camera j (keys: j, then the sources): the same
+    residuals as the pair factors, with one depth lookup instead of one per pair."""
+    return gtsam.CustomFactor(noise, [key_j, *source_keys], partial(_target_error, key_j, list(source_keys), m))

@@ -1,0 +1,197 @@
+"""The ``gmac`` command: ``calibrate``, ``evaluate``, ``synth`` and ``demo``.
+
+Bad input exits with status 2 and one line on stderr naming the file or field at fault.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from gmac_graph.metrics import depth_disagreement, pose_errors
+from gmac_graph.options import NoiseOptions, SolveOptions
+from gmac_graph.pipeline import PRIOR_SOURCES, calibrate_scene
+from gmac_graph.scene import SceneError, load_scene, read_calibration, write_scene
+from gmac_graph.solve import batch_from_scene
+
+
+class UsageError(Exception):
+    """Bad input detected by the command itself."""
+
+
+def _json_default(o: Any) -> Any:
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return str(o)
+
+
+def _finite(o: Any) -> Any:
+    """JSON has no NaN: turn non-finite floats into null."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_finite(v) for v in o]
+    return o
+
+
+def _options(args: argparse.Namespace) -> SolveOptions:
+    noise = NoiseOptions()
+    if args.lambda_ is not None:
+        if not (args.lambda_ >= 0 and math.isfinite(args.lambda_)):
+            raise UsageError(f"--lambda: expected a non-negative number, got {args.lambda_}")
+        noise = dataclasses.replace(noise, lambda_cycle=args.lambda_)
+    if args.points is not None and args.points < 10:
+        raise UsageError(f"--points: expected at least 10 points per frame, got {args.points}")
+    opt = SolveOptions(
+        noise=noise,
+        use_reprojection=not args.no_rc,
+        use_cycle=not args.no_mc,
+        use_keypoints=not args.no_kp,
+        schedule=args.schedule,
+        seed=args.seed,
+    )
+    if args.points is not None:
+        opt = dataclasses.replace(opt, points_per_frame=args.points)
+    if not (opt.use_reprojection or opt.use_cycle or opt.use_keypoints):
+        raise UsageError("--no-rc --no-mc --no-kp: at least one kind of factor must remain")
+    return opt
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    scene = load_scene(args.scene_dir)
+    calib = calibrate_scene(scene, _options(args), prior=args.prior)
+    text = json.dumps(_finite(calib.to_json()), indent=1, default=_json_default)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    else:
+        sys.stdout.write(text + "\n")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    scene = load_scene(args.scene_dir, load_images=False)
+    if not scene.ground_truth:
+        raise SceneError(f"{args.scene_dir}: ground_truth: the scene has none to evaluate against")
+    calib = read_calibration(args.calibration)
+    unknown = sorted(set(calib.cameras) - set(scene.camera_ids))
+    if unknown:
+        raise SceneError(f"{args.calibration}: cameras: unknown camera id(s) {', '.join(unknown)}")
+    est = calib.poses()
+    errs = pose_errors(scene.ground_truth, est, scene.reference)
+    batch = batch_from_scene(scene, SolveOptions())
+    ids = scene.camera_ids
+    gt_list = [scene.ground_truth[c] for c in ids]
+    est_list = [est.get(c, scene.ground_truth[c]) for c in ids]
+    dd_gt = depth_disagreement(batch.K, batch.depths, gt_list)
+    dd_est = depth_disagreement(batch.K, batch.depths, est_list)
+    report = {
+        "cameras": {c: {"rot_deg": errs.rot_deg[c], "trans_mm": errs.trans_mm[c]} for c in errs.rot_deg},
+        "mean_rot_deg": errs.mean_rot_deg,
+        "mean_trans_mm": errs.mean_trans_mm,
+        "depth_disagreement_mm": {"ground_truth": dd_gt * 1000, "calibration": dd_est * 1000},
+    }
+    if args.json:
+        print(json.dumps(_finite(report), indent=1))
+        return 0
+    print(f"{'camera':<12}{'rot (deg)':>12}{'trans (mm)':>12}")
+    for c in errs.rot_deg:
+        print(f"{c:<12}{errs.rot_deg[c]:>12.3f}{errs.trans_mm[c]:>12.2f}")
+    print(f"{'mean':<12}{errs.mean_rot_deg:>12.3f}{errs.mean_trans_mm:>12.2f}")
+    print(f"median depth disagreement: {dd_gt * 1000:.2f} mm under the ground truth, "
+          f"{dd_est * 1000:.2f} mm under the calibration")
+    return 0
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from gmac_graph.synthetic import SyntheticOptions, make_rig
+
+    opts = SyntheticOptions(kind=args.kind, n_cameras=args.cameras, n_frames=args.frames, seed=args.seed,
+                            prior_rot_deg=args.prior_rot_deg, prior_trans_m=args.prior_trans_mm / 1000.0)
+    path = write_scene(make_rig(opts), args.out_dir)
+    print(path)
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Until the service demo lands: a synthetic rig written to disk, calibrated from priors
+    1.1 deg / 50 mm off, and scored against its ground truth."""
+    from gmac_graph.synthetic import SyntheticOptions, make_rig
+
+    with tempfile.TemporaryDirectory(prefix="gmac-demo-") as tmp:
+        for kind in args.kinds:
+            scene_dir = Path(tmp) / kind
+            write_scene(make_rig(SyntheticOptions(kind=kind, seed=args.seed)), scene_dir)
+            scene = load_scene(scene_dir)
+            assert scene.priors is not None and scene.ground_truth is not None
+            calib = calibrate_scene(scene, SolveOptions(seed=args.seed))
+            before = pose_errors(scene.ground_truth, scene.priors, scene.reference)
+            after = pose_errors(scene.ground_truth, calib.poses(), scene.reference)
+            print(f"{kind:>8} rig, {len(scene.cameras)} cameras x {len(scene.frames)} frames: "
+                  f"prior {before.mean_rot_deg:.3f} deg / {before.mean_trans_mm:.1f} mm -> "
+                  f"GMAC {after.mean_rot_deg:.3f} deg / {after.mean_trans_mm:.2f} mm "
+                  f"in {calib.stats['seconds']:.2f} s")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="gmac", description="Target-free extrinsic calibration of multi-camera rigs.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    c = sub.add_parser("calibrate", help="batch-solve a gmac-scene/1 folder into a gmac-calibration/1 document")
+    c.add_argument("scene_dir")
+    c.add_argument("--prior", choices=PRIOR_SOURCES, default="scene", help="where the initial poses come from")
+    c.add_argument("--no-rc", action="store_true", help="drop the reprojection-depth factors")
+    c.add_argument("--no-mc", action="store_true", help="drop the multi-view cycle factors")
+    c.add_argument("--no-kp", action="store_true", help="drop the keypoint factors")
+    c.add_argument("--lambda", dest="lambda_", type=float, default=None, help="weight of the cycle term (eq. 12)")
+    c.add_argument("--points", type=int, default=None, help="sampled pixels per camera and frame")
+    c.add_argument("--schedule", choices=("auto", "fine", "coarse"), default="auto")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--out", default=None, help="write the calibration here (default: stdout)")
+    c.set_defaults(func=cmd_calibrate)
+
+    e = sub.add_parser("evaluate", help="errors of a calibration against the scene's ground truth")
+    e.add_argument("scene_dir")
+    e.add_argument("calibration")
+    e.add_argument("--json", action="store_true")
+    e.set_defaults(func=cmd_evaluate)
+
+    s = sub.add_parser("synth", help="write a synthetic RGB-D rig as a gmac-scene/1 folder")
+    s.add_argument("out_dir")
+    s.add_argument("--kind", choices=("inward", "bar", "outward"), default="inward")
+    s.add_argument("--cameras", type=int, default=6)
+    s.add_argument("--frames", type=int, default=2)
+    s.add_argument("--prior-rot-deg", type=float, default=1.1)
+    s.add_argument("--prior-trans-mm", type=float, default=50.0)
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(func=cmd_synth)
+
+    d = sub.add_parser("demo", help="calibrate synthetic rigs and print the errors")
+    d.add_argument("--kinds", nargs="+", choices=("inward", "bar", "outward"), default=["inward", "bar", "outward"])
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        code: int = args.func(args)
+        return code
+    except (SceneError, UsageError) as exc:
+        print(f"gmac {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
