@@ -69,10 +69,15 @@ def _options(args: argparse.Namespace) -> SolveOptions:
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
     scene = load_scene(args.scene_dir)
+    if args.out and not Path(args.out).absolute().parent.is_dir():
+        raise UsageError(f"--out: {args.out}: expected a file in an existing folder")
     calib = calibrate_scene(scene, _options(args), prior=args.prior)
     text = json.dumps(_finite(calib.to_json()), indent=1, default=_json_default)
     if args.out:
-        Path(args.out).write_text(text + "\n")
+        try:
+            Path(args.out).write_text(text + "\n")
+        except OSError as exc:
+            raise UsageError(f"--out: could not write {args.out} ({exc.strerror or exc})") from exc
     else:
         sys.stdout.write(text + "\n")
     return 0
@@ -86,6 +91,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     unknown = sorted(set(calib.cameras) - set(scene.camera_ids))
     if unknown:
         raise SceneError(f"{args.calibration}: cameras: unknown camera id(s) {', '.join(unknown)}")
+    if scene.reference not in calib.cameras:
+        raise SceneError(f"{args.calibration}: cameras: no entry for the reference {scene.reference!r}")
     est = calib.poses()
     errs = pose_errors(scene.ground_truth, est, scene.reference)
     batch = batch_from_scene(scene, SolveOptions())

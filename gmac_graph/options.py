@@ -27,7 +27,7 @@ class NoiseOptions:
     depth_sigma_floor_m: float = 0.001
     cycle_sigma_px: float = 1.0
     lambda_cycle: float = 0.05
-    keypoint_sigma_px: float = 2.0
+    keypoint_sigma_px: float = 6.0
     huber_k: float = 1.5
     prior_rot_sigma_deg: float = 5.0
     prior_trans_sigma_m: float = 0.25

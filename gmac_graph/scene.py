@@ -144,7 +144,10 @@ def load_scene(scene_dir: Path | str, load_images: bool = True) -> Scene:
         dist = c.get("dist")
         dist_arr = None
         if dist is not None:
-            dist_arr = np.asarray(dist, dtype=np.float64)
+            try:
+                dist_arr = np.asarray(dist, dtype=np.float64)
+            except (TypeError, ValueError):
+                dist_arr = np.zeros(0)
             if dist_arr.shape != (5,) or not np.all(np.isfinite(dist_arr)):
                 raise SceneError(f"{where}.dist: expected 5 finite numbers [k1, k2, p1, p2, k3]")
         cameras.append(Camera(id=cid, width=width, height=height, K=K, dist=dist_arr))
@@ -286,6 +289,16 @@ class Calibration:
         return {cid: est.T_ref_cam for cid, est in self.cameras.items()}
 
 
+def _number(val: Any, where: str) -> float:
+    """A sigma from JSON; null (how non-finite values are written) reads as NaN."""
+    if val is None:
+        return float("nan")
+    try:
+        return float(val)
+    except (TypeError, ValueError) as exc:
+        raise SceneError(f"{where}: expected a number, got {val!r:.60}") from exc
+
+
 def calibration_from_json(doc: Any, where: str = "calibration") -> Calibration:
     """Parse and validate a ``gmac-calibration/1`` document."""
     if not isinstance(doc, dict) or doc.get("format") != CALIBRATION_FORMAT:
@@ -300,20 +313,26 @@ def calibration_from_json(doc: Any, where: str = "calibration") -> Calibration:
             T = check_pose_matrix(_field(c, "T_ref_cam", w), f"{w}.T_ref_cam")
         except ValueError as exc:
             raise SceneError(str(exc)) from exc
-        cov = np.asarray(c.get("cov", np.zeros((6, 6))), dtype=np.float64)
+        try:
+            cov = np.asarray(c.get("cov", np.zeros((6, 6))), dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise SceneError(f"{w}.cov: expected a 6x6 numeric matrix") from exc
         if cov.shape != (6, 6):
             raise SceneError(f"{w}.cov: expected a 6x6 matrix, got shape {cov.shape}")
         out[cid] = CameraEstimate(
             T_ref_cam=T,
-            sigma_rot_deg=float(c.get("sigma_rot_deg", 0.0)),
-            sigma_trans_m=float(c.get("sigma_trans_m", 0.0)),
+            sigma_rot_deg=_number(c.get("sigma_rot_deg", 0.0), f"{w}.sigma_rot_deg"),
+            sigma_trans_m=_number(c.get("sigma_trans_m", 0.0), f"{w}.sigma_trans_m"),
             cov=cov,
         )
+    stats = doc.get("stats", {})
+    if not isinstance(stats, dict):
+        raise SceneError(f"{where}: stats: expected an object")
     return Calibration(
         reference=str(_field(doc, "reference", where)),
         cameras=out,
         prior_source=str(doc.get("prior_source", "")),
-        stats=dict(doc.get("stats", {})),
+        stats=dict(stats),
     )
 
 

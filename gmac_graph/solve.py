@@ -330,6 +330,7 @@ class _Problem:
         constrained = np.zeros(self.n, dtype=bool)
         pairs, overlap, _ = self.depth_pairs(T, stage)
         info["overlap"] = overlap
+        depth_scale = float(np.median(list(self.last_scales.values()))) if self.last_scales else 1.0
         if self.opt.use_reprojection:
             # one factor per target camera carries all its pairs (same residuals, fewer lookups);
             # each pair keeps its own adaptive kernel width via a per-point residual scaling
@@ -337,18 +338,15 @@ class _Problem:
                 src = [i for i in range(self.n) if (i, j) in pairs]
                 if not src:
                     continue
-                parts = []
                 for i in src:
-                    m = pairs[(i, j)]
-                    scale = self.last_scales.get((i, j), 1.0)
-                    parts.append(DepthPairMeasurement(X_i=m.X_i, frame=m.frame, inv_sigma=m.inv_sigma / scale,
-                                                      K_j=m.K_j, depth_j=m.depth_j))
                     info["depth"] += 1
-                    info["points"] += len(m.X_i)
+                    info["points"] += len(pairs[(i, j)].X_i)
                     constrained[[i, j]] = True
-                tm = DepthTargetMeasurement.concat(parts)
+                tm = DepthTargetMeasurement.concat([pairs[(i, j)] for i in src])
+                # the kernel widens with the residual spread while the pose is off (one scale for
+                # all pairs: a per-pair one would trust most the pairs that agree with the estimate)
                 g.add(depth_target_factor(pose_key(j), [pose_key(i) for i in src], tm,
-                                          robust_unit(len(tm.X), stage.kernel, noise.huber_k)))
+                                          robust_unit(len(tm.X), stage.kernel, noise.huber_k * depth_scale)))
         if self.opt.use_cycle:
             for (i, j, k), cm in self.cycles(T, stage, overlap, rng).items():
                 keys = (pose_key(i), pose_key(j), pose_key(k))

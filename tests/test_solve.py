@@ -1,0 +1,93 @@
+"""The batch solve on synthetic rigs: convergence, ablation switches, uncertainty, degenerate input."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from gmac_graph.metrics import pose_errors
+from gmac_graph.options import SolveOptions
+from gmac_graph.pipeline import calibrate_scene
+from gmac_graph.scene import Scene
+from gmac_graph.solve import batch_from_scene, solve_batch
+from gmac_graph.synthetic import SyntheticOptions, make_rig
+
+
+def errors(scene: Scene, poses: list[np.ndarray]):
+    assert scene.ground_truth is not None
+    return pose_errors(scene.ground_truth, dict(zip(scene.camera_ids, poses, strict=True)), scene.reference)
+
+
+@pytest.fixture(scope="module", params=["inward", "bar", "outward"])
+def rig(request) -> Scene:
+    return make_rig(SyntheticOptions(kind=request.param, seed=11))
+
+
+def test_converges_from_network_level_priors(rig: Scene):
+    """Priors 1.1 deg / 50 mm off, structured-light depth noise: <= 0.1 deg and <= 5 mm."""
+    assert rig.priors is not None
+    opt = SolveOptions()
+    res = solve_batch(batch_from_scene(rig, opt), [rig.priors[c] for c in rig.camera_ids], opt)
+    e = errors(rig, res.T_ref_cam)
+    assert e.mean_rot_deg <= 0.1, e
+    assert e.mean_trans_mm <= 5.0, e
+    assert np.allclose(res.T_ref_cam[0], np.eye(4), atol=1e-6)  # the reference holds the gauge
+    # uncertainty: finite, positive, symmetric for every non-reference camera
+    for c, cov in enumerate(res.cov):
+        assert np.allclose(cov, cov.T, atol=1e-12)
+        if c:
+            assert np.all(np.linalg.eigvalsh(cov) > 0)
+    before = res.stats["residual_medians_before"]["depth_m"]
+    after = res.stats["residual_medians_after"]["depth_m"]
+    assert after < 0.5 * before
+
+
+def test_stays_at_the_truth_on_noise_free_data():
+    scene = make_rig(SyntheticOptions(kind="bar", seed=3, depth_noise=False, prior_rot_deg=0.0, prior_trans_m=0.0))
+    opt = SolveOptions()
+    res = solve_batch(batch_from_scene(scene, opt), [scene.ground_truth[c] for c in scene.camera_ids], opt)
+    e = errors(scene, res.T_ref_cam)
+    assert e.mean_rot_deg < 0.03 and e.mean_trans_mm < 1.0, e
+
+
+def test_ablation_switches_drop_their_factors():
+    scene = make_rig(SyntheticOptions(kind="inward", n_cameras=4, n_frames=1, seed=5))
+    base = SolveOptions(schedule="fine")
+    counts = {}
+    for name, opt in {
+        "full": base,
+        "no_rc": dataclasses.replace(base, use_reprojection=False),
+        "no_mc": dataclasses.replace(base, use_cycle=False),
+        "no_kp": dataclasses.replace(base, use_keypoints=False),
+    }.items():
+        counts[name] = calibrate_scene(scene, opt).stats["factors"]
+    assert counts["full"]["depth"] > 0 and counts["full"]["cycle"] > 0
+    assert counts["no_rc"]["depth"] == 0 and counts["no_rc"]["cycle"] > 0
+    assert counts["no_mc"]["cycle"] == 0 and counts["no_mc"]["depth"] > 0
+    assert counts["no_kp"]["keypoint"] == 0
+
+
+def test_more_frames_shrink_the_uncertainty():
+    one = make_rig(SyntheticOptions(kind="bar", n_frames=1, seed=8))
+    three = make_rig(SyntheticOptions(kind="bar", n_frames=3, seed=8))
+    s1 = calibrate_scene(one, SolveOptions(use_keypoints=False))
+    s3 = calibrate_scene(three, SolveOptions(use_keypoints=False))
+    for cid in one.camera_ids[1:]:
+        assert s3.cameras[cid].sigma_trans_m < s1.cameras[cid].sigma_trans_m
+        assert s3.cameras[cid].sigma_rot_deg < s1.cameras[cid].sigma_rot_deg
+
+
+def test_camera_without_depth_or_overlap_stays_at_its_prior():
+    scene = make_rig(SyntheticOptions(kind="bar", n_cameras=4, n_frames=1, seed=2))
+    assert scene.priors is not None
+    blind = scene.camera_ids[3]
+    for fr in scene.frames:
+        fr.depths.pop(blind)
+        fr.images[blind] = np.zeros_like(fr.images[blind])  # nothing to match either
+    cal = calibrate_scene(scene, SolveOptions())
+    assert blind in cal.stats["unconstrained"]
+    np.testing.assert_allclose(cal.cameras[blind].T_ref_cam, scene.priors[blind], atol=1e-6)
+    # its uncertainty is the prior's, far larger than a constrained camera's
+    assert cal.cameras[blind].sigma_trans_m > 10 * cal.cameras[scene.camera_ids[1]].sigma_trans_m
