@@ -28,22 +28,18 @@ def detect(image_bgr: NDArray[np.uint8], max_features: int, fast_threshold: int 
     return Features(uv=uv, descriptors=desc)
 
 
-def match(a: Features, b: Features, ratio: float = 0.8) -> NDArray[np.int64]:
-    """Index pairs (M, 2) of mutual nearest neighbours that pass Lowe's ratio test both ways."""
+def match(a: Features, b: Features, ratio: float = 0.85) -> NDArray[np.int64]:
+    """Index pairs (M, 2): nearest neighbours a -> b that pass Lowe's ratio test, one per b
+    (outliers left are removed geometrically by :func:`pnp_inliers`)."""
     if a.descriptors is None or b.descriptors is None or len(a.uv) < 2 or len(b.uv) < 2:
         return np.zeros((0, 2), dtype=np.int64)
-    bf = cv2.BFMatcher(cv2.NORM_HAMMING)
-
-    def one_way(x: NDArray[np.uint8], y: NDArray[np.uint8]) -> dict[int, int]:
-        out = {}
-        for pair in bf.knnMatch(x, y, k=2):
-            if len(pair) == 2 and pair[0].distance < ratio * pair[1].distance:
-                out[pair[0].queryIdx] = pair[0].trainIdx
-        return out
-
-    ab = one_way(a.descriptors, b.descriptors)
-    ba = one_way(b.descriptors, a.descriptors)
-    pairs = [(i, j) for i, j in ab.items() if ba.get(j) == i]
+    best: dict[int, tuple[float, int]] = {}
+    for pair in cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(a.descriptors, b.descriptors, k=2):
+        if len(pair) == 2 and pair[0].distance < ratio * pair[1].distance:
+            j = pair[0].trainIdx
+            if j not in best or pair[0].distance < best[j][0]:
+                best[j] = (pair[0].distance, pair[0].queryIdx)
+    pairs = [(i, j) for j, (_d, i) in best.items()]
     return np.array(pairs, dtype=np.int64).reshape(-1, 2)
 
 
@@ -54,7 +50,7 @@ def pnp_inliers(X_i: FloatArray, uv_j: FloatArray, K_j: FloatArray, threshold_px
         return mask
     ok, _rvec, _tvec, inl = cv2.solvePnPRansac(
         X_i.astype(np.float64), uv_j.astype(np.float64), K_j, None,
-        iterationsCount=300, reprojectionError=threshold_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP,
+        iterationsCount=100, reprojectionError=threshold_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP,
     )
     if ok and inl is not None:
         mask[inl.reshape(-1)] = True

@@ -153,25 +153,35 @@ def match_keypoints(
             idx = match(fa[f], fb[f])
             if len(idx) < 6:
                 continue
-            for i, j, col_i, col_j in ((a, b, 0, 1), (b, a, 1, 0)):
-                stack = batch.depths[i]
-                fi, fj = (fa, fb) if i == a else (fb, fa)
-                interior_i = interior[i]
-                if stack is None or interior_i is None:
+            # lift each side with its own depth where it has a clean surface there
+            lifted_f: dict[int, tuple[NDArray[np.bool_], FloatArray]] = {}
+            for cam, col, feats_c in ((a, 0, fa), (b, 1, fb)):
+                stack, interior_c = batch.depths[cam], interior[cam]
+                if stack is None or interior_c is None:
                     continue
-                uv_i = fi[f].uv[idx[:, col_i]]
-                s = stack.sample(np.full(len(uv_i), f, dtype=np.int64), uv_i, options.lift_smooth_px)
-                # a corner on a silhouette has no single depth: keep keypoints on smooth surfaces only
-                c = np.clip(np.round(uv_i).astype(np.int64), 0, [stack.shape[1] - 1, stack.shape[0] - 1])
-                good = s.valid & interior_i[f][c[:, 1], c[:, 0]]
-                if good.sum() < 6:
+                uv_c = feats_c[f].uv[idx[:, col]]
+                s = stack.sample(np.full(len(uv_c), f, dtype=np.int64), uv_c, options.lift_smooth_px)
+                # a corner on a silhouette has no single depth: only keypoints on smooth surfaces
+                c = np.clip(np.round(uv_c).astype(np.int64), 0, [stack.shape[1] - 1, stack.shape[0] - 1])
+                good = s.valid & interior_c[f][c[:, 1], c[:, 0]]
+                lifted_f[cam] = (good, backproject(batch.K[cam], uv_c, s.value))
+            if not lifted_f:
+                continue
+            # one geometric check per image pair (PnP-RANSAC from whichever side has depth),
+            # shared by both directions
+            src = a if a in lifted_f else b
+            good_src, X_src = lifted_f[src]
+            uv_other = (fb if src == a else fa)[f].uv[idx[:, 1 if src == a else 0]]
+            inl = np.zeros(len(idx), dtype=bool)
+            inl[good_src] = pnp_inliers(X_src[good_src], uv_other[good_src], batch.K[b if src == a else a])
+            for i, j, col_j, feats_j in ((a, b, 1, fb), (b, a, 0, fa)):
+                if i not in lifted_f:
                     continue
-                X_i = backproject(batch.K[i], uv_i[good], s.value[good])
-                uv_j = fj[f].uv[idx[good, col_j]]
-                inl = pnp_inliers(X_i, uv_j, batch.K[j])
+                good_i, X_i = lifted_f[i]
+                keep = inl & good_i
                 Xs, uvs = lifted.setdefault((i, j), ([], []))
-                Xs.append(X_i[inl])
-                uvs.append(uv_j[inl])
+                Xs.append(X_i[keep])
+                uvs.append(feats_j[f].uv[idx[keep, col_j]])
     out: dict[tuple[int, int], KeypointPair] = {}
     for key, (Xs, uvs) in lifted.items():
         if sum(len(x) for x in Xs) >= options.min_keypoint_matches:
@@ -207,9 +217,7 @@ class _Problem:
         """Unordered pairs whose depth overlaps at ``T`` (wide gate), or None (all) without depth."""
         if all(s is None for s in self.samples):
             return None
-        wide = Stage(smooth_px=3.0, gate_m=0.5, gate_sigmas=0.0, kernel="huber", keypoint_gate_px=0,
-                     outer_iterations=1)
-        _, overlap, _ = self.depth_pairs(T, wide)
+        _, overlap, _ = self.depth_pairs(T, wide_stage(self.opt))
         return [(i, j) for i in range(self.n) for j in range(i + 1, self.n)
                 if max(overlap.get((i, j), 0.0), overlap.get((j, i), 0.0)) >= self.opt.min_overlap]
 
@@ -384,6 +392,12 @@ class _Problem:
         return out
 
 
+def wide_stage(options: SolveOptions) -> Stage:
+    """A probe at the fine stage's smoothing (its depth level is needed anyway) with a 0.5 m gate."""
+    return Stage(smooth_px=options.stages[-1].smooth_px, gate_m=0.5, gate_sigmas=0.0, kernel="huber",
+                 keypoint_gate_px=0, outer_iterations=1)
+
+
 def choose_stages(problem: _Problem, T: list[FloatArray], options: SolveOptions) -> tuple[list[Stage], float | None]:
     """``auto``: start at the fine stage from a good prior, coarser the larger the initial median
     depth disagreement (measured with a wide 0.5 m gate)."""
@@ -392,8 +406,7 @@ def choose_stages(problem: _Problem, T: list[FloatArray], options: SolveOptions)
         return [levels[-1]], None
     if options.schedule == "coarse":
         return list(levels), None
-    wide = Stage(smooth_px=3.0, gate_m=0.5, gate_sigmas=0.0, kernel="huber", keypoint_gate_px=0, outer_iterations=1)
-    _, _, kept = problem.depth_pairs(T, wide)
+    _, _, kept = problem.depth_pairs(T, wide_stage(options))
     if not kept:
         return list(levels[-2:]), None
     med = float(np.median(np.abs(np.concatenate(kept))))
@@ -449,10 +462,12 @@ def solve_batch(
     T_ref = np.linalg.inv(T_init[batch.reference])
     T = [T_ref @ Ti for Ti in T_init]  # express in the reference camera's frame
     prior = [T_ref @ Tp for Tp in (T_prior or T_init)]
+    timing = {"setup": 0.0, "associate": 0.0, "optimize": 0.0, "marginals": 0.0}
     problem = _Problem(batch, opt, prior)
     rng = np.random.default_rng(opt.seed + 1)
     before = problem.term_medians(T)
     stages, start_median = choose_stages(problem, T, opt)
+    timing["setup"] = time.perf_counter() - t0
     iterations = 0
     outer = 0
     final_error = float("nan")
@@ -466,16 +481,20 @@ def solve_batch(
         problem.edge_margin_px = stage.edge_margin_px
         for _ in range(stage.outer_iterations):
             outer += 1
+            t_a = time.perf_counter()
             graph, info = problem.graph(T, stage, rng)
+            timing["associate"] += time.perf_counter() - t_a
             values = gtsam.Values()
             for c in range(n):
                 values.insert(pose_key(c), pose_from_matrix(T[c]))
             optimizer = _optimizer(graph, values, opt)
+            t_o = time.perf_counter()
             try:
                 result = optimizer.optimize()
             except RuntimeError as exc:  # an indeterminate system: keep the estimate we had
                 failures.append(str(exc).splitlines()[0])
                 break
+            timing["optimize"] += time.perf_counter() - t_o
             iterations += optimizer.iterations()
             if DEBUG: print("stage", stage.smooth_px, "iters", optimizer.iterations(), "err", round(graph.error(values)), "->", round(graph.error(result)), info["points"], round(time.perf_counter()-t0, 2), DEBUG([matrix_from_pose(result.atPose3(pose_key(c))) for c in range(n)]))
             final_error = float(graph.error(result))
@@ -494,8 +513,10 @@ def solve_batch(
     values = gtsam.Values()
     for c in range(n):
         values.insert(pose_key(c), pose_from_matrix(T[c]))
+    t_m = time.perf_counter()
     covs = marginal_covariances(graph, values, n)
     after = problem.term_medians(T)
+    timing["marginals"] = time.perf_counter() - t_m
     stats: dict[str, Any] = {
         "batches": 1,
         "frames": batch.n_frames,
@@ -507,6 +528,7 @@ def solve_batch(
         "start_median_depth_m": start_median,
         "final_error": final_error,
         "seconds": time.perf_counter() - t0,
+        "seconds_by_phase": timing,
         "residual_medians_before": before,
         "residual_medians_after": after,
         "unconstrained": info.get("unconstrained", []),
