@@ -114,16 +114,24 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     for c in errs.rot_deg:
         print(f"{c:<12}{errs.rot_deg[c]:>12.3f}{errs.trans_mm[c]:>12.2f}")
     print(f"{'mean':<12}{errs.mean_rot_deg:>12.3f}{errs.mean_trans_mm:>12.2f}")
-    print(f"median depth disagreement: {dd_gt * 1000:.2f} mm under the ground truth, "
-          f"{dd_est * 1000:.2f} mm under the calibration")
+    print(
+        f"median depth disagreement: {dd_gt * 1000:.2f} mm under the ground truth, "
+        f"{dd_est * 1000:.2f} mm under the calibration"
+    )
     return 0
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
     from gmac_graph.synthetic import SyntheticOptions, make_rig
 
-    opts = SyntheticOptions(kind=args.kind, n_cameras=args.cameras, n_frames=args.frames, seed=args.seed,
-                            prior_rot_deg=args.prior_rot_deg, prior_trans_m=args.prior_trans_mm / 1000.0)
+    opts = SyntheticOptions(
+        kind=args.kind,
+        n_cameras=args.cameras,
+        n_frames=args.frames,
+        seed=args.seed,
+        prior_rot_deg=args.prior_rot_deg,
+        prior_trans_m=args.prior_trans_mm / 1000.0,
+    )
     path = write_scene(make_rig(opts), args.out_dir)
     print(path)
     return 0
@@ -143,24 +151,34 @@ def cmd_demo(args: argparse.Namespace) -> int:
             calib = calibrate_scene(scene, SolveOptions(seed=args.seed))
             before = pose_errors(scene.ground_truth, scene.priors, scene.reference)
             after = pose_errors(scene.ground_truth, calib.poses(), scene.reference)
-            print(f"{kind:>8} rig, {len(scene.cameras)} cameras x {len(scene.frames)} frames: "
-                  f"prior {before.mean_rot_deg:.3f} deg / {before.mean_trans_mm:.1f} mm -> "
-                  f"GMAC {after.mean_rot_deg:.3f} deg / {after.mean_trans_mm:.2f} mm "
-                  f"in {calib.stats['seconds']:.2f} s")
+            print(
+                f"{kind:>8} rig, {len(scene.cameras)} cameras x {len(scene.frames)} frames: "
+                f"prior {before.mean_rot_deg:.3f} deg / {before.mean_trans_mm:.1f} mm -> "
+                f"GMAC {after.mean_rot_deg:.3f} deg / {after.mean_trans_mm:.2f} mm "
+                f"in {calib.stats['seconds']:.2f} s"
+            )
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="gmac", description="Target-free extrinsic calibration of multi-camera rigs.")
+    p = argparse.ArgumentParser(
+        prog="gmac", description="Target-free extrinsic calibration of multi-camera rigs."
+    )
     sub = p.add_subparsers(dest="command", required=True)
 
-    c = sub.add_parser("calibrate", help="batch-solve a gmac-scene/1 folder into a gmac-calibration/1 document")
+    c = sub.add_parser(
+        "calibrate", help="batch-solve a gmac-scene/1 folder into a gmac-calibration/1 document"
+    )
     c.add_argument("scene_dir")
-    c.add_argument("--prior", choices=PRIOR_SOURCES, default="scene", help="where the initial poses come from")
+    c.add_argument(
+        "--prior", choices=PRIOR_SOURCES, default="scene", help="where the initial poses come from"
+    )
     c.add_argument("--no-rc", action="store_true", help="drop the reprojection-depth factors")
     c.add_argument("--no-mc", action="store_true", help="drop the multi-view cycle factors")
     c.add_argument("--no-kp", action="store_true", help="drop the keypoint factors")
-    c.add_argument("--lambda", dest="lambda_", type=float, default=None, help="weight of the cycle term (eq. 12)")
+    c.add_argument(
+        "--lambda", dest="lambda_", type=float, default=None, help="weight of the cycle term (eq. 12)"
+    )
     c.add_argument("--points", type=int, default=None, help="sampled pixels per camera and frame")
     c.add_argument("--schedule", choices=("auto", "fine", "coarse"), default="auto")
     c.add_argument("--seed", type=int, default=0)
@@ -184,7 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_synth)
 
     d = sub.add_parser("demo", help="calibrate synthetic rigs and print the errors")
-    d.add_argument("--kinds", nargs="+", choices=("inward", "bar", "outward"), default=["inward", "bar", "outward"])
+    d.add_argument(
+        "--kinds", nargs="+", choices=("inward", "bar", "outward"), default=["inward", "bar", "outward"]
+    )
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(func=cmd_demo)
     return p

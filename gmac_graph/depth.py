@@ -97,7 +97,9 @@ class DepthLevel:
     def __post_init__(self) -> None:
         self.corners = _corner_table(self.values, self.cell_valid)
         self.grad_corners = (
-            self.corners if self.grad_values is self.values else _corner_table(self.grad_values, self.cell_valid)
+            self.corners
+            if self.grad_values is self.values
+            else _corner_table(self.grad_values, self.cell_valid)
         )
 
 
@@ -175,7 +177,7 @@ class DepthStack:
 
     def distance_to_edge(self, frame: NDArray[np.int64], uv: FloatArray) -> NDArray[np.float32]:
         """Pixels from ``uv`` (N, 2) to the nearest edge or hole (0 outside the image)."""
-        F, H, W = self.raw.shape
+        _, H, W = self.raw.shape
         c = np.round(np.nan_to_num(uv, nan=-1.0)).astype(np.int64)
         inside = (c[:, 0] >= 0) & (c[:, 0] < W) & (c[:, 1] >= 0) & (c[:, 1] < H)
         c = np.where(inside[:, None], c, 0)
@@ -190,7 +192,9 @@ class DepthStack:
         return sample_level(self.level(sigma_px), frame, uv)
 
 
-def sample_level(lvl: DepthLevel, frame: NDArray[np.int64], uv: FloatArray, want_grad: bool = True) -> DepthSample:
+def sample_level(
+    lvl: DepthLevel, frame: NDArray[np.int64], uv: FloatArray, want_grad: bool = True
+) -> DepthSample:
     """Bilinear sample of a :class:`DepthLevel`; invalid samples get value 0 and gradient 0.
     ``want_grad=False`` skips the gradient (returned as zeros)."""
     _, H, W = lvl.values.shape

@@ -22,7 +22,7 @@ class Features:
 def detect(image_bgr: NDArray[np.uint8], max_features: int, fast_threshold: int = 6) -> Features:
     """ORB keypoints of one image."""
     gray = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY) if image_bgr.ndim == 3 else image_bgr
-    orb = cv2.ORB_create(nfeatures=max_features, fastThreshold=fast_threshold)
+    orb = cv2.ORB_create(nfeatures=max_features, fastThreshold=fast_threshold)  # type: ignore[attr-defined]
     kps, desc = orb.detectAndCompute(gray, None)
     uv = np.array([k.pt for k in kps], dtype=np.float64).reshape(-1, 2)
     return Features(uv=uv, descriptors=desc)
@@ -43,14 +43,22 @@ def match(a: Features, b: Features, ratio: float = 0.85) -> NDArray[np.int64]:
     return np.array(pairs, dtype=np.int64).reshape(-1, 2)
 
 
-def pnp_inliers(X_i: FloatArray, uv_j: FloatArray, K_j: FloatArray, threshold_px: float = 3.0) -> NDArray[np.bool_]:
+def pnp_inliers(
+    X_i: FloatArray, uv_j: FloatArray, K_j: FloatArray, threshold_px: float = 3.0
+) -> NDArray[np.bool_]:
     """Matches consistent with one rigid motion (PnP with RANSAC on points of i and pixels of j)."""
     mask = np.zeros(len(X_i), dtype=bool)
     if len(X_i) < 6:
         return mask
     ok, _rvec, _tvec, inl = cv2.solvePnPRansac(
-        X_i.astype(np.float64), uv_j.astype(np.float64), K_j, None,
-        iterationsCount=100, reprojectionError=threshold_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP,
+        X_i.astype(np.float64),
+        uv_j.astype(np.float64),
+        K_j,
+        None,
+        iterationsCount=100,
+        reprojectionError=threshold_px,
+        confidence=0.999,
+        flags=cv2.SOLVEPNP_EPNP,
     )
     if ok and inl is not None:
         mask[inl.reshape(-1)] = True

@@ -44,7 +44,10 @@ def pose_errors(gt: dict[str, FloatArray], est: dict[str, FloatArray], reference
 
 
 def depth_disagreement(
-    K: list[FloatArray], depths: list[DepthStack | None], T_ref_cam: list[FloatArray], stride: int = 4,
+    K: list[FloatArray],
+    depths: list[DepthStack | None],
+    T_ref_cam: list[FloatArray],
+    stride: int = 4,
     max_abs_m: float = 0.25,
 ) -> float:
     """Median over ordered camera pairs of the median |z_pred - z_j|: camera i's depth (every
@@ -66,7 +69,9 @@ def depth_disagreement(
                     continue
                 T_j_i = relative(T_ref_cam[i], T_ref_cam[j])
                 p_j = X_i @ T_j_i[:3, :3].T + T_j_i[:3, 3]
-                s = sample_level(sj.level(0.0), np.full(len(p_j), f, dtype=np.int64), project(K[j], p_j), False)
+                s = sample_level(
+                    sj.level(0.0), np.full(len(p_j), f, dtype=np.int64), project(K[j], p_j), False
+                )
                 d = np.abs(p_j[:, 2] - s.value)[s.valid & (p_j[:, 2] > 0)]
                 d = d[d < max_abs_m]
                 if len(d) > 50:

@@ -53,15 +53,54 @@ class Stage:
     sigma_floor_m: float = 0.0  # coarse stages whiten by their own scale, not the sensor's
     cycle_gate_px: float = 8.0
     edge_margin_px: float = 12.0  # first association keeps this clear of the target's depth edges
+    use_depth: bool = True  # False: a keypoint-only pre-alignment (matches do not depend on the pose)
 
+
+# From a rough start the matched keypoints (whose association does not depend on the pose) pull
+# every camera into the depth term's basin before any depth is used.
+KEYPOINT_ALIGN = Stage(
+    smooth_px=0.0,
+    gate_m=0.0,
+    gate_sigmas=0.0,
+    kernel="cauchy",
+    keypoint_gate_px=300.0,
+    outer_iterations=2,
+    use_depth=False,
+)
 
 COARSE_TO_FINE: tuple[Stage, ...] = (
-    Stage(smooth_px=8.0, gate_m=0.40, gate_sigmas=0.0, kernel="cauchy", keypoint_gate_px=80.0, outer_iterations=4,
-          sigma_floor_m=0.05, cycle_gate_px=60.0, edge_margin_px=24.0),
-    Stage(smooth_px=4.0, gate_m=0.30, gate_sigmas=0.0, kernel="cauchy", keypoint_gate_px=40.0, outer_iterations=4,
-          sigma_floor_m=0.02, cycle_gate_px=25.0, edge_margin_px=16.0),
-    Stage(smooth_px=2.0, gate_m=0.30, gate_sigmas=4.0, kernel="cauchy", keypoint_gate_px=30.0, outer_iterations=8,
-          cycle_gate_px=12.0, edge_margin_px=12.0),
+    Stage(
+        smooth_px=8.0,
+        gate_m=0.40,
+        gate_sigmas=0.0,
+        kernel="cauchy",
+        keypoint_gate_px=80.0,
+        outer_iterations=3,
+        sigma_floor_m=0.05,
+        cycle_gate_px=60.0,
+        edge_margin_px=24.0,
+    ),
+    Stage(
+        smooth_px=4.0,
+        gate_m=0.30,
+        gate_sigmas=0.0,
+        kernel="cauchy",
+        keypoint_gate_px=40.0,
+        outer_iterations=3,
+        sigma_floor_m=0.02,
+        cycle_gate_px=25.0,
+        edge_margin_px=16.0,
+    ),
+    Stage(
+        smooth_px=2.0,
+        gate_m=0.30,
+        gate_sigmas=4.0,
+        kernel="cauchy",
+        keypoint_gate_px=30.0,
+        outer_iterations=6,
+        cycle_gate_px=12.0,
+        edge_margin_px=12.0,
+    ),
 )
 
 

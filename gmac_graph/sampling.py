@@ -20,7 +20,9 @@ from gmac_graph.depth import jump_mask
 FloatArray = NDArray[np.float64]
 
 
-def interior_pixels(depth: FloatArray, jump_rel: float, jump_abs: float, margin: int = 2) -> NDArray[np.bool_]:
+def interior_pixels(
+    depth: FloatArray, jump_rel: float, jump_abs: float, margin: int = 2
+) -> NDArray[np.bool_]:
     """Pixels with valid depth whose neighbourhood (``margin`` px) holds no depth jump or hole."""
     cells = jump_mask(depth, jump_rel, jump_abs)
     # a pixel is interior when all four cells touching it are clean

@@ -84,7 +84,7 @@ def _read_image(path: Path, where: str) -> NDArray[np.uint8]:
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise SceneError(f"{where}: could not decode {path} (expected a PNG or JPEG colour image)")
-    out: NDArray[np.uint8] = img
+    out: NDArray[np.uint8] = np.asarray(img, dtype=np.uint8)
     return out
 
 

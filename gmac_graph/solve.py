@@ -30,18 +30,17 @@ from gmac_graph.factors.reprojection import (
 from gmac_graph.features import Features, detect, match, pnp_inliers
 from gmac_graph.geometry import (
     backproject,
-    project,
     matrix_from_pose,
     pose_from_matrix,
+    project,
     rotation_error_deg,
     translation_error_mm,
 )
-from gmac_graph.options import SolveOptions, Stage
+from gmac_graph.options import KEYPOINT_ALIGN, SolveOptions, Stage
 from gmac_graph.sampling import interior_pixels, sample_pixels, select_triplets
 from gmac_graph.scene import Scene
 
 FloatArray = NDArray[np.float64]
-DEBUG = False
 IntArray = NDArray[np.int64]
 
 
@@ -68,13 +67,13 @@ def batch_from_scene(scene: Scene, options: SolveOptions, frames: list[int] | No
     depths: list[DepthStack | None] = []
     images: list[list[NDArray[np.uint8]] | None] = []
     for cam in scene.cameras:
-        maps = [scene.frames[f].depths.get(cam.id) for f in idx]
-        if all(m is not None for m in maps):
-            depths.append(DepthStack(raw=np.stack(maps), grad_sigma_px=options.grad_sigma_px))  # type: ignore[arg-type]
+        maps = [scene.frames[f].depths[cam.id] for f in idx if cam.id in scene.frames[f].depths]
+        if len(maps) == len(idx):
+            depths.append(DepthStack(raw=np.stack(maps), grad_sigma_px=options.grad_sigma_px))
         else:
             depths.append(None)
-        imgs = [scene.frames[f].images.get(cam.id) for f in idx]
-        images.append(imgs if all(i is not None for i in imgs) else None)  # type: ignore[misc]
+        imgs = [scene.frames[f].images[cam.id] for f in idx if cam.id in scene.frames[f].images]
+        images.append(imgs if len(imgs) == len(idx) else None)
     return RigBatch(
         camera_ids=scene.camera_ids,
         K=[c.K for c in scene.cameras],
@@ -115,16 +114,25 @@ def draw_samples(batch: RigBatch, options: SolveOptions) -> list[CameraSamples |
             continue
         frames, uvs = [], []
         for f in range(stack.raw.shape[0]):
-            px = sample_pixels(stack.raw[f], options.points_per_frame, rng, options.structure_weight,
-                               jump_rel=stack.jump_rel, jump_abs=stack.jump_abs)
+            px = sample_pixels(
+                stack.raw[f],
+                options.points_per_frame,
+                rng,
+                options.structure_weight,
+                jump_rel=stack.jump_rel,
+                jump_abs=stack.jump_abs,
+            )
             frames.append(np.full(len(px), f, dtype=np.int64))
             uvs.append(px)
         frame = np.concatenate(frames)
         px = np.concatenate(uvs)
         z = stack.level(options.lift_smooth_px).values[frame, px[:, 1], px[:, 0]]
         uv = px.astype(np.float64)
-        out.append(CameraSamples(frame=frame, uv=uv, X=backproject(batch.K[c], uv, z),
-                                 sigma=options.noise.depth_sigma(z)))
+        out.append(
+            CameraSamples(
+                frame=frame, uv=uv, X=backproject(batch.K[c], uv, z), sigma=options.noise.depth_sigma(z)
+            )
+        )
     return out
 
 
@@ -139,8 +147,9 @@ def match_keypoints(
     for imgs in batch.images:
         feats.append([detect(im, options.max_keypoints) for im in imgs] if imgs is not None else None)
     interior = [
-        None if st is None else [interior_pixels(st.raw[f], st.jump_rel, st.jump_abs, margin=4)
-                                 for f in range(st.raw.shape[0])]
+        None
+        if st is None
+        else [interior_pixels(st.raw[f], st.jump_rel, st.jump_abs, margin=4) for f in range(st.raw.shape[0])]
         for st in batch.depths
     ]
     todo = pairs if pairs is not None else [(i, j) for i in range(n) for j in range(i + 1, n)]
@@ -203,31 +212,27 @@ class _Problem:
         self.T_prior = T_prior
         self.edge_margin_px = options.stages[-1].edge_margin_px
         self.last_scales: dict[tuple[int, int], float] = {}
-        self.samples = draw_samples(batch, options) if (options.use_reprojection or options.use_cycle) else [
-            None
-        ] * self.n
+        self.samples = (
+            draw_samples(batch, options)
+            if (options.use_reprojection or options.use_cycle)
+            else [None] * self.n
+        )
         self.focal = float(np.mean([K[0, 0] for K in batch.K]))
         zs = [np.median(s.X[:, 2]) for s in self.samples if s is not None and len(s.X)]
         self.depth_median = float(np.median(zs)) if zs else 2.0
         self.keypoints: dict[tuple[int, int], KeypointPair] = {}
         if options.use_keypoints:
-            self.keypoints = match_keypoints(batch, options, self.overlapping_pairs(T_prior))
-
-    def overlapping_pairs(self, T: list[FloatArray]) -> list[tuple[int, int]] | None:
-        """Unordered pairs whose depth overlaps at ``T`` (wide gate), or None (all) without depth."""
-        if all(s is None for s in self.samples):
-            return None
-        _, overlap, _ = self.depth_pairs(T, wide_stage(self.opt))
-        return [(i, j) for i in range(self.n) for j in range(i + 1, self.n)
-                if max(overlap.get((i, j), 0.0), overlap.get((j, i), 0.0)) >= self.opt.min_overlap]
+            # every pair is tried: a rough prior can hide an overlap, and PnP-RANSAC rejects the
+            # pairs that share nothing
+            self.keypoints = match_keypoints(batch, options)
 
     def level(self, c: int, stage: Stage) -> DepthLevel | None:
         stack = self.batch.depths[c]
         return None if stack is None else stack.level(stage.smooth_px)
 
-    def depth_pairs(self, T: list[FloatArray], stage: Stage) -> tuple[
-        dict[tuple[int, int], DepthPairMeasurement], dict[tuple[int, int], float], list[FloatArray]
-    ]:
+    def depth_pairs(
+        self, T: list[FloatArray], stage: Stage
+    ) -> tuple[dict[tuple[int, int], DepthPairMeasurement], dict[tuple[int, int], float], list[FloatArray]]:
         """Associate every ordered pair at estimate ``T``: the gated points, the overlap and the
         residuals (metres) of the kept points."""
         meas: dict[tuple[int, int], DepthPairMeasurement] = {}
@@ -244,8 +249,9 @@ class _Problem:
                 lvl = self.level(j, stage)
                 if i == j or lvl is None:
                     continue
-                probe = DepthPairMeasurement(X_i=s.X, frame=s.frame, inv_sigma=np.ones(len(s.X)),
-                                             K_j=self.batch.K[j], depth_j=lvl)
+                probe = DepthPairMeasurement(
+                    X_i=s.X, frame=s.frame, inv_sigma=np.ones(len(s.X)), K_j=self.batch.K[j], depth_j=lvl
+                )
                 res = depth_residual(*_parts(T[i]), *_parts(T[j]), probe, False)
                 z_j = s.X[:, 2] + res.raw_m  # approx. predicted depth in j (only for the noise model)
                 sigma = np.sqrt(s.sigma**2 + noise.depth_sigma(np.abs(z_j)) ** 2)
@@ -255,7 +261,9 @@ class _Problem:
                 if self.edge_margin_px > 0:
                     stack_j = self.batch.depths[j]
                     assert stack_j is not None
-                    p_j = s.X @ (T[j][:3, :3].T @ T[i][:3, :3]).T + T[j][:3, :3].T @ (T[i][:3, 3] - T[j][:3, 3])
+                    p_j = s.X @ (T[j][:3, :3].T @ T[i][:3, :3]).T + T[j][:3, :3].T @ (
+                        T[i][:3, 3] - T[j][:3, 3]
+                    )
                     uv_j = project(self.batch.K[j], p_j)
                     cand &= stack_j.distance_to_edge(s.frame, uv_j) > self.edge_margin_px
                 if cand.sum() < 10:
@@ -268,25 +276,45 @@ class _Problem:
                 overlap[(i, j)] = float(ok.sum()) / len(s.X)
                 if overlap[(i, j)] < self.opt.min_overlap or ok.sum() < 10:
                     continue
-                meas[(i, j)] = DepthPairMeasurement(X_i=s.X[ok], frame=s.frame[ok], inv_sigma=1.0 / sigma[ok],
-                                                    K_j=self.batch.K[j], depth_j=lvl)
+                meas[(i, j)] = DepthPairMeasurement(
+                    X_i=s.X[ok],
+                    frame=s.frame[ok],
+                    inv_sigma=1.0 / sigma[ok],
+                    K_j=self.batch.K[j],
+                    depth_j=lvl,
+                )
                 scales[(i, j)] = scale
                 kept.append(res.raw_m[ok])
         return meas, overlap, kept
 
-    def cycles(self, T: list[FloatArray], stage: Stage, overlap: dict[tuple[int, int], float],
-               rng: np.random.Generator) -> dict[tuple[int, int, int], CycleMeasurement]:
+    def cycles(
+        self,
+        T: list[FloatArray],
+        stage: Stage,
+        overlap: dict[tuple[int, int], float],
+        rng: np.random.Generator,
+    ) -> dict[tuple[int, int, int], CycleMeasurement]:
         out: dict[tuple[int, int, int], CycleMeasurement] = {}
-        triplets = select_triplets(overlap, self.n, max(self.opt.min_overlap, 0.05),
-                                   self.opt.max_triplets_per_camera)
+        triplets = select_triplets(
+            overlap, self.n, max(self.opt.min_overlap, 0.05), self.opt.max_triplets_per_camera
+        )
         gate_px = stage.cycle_gate_px
         for i, j, k in triplets:
             s = self.samples[i]
             lj, lk = self.level(j, stage), self.level(k, stage)
             if s is None or lj is None or lk is None:
                 continue
-            probe = CycleMeasurement(uv_i=s.uv, X_i=s.X, frame=s.frame, K_i=self.batch.K[i], K_j=self.batch.K[j],
-                                     K_k=self.batch.K[k], depth_j=lj, depth_k=lk, weight=1.0)
+            probe = CycleMeasurement(
+                uv_i=s.uv,
+                X_i=s.X,
+                frame=s.frame,
+                K_i=self.batch.K[i],
+                K_j=self.batch.K[j],
+                K_k=self.batch.K[k],
+                depth_j=lj,
+                depth_k=lk,
+                weight=1.0,
+            )
             res = cycle_residual((_parts(T[i]), _parts(T[j]), _parts(T[k])), probe, False)
             err = np.linalg.norm(res.raw_px, axis=1)
             cand = res.valid & (err < gate_px)
@@ -301,8 +329,15 @@ class _Problem:
             if len(ok) > self.opt.cycle_points_per_triplet:
                 ok = np.sort(rng.choice(ok, self.opt.cycle_points_per_triplet, replace=False))
             out[(i, j, k)] = CycleMeasurement(
-                uv_i=s.uv[ok], X_i=s.X[ok], frame=s.frame[ok], K_i=self.batch.K[i], K_j=self.batch.K[j],
-                K_k=self.batch.K[k], depth_j=lj, depth_k=lk, weight=np.sqrt(self.opt.noise.lambda_cycle) / sigma_px,
+                uv_i=s.uv[ok],
+                X_i=s.X[ok],
+                frame=s.frame[ok],
+                K_i=self.batch.K[i],
+                K_j=self.batch.K[j],
+                K_k=self.batch.K[k],
+                depth_j=lj,
+                depth_k=lk,
+                weight=np.sqrt(self.opt.noise.lambda_cycle) / sigma_px,
             )
         return out
 
@@ -321,13 +356,14 @@ class _Problem:
             ok = cand & (err < 3.0 * sigma_px * 1.1774 + 1.0)
             if ok.sum() < self.opt.min_keypoint_matches // 2:
                 continue
-            out[(i, j)] = KeypointMeasurement(X_i=kp.X_i[ok], uv_j=kp.uv_j[ok], K_j=self.batch.K[j],
-                                              inv_sigma_px=1.0 / sigma_px)
+            out[(i, j)] = KeypointMeasurement(
+                X_i=kp.X_i[ok], uv_j=kp.uv_j[ok], K_j=self.batch.K[j], inv_sigma_px=1.0 / sigma_px
+            )
         return out
 
-    def graph(self, T: list[FloatArray], stage: Stage, rng: np.random.Generator) -> tuple[
-        gtsam.NonlinearFactorGraph, dict[str, Any]
-    ]:
+    def graph(
+        self, T: list[FloatArray], stage: Stage, rng: np.random.Generator
+    ) -> tuple[gtsam.NonlinearFactorGraph, dict[str, Any]]:
         g = gtsam.NonlinearFactorGraph()
         noise = self.opt.noise
         info: dict[str, Any] = {"depth": 0, "cycle": 0, "keypoint": 0, "points": 0}
@@ -336,7 +372,7 @@ class _Problem:
             if c != self.batch.reference:
                 g.add(pose_prior_factor(pose_key(c), pose_from_matrix(self.T_prior[c]), noise))
         constrained = np.zeros(self.n, dtype=bool)
-        pairs, overlap, _ = self.depth_pairs(T, stage)
+        pairs, overlap, _ = self.depth_pairs(T, stage) if stage.use_depth else ({}, {}, [])
         info["overlap"] = overlap
         depth_scale = float(np.median(list(self.last_scales.values()))) if self.last_scales else 1.0
         if self.opt.use_reprojection:
@@ -353,9 +389,15 @@ class _Problem:
                 tm = DepthTargetMeasurement.concat([pairs[(i, j)] for i in src])
                 # the kernel widens with the residual spread while the pose is off (one scale for
                 # all pairs: a per-pair one would trust most the pairs that agree with the estimate)
-                g.add(depth_target_factor(pose_key(j), [pose_key(i) for i in src], tm,
-                                          robust_unit(len(tm.X), stage.kernel, noise.huber_k * depth_scale)))
-        if self.opt.use_cycle:
+                g.add(
+                    depth_target_factor(
+                        pose_key(j),
+                        [pose_key(i) for i in src],
+                        tm,
+                        robust_unit(len(tm.X), stage.kernel, noise.huber_k * depth_scale),
+                    )
+                )
+        if self.opt.use_cycle and stage.use_depth:
             for (i, j, k), cm in self.cycles(T, stage, overlap, rng).items():
                 keys = (pose_key(i), pose_key(j), pose_key(k))
                 g.add(cycle_factor(keys, cm, robust_unit(2 * len(cm.X_i), stage.kernel, noise.huber_k)))
@@ -363,30 +405,51 @@ class _Problem:
                 constrained[[i, j, k]] = True
         if self.opt.use_keypoints:
             for (i, j), km in self.keypoint_pairs(T, stage).items():
-                g.add(keypoint_factor(pose_key(i), pose_key(j), km, robust_unit(2 * len(km.X_i), stage.kernel,
-                                                                                 noise.huber_k)))
+                g.add(
+                    keypoint_factor(
+                        pose_key(i),
+                        pose_key(j),
+                        km,
+                        robust_unit(2 * len(km.X_i), stage.kernel, noise.huber_k),
+                    )
+                )
                 info["keypoint"] += 1
                 constrained[[i, j]] = True
-        info["unconstrained"] = [self.batch.camera_ids[c] for c in range(self.n)
-                                 if not constrained[c] and c != self.batch.reference]
+        info["unconstrained"] = [
+            self.batch.camera_ids[c]
+            for c in range(self.n)
+            if not constrained[c] and c != self.batch.reference
+        ]
         return g, info
 
     def term_medians(self, T: list[FloatArray]) -> dict[str, float | None]:
         """Median |residual| of each term at ``T`` on raw depth with a loose gate (for stats)."""
-        loose = Stage(smooth_px=0.0, gate_m=0.10, gate_sigmas=0.0, kernel="huber", keypoint_gate_px=50.0,
-                      outer_iterations=1)
+        loose = Stage(
+            smooth_px=0.0,
+            gate_m=0.10,
+            gate_sigmas=0.0,
+            kernel="huber",
+            keypoint_gate_px=50.0,
+            outer_iterations=1,
+        )
         out: dict[str, float | None] = {"depth_m": None, "cycle_px": None, "keypoint_px": None}
         if any(s is not None for s in self.samples):
             _, overlap, kept = self.depth_pairs(T, loose)
             if kept:
                 out["depth_m"] = float(np.median(np.abs(np.concatenate(kept))))
             cyc = self.cycles(T, loose, overlap, np.random.default_rng(0))
-            vals = [np.linalg.norm(cycle_residual((_parts(T[i]), _parts(T[j]), _parts(T[k])),
-                                                  m, False).raw_px, axis=1) for (i, j, k), m in cyc.items()]
+            vals = [
+                np.linalg.norm(
+                    cycle_residual((_parts(T[i]), _parts(T[j]), _parts(T[k])), m, False).raw_px, axis=1
+                )
+                for (i, j, k), m in cyc.items()
+            ]
             if vals:
                 out["cycle_px"] = float(np.median(np.concatenate(vals)))
-        kvals = [np.linalg.norm(keypoint_residual(*_parts(T[i]), *_parts(T[j]), m, False).raw_px, axis=1)
-                 for (i, j), m in self.keypoint_pairs(T, loose).items()]
+        kvals = [
+            np.linalg.norm(keypoint_residual(*_parts(T[i]), *_parts(T[j]), m, False).raw_px, axis=1)
+            for (i, j), m in self.keypoint_pairs(T, loose).items()
+        ]
         if kvals:
             out["keypoint_px"] = float(np.median(np.concatenate(kvals)))
         return out
@@ -394,11 +457,19 @@ class _Problem:
 
 def wide_stage(options: SolveOptions) -> Stage:
     """A probe at the fine stage's smoothing (its depth level is needed anyway) with a 0.5 m gate."""
-    return Stage(smooth_px=options.stages[-1].smooth_px, gate_m=0.5, gate_sigmas=0.0, kernel="huber",
-                 keypoint_gate_px=0, outer_iterations=1)
+    return Stage(
+        smooth_px=options.stages[-1].smooth_px,
+        gate_m=0.5,
+        gate_sigmas=0.0,
+        kernel="huber",
+        keypoint_gate_px=0,
+        outer_iterations=1,
+    )
 
 
-def choose_stages(problem: _Problem, T: list[FloatArray], options: SolveOptions) -> tuple[list[Stage], float | None]:
+def choose_stages(
+    problem: _Problem, T: list[FloatArray], options: SolveOptions
+) -> tuple[list[Stage], float | None]:
     """``auto``: start at the fine stage from a good prior, coarser the larger the initial median
     depth disagreement (measured with a wide 0.5 m gate)."""
     levels = options.stages
@@ -411,15 +482,19 @@ def choose_stages(problem: _Problem, T: list[FloatArray], options: SolveOptions)
         return list(levels[-2:]), None
     med = float(np.median(np.abs(np.concatenate(kept))))
     if med > 2.5 * options.rough_median_m:
-        return list(levels), med
+        pre = [KEYPOINT_ALIGN] if options.use_keypoints and len(problem.keypoints) >= problem.n - 1 else []
+        return pre + list(levels), med
     if med > options.rough_median_m:
-        return list(levels[-2:]), med
+        pre = [KEYPOINT_ALIGN] if options.use_keypoints and len(problem.keypoints) >= problem.n - 1 else []
+        return pre + list(levels[-2:]), med
     return [levels[-1]], med
 
 
 def _step_pixels(T_a: FloatArray, T_b: FloatArray, focal: float, depth: float) -> float:
     """How far (px) a change of a camera's pose moves the image of a point ``depth`` away."""
-    return focal * (np.radians(rotation_error_deg(T_a, T_b)) + translation_error_mm(T_a, T_b) / 1000.0 / depth)
+    return focal * (
+        np.radians(rotation_error_deg(T_a, T_b)) + translation_error_mm(T_a, T_b) / 1000.0 / depth
+    )
 
 
 def _lm_params(options: SolveOptions) -> gtsam.LevenbergMarquardtParams:
@@ -496,14 +571,17 @@ def solve_batch(
                 break
             timing["optimize"] += time.perf_counter() - t_o
             iterations += optimizer.iterations()
-            if DEBUG: print("stage", stage.smooth_px, "iters", optimizer.iterations(), "err", round(graph.error(values)), "->", round(graph.error(result)), info["points"], round(time.perf_counter()-t0, 2), DEBUG([matrix_from_pose(result.atPose3(pose_key(c))) for c in range(n)]))
             final_error = float(graph.error(result))
             T_new = [matrix_from_pose(result.atPose3(pose_key(c))) for c in range(n)]
             d_rot = max(rotation_error_deg(a, b) for a, b in zip(T, T_new, strict=True))
             d_trans = max(translation_error_mm(a, b) for a, b in zip(T, T_new, strict=True)) / 1000.0
             # the next association keeps points clear of j's edges by about the last step
-            step_px = max(_step_pixels(a, b, problem.focal, problem.depth_median) for a, b in zip(T, T_new, strict=True))
-            problem.edge_margin_px = float(np.clip(2.0 * step_px, opt.min_edge_margin_px, stage.edge_margin_px))
+            step_px = max(
+                _step_pixels(a, b, problem.focal, problem.depth_median) for a, b in zip(T, T_new, strict=True)
+            )
+            problem.edge_margin_px = float(
+                np.clip(2.0 * step_px, opt.min_edge_margin_px, stage.edge_margin_px)
+            )
             T = T_new
             values = result
             if d_rot < opt.convergence_rot_deg and d_trans < opt.convergence_trans_m:
@@ -520,8 +598,12 @@ def solve_batch(
     stats: dict[str, Any] = {
         "batches": 1,
         "frames": batch.n_frames,
-        "factors": {"depth": info.get("depth", 0), "cycle": info.get("cycle", 0),
-                    "keypoint": info.get("keypoint", 0), "points": info.get("points", 0)},
+        "factors": {
+            "depth": info.get("depth", 0),
+            "cycle": info.get("cycle", 0),
+            "keypoint": info.get("keypoint", 0),
+            "points": info.get("points", 0),
+        },
         "iterations": iterations,
         "outer_iterations": outer,
         "stages": [s.smooth_px for s in stages],

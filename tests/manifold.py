@@ -27,8 +27,13 @@ def numerical_jacobians(
     return out
 
 
-def check_factor_jacobians(factor: gtsam.CustomFactor, keys: Sequence[int], poses: Sequence[gtsam.Pose3],
-                           rtol: float = 1e-5, atol: float = 1e-6) -> list[np.ndarray]:
+def check_factor_jacobians(
+    factor: gtsam.CustomFactor,
+    keys: Sequence[int],
+    poses: Sequence[gtsam.Pose3],
+    rtol: float = 1e-5,
+    atol: float = 1e-6,
+) -> list[np.ndarray]:
     """Check a CustomFactor's whitened Jacobians (through GTSAM's own linearize) against central
     differences of its unwhitened error vector; returns the analytic Jacobians."""
 

@@ -57,6 +57,8 @@ def test_distance_to_edge():
     D = np.full((30, 30), 1.0)
     D[:, 15:] = 0.0
     st = DepthStack(raw=D[None])
-    dist = st.distance_to_edge(np.zeros(3, dtype=np.int64), np.array([[2.0, 10.0], [13.0, 10.0], [20.0, 10.0]]))
+    dist = st.distance_to_edge(
+        np.zeros(3, dtype=np.int64), np.array([[2.0, 10.0], [13.0, 10.0], [20.0, 10.0]])
+    )
     assert dist[0] > dist[1] > 0
     assert dist[2] == 0

@@ -44,7 +44,9 @@ def poses(n: int, seed: int = 3) -> list[gtsam.Pose3]:
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(n):
-        out.append(gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(scale=0.02, size=3)), rng.normal(scale=0.04, size=3)))
+        out.append(
+            gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(scale=0.02, size=3)), rng.normal(scale=0.04, size=3))
+        )
     return out
 
 
@@ -57,8 +59,9 @@ def test_depth_pair_jacobians(level):
     uv = sample_uv(120)
     rng = np.random.default_rng(1)
     X = backproject(K, uv, 2.0 + rng.uniform(-0.3, 0.3, 120))
-    m = DepthPairMeasurement(X_i=X, frame=np.zeros(120, dtype=np.int64), inv_sigma=np.full(120, 80.0), K_j=K,
-                             depth_j=level)
+    m = DepthPairMeasurement(
+        X_i=X, frame=np.zeros(120, dtype=np.int64), inv_sigma=np.full(120, 80.0), K_j=K, depth_j=level
+    )
     f = depth_pair_factor(0, 1, m, robust_unit(120, "none", 1.0))
     J = check_factor_jacobians(f, [0, 1], poses(2))
     # some points land in the hole: masked rows are exactly zero in residual and Jacobian
@@ -77,8 +80,11 @@ def test_depth_target_factor_matches_pair_factors(level):
     for n in range(2):
         uv = sample_uv(60, seed=10 + n)
         X = backproject(K, uv, 2.0 + rng.uniform(-0.2, 0.2, 60))
-        parts.append(DepthPairMeasurement(X_i=X, frame=np.zeros(60, dtype=np.int64), inv_sigma=np.full(60, 50.0),
-                                          K_j=K, depth_j=level))
+        parts.append(
+            DepthPairMeasurement(
+                X_i=X, frame=np.zeros(60, dtype=np.int64), inv_sigma=np.full(60, 50.0), K_j=K, depth_j=level
+            )
+        )
     tm = DepthTargetMeasurement.concat(parts)
     f = depth_target_factor(2, [0, 1], tm, robust_unit(120, "none", 1.0))
     ps = poses(3, seed=5)
@@ -87,10 +93,12 @@ def test_depth_target_factor_matches_pair_factors(level):
     for k, p in enumerate(ps):
         v.insert(k, p)
     grouped = np.asarray(f.unwhitenedError(v))
-    singles = np.concatenate([
-        np.asarray(depth_pair_factor(n, 2, parts[n], robust_unit(60, "none", 1.0)).unwhitenedError(v))
-        for n in range(2)
-    ])
+    singles = np.concatenate(
+        [
+            np.asarray(depth_pair_factor(n, 2, parts[n], robust_unit(60, "none", 1.0)).unwhitenedError(v))
+            for n in range(2)
+        ]
+    )
     np.testing.assert_allclose(grouped, singles, atol=1e-12)
 
 
@@ -99,18 +107,29 @@ def test_cycle_jacobians_through_both_lookups(level):
     stack = DepthStack(raw=smooth_depth_map()[None].copy(), grad_sigma_px=0.0)
     s = stack.sample(np.zeros(100, dtype=np.int64), uv)
     X = backproject(K, uv, s.value)
-    m = CycleMeasurement(uv_i=uv, X_i=X, frame=np.zeros(100, dtype=np.int64), K_i=K, K_j=K, K_k=K, depth_j=level,
-                         depth_k=level, weight=0.7)
+    m = CycleMeasurement(
+        uv_i=uv,
+        X_i=X,
+        frame=np.zeros(100, dtype=np.int64),
+        K_i=K,
+        K_j=K,
+        K_k=K,
+        depth_j=level,
+        depth_k=level,
+        weight=0.7,
+    )
     f = cycle_factor((0, 1, 2), m, robust_unit(200, "none", 1.0))
     J = check_factor_jacobians(f, [0, 1, 2], poses(3))
     rows_valid = np.abs(J[1]).sum(axis=1) > 0
     assert 0 < rows_valid.sum() < 200  # the hole masks some points
     # the depth gradient matters: on a flat map the j-Jacobian would differ
     flat = DepthStack(raw=np.full((1, H, W), 2.0), grad_sigma_px=0.0).level(0.0)
-    m_flat = CycleMeasurement(uv_i=uv, X_i=X, frame=m.frame, K_i=K, K_j=K, K_k=K, depth_j=flat, depth_k=flat,
-                              weight=0.7)
-    J_flat = check_factor_jacobians(cycle_factor((0, 1, 2), m_flat, robust_unit(200, "none", 1.0)), [0, 1, 2],
-                                    poses(3))
+    m_flat = CycleMeasurement(
+        uv_i=uv, X_i=X, frame=m.frame, K_i=K, K_j=K, K_k=K, depth_j=flat, depth_k=flat, weight=0.7
+    )
+    J_flat = check_factor_jacobians(
+        cycle_factor((0, 1, 2), m_flat, robust_unit(200, "none", 1.0)), [0, 1, 2], poses(3)
+    )
     assert not np.allclose(J[1], J_flat[1])
 
 
@@ -125,15 +144,18 @@ def test_keypoint_jacobians():
 def test_jacobians_only_when_asked(level):
     uv = sample_uv(30)
     X = backproject(K, uv, np.full(30, 2.0))
-    m = DepthPairMeasurement(X_i=X, frame=np.zeros(30, dtype=np.int64), inv_sigma=np.ones(30), K_j=K, depth_j=level)
+    m = DepthPairMeasurement(
+        X_i=X, frame=np.zeros(30, dtype=np.int64), inv_sigma=np.ones(30), K_j=K, depth_j=level
+    )
     T = [matrix_from_pose(p) for p in poses(2)]
     no_j = depth_residual(T[0][:3, :3], T[0][:3, 3], T[1][:3, :3], T[1][:3, 3], m, False)
     with_j = depth_residual(T[0][:3, :3], T[0][:3, 3], T[1][:3, :3], T[1][:3, 3], m, True)
     assert no_j.J_i is None and no_j.J_j is None
     assert with_j.J_i is not None and with_j.J_i.shape == (30, 6)
     np.testing.assert_array_equal(no_j.r, with_j.r)
-    cm = CycleMeasurement(uv_i=uv, X_i=X, frame=m.frame, K_i=K, K_j=K, K_k=K, depth_j=level, depth_k=level,
-                          weight=1.0)
+    cm = CycleMeasurement(
+        uv_i=uv, X_i=X, frame=m.frame, K_i=K, K_j=K, K_k=K, depth_j=level, depth_k=level, weight=1.0
+    )
     P = [(t[:3, :3], t[:3, 3]) for t in T] + [(np.eye(3), np.zeros(3))]
     assert cycle_residual((P[0], P[1], P[2]), cm, False).J is None
 
@@ -154,8 +176,9 @@ def test_zero_residual_at_true_poses_on_a_consistent_pair():
     uv = sample_uv(200, seed=3)
     rays_i = backproject(K, uv, np.ones(200))
     X_i = rays_i * (d / (rays_i @ n))[:, None]
-    m = DepthPairMeasurement(X_i=X_i, frame=np.zeros(200, dtype=np.int64), inv_sigma=np.ones(200), K_j=K,
-                             depth_j=lvl)
+    m = DepthPairMeasurement(
+        X_i=X_i, frame=np.zeros(200, dtype=np.int64), inv_sigma=np.ones(200), K_j=K, depth_j=lvl
+    )
     res = depth_residual(np.eye(3), np.zeros(3), T_ref_j[:3, :3], T_ref_j[:3, 3], m, False)
     assert res.valid.sum() > 150
     # bilinear interpolation of z on a slanted plane is exact to second order only

@@ -89,13 +89,13 @@ def test_error_metrics_and_perturb():
 
 
 def test_checks_name_the_field():
-    with pytest.raises(ValueError, match="cam.K: expected a 3x3"):
+    with pytest.raises(ValueError, match=r"cam\.K: expected a 3x3"):
         check_intrinsics(np.eye(4), "cam.K")
     with pytest.raises(ValueError, match="non-singular"):
         check_intrinsics(np.zeros((3, 3)) + np.diag([0, 0, 1.0]), "cam.K")
     bad = np.eye(4)
     bad[0, 0] = 2.0
-    with pytest.raises(ValueError, match="priors.c1: expected a rotation"):
+    with pytest.raises(ValueError, match=r"priors\.c1: expected a rotation"):
         check_pose_matrix(bad, "priors.c1")
     with pytest.raises(ValueError, match="4x4"):
         check_pose_matrix(np.eye(3), "x")

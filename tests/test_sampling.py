@@ -7,9 +7,9 @@ from gmac_graph.sampling import sample_pixels, select_triplets
 
 def test_samples_are_valid_spread_and_favour_structure():
     H, W = 120, 160
-    vv, uu = np.mgrid[0:H, 0:W]
+    _, uu = np.mgrid[0:H, 0:W]
     D = np.full((H, W), 2.0)
-    # a bump (structure) in the left half, a flat plane elsewhere, a hole at the bottom right
+    # a crease (structure), planes elsewhere, a hole at the bottom right
     D += 0.003 * np.abs(uu - 50)  # a crease (a ridge line) at column 50
     D[90:, 120:] = 0.0
     px = sample_pixels(D, 600, np.random.default_rng(0), structure_weight=0.8)
@@ -29,9 +29,11 @@ def test_samples_are_valid_spread_and_favour_structure():
 
 def test_triplets_are_triangles_best_first_and_bounded():
     ov = {}
+
     def both(a, b, v):
         ov[(a, b)] = v
         ov[(b, a)] = v
+
     both(0, 1, 0.9)
     both(1, 2, 0.8)
     both(0, 2, 0.7)

@@ -45,7 +45,9 @@ def test_converges_from_network_level_priors(rig: Scene):
 
 
 def test_stays_at_the_truth_on_noise_free_data():
-    scene = make_rig(SyntheticOptions(kind="bar", seed=3, depth_noise=False, prior_rot_deg=0.0, prior_trans_m=0.0))
+    scene = make_rig(
+        SyntheticOptions(kind="bar", seed=3, depth_noise=False, prior_rot_deg=0.0, prior_trans_m=0.0)
+    )
     opt = SolveOptions()
     res = solve_batch(batch_from_scene(scene, opt), [scene.ground_truth[c] for c in scene.camera_ids], opt)
     e = errors(scene, res.T_ref_cam)

@@ -19,6 +19,7 @@ def robust_unit(dim: int, kernel: str, k: float) -> gtsam.noiseModel.Base:
     """A unit-sigma model of ``dim`` rows (residuals come whitened) under a per-row robust kernel."""
     base = gtsam.noiseModel.Unit.Create(dim)
     scheme = gtsam.noiseModel.mEstimator.Base.ReweightScheme.Scalar
+    est: gtsam.noiseModel.mEstimator.Base
     if kernel == "huber":
         est = gtsam.noiseModel.mEstimator.Huber.Create(k, scheme)
     elif kernel == "cauchy":
@@ -48,9 +49,9 @@ def target_jacobian(p: FloatArray, g_p: FloatArray) -> FloatArray:
     return np.concatenate([cross(g_p, np.broadcast_to(p, g_p.shape)), -g_p], axis=-1)
 
 
-def relative_rotation(R_ref_a: FloatArray, t_ref_a: FloatArray, R_ref_b: FloatArray, t_ref_b: FloatArray) -> tuple[
-    FloatArray, FloatArray
-]:
+def relative_rotation(
+    R_ref_a: FloatArray, t_ref_a: FloatArray, R_ref_b: FloatArray, t_ref_b: FloatArray
+) -> tuple[FloatArray, FloatArray]:
     """(R_b_a, t_b_a) of ``T_b_a = T_ref_b^-1 T_ref_a``."""
     R_b_a = R_ref_b.T @ R_ref_a
     t_b_a = R_ref_b.T @ (t_ref_a - t_ref_b)

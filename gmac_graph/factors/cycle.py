@@ -99,8 +99,13 @@ def cycle_residual(
     )
 
 
-def _error(keys: tuple[int, int, int], m: CycleMeasurement, this: gtsam.CustomFactor, values: gtsam.Values,
-           H: list[FloatArray] | None) -> FloatArray:
+def _error(
+    keys: tuple[int, int, int],
+    m: CycleMeasurement,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    H: list[FloatArray] | None,
+) -> FloatArray:
     poses = (pose_parts(values, keys[0]), pose_parts(values, keys[1]), pose_parts(values, keys[2]))
     res = cycle_residual(poses, m, H is not None)
     if H is not None:
@@ -109,6 +114,8 @@ def _error(keys: tuple[int, int, int], m: CycleMeasurement, this: gtsam.CustomFa
     return res.r
 
 
-def cycle_factor(keys: tuple[int, int, int], m: CycleMeasurement, noise: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
+def cycle_factor(
+    keys: tuple[int, int, int], m: CycleMeasurement, noise: gtsam.noiseModel.Base
+) -> gtsam.CustomFactor:
     """One ``CustomFactor`` over the triplet's three pose keys, 2N rows."""
     return gtsam.CustomFactor(noise, list(keys), partial(_error, keys, m))

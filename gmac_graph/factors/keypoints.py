@@ -38,8 +38,12 @@ class KeypointResidual:
 
 
 def keypoint_residual(
-    R_ref_i: FloatArray, t_ref_i: FloatArray, R_ref_j: FloatArray, t_ref_j: FloatArray,
-    m: KeypointMeasurement, want_jacobians: bool,
+    R_ref_i: FloatArray,
+    t_ref_i: FloatArray,
+    R_ref_j: FloatArray,
+    t_ref_j: FloatArray,
+    m: KeypointMeasurement,
+    want_jacobians: bool,
 ) -> KeypointResidual:
     R_j_i, t_j_i = relative_rotation(R_ref_i, t_ref_i, R_ref_j, t_ref_j)
     p_j = m.X_i @ R_j_i.T + t_j_i
@@ -55,8 +59,14 @@ def keypoint_residual(
     return KeypointResidual(r=r, raw_px=raw, J_i=J_i.reshape(2 * n, 6), J_j=J_j.reshape(2 * n, 6))
 
 
-def _error(key_i: int, key_j: int, m: KeypointMeasurement, this: gtsam.CustomFactor, values: gtsam.Values,
-           H: list[FloatArray] | None) -> FloatArray:
+def _error(
+    key_i: int,
+    key_j: int,
+    m: KeypointMeasurement,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    H: list[FloatArray] | None,
+) -> FloatArray:
     R_i, t_i = pose_parts(values, key_i)
     R_j, t_j = pose_parts(values, key_j)
     res = keypoint_residual(R_i, t_i, R_j, t_j, m, H is not None)
@@ -67,5 +77,7 @@ def _error(key_i: int, key_j: int, m: KeypointMeasurement, this: gtsam.CustomFac
     return res.r
 
 
-def keypoint_factor(key_i: int, key_j: int, m: KeypointMeasurement, noise: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
+def keypoint_factor(
+    key_i: int, key_j: int, m: KeypointMeasurement, noise: gtsam.noiseModel.Base
+) -> gtsam.CustomFactor:
     return gtsam.CustomFactor(noise, [key_i, key_j], partial(_error, key_i, key_j, m))

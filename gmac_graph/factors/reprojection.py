@@ -74,8 +74,14 @@ def depth_residual(
     return DepthResidual(r=r, valid=valid, raw_m=raw, J_i=J_i, J_j=J_j)
 
 
-def _error(key_i: int, key_j: int, m: DepthPairMeasurement, this: gtsam.CustomFactor, values: gtsam.Values,
-           H: list[FloatArray] | None) -> FloatArray:
+def _error(
+    key_i: int,
+    key_j: int,
+    m: DepthPairMeasurement,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    H: list[FloatArray] | None,
+) -> FloatArray:
     R_i, t_i = pose_parts(values, key_i)
     R_j, t_j = pose_parts(values, key_j)
     res = depth_residual(R_i, t_i, R_j, t_j, m, H is not None)
@@ -145,8 +151,14 @@ def depth_target_residual(
     return r, valid, source_jacobian(m.X, g_X), target_jacobian(p_j, g_p)
 
 
-def _target_error(key_j: int, source_keys: list[int], m: DepthTargetMeasurement, this: gtsam.CustomFactor,
-                  values: gtsam.Values, H: list[FloatArray] | None) -> FloatArray:
+def _target_error(
+    key_j: int,
+    source_keys: list[int],
+    m: DepthTargetMeasurement,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    H: list[FloatArray] | None,
+) -> FloatArray:
     sources = [pose_parts(values, k) for k in source_keys]
     r, _valid, J_s, J_t = depth_target_residual(sources, pose_parts(values, key_j), m, H is not None)
     if H is not None:
@@ -162,4 +174,6 @@ def depth_target_factor(
 ) -> gtsam.CustomFactor:
     """One ``CustomFactor`` for every pair into camera j (keys: j, then the sources): the same
     residuals as the pair factors, with one depth lookup instead of one per pair."""
-    return gtsam.CustomFactor(noise, [key_j, *source_keys], partial(_target_error, key_j, list(source_keys), m))
+    return gtsam.CustomFactor(
+        noise, [key_j, *source_keys], partial(_target_error, key_j, list(source_keys), m)
+    )
