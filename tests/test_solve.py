@@ -93,3 +93,15 @@ def test_camera_without_depth_or_overlap_stays_at_its_prior():
     np.testing.assert_allclose(cal.cameras[blind].T_ref_cam, scene.priors[blind], atol=1e-6)
     # its uncertainty is the prior's, far larger than a constrained camera's
     assert cal.cameras[blind].sigma_trans_m > 10 * cal.cameras[scene.camera_ids[1]].sigma_trans_m
+
+
+@pytest.mark.parametrize("kind", ["inward", "bar", "outward"])
+def test_converges_from_rough_priors(kind: str):
+    """3 deg / 150 mm off: the keypoint pre-alignment and the coarse-to-fine schedule still land
+    within the core's accuracy."""
+    scene = make_rig(SyntheticOptions(kind=kind, seed=11, prior_rot_deg=3.0, prior_trans_m=0.15))
+    assert scene.priors is not None
+    res = solve_batch(batch_from_scene(scene, SolveOptions()), [scene.priors[c] for c in scene.camera_ids])
+    assert res.stats["stages"][0] == 0.0  # started with the keypoint pre-alignment
+    e = errors(scene, res.T_ref_cam)
+    assert e.mean_rot_deg <= 0.1 and e.mean_trans_mm <= 5.0, e
