@@ -73,7 +73,7 @@ def smooth_depth(depth: FloatArray, sigma_px: float, jump_rel: float, jump_abs: 
     if not valid.any():
         return depth.copy()
     sigma_range = float(jump_abs + jump_rel * np.median(depth[valid]))
-    d = int(2 * np.ceil(2 * sigma_px) + 1)
+    d = int(2 * np.ceil(2 * sigma_px) + 1)  # the window: 2 sigma each side
     out = cv2.bilateralFilter(depth.astype(np.float32), d, sigma_range, sigma_px).astype(np.float64)
     out[~valid] = 0.0
     result: FloatArray = out

@@ -54,6 +54,8 @@ class Stage:
     cycle_gate_px: float = 8.0
     edge_margin_px: float = 12.0  # first association keeps this clear of the target's depth edges
     use_depth: bool = True  # False: a keypoint-only pre-alignment (matches do not depend on the pose)
+    point_stride: int = 1  # coarse stages use every n-th sampled point: they only find the basin
+    use_cycle: bool = True  # the cycle term at this stage (when the solve uses it at all)
 
 
 # From a rough start the matched keypoints (whose association does not depend on the pose) pull
@@ -120,7 +122,8 @@ class SolveOptions:
     max_keypoints: int = 1000
     lift_smooth_px: float = 2.0  # sampled pixels are lifted with depth smoothed this much (edge-aware)
     min_keypoint_matches: int = 12
-    schedule: str = "auto"  # "auto" | "fine" | "coarse"
+    schedule: str = "auto"  # "auto" (coarse to fine, with a keypoint pre-alignment from a rough
+    # start) | "fine" (the last stage only) | "coarse" (every stage, no pre-alignment)
     stages: tuple[Stage, ...] = COARSE_TO_FINE  # the schedule's levels, coarse to fine
     rough_median_m: float = 0.05  # "auto": start coarse when the initial median |r| exceeds this
     optimizer: str = "lm"  # "lm" (Levenberg-Marquardt) or "gn" (Gauss-Newton)

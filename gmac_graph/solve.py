@@ -9,6 +9,7 @@ the current estimate, runs LM with that set fixed, and re-associates.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -242,9 +243,17 @@ class _Problem:
         self.last_scales = scales
         noise = self.opt.noise
         for i in range(self.n):
-            s = self.samples[i]
-            if s is None or len(s.X) == 0:
+            s_all = self.samples[i]
+            if s_all is None or len(s_all.X) == 0:
                 continue
+            st = stage.point_stride
+            s = (
+                s_all
+                if st <= 1
+                else CameraSamples(
+                    frame=s_all.frame[::st], uv=s_all.uv[::st], X=s_all.X[::st], sigma=s_all.sigma[::st]
+                )
+            )
             for j in range(self.n):
                 lvl = self.level(j, stage)
                 if i == j or lvl is None:
@@ -318,6 +327,12 @@ class _Problem:
             res = cycle_residual((_parts(T[i]), _parts(T[j]), _parts(T[k])), probe, False)
             err = np.linalg.norm(res.raw_px, axis=1)
             cand = res.valid & (err < gate_px)
+            # like the pair points, the chain must stay clear of j's and k's depth edges, where a
+            # small pose error switches it to another surface
+            sj, sk = self.batch.depths[j], self.batch.depths[k]
+            if self.edge_margin_px > 0 and sj is not None and sk is not None:
+                cand &= sj.distance_to_edge(s.frame, res.uv_j) > self.edge_margin_px
+                cand &= sk.distance_to_edge(s.frame, res.uv_k) > self.edge_margin_px
             if cand.sum() < 10:
                 continue
             # the cycle's pixel noise grows with depth noise and baseline: whiten by the larger of
@@ -397,7 +412,7 @@ class _Problem:
                         robust_unit(len(tm.X), stage.kernel, noise.huber_k * depth_scale),
                     )
                 )
-        if self.opt.use_cycle and stage.use_depth:
+        if self.opt.use_cycle and stage.use_depth and stage.use_cycle:
             for (i, j, k), cm in self.cycles(T, stage, overlap, rng).items():
                 keys = (pose_key(i), pose_key(j), pose_key(k))
                 g.add(cycle_factor(keys, cm, robust_unit(2 * len(cm.X_i), stage.kernel, noise.huber_k)))
@@ -470,8 +485,8 @@ def wide_stage(options: SolveOptions) -> Stage:
 def choose_stages(
     problem: _Problem, T: list[FloatArray], options: SolveOptions
 ) -> tuple[list[Stage], float | None]:
-    """``auto``: start at the fine stage from a good prior, coarser the larger the initial median
-    depth disagreement (measured with a wide 0.5 m gate)."""
+    """``auto``: every stage, coarse to fine, preceded by a keypoint-only pre-alignment when the
+    initial median depth disagreement (measured with a wide 0.5 m gate) says the start is rough."""
     levels = options.stages
     if options.schedule == "fine":
         return [levels[-1]], None
@@ -479,15 +494,17 @@ def choose_stages(
         return list(levels), None
     _, _, kept = problem.depth_pairs(T, wide_stage(options))
     if not kept:
-        return list(levels[-2:]), None
+        return list(levels), None
     med = float(np.median(np.abs(np.concatenate(kept))))
-    if med > 2.5 * options.rough_median_m:
-        pre = [KEYPOINT_ALIGN] if options.use_keypoints and len(problem.keypoints) >= problem.n - 1 else []
-        return pre + list(levels), med
-    if med > options.rough_median_m:
-        pre = [KEYPOINT_ALIGN] if options.use_keypoints and len(problem.keypoints) >= problem.n - 1 else []
-        return pre + list(levels[-2:]), med
-    return [levels[-1]], med
+    # coarse to fine always (the smoothed stages find the basin along directions the fine one
+    # barely sees); from a rough start the matched keypoints pre-align first
+    rough = med > options.rough_median_m
+    pre = (
+        [KEYPOINT_ALIGN]
+        if rough and options.use_keypoints and len(problem.keypoints) >= problem.n - 1
+        else []
+    )
+    return pre + list(levels), med
 
 
 def _step_pixels(T_a: FloatArray, T_b: FloatArray, focal: float, depth: float) -> float:
@@ -523,11 +540,13 @@ def solve_batch(
     T_init: list[FloatArray],
     options: SolveOptions | None = None,
     T_prior: list[FloatArray] | None = None,
+    on_iteration: Callable[[int, Stage, list[FloatArray]], None] | None = None,
 ) -> SolveResult:
     """Refine every camera's ``T_ref_cam`` (4x4, camera-to-reference) from ``T_init``.
 
     ``T_prior`` (default ``T_init``) anchors the weak prior factors; the reference camera is held
-    at the identity. Returns poses, 6x6 marginal covariances ([rot, trans]) and stats.
+    at the identity. ``on_iteration(outer, stage, T)`` is called after every outer iteration.
+    Returns poses, 6x6 marginal covariances ([rot, trans]) and stats.
     """
     opt = options or SolveOptions()
     t0 = time.perf_counter()
@@ -583,6 +602,8 @@ def solve_batch(
                 np.clip(2.0 * step_px, opt.min_edge_margin_px, stage.edge_margin_px)
             )
             T = T_new
+            if on_iteration is not None:
+                on_iteration(outer, stage, T)
             values = result
             if d_rot < opt.convergence_rot_deg and d_trans < opt.convergence_trans_m:
                 break

@@ -42,6 +42,8 @@ class CycleResidual:
     valid: NDArray[np.bool_]  # (N,)
     raw_px: FloatArray  # (N, 2)
     J: tuple[FloatArray, FloatArray, FloatArray] | None  # each (2N, 6): i, j, k
+    uv_j: FloatArray  # (N, 2) where the chain crossed camera j
+    uv_k: FloatArray  # (N, 2) ... and camera k
 
 
 def _lift_jacobian(K: FloatArray, uv: FloatArray, depth: FloatArray, grad: FloatArray) -> FloatArray:
@@ -76,7 +78,7 @@ def cycle_residual(
     raw = np.where(valid[:, None], u_i - m.uv_i, 0.0)
     r = (raw * m.weight).reshape(-1)
     if not want_jacobians:
-        return CycleResidual(r=r, valid=valid, raw_px=raw, J=None)
+        return CycleResidual(r=r, valid=valid, raw_px=raw, J=None, uv_j=u_j, uv_k=u_k)
     # reverse-mode chain rule, both residual rows at once: every g_* is (N, 2, 3) or (N, 2, 2)
     w = (m.weight * valid)[:, None, None]
     g_pi = project_jacobian(m.K_i, p_i) * w
@@ -95,7 +97,12 @@ def cycle_residual(
     J_i = J_i + source_jacobian(m.X_i[:, None, :], g_Xi)
     n = len(m.X_i)
     return CycleResidual(
-        r=r, valid=valid, raw_px=raw, J=(J_i.reshape(2 * n, 6), J_j.reshape(2 * n, 6), J_k.reshape(2 * n, 6))
+        r=r,
+        valid=valid,
+        raw_px=raw,
+        J=(J_i.reshape(2 * n, 6), J_j.reshape(2 * n, 6), J_k.reshape(2 * n, 6)),
+        uv_j=u_j,
+        uv_k=u_k,
     )
 
 
