@@ -485,8 +485,9 @@ def wide_stage(options: SolveOptions) -> Stage:
 def choose_stages(
     problem: _Problem, T: list[FloatArray], options: SolveOptions
 ) -> tuple[list[Stage], float | None]:
-    """``auto``: every stage, coarse to fine, preceded by a keypoint-only pre-alignment when the
-    initial median depth disagreement (measured with a wide 0.5 m gate) says the start is rough."""
+    """``auto``: coarse to fine from the second level; when the initial median depth disagreement
+    (measured with a wide 0.5 m gate) says the start is rough, every level, preceded by a
+    keypoint-only pre-alignment."""
     levels = options.stages
     if options.schedule == "fine":
         return [levels[-1]], None
@@ -496,15 +497,13 @@ def choose_stages(
     if not kept:
         return list(levels), None
     med = float(np.median(np.abs(np.concatenate(kept))))
-    # coarse to fine always (the smoothed stages find the basin along directions the fine one
-    # barely sees); from a rough start the matched keypoints pre-align first
-    rough = med > options.rough_median_m
-    pre = (
-        [KEYPOINT_ALIGN]
-        if rough and options.use_keypoints and len(problem.keypoints) >= problem.n - 1
-        else []
-    )
-    return pre + list(levels), med
+    # coarse to fine always (a smoothed stage finds the basin along directions the fine one
+    # barely sees); from a rough start the matched keypoints pre-align first and the coarsest
+    # level runs too
+    if med <= options.rough_median_m:
+        return list(levels[1:]), med
+    enough_matches = options.use_keypoints and len(problem.keypoints) >= problem.n - 1
+    return ([KEYPOINT_ALIGN] if enough_matches else []) + list(levels), med
 
 
 def _step_pixels(T_a: FloatArray, T_b: FloatArray, focal: float, depth: float) -> float:
