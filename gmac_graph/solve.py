@@ -33,7 +33,6 @@ from gmac_graph.geometry import (
     backproject,
     matrix_from_pose,
     pose_from_matrix,
-    project,
     rotation_error_deg,
     translation_error_mm,
 )
@@ -270,11 +269,7 @@ class _Problem:
                 if self.edge_margin_px > 0:
                     stack_j = self.batch.depths[j]
                     assert stack_j is not None
-                    p_j = s.X @ (T[j][:3, :3].T @ T[i][:3, :3]).T + T[j][:3, :3].T @ (
-                        T[i][:3, 3] - T[j][:3, 3]
-                    )
-                    uv_j = project(self.batch.K[j], p_j)
-                    cand &= stack_j.distance_to_edge(s.frame, uv_j) > self.edge_margin_px
+                    cand &= stack_j.distance_to_edge(s.frame, res.uv_j) > self.edge_margin_px
                 if cand.sum() < 10:
                     overlap[(i, j)] = float(cand.sum()) / len(s.X)
                     continue

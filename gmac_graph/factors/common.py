@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from functools import partial
+from typing import Any, Protocol
+
 import gtsam
 import numpy as np
 from numpy.typing import NDArray
@@ -56,3 +60,41 @@ def relative_rotation(
     R_b_a = R_ref_b.T @ R_ref_a
     t_b_a = R_ref_b.T @ (t_ref_a - t_ref_b)
     return R_b_a, t_b_a
+
+
+class PairResidual(Protocol):
+    """What a two-pose residual returns: whitened rows and, when asked, both Jacobians."""
+
+    r: FloatArray
+    J_i: FloatArray | None
+    J_j: FloatArray | None
+
+
+PairResidualFn = Callable[[FloatArray, FloatArray, FloatArray, FloatArray, Any, bool], PairResidual]
+
+
+def _pair_error(
+    residual: PairResidualFn,
+    key_i: int,
+    key_j: int,
+    m: Any,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    H: list[FloatArray] | None,
+) -> FloatArray:
+    R_i, t_i = pose_parts(values, key_i)
+    R_j, t_j = pose_parts(values, key_j)
+    res = residual(R_i, t_i, R_j, t_j, m, H is not None)
+    if H is not None:
+        assert res.J_i is not None and res.J_j is not None
+        H[0] = res.J_i
+        H[1] = res.J_j
+    return res.r
+
+
+def pair_factor(
+    residual: PairResidualFn, key_i: int, key_j: int, m: Any, noise: gtsam.noiseModel.Base
+) -> gtsam.CustomFactor:
+    """Bind a pure two-pose residual ``residual(R_i, t_i, R_j, t_j, m, want_jacobians)`` and its
+    measurement to keys (i, j) as one ``CustomFactor``."""
+    return gtsam.CustomFactor(noise, [key_i, key_j], partial(_pair_error, residual, key_i, key_j, m))

@@ -9,13 +9,17 @@ overlap), because the match says *which* surface point it is.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import partial
 
 import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.factors.common import pose_parts, relative_rotation, source_jacobian, target_jacobian
+from gmac_graph.factors.common import (
+    pair_factor,
+    relative_rotation,
+    source_jacobian,
+    target_jacobian,
+)
 from gmac_graph.geometry import project, project_jacobian
 
 FloatArray = NDArray[np.float64]
@@ -59,25 +63,7 @@ def keypoint_residual(
     return KeypointResidual(r=r, raw_px=raw, J_i=J_i.reshape(2 * n, 6), J_j=J_j.reshape(2 * n, 6))
 
 
-def _error(
-    key_i: int,
-    key_j: int,
-    m: KeypointMeasurement,
-    this: gtsam.CustomFactor,
-    values: gtsam.Values,
-    H: list[FloatArray] | None,
-) -> FloatArray:
-    R_i, t_i = pose_parts(values, key_i)
-    R_j, t_j = pose_parts(values, key_j)
-    res = keypoint_residual(R_i, t_i, R_j, t_j, m, H is not None)
-    if H is not None:
-        assert res.J_i is not None and res.J_j is not None
-        H[0] = res.J_i
-        H[1] = res.J_j
-    return res.r
-
-
 def keypoint_factor(
     key_i: int, key_j: int, m: KeypointMeasurement, noise: gtsam.noiseModel.Base
 ) -> gtsam.CustomFactor:
-    return gtsam.CustomFactor(noise, [key_i, key_j], partial(_error, key_i, key_j, m))
+    return pair_factor(keypoint_residual, key_i, key_j, m, noise)

@@ -16,7 +16,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gmac_graph.depth import DepthLevel, sample_level
-from gmac_graph.factors.common import pose_parts, relative_rotation, source_jacobian, target_jacobian
+from gmac_graph.factors.common import (
+    pair_factor,
+    pose_parts,
+    relative_rotation,
+    source_jacobian,
+    target_jacobian,
+)
 from gmac_graph.geometry import project, project_jacobian
 
 FloatArray = NDArray[np.float64]
@@ -39,6 +45,7 @@ class DepthResidual:
     r: FloatArray  # (N,) whitened
     valid: NDArray[np.bool_]  # (N,)
     raw_m: FloatArray  # (N,) p_z - D_j in metres (0 where invalid)
+    uv_j: FloatArray  # (N, 2) where the points land in camera j
     J_i: FloatArray | None  # (N, 6)
     J_j: FloatArray | None  # (N, 6)
 
@@ -56,13 +63,13 @@ def depth_residual(
     R_j_i, t_j_i = relative_rotation(R_ref_i, t_ref_i, R_ref_j, t_ref_j)
     p_j = m.X_i @ R_j_i.T + t_j_i
     front = p_j[:, 2] > 1e-3
-    uv = project(m.K_j, p_j)
-    s = sample_level(m.depth_j, m.frame, uv, want_jacobians)
+    uv_j = project(m.K_j, p_j)
+    s = sample_level(m.depth_j, m.frame, uv_j, want_jacobians)
     valid = front & s.valid
     raw = np.where(valid, p_j[:, 2] - s.value, 0.0)
     r = raw * m.inv_sigma
     if not want_jacobians:
-        return DepthResidual(r=r, valid=valid, raw_m=raw, J_i=None, J_j=None)
+        return DepthResidual(r=r, valid=valid, raw_m=raw, uv_j=uv_j, J_i=None, J_j=None)
     # d raw / d p_j = e_z - grad D_j . d pi / d p
     P = project_jacobian(m.K_j, p_j)
     g_p = -np.einsum("nk,nkl->nl", s.grad, P)
@@ -71,32 +78,14 @@ def depth_residual(
     g_X = g_p @ R_j_i
     J_i = source_jacobian(m.X_i, g_X)
     J_j = target_jacobian(p_j, g_p)
-    return DepthResidual(r=r, valid=valid, raw_m=raw, J_i=J_i, J_j=J_j)
-
-
-def _error(
-    key_i: int,
-    key_j: int,
-    m: DepthPairMeasurement,
-    this: gtsam.CustomFactor,
-    values: gtsam.Values,
-    H: list[FloatArray] | None,
-) -> FloatArray:
-    R_i, t_i = pose_parts(values, key_i)
-    R_j, t_j = pose_parts(values, key_j)
-    res = depth_residual(R_i, t_i, R_j, t_j, m, H is not None)
-    if H is not None:
-        assert res.J_i is not None and res.J_j is not None
-        H[0] = res.J_i
-        H[1] = res.J_j
-    return res.r
+    return DepthResidual(r=r, valid=valid, raw_m=raw, uv_j=uv_j, J_i=J_i, J_j=J_j)
 
 
 def depth_pair_factor(
     key_i: int, key_j: int, m: DepthPairMeasurement, noise: gtsam.noiseModel.Base
 ) -> gtsam.CustomFactor:
     """One ``CustomFactor`` carrying every point of the pair as one residual vector."""
-    return gtsam.CustomFactor(noise, [key_i, key_j], partial(_error, key_i, key_j, m))
+    return pair_factor(depth_residual, key_i, key_j, m, noise)
 
 
 @dataclass(frozen=True)
