@@ -114,7 +114,8 @@ class SolveOptions:
     use_reprojection: bool = True
     use_cycle: bool = True
     use_keypoints: bool = True
-    points_per_frame: int = 800  # sampled pixels per camera and frame
+    points_per_frame: int = 400  # depth points per camera pair and frame (taken from the pool)
+    sample_pool_per_frame: int = 3000  # pixels drawn per camera and frame, in draw order
     cycle_points_per_triplet: int = 250
     max_triplets_per_camera: int = 3
     min_overlap: float = 0.05  # share of a camera's samples that must land on valid depth in the other

@@ -55,7 +55,8 @@ def sample_pixels(
     jump_rel: float = 0.04,
     jump_abs: float = 0.01,
 ) -> NDArray[np.int64]:
-    """Up to ``n`` distinct pixels (n, 2) as integer (column, row) with valid depth."""
+    """Up to ``n`` distinct pixels (n, 2) as integer (column, row) with valid depth, in draw
+    order (so the first m of them are a draw of m)."""
     H, W = depth.shape
     ok = interior_pixels(depth, jump_rel, jump_abs)
     idx = np.flatnonzero(ok)
@@ -74,6 +75,8 @@ def sample_pixels(
     keys = np.log(np.maximum(weight, 1e-300)) - np.log(-np.log(rng.uniform(1e-12, 1.0, size=len(idx))))
     k = min(n, len(idx))
     pick = np.argpartition(-keys, k - 1)[:k] if k < len(idx) else np.arange(len(idx))
+    # in draw order: any prefix is itself a weighted draw without replacement of that size
+    pick = pick[np.argsort(-keys[pick], kind="stable")]
     return np.stack([cols[pick], rows[pick]], axis=1).astype(np.int64)
 
 

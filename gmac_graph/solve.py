@@ -112,11 +112,11 @@ def draw_samples(batch: RigBatch, options: SolveOptions) -> list[CameraSamples |
         if stack is None:
             out.append(None)
             continue
-        frames, uvs = [], []
+        frames, uvs, ranks = [], [], []
         for f in range(stack.raw.shape[0]):
             px = sample_pixels(
                 stack.raw[f],
-                options.points_per_frame,
+                options.sample_pool_per_frame,
                 rng,
                 options.structure_weight,
                 jump_rel=stack.jump_rel,
@@ -124,8 +124,11 @@ def draw_samples(batch: RigBatch, options: SolveOptions) -> list[CameraSamples |
             )
             frames.append(np.full(len(px), f, dtype=np.int64))
             uvs.append(px)
-        frame = np.concatenate(frames)
-        px = np.concatenate(uvs)
+            ranks.append(np.arange(len(px)))
+        # interleave the frames by draw rank, so that a prefix of the pool spans every frame
+        order = np.argsort(np.concatenate(ranks), kind="stable")
+        frame = np.concatenate(frames)[order]
+        px = np.concatenate(uvs)[order]
         z = stack.level(options.lift_smooth_px).values[frame, px[:, 1], px[:, 0]]
         uv = px.astype(np.float64)
         out.append(
@@ -277,7 +280,12 @@ class _Problem:
                 # so the gate and the kernel follow the residuals instead of a fixed threshold
                 scale = max(1.0, 1.4826 * float(np.median(r_w[cand])))
                 ok = cand & (r_w < max(stage.gate_sigmas, 3.0 * scale))
-                overlap[(i, j)] = float(ok.sum()) / len(s.X)
+                n_ok = int(ok.sum())
+                # every pair takes the same number of points from the front of the pool: a pair
+                # with little overlap digs deeper into it instead of getting fewer points
+                cap = self.opt.points_per_frame * self.batch.n_frames // max(st, 1)
+                ok[np.flatnonzero(ok)[cap:]] = False
+                overlap[(i, j)] = float(n_ok) / len(s.X)
                 if overlap[(i, j)] < self.opt.min_overlap or ok.sum() < 10:
                     continue
                 meas[(i, j)] = DepthPairMeasurement(
