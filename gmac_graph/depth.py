@@ -220,13 +220,3 @@ def sample_level(
     dv = wa * (g[:, 2] - g[:, 0]) + a * (g[:, 3] - g[:, 1])
     grad = np.where(valid[:, None], np.stack([du, dv], axis=1), 0.0)
     return DepthSample(value=value, grad=grad, valid=valid)
-
-
-def depth_gradient_magnitude(depth: FloatArray) -> FloatArray:
-    """|grad z| / z of a (H, W) map (relative slope per pixel), 0 where depth is missing."""
-    gx = cv2.Sobel(depth, cv2.CV_64F, 1, 0, ksize=3) / 8.0
-    gy = cv2.Sobel(depth, cv2.CV_64F, 0, 1, ksize=3) / 8.0
-    mag = np.sqrt(gx**2 + gy**2) / np.maximum(depth, 1e-6)
-    mag[depth <= 0] = 0.0
-    out: FloatArray = mag
-    return out

@@ -201,6 +201,16 @@ def match_keypoints(
     return out
 
 
+@dataclass
+class PairAssociation:
+    """Which sampled points take part in each ordered pair (i, j) at one estimate."""
+
+    pairs: dict[tuple[int, int], DepthPairMeasurement]  # the gated points and their 1/sigma
+    overlap: dict[tuple[int, int], float]  # share of i's samples that j sees consistently
+    residuals_m: list[FloatArray]  # the kept points' depth residuals (metres), per pair
+    scales: dict[tuple[int, int], float]  # robust residual spread per pair, in sensor sigmas
+
+
 def _parts(T: FloatArray) -> tuple[FloatArray, FloatArray]:
     return T[:3, :3], T[:3, 3]
 
@@ -214,7 +224,6 @@ class _Problem:
         self.n = len(batch.camera_ids)
         self.T_prior = T_prior
         self.edge_margin_px = options.stages[-1].edge_margin_px
-        self.last_scales: dict[tuple[int, int], float] = {}
         self.samples = (
             draw_samples(batch, options)
             if (options.use_reprojection or options.use_cycle)
@@ -233,16 +242,12 @@ class _Problem:
         stack = self.batch.depths[c]
         return None if stack is None else stack.level(stage.smooth_px)
 
-    def depth_pairs(
-        self, T: list[FloatArray], stage: Stage
-    ) -> tuple[dict[tuple[int, int], DepthPairMeasurement], dict[tuple[int, int], float], list[FloatArray]]:
-        """Associate every ordered pair at estimate ``T``: the gated points, the overlap and the
-        residuals (metres) of the kept points."""
+    def depth_pairs(self, T: list[FloatArray], stage: Stage) -> PairAssociation:
+        """Associate every ordered pair at estimate ``T``."""
         meas: dict[tuple[int, int], DepthPairMeasurement] = {}
         overlap: dict[tuple[int, int], float] = {}
         kept: list[FloatArray] = []
         scales: dict[tuple[int, int], float] = {}
-        self.last_scales = scales
         noise = self.opt.noise
         for i in range(self.n):
             s_all = self.samples[i]
@@ -297,7 +302,7 @@ class _Problem:
                 )
                 scales[(i, j)] = scale
                 kept.append(res.raw_m[ok])
-        return meas, overlap, kept
+        return PairAssociation(pairs=meas, overlap=overlap, residuals_m=kept, scales=scales)
 
     def cycles(
         self,
@@ -390,9 +395,10 @@ class _Problem:
             if c != self.batch.reference:
                 g.add(pose_prior_factor(pose_key(c), pose_from_matrix(self.T_prior[c]), noise))
         constrained = np.zeros(self.n, dtype=bool)
-        pairs, overlap, _ = self.depth_pairs(T, stage) if stage.use_depth else ({}, {}, [])
+        assoc = self.depth_pairs(T, stage) if stage.use_depth else PairAssociation({}, {}, [], {})
+        pairs, overlap = assoc.pairs, assoc.overlap
         info["overlap"] = overlap
-        depth_scale = float(np.median(list(self.last_scales.values()))) if self.last_scales else 1.0
+        depth_scale = float(np.median(list(assoc.scales.values()))) if assoc.scales else 1.0
         if self.opt.use_reprojection:
             # one factor per target camera carries all its pairs (same residuals, fewer lookups);
             # each pair keeps its own adaptive kernel width via a per-point residual scaling
@@ -452,9 +458,10 @@ class _Problem:
         )
         out: dict[str, float | None] = {"depth_m": None, "cycle_px": None, "keypoint_px": None}
         if any(s is not None for s in self.samples):
-            _, overlap, kept = self.depth_pairs(T, loose)
-            if kept:
-                out["depth_m"] = float(np.median(np.abs(np.concatenate(kept))))
+            assoc = self.depth_pairs(T, loose)
+            overlap = assoc.overlap
+            if assoc.residuals_m:
+                out["depth_m"] = float(np.median(np.abs(np.concatenate(assoc.residuals_m))))
             cyc = self.cycles(T, loose, overlap, np.random.default_rng(0))
             vals = [
                 np.linalg.norm(
@@ -496,7 +503,7 @@ def choose_stages(
         return [levels[-1]], None
     if options.schedule == "coarse":
         return list(levels), None
-    _, _, kept = problem.depth_pairs(T, wide_stage(options))
+    kept = problem.depth_pairs(T, wide_stage(options)).residuals_m
     if not kept:
         return list(levels), None
     med = float(np.median(np.abs(np.concatenate(kept))))
