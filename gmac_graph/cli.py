@@ -179,7 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument(
         "--lambda", dest="lambda_", type=float, default=None, help="weight of the cycle term (eq. 12)"
     )
-    c.add_argument("--points", type=int, default=None, help="sampled pixels per camera and frame")
+    c.add_argument("--points", type=int, default=None, help="depth points per camera pair and frame")
     c.add_argument("--schedule", choices=("auto", "fine", "coarse"), default="auto")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--out", default=None, help="write the calibration here (default: stdout)")
