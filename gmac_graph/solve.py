@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -139,61 +140,80 @@ def draw_samples(batch: RigBatch, options: SolveOptions) -> list[CameraSamples |
     return out
 
 
-def match_keypoints(
+ImageMatches = dict[tuple[int, int, int], tuple[Features, Features, NDArray[np.int64]]]
+
+
+def match_images(
     batch: RigBatch, options: SolveOptions, pairs: list[tuple[int, int]] | None = None
-) -> dict[tuple[int, int], KeypointPair]:
-    """Per ordered pair (i, j): keypoints of i lifted with i's depth and their matches in j, over
-    all frames, kept only when PnP-RANSAC agrees (at least ``min_keypoint_matches``). Images are
-    matched once per unordered pair (``pairs``, default all) and frame; both directions reuse it."""
+) -> ImageMatches:
+    """ORB features of every image and their matches, once per unordered camera pair (``pairs``,
+    default all) and frame: ``{(a, b, frame): (features a, features b, index pairs)}``. Images
+    only (OpenCV releases the GIL here), so it can run beside the depth work."""
     n = len(batch.camera_ids)
     feats: list[list[Features] | None] = []
     for imgs in batch.images:
         feats.append([detect(im, options.max_keypoints) for im in imgs] if imgs is not None else None)
-    interior = [
-        None
-        if st is None
-        else [interior_pixels(st.raw[f], st.jump_rel, st.jump_abs, margin=4) for f in range(st.raw.shape[0])]
-        for st in batch.depths
-    ]
     todo = pairs if pairs is not None else [(i, j) for i in range(n) for j in range(i + 1, n)]
-    lifted: dict[tuple[int, int], tuple[list[FloatArray], list[FloatArray]]] = {}
+    out: ImageMatches = {}
     for a, b in todo:
         fa, fb = feats[a], feats[b]
         if fa is None or fb is None:
             continue
         for f in range(batch.n_frames):
             idx = match(fa[f], fb[f])
-            if len(idx) < 6:
+            if len(idx) >= 6:
+                out[(a, b, f)] = (fa[f], fb[f], idx)
+    return out
+
+
+def match_keypoints(
+    batch: RigBatch, options: SolveOptions, matches: ImageMatches | None = None
+) -> dict[tuple[int, int], KeypointPair]:
+    """Per ordered pair (i, j): keypoints of i lifted with i's depth and their matches in j, over
+    all frames, kept only when PnP-RANSAC agrees (at least ``min_keypoint_matches``). Images are
+    matched once per unordered pair and frame (:func:`match_images`); both directions reuse it."""
+    if matches is None:
+        matches = match_images(batch, options)
+    interior = [
+        None
+        if st is None
+        else [interior_pixels(st.raw[f], st.jump_rel, st.jump_abs, margin=4) for f in range(st.raw.shape[0])]
+        for st in batch.depths
+    ]
+    lifted: dict[tuple[int, int], tuple[list[FloatArray], list[FloatArray]]] = {}
+    for (a, b, f), (feat_a, feat_b, idx) in matches.items():
+        feat = {a: feat_a, b: feat_b}
+        col = {a: 0, b: 1}
+        # lift each side with its own depth where it has a clean surface there
+        lifted_f: dict[int, tuple[NDArray[np.bool_], FloatArray]] = {}
+        for cam in (a, b):
+            stack, interior_c = batch.depths[cam], interior[cam]
+            if stack is None or interior_c is None:
                 continue
-            # lift each side with its own depth where it has a clean surface there
-            lifted_f: dict[int, tuple[NDArray[np.bool_], FloatArray]] = {}
-            for cam, col, feats_c in ((a, 0, fa), (b, 1, fb)):
-                stack, interior_c = batch.depths[cam], interior[cam]
-                if stack is None or interior_c is None:
-                    continue
-                uv_c = feats_c[f].uv[idx[:, col]]
-                s = stack.sample(np.full(len(uv_c), f, dtype=np.int64), uv_c, options.lift_smooth_px)
-                # a corner on a silhouette has no single depth: only keypoints on smooth surfaces
-                c = np.clip(np.round(uv_c).astype(np.int64), 0, [stack.shape[1] - 1, stack.shape[0] - 1])
-                good = s.valid & interior_c[f][c[:, 1], c[:, 0]]
-                lifted_f[cam] = (good, backproject(batch.K[cam], uv_c, s.value))
-            if not lifted_f:
+            uv_c = feat[cam].uv[idx[:, col[cam]]]
+            smp = stack.sample(np.full(len(uv_c), f, dtype=np.int64), uv_c, options.lift_smooth_px)
+            # a corner on a silhouette has no single depth: only keypoints on smooth surfaces
+            c = np.clip(np.round(uv_c).astype(np.int64), 0, [stack.shape[1] - 1, stack.shape[0] - 1])
+            good = smp.valid & interior_c[f][c[:, 1], c[:, 0]]
+            lifted_f[cam] = (good, backproject(batch.K[cam], uv_c, smp.value))
+        if not lifted_f:
+            continue
+        # one geometric check per image pair (PnP-RANSAC from whichever side has depth),
+        # shared by both directions
+        src = a if a in lifted_f else b
+        dst = b if src == a else a
+        good_src, X_src = lifted_f[src]
+        uv_dst = feat[dst].uv[idx[:, col[dst]]]
+        inl = np.zeros(len(idx), dtype=bool)
+        inl[good_src] = pnp_inliers(X_src[good_src], uv_dst[good_src], batch.K[dst])
+        for i, j in ((a, b), (b, a)):
+            if i not in lifted_f:
                 continue
-            # one geometric check per image pair (PnP-RANSAC from whichever side has depth),
-            # shared by both directions
-            src = a if a in lifted_f else b
-            good_src, X_src = lifted_f[src]
-            uv_other = (fb if src == a else fa)[f].uv[idx[:, 1 if src == a else 0]]
-            inl = np.zeros(len(idx), dtype=bool)
-            inl[good_src] = pnp_inliers(X_src[good_src], uv_other[good_src], batch.K[b if src == a else a])
-            for i, j, col_j, feats_j in ((a, b, 1, fb), (b, a, 0, fa)):
-                if i not in lifted_f:
-                    continue
-                good_i, X_i = lifted_f[i]
-                keep = inl & good_i
-                Xs, uvs = lifted.setdefault((i, j), ([], []))
-                Xs.append(X_i[keep])
-                uvs.append(feats_j[f].uv[idx[keep, col_j]])
+            good_i, X_i = lifted_f[i]
+            keep = inl & good_i
+            Xs, uvs = lifted.setdefault((i, j), ([], []))
+            Xs.append(X_i[keep])
+            uvs.append(feat[j].uv[idx[keep, col[j]]])
     out: dict[tuple[int, int], KeypointPair] = {}
     for key, (Xs, uvs) in lifted.items():
         if sum(len(x) for x in Xs) >= options.min_keypoint_matches:
@@ -224,11 +244,15 @@ class _Problem:
         self.n = len(batch.camera_ids)
         self.T_prior = T_prior
         self.edge_margin_px = options.stages[-1].edge_margin_px
-        self.samples = (
-            draw_samples(batch, options)
-            if (options.use_reprojection or options.use_cycle)
-            else [None] * self.n
-        )
+        # ORB detection and matching (images only) run beside the depth sampling
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            image_matches = pool.submit(match_images, batch, options) if options.use_keypoints else None
+            self.samples = (
+                draw_samples(batch, options)
+                if (options.use_reprojection or options.use_cycle)
+                else [None] * self.n
+            )
+            matches = image_matches.result() if image_matches is not None else None
         self.focal = float(np.mean([K[0, 0] for K in batch.K]))
         zs = [np.median(s.X[:, 2]) for s in self.samples if s is not None and len(s.X)]
         self.depth_median = float(np.median(zs)) if zs else 2.0
@@ -236,7 +260,7 @@ class _Problem:
         if options.use_keypoints:
             # every pair is tried: a rough prior can hide an overlap, and PnP-RANSAC rejects the
             # pairs that share nothing
-            self.keypoints = match_keypoints(batch, options)
+            self.keypoints = match_keypoints(batch, options, matches)
 
     def level(self, c: int, stage: Stage) -> DepthLevel | None:
         stack = self.batch.depths[c]
