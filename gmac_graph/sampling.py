@@ -21,10 +21,16 @@ FloatArray = NDArray[np.float64]
 
 
 def interior_pixels(
-    depth: FloatArray, jump_rel: float, jump_abs: float, margin: int = 2
+    depth: FloatArray,
+    jump_rel: float,
+    jump_abs: float,
+    margin: int = 2,
+    cells: NDArray[np.bool_] | None = None,
 ) -> NDArray[np.bool_]:
-    """Pixels with valid depth whose neighbourhood (``margin`` px) holds no depth jump or hole."""
-    cells = jump_mask(depth, jump_rel, jump_abs)
+    """Pixels with valid depth whose neighbourhood (``margin`` px) holds no depth jump or hole.
+    ``cells`` may pass the map's :func:`jump_mask` when the caller already has it."""
+    if cells is None:
+        cells = jump_mask(depth, jump_rel, jump_abs)
     # a pixel is interior when all four cells touching it are clean
     ok = np.zeros(depth.shape, dtype=bool)
     ok[1:-1, 1:-1] = cells[:-1, :-1] & cells[1:, 1:] & cells[:-1, 1:] & cells[1:, :-1]
@@ -54,11 +60,12 @@ def sample_pixels(
     grid: tuple[int, int] = (8, 6),
     jump_rel: float = 0.04,
     jump_abs: float = 0.01,
+    cells: NDArray[np.bool_] | None = None,
 ) -> NDArray[np.int64]:
     """Up to ``n`` distinct pixels (n, 2) as integer (column, row) with valid depth, in draw
-    order (so the first m of them are a draw of m)."""
+    order (so the first m of them are a draw of m). ``cells``: the map's jump mask, if known."""
     H, W = depth.shape
-    ok = interior_pixels(depth, jump_rel, jump_abs)
+    ok = interior_pixels(depth, jump_rel, jump_abs, cells=cells)
     idx = np.flatnonzero(ok)
     if len(idx) == 0:
         return np.zeros((0, 2), dtype=np.int64)

@@ -122,6 +122,7 @@ def draw_samples(batch: RigBatch, options: SolveOptions) -> list[CameraSamples |
                 options.structure_weight,
                 jump_rel=stack.jump_rel,
                 jump_abs=stack.jump_abs,
+                cells=stack.cells[f],
             )
             frames.append(np.full(len(px), f, dtype=np.int64))
             uvs.append(px)
@@ -177,7 +178,10 @@ def match_keypoints(
     interior = [
         None
         if st is None
-        else [interior_pixels(st.raw[f], st.jump_rel, st.jump_abs, margin=4) for f in range(st.raw.shape[0])]
+        else [
+            interior_pixels(st.raw[f], st.jump_rel, st.jump_abs, margin=4, cells=st.cells[f])
+            for f in range(st.raw.shape[0])
+        ]
         for st in batch.depths
     ]
     lifted: dict[tuple[int, int], tuple[list[FloatArray], list[FloatArray]]] = {}
@@ -598,9 +602,6 @@ def solve_batch(
     iterations = 0
     outer = 0
     final_error = float("nan")
-    graph: gtsam.NonlinearFactorGraph | None = None
-    info: dict[str, Any] = {}
-    values = gtsam.Values()
     failures: list[str] = []
     for stage in stages:
         # a stage's first association stays well clear of depth edges: the pose may be off by
@@ -611,10 +612,7 @@ def solve_batch(
             t_a = time.perf_counter()
             graph, info = problem.graph(T, stage, rng)
             timing["associate"] += time.perf_counter() - t_a
-            values = gtsam.Values()
-            for c in range(n):
-                values.insert(pose_key(c), pose_from_matrix(T[c]))
-            optimizer = _optimizer(graph, values, opt)
+            optimizer = _optimizer(graph, _values_of(T), opt)
             t_o = time.perf_counter()
             try:
                 result = optimizer.optimize()
@@ -637,16 +635,12 @@ def solve_batch(
             T = T_new
             if on_iteration is not None:
                 on_iteration(outer, stage, T)
-            values = result
             if d_rot < opt.convergence_rot_deg and d_trans < opt.convergence_trans_m:
                 break
     # marginals on the last stage's graph, re-associated at the final estimate
     graph, info = problem.graph(T, stages[-1], rng)
-    values = gtsam.Values()
-    for c in range(n):
-        values.insert(pose_key(c), pose_from_matrix(T[c]))
     t_m = time.perf_counter()
-    covs = marginal_covariances(graph, values, n)
+    covs = marginal_covariances(graph, _values_of(T), n)
     after = problem.term_medians(T)
     timing["marginals"] = time.perf_counter() - t_m
     stats: dict[str, Any] = {
@@ -671,6 +665,13 @@ def solve_batch(
         "failures": failures,
     }
     return SolveResult(T_ref_cam=T, cov=covs, stats=stats)
+
+
+def _values_of(T: list[FloatArray]) -> gtsam.Values:
+    values = gtsam.Values()
+    for c, T_ref_cam in enumerate(T):
+        values.insert(pose_key(c), pose_from_matrix(T_ref_cam))
+    return values
 
 
 def marginal_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int) -> list[FloatArray]:
