@@ -133,21 +133,34 @@ class DepthStack:
     grad_sigma_px: float = 1.0
     _levels: dict[tuple[float, float], DepthLevel] = field(default_factory=dict, repr=False)
     _smooth_cache: dict[float, FloatArray] = field(default_factory=dict, repr=False)
-    cells: BoolArray = field(init=False, repr=False)  # (F, H-1, W-1) clean cells of the raw maps
-    edge_distance: NDArray[np.float32] = field(init=False, repr=False)  # (F, H, W) pixels
+    _cells: BoolArray | None = field(default=None, init=False, repr=False)
+    _edge_distance: NDArray[np.float32] | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.raw.ndim != 3:
             raise ValueError(f"depth stack: expected shape (F, H, W), got {self.raw.shape}")
-        self.cells = jump_mask(self.raw, self.jump_rel, self.jump_abs)
-        F, H, W = self.raw.shape
-        # distance (px) from each pixel to the nearest invalid cell, hole or depth jump: a point
-        # projected closer to an edge than the pose is uncertain may belong to the other side
-        self.edge_distance = np.zeros((F, H, W), dtype=np.float32)
-        for f in range(F):
-            clean = np.zeros((H, W), dtype=np.uint8)
-            clean[:-1, :-1] = self.cells[f]
-            self.edge_distance[f] = cv2.distanceTransform(clean, cv2.DIST_L2, 3)
+
+    @property
+    def cells(self) -> BoolArray:
+        """(F, H-1, W-1) clean cells of the raw maps (computed on first use)."""
+        if self._cells is None:
+            self._cells = jump_mask(self.raw, self.jump_rel, self.jump_abs)
+        return self._cells
+
+    @property
+    def edge_distance(self) -> NDArray[np.float32]:
+        """(F, H, W) distance (px) from each pixel to the nearest invalid cell, hole or depth jump:
+        a point projected closer to an edge than the pose is uncertain may belong to the other
+        side (computed on first use)."""
+        if self._edge_distance is None:
+            F, H, W = self.raw.shape
+            dist = np.zeros((F, H, W), dtype=np.float32)
+            for f in range(F):
+                clean = np.zeros((H, W), dtype=np.uint8)
+                clean[:-1, :-1] = self.cells[f]
+                dist[f] = cv2.distanceTransform(clean, cv2.DIST_L2, 3)
+            self._edge_distance = dist
+        return self._edge_distance
 
     @property
     def shape(self) -> tuple[int, int]:

@@ -242,11 +242,18 @@ def _parts(T: FloatArray) -> tuple[FloatArray, FloatArray]:
 class _Problem:
     """Everything bound to one batch: samples, matches, the depth levels, and the graph builder."""
 
-    def __init__(self, batch: RigBatch, options: SolveOptions, T_prior: list[FloatArray]) -> None:
+    def __init__(
+        self,
+        batch: RigBatch,
+        options: SolveOptions,
+        T_prior: list[FloatArray],
+        prior_scale: list[float] | None = None,
+    ) -> None:
         self.batch = batch
         self.opt = options
         self.n = len(batch.camera_ids)
         self.T_prior = T_prior
+        self.prior_scale = prior_scale or [1.0] * self.n
         self.edge_margin_px = options.stages[-1].edge_margin_px
         # ORB detection and matching (images only) run beside the depth sampling
         with ThreadPoolExecutor(max_workers=1) as pool:
@@ -421,7 +428,11 @@ class _Problem:
         g.add(gauge_prior_factor(pose_key(self.batch.reference), noise))
         for c in range(self.n):
             if c != self.batch.reference:
-                g.add(pose_prior_factor(pose_key(c), pose_from_matrix(self.T_prior[c]), noise))
+                g.add(
+                    pose_prior_factor(
+                        pose_key(c), pose_from_matrix(self.T_prior[c]), noise, self.prior_scale[c]
+                    )
+                )
         constrained = np.zeros(self.n, dtype=bool)
         assoc = self.depth_pairs(T, stage) if stage.use_depth else PairAssociation({}, {}, [], {})
         pairs, overlap = assoc.pairs, assoc.overlap
@@ -578,11 +589,14 @@ def solve_batch(
     options: SolveOptions | None = None,
     T_prior: list[FloatArray] | None = None,
     on_iteration: Callable[[int, Stage, list[FloatArray]], None] | None = None,
+    prior_scale: list[float] | None = None,
 ) -> SolveResult:
     """Refine every camera's ``T_ref_cam`` (4x4, camera-to-reference) from ``T_init``.
 
     ``T_prior`` (default ``T_init``) anchors the weak prior factors; the reference camera is held
-    at the identity. ``on_iteration(outer, stage, T)`` is called after every outer iteration.
+    at the identity; ``prior_scale`` (per camera, default 1) scales their sigmas: the stream engine
+    re-solves a moved camera with the others held. ``on_iteration(outer, stage, T)`` is called
+    after every outer iteration.
     Returns poses, 6x6 marginal covariances ([rot, trans]) and stats.
     """
     opt = options or SolveOptions()
@@ -594,7 +608,9 @@ def solve_batch(
     T = [T_ref @ Ti for Ti in T_init]  # express in the reference camera's frame
     prior = [T_ref @ Tp for Tp in (T_prior or T_init)]
     timing = {"setup": 0.0, "associate": 0.0, "optimize": 0.0, "marginals": 0.0}
-    problem = _Problem(batch, opt, prior)
+    if prior_scale is not None and len(prior_scale) != n:
+        raise ValueError(f"prior_scale: expected {n} values, got {len(prior_scale)}")
+    problem = _Problem(batch, opt, prior, prior_scale)
     rng = np.random.default_rng(opt.seed + 1)
     before = problem.term_medians(T)
     stages, start_median = choose_stages(problem, T, opt)

@@ -703,11 +703,24 @@ def _check(opts: SyntheticOptions) -> None:
         raise ValueError("prior_rot_deg and prior_trans_m: expected non-negative numbers")
 
 
-def make_rig(opts: SyntheticOptions) -> Scene:
-    """Generate a synthetic rig: cameras ``c0..c{n-1}`` (``c0`` is the reference), ``n_frames``
-    synchronized RGB-D captures, ground-truth ``T_ref_cam`` and priors perturbed from it by
-    exactly ``prior_rot_deg`` / ``prior_trans_m``. Depth is float metres (``write_scene``
-    quantizes it to ``depth_scale`` when saving)."""
+@dataclass
+class _RigSetup:
+    """The fixed part of a synthetic rig: layout, room, intrinsics, truth and priors."""
+
+    opts: SyntheticOptions
+    layout: _Layout
+    room: list[_Primitive]
+    K: FloatArray
+    ids: list[str]
+    ground_truth: dict[str, FloatArray]
+    priors: dict[str, FloatArray]
+    rays_cam: FloatArray
+    ray_inv_norm: FloatArray
+    rng_rig: np.random.Generator
+    rng_noise: np.random.Generator
+
+
+def _setup(opts: SyntheticOptions) -> _RigSetup:
     _check(opts)
     rng_rig, rng_prior, rng_noise = np.random.default_rng(opts.seed).spawn(3)
     n = opts.n_cameras
@@ -715,57 +728,139 @@ def make_rig(opts: SyntheticOptions) -> Scene:
     layout = layouts[opts.kind](n, rng_rig)
     room_colors = np.stack([_random_color(rng_rig) for _ in range(6)])
     room = _room_faces(layout.room_lo, layout.room_hi, room_colors)
-
     K = np.array(
         [[opts.fx, 0.0, (opts.width - 1) / 2.0], [0.0, opts.fx, (opts.height - 1) / 2.0], [0.0, 0.0, 1.0]]
     )
     ids = [f"c{k}" for k in range(n)]
-    cameras = [Camera(id=cid, width=opts.width, height=opts.height, K=K.copy()) for cid in ids]
-    T_world_ref = layout.T_world_cams[0]
-    T_ref_world = invert(T_world_ref)
+    T_ref_world = invert(layout.T_world_cams[0])
     ground_truth = {cid: T_ref_world @ T for cid, T in zip(ids, layout.T_world_cams, strict=True)}
     ground_truth[ids[0]] = np.eye(4)
     priors = {ids[0]: np.eye(4)}
     for cid in ids[1:]:
         priors[cid] = perturb(ground_truth[cid], opts.prior_rot_deg, opts.prior_trans_m, rng_prior)
-
     rays_cam = _pixel_rays(K, opts.width, opts.height)
-    ray_inv_norm = 1.0 / np.linalg.norm(rays_cam, axis=0)
-    frames: list[Frame] = []
-    # rendering is pure numpy (which releases the GIL), so the cameras of a frame render in
-    # parallel threads; the noise is drawn afterwards in camera order, which keeps it deterministic
-    workers = max(1, min(n, os.cpu_count() or 1, 8))
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        for f in range(opts.n_frames):
-            prims = [*room, *_objects(layout, rng_rig, key0=100 * (f + 1))]
-            render = partial(_render, prims, K=K, rays_cam=rays_cam, ray_inv_norm=ray_inv_norm)
-            views = list(pool.map(render, layout.T_world_cams))
-            images: dict[str, NDArray[np.uint8]] = {}
-            depths: dict[str, FloatArray] = {}
-            for cid, view in zip(ids, views, strict=True):
-                z = view.depth
-                valid = np.isfinite(z) & (z > 0) & (z <= opts.max_range_m)
-                z = np.where(valid, z, 0.0)
-                noise = rng_noise.standard_normal(z.shape)  # always drawn: the stream never depends on hits
-                if opts.depth_noise:
-                    z = np.where(valid, z + noise * depth_noise_sigma(z), 0.0)
-                    z[(view.cos_incidence < _GRAZING_COS) | (z <= 0) | (z > opts.max_range_m)] = 0.0
-                images[cid] = view.image
-                depths[cid] = z
-            frames.append(Frame(t=float(f), images=images, depths=depths))
+    return _RigSetup(
+        opts=opts,
+        layout=layout,
+        room=room,
+        K=K,
+        ids=ids,
+        ground_truth=ground_truth,
+        priors=priors,
+        rays_cam=rays_cam,
+        ray_inv_norm=1.0 / np.linalg.norm(rays_cam, axis=0),
+        rng_rig=rng_rig,
+        rng_noise=rng_noise,
+    )
 
+
+def _render_frame(
+    rig: _RigSetup, f: int, T_world_cams: list[FloatArray], pool: ThreadPoolExecutor, t: float
+) -> Frame:
+    """Frame ``f``: fresh objects, every camera rendered from ``T_world_cams``, then noise."""
+    opts = rig.opts
+    prims = [*rig.room, *_objects(rig.layout, rig.rng_rig, key0=100 * (f + 1))]
+    render = partial(_render, prims, K=rig.K, rays_cam=rig.rays_cam, ray_inv_norm=rig.ray_inv_norm)
+    views = list(pool.map(render, T_world_cams))
+    images: dict[str, NDArray[np.uint8]] = {}
+    depths: dict[str, FloatArray] = {}
+    for cid, view in zip(rig.ids, views, strict=True):
+        z = view.depth
+        valid = np.isfinite(z) & (z > 0) & (z <= opts.max_range_m)
+        z = np.where(valid, z, 0.0)
+        noise = rig.rng_noise.standard_normal(z.shape)  # always drawn: the stream never depends on hits
+        if opts.depth_noise:
+            z = np.where(valid, z + noise * depth_noise_sigma(z), 0.0)
+            z[(view.cos_incidence < _GRAZING_COS) | (z <= 0) | (z > opts.max_range_m)] = 0.0
+        images[cid] = view.image
+        depths[cid] = z
+    return Frame(t=t, images=images, depths=depths)
+
+
+def _scene(rig: _RigSetup, frames: list[Frame], ground_truth: dict[str, FloatArray]) -> Scene:
+    opts = rig.opts
     noise_text = "with structured-light depth noise" if opts.depth_noise else "noise-free depth"
     return Scene(
-        reference=ids[0],
+        reference=rig.ids[0],
         depth_scale=float(opts.depth_scale),
-        cameras=cameras,
+        cameras=[Camera(id=cid, width=opts.width, height=opts.height, K=rig.K.copy()) for cid in rig.ids],
         frames=frames,
-        priors=priors,
+        priors=dict(rig.priors),
         ground_truth=ground_truth,
         extra={
             "description": (
-                f"synthetic {layout.description}; {opts.n_frames} frame(s) at {opts.width}x{opts.height}, "
+                f"synthetic {rig.layout.description}; {len(frames)} frame(s) at {opts.width}x{opts.height}, "
                 f"fx={opts.fx:g}, {noise_text}, seed {opts.seed}"
             )
         },
     )
+
+
+def _workers(n: int) -> int:
+    return max(1, min(n, os.cpu_count() or 1, 8))
+
+
+def make_rig(opts: SyntheticOptions) -> Scene:
+    """Generate a synthetic rig: cameras ``c0..c{n-1}`` (``c0`` is the reference), ``n_frames``
+    synchronized RGB-D captures, ground-truth ``T_ref_cam`` and priors perturbed from it by
+    exactly ``prior_rot_deg`` / ``prior_trans_m``. Depth is float metres (``write_scene``
+    quantizes it to ``depth_scale`` when saving)."""
+    rig = _setup(opts)
+    # rendering is pure numpy (which releases the GIL), so the cameras of a frame render in
+    # parallel threads; the noise is drawn afterwards in camera order, which keeps it deterministic
+    with ThreadPoolExecutor(max_workers=_workers(opts.n_cameras)) as pool:
+        frames = [
+            _render_frame(rig, f, rig.layout.T_world_cams, pool, float(f)) for f in range(opts.n_frames)
+        ]
+    return _scene(rig, frames, dict(rig.ground_truth))
+
+
+@dataclass(frozen=True)
+class Knock:
+    """Camera ``camera`` knocked before batch ``batch``: rotated by ``rot_deg`` about a random axis
+    and shifted by ``trans_m`` in a random direction (in its own axes), and left there."""
+
+    camera: str
+    batch: int
+    rot_deg: float = 2.0
+    trans_m: float = 0.03
+    seed: int = 0
+
+
+class SyntheticStream:
+    """A still (or knocked) rig filmed batch after batch: :meth:`scene` holds the cameras, priors
+    and the truth at the start (no frames); :meth:`batch` renders batch ``k`` (one frame, fresh
+    objects and noise) and returns it with the ground truth in force at that batch. Batches must
+    be asked for in order."""
+
+    def __init__(self, opts: SyntheticOptions, knocks: tuple[Knock, ...] = ()) -> None:
+        self.rig = _setup(opts)
+        self.knocks = knocks
+        self._next = 0
+        self._T_world_cams = list(self.rig.layout.T_world_cams)
+        self._pool = ThreadPoolExecutor(max_workers=_workers(opts.n_cameras))
+        for k in knocks:
+            if k.camera not in self.rig.ids:
+                raise ValueError(f"knocks: unknown camera {k.camera!r}")
+
+    def scene(self) -> Scene:
+        return _scene(self.rig, [], dict(self.rig.ground_truth))
+
+    def ground_truth(self) -> dict[str, FloatArray]:
+        T_ref_world = invert(self._T_world_cams[0])
+        return {cid: T_ref_world @ T for cid, T in zip(self.rig.ids, self._T_world_cams, strict=True)}
+
+    def batch(self, k: int) -> tuple[Frame, dict[str, FloatArray]]:
+        if k != self._next:
+            raise ValueError(f"batch: expected index {self._next}, got {k}")
+        for kn in self.knocks:
+            if kn.batch == k:
+                c = self.rig.ids.index(kn.camera)
+                delta = perturb(np.eye(4), kn.rot_deg, kn.trans_m, np.random.default_rng(kn.seed))
+                self._T_world_cams[c] = self._T_world_cams[c] @ delta
+        frame = _render_frame(self.rig, k, self._T_world_cams, self._pool, float(k))
+        self._next += 1
+        return frame, self.ground_truth()
+
+    def close(self) -> None:
+        self._pool.shutdown()

@@ -8,9 +8,12 @@ import numpy as np
 from gmac_graph.options import NoiseOptions
 
 
-def pose_prior_factor(key: int, T_ref_cam: gtsam.Pose3, noise: NoiseOptions) -> gtsam.PriorFactorPose3:
-    """Weak enough that the data wins: sigmas from ``NoiseOptions`` ([rot rad x3, trans m x3])."""
-    sig = np.array([np.radians(noise.prior_rot_sigma_deg)] * 3 + [noise.prior_trans_sigma_m] * 3)
+def pose_prior_factor(
+    key: int, T_ref_cam: gtsam.Pose3, noise: NoiseOptions, scale: float = 1.0
+) -> gtsam.PriorFactorPose3:
+    """Weak enough that the data wins: sigmas from ``NoiseOptions`` ([rot rad x3, trans m x3]),
+    times ``scale`` (below 1 holds a camera whose pose is already known)."""
+    sig = scale * np.array([np.radians(noise.prior_rot_sigma_deg)] * 3 + [noise.prior_trans_sigma_m] * 3)
     return gtsam.PriorFactorPose3(key, T_ref_cam, gtsam.noiseModel.Diagonal.Sigmas(sig))
 
 

@@ -1,0 +1,95 @@
+"""The depth-reprojection factor with each target depth frozen as a local tangent plane.
+
+The stream engine associates a batch once, at the current estimate: every point ``X`` of a source
+camera i lands at ``uv0`` in the target camera j, where j's depth is fitted by a plane over a small
+window, ``D_j(uv) ~ z0 + g . (uv - uv0)``. The residual is the pair factor's (paper eq. 6-7),
+
+    p_j = T_ref_j^-1 T_ref_i X,   r = (p_z - z0 - g . (pi_j(p_j) - uv0)) / sigma,
+
+with that plane in place of the depth lookup. Near the association point the two agree to first
+order; the plane needs no depth map, so a batch's measurements are a few numbers per point (which
+is what the engine stores and replays) and the factor is smooth (no masked rows).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+from gmac_graph.factors.common import pose_parts, source_jacobian, target_jacobian
+from gmac_graph.geometry import project, project_jacobian
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class PlaneMeasurement:
+    """Every point that lands in target camera j, from one or more source cameras."""
+
+    X: FloatArray  # (N, 3) each point in its own source camera's axes (metres)
+    source: IntArray  # (N,) index into the factor's source keys
+    uv0: FloatArray  # (N, 2) where the point landed in j at association
+    z0: FloatArray  # (N,) j's fitted depth at uv0 (metres)
+    grad: FloatArray  # (N, 2) the fitted plane's slope, metres per pixel (du, dv)
+    inv_sigma: FloatArray  # (N,) 1 / metres
+    K_j: FloatArray  # (3, 3)
+
+
+def plane_residual(
+    sources: list[tuple[FloatArray, FloatArray]],
+    target: tuple[FloatArray, FloatArray],
+    m: PlaneMeasurement,
+    want_jacobians: bool,
+) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
+    """Whitened residuals (N,) and, when asked, (J_source (N, 6) w.r.t. each row's own source,
+    J_target (N, 6)); tangents [rot, trans], right perturbation."""
+    R_j, t_j = target
+    R_ji = np.stack([R_j.T @ R_i for R_i, _ in sources])
+    t_ji = np.stack([R_j.T @ (t_i - t_j) for _, t_i in sources])
+    Rn = R_ji[m.source]
+    p_j = np.einsum("nab,nb->na", Rn, m.X) + t_ji[m.source]
+    uv = project(m.K_j, p_j)
+    plane = m.z0 + np.einsum("nk,nk->n", m.grad, uv - m.uv0)
+    r = (p_j[:, 2] - plane) * m.inv_sigma
+    if not want_jacobians:
+        return r, None, None
+    P = project_jacobian(m.K_j, p_j)
+    g_p = -np.einsum("nk,nkl->nl", m.grad, P)
+    g_p[:, 2] += 1.0
+    g_p *= m.inv_sigma[:, None]
+    g_X = np.einsum("na,nab->nb", g_p, Rn)
+    return r, source_jacobian(m.X, g_X), target_jacobian(p_j, g_p)
+
+
+def _plane_error(
+    key_j: int,
+    source_keys: list[int],
+    m: PlaneMeasurement,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    H: list[FloatArray] | None,
+) -> FloatArray:
+    sources = [pose_parts(values, k) for k in source_keys]
+    r, J_s, J_t = plane_residual(sources, pose_parts(values, key_j), m, H is not None)
+    if H is not None:
+        assert J_s is not None and J_t is not None
+        H[0] = J_t
+        for n in range(len(source_keys)):
+            H[n + 1] = np.where((m.source == n)[:, None], J_s, 0.0)
+    return r
+
+
+def plane_factor(
+    key_j: int, source_keys: list[int], m: PlaneMeasurement, noise: gtsam.noiseModel.Base
+) -> gtsam.CustomFactor:
+    """One ``CustomFactor`` for every point landing in camera j (keys: j, then the sources)."""
+    if len(set([key_j, *source_keys])) != len(source_keys) + 1:
+        raise ValueError("plane_factor: the target and source keys must be distinct")
+    return gtsam.CustomFactor(
+        noise, [key_j, *source_keys], partial(_plane_error, key_j, list(source_keys), m)
+    )

@@ -1,0 +1,184 @@
+"""Per-batch depth measurements for the stream engine: local plane fits, sampled source points and
+their association to every other camera at one estimate.
+
+Everything here works on the sampled points only (no whole-image filtering), so that one batch of
+six 640x480 depth maps costs a few milliseconds: a point's depth, its slope and whether it sits on
+one clean surface all come from a least-squares plane over a small window around it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gmac_graph.geometry import backproject, project
+from gmac_graph.options import NoiseOptions
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+
+@dataclass(frozen=True)
+class PlaneFit:
+    """Planes ``z = a + b du + c dv`` fitted around integer pixel centres."""
+
+    a: FloatArray  # (N,) depth at the centre (metres)
+    slope: FloatArray  # (N, 2) metres per pixel along u and v
+    rms: FloatArray  # (N,) fit residual (metres)
+    valid: BoolArray  # (N,) the whole window inside the image with valid depth
+
+
+def fit_planes(depth: FloatArray, frame: IntArray, centre: IntArray, radius: int) -> PlaneFit:
+    """Fit a plane to ``depth[frame]`` over the (2r+1)^2 window around each integer ``centre``
+    (N, 2) as (u, v). ``depth`` is (F, H, W) metres, 0 where invalid."""
+    F, H, W = depth.shape
+    d = np.arange(-radius, radius + 1)
+    dv, du = (g.ravel() for g in np.meshgrid(d, d, indexing="ij"))
+    u = centre[:, 0:1] + du[None, :]
+    v = centre[:, 1:2] + dv[None, :]
+    inside = (centre[:, 0] >= radius) & (centre[:, 0] < W - radius)
+    inside &= (centre[:, 1] >= radius) & (centre[:, 1] < H - radius)
+    vals = depth[frame[:, None], np.clip(v, 0, H - 1), np.clip(u, 0, W - 1)]
+    valid = inside & np.all(vals > 0, axis=1)
+    s2 = float(np.sum(du.astype(np.float64) ** 2))
+    a = vals.mean(axis=1)
+    b = vals @ du / s2
+    c = vals @ dv / s2
+    fit = a[:, None] + b[:, None] * du[None, :] + c[:, None] * dv[None, :]
+    rms = np.sqrt(np.mean((vals - fit) ** 2, axis=1))
+    return PlaneFit(a=a, slope=np.stack([b, c], axis=1), rms=rms, valid=valid)
+
+
+def clean_surface(fit: PlaneFit, focal: float, noise: NoiseOptions, max_slope: float = 3.0) -> BoolArray:
+    """Windows on one smooth, not grazing surface: the plane explains the window to about the
+    sensor's noise, and its slope stays under ``max_slope`` (depth change per lateral metre)."""
+    sigma = noise.depth_sigma(fit.a)
+    lateral_m_per_px = np.maximum(fit.a, 1e-6) / focal
+    slope = np.linalg.norm(fit.slope, axis=1) / lateral_m_per_px
+    out: BoolArray = fit.valid & (fit.rms < 2.0 * sigma + 0.001) & (slope < max_slope)
+    return out
+
+
+@dataclass(frozen=True)
+class SourcePoints:
+    """Points of one camera lifted with its fitted depth."""
+
+    frame: IntArray  # (N,)
+    uv: FloatArray  # (N, 2) integer pixel centres
+    X: FloatArray  # (N, 3) metres, camera axes
+    sigma: FloatArray  # (N,) sensor depth noise (metres)
+
+
+def sample_sources(
+    depth: FloatArray,
+    K: FloatArray,
+    n_per_frame: int,
+    radius: int,
+    noise: NoiseOptions,
+    rng: np.random.Generator,
+) -> SourcePoints:
+    """Up to ``n_per_frame`` points per frame on clean surfaces, spread over a jittered grid."""
+    F, H, W = depth.shape
+    frames, uvs = [], []
+    for f in range(F):
+        # twice the wanted number of jittered grid cells: some fall on holes or edges
+        n_cells = 2 * n_per_frame
+        step = max(1.0, float(np.sqrt((W - 2 * radius) * (H - 2 * radius) / n_cells)))
+        gu = np.arange(radius, W - radius, step)
+        gv = np.arange(radius, H - radius, step)
+        cu, cv = np.meshgrid(gu, gv)
+        u = cu.ravel() + rng.uniform(0, step, cu.size)
+        v = cv.ravel() + rng.uniform(0, step, cv.size)
+        uv = np.stack([np.minimum(u, W - 1 - radius), np.minimum(v, H - 1 - radius)], axis=1)
+        uvs.append(np.round(uv).astype(np.int64))
+        frames.append(np.full(len(uv), f, dtype=np.int64))
+    frame = np.concatenate(frames)
+    centre = np.concatenate(uvs)
+    fit = fit_planes(depth, frame, centre, radius)
+    ok = np.flatnonzero(clean_surface(fit, float(K[0, 0]), noise))
+    # a random subset of the clean ones, at most n per frame
+    ok = rng.permutation(ok)
+    per_frame = [ok[frame[ok] == f][:n_per_frame] for f in range(F)]
+    # interleaved by rank, so that any prefix (a pair's cap) spans the image and every frame
+    rank = np.concatenate([np.arange(len(k)) for k in per_frame])
+    keep = np.concatenate(per_frame)[np.argsort(rank, kind="stable")]
+    uv = centre[keep].astype(np.float64)
+    z = fit.a[keep]
+    return SourcePoints(frame=frame[keep], uv=uv, X=backproject(K, uv, z), sigma=noise.depth_sigma(z))
+
+
+@dataclass(frozen=True)
+class PairPoints:
+    """The points of source i associated into target j at one estimate."""
+
+    X: FloatArray  # (M, 3) in i's axes
+    uv0: FloatArray  # (M, 2) landing pixel in j
+    z0: FloatArray  # (M,) j's plane at uv0
+    grad: FloatArray  # (M, 2)
+    inv_sigma: FloatArray  # (M,)
+    raw_m: FloatArray  # (M,) depth residual at association (metres)
+
+
+@dataclass(frozen=True)
+class PairCheck:
+    """How well one ordered pair agrees at the estimate: ``candidates`` land on a clean surface of
+    j within the loose gate; ``inliers`` of them agree within ``inlier_sigmas``."""
+
+    candidates: int
+    inliers: int
+    points: PairPoints | None  # the gated points (None when too few)
+    scale: float  # robust spread of the candidates' whitened residuals
+
+
+def associate_pair(
+    src: SourcePoints,
+    T_j_i: FloatArray,
+    depth_j: FloatArray,
+    K_j: FloatArray,
+    radius: int,
+    noise: NoiseOptions,
+    gate_m: float,
+    gate_sigmas: float,
+    inlier_sigmas: float,
+    max_points: int,
+    min_points: int,
+) -> PairCheck:
+    """Project i's points into j at ``T_j_i`` and keep those on j's clean surfaces."""
+    F, H, W = depth_j.shape
+    p = src.X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
+    front = p[:, 2] > 0.05
+    uv = project(K_j, np.where(front[:, None], p, 1.0))
+    inside = front & (uv[:, 0] > radius) & (uv[:, 0] < W - 1 - radius)
+    inside &= (uv[:, 1] > radius) & (uv[:, 1] < H - 1 - radius)
+    idx = np.flatnonzero(inside)
+    if len(idx) < min_points:
+        return PairCheck(candidates=0, inliers=0, points=None, scale=float("nan"))
+    centre = np.round(uv[idx]).astype(np.int64)
+    fit = fit_planes(depth_j, src.frame[idx], centre, radius)
+    clean = clean_surface(fit, float(K_j[0, 0]), noise)
+    z0 = fit.a + np.einsum("nk,nk->n", fit.slope, uv[idx] - centre)
+    raw = p[idx, 2] - z0
+    sigma = np.sqrt(src.sigma[idx] ** 2 + noise.depth_sigma(np.abs(z0)) ** 2)
+    r_w = np.abs(raw) / sigma
+    cand = clean & (np.abs(raw) < gate_m)
+    n_cand = int(cand.sum())
+    n_in = int((cand & (r_w < inlier_sigmas)).sum())
+    if n_cand < min_points:
+        return PairCheck(candidates=n_cand, inliers=n_in, points=None, scale=float("nan"))
+    scale = max(1.0, 1.4826 * float(np.median(r_w[cand])))
+    ok = np.flatnonzero(cand & (r_w < max(gate_sigmas, 3.0 * scale)))[:max_points]
+    if len(ok) < min_points:
+        return PairCheck(candidates=n_cand, inliers=n_in, points=None, scale=scale)
+    sel = idx[ok]
+    pts = PairPoints(
+        X=src.X[sel],
+        uv0=uv[sel],
+        z0=z0[ok],
+        grad=fit.slope[ok],
+        inv_sigma=1.0 / sigma[ok],
+        raw_m=raw[ok],
+    )
+    return PairCheck(candidates=n_cand, inliers=n_in, points=pts, scale=scale)
