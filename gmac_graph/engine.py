@@ -410,7 +410,7 @@ class Engine:
             g += J.T @ (w * r)
         if not np.any(H):
             return 0.0, np.zeros(6)
-        delta = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
+        delta = np.asarray(-np.linalg.solve(H + 1e-9 * np.eye(6), g), dtype=np.float64)
         return float(delta @ H @ delta), delta
 
     def _threshold(self, c: int) -> float:
@@ -541,7 +541,7 @@ class Engine:
 
     # ----- shared by live and replay ---------------------------------------------------------
 
-    def _factors(self, rec: BatchRecord) -> gtsam.NonlinearFactorGraph:
+    def factors_of(self, rec: BatchRecord) -> gtsam.NonlinearFactorGraph:
         """The batch's plane factors: one per target camera, bound to the record's epochs."""
         g = gtsam.NonlinearFactorGraph()
         k = self.opt.solve.noise.huber_k * rec.kernel_scale
@@ -565,6 +565,19 @@ class Engine:
             )
         return g
 
+    def priors_of(self, rec: BatchRecord) -> gtsam.NonlinearFactorGraph:
+        """The record's prior factors (the gauge, and a weak prior on each new variable)."""
+        noise = self.opt.solve.noise
+        g = gtsam.NonlinearFactorGraph()
+        for kind, c, e, T in rec.priors:
+            key = camera_key(c, e)
+            g.add(
+                gauge_prior_factor(key, noise)
+                if kind == "gauge"
+                else pose_prior_factor(key, pose_from_matrix(T), noise)
+            )
+        return g
+
     def apply(self, rec: BatchRecord) -> None:
         """Fold one record into iSAM2 (live, or replaying stored records in order)."""
         if rec.index != self.version:
@@ -572,16 +585,8 @@ class Engine:
         if len(rec.epochs) != self.n:
             raise EngineError(f"record.epochs: expected {self.n} entries, got {len(rec.epochs)}")
         t0 = time.perf_counter()
-        noise = self.opt.solve.noise
-        new = gtsam.NonlinearFactorGraph()
-        for kind, c, e, T in rec.priors:
-            key = camera_key(c, e)
-            new.add(
-                gauge_prior_factor(key, noise)
-                if kind == "gauge"
-                else pose_prior_factor(key, pose_from_matrix(T), noise)
-            )
-        batch_graph = self._factors(rec)
+        new = self.priors_of(rec)
+        batch_graph = self.factors_of(rec)
         values = gtsam.Values()
         for c, e, T in rec.new_values:
             values.insert(camera_key(c, e), pose_from_matrix(T))
@@ -622,7 +627,7 @@ class Engine:
             remove.append(self._summary_index)
         hessian = gtsam.HessianFactor(lin)
         point = gtsam.Values()
-        for key in hessian.keys():
+        for key in list(hessian.keys()):
             point.insert(key, theta.atPose3(key))
         return gtsam.LinearContainerFactor(hessian, point), remove
 

@@ -34,7 +34,7 @@ class PlaneFit:
 def fit_planes(depth: FloatArray, frame: IntArray, centre: IntArray, radius: int) -> PlaneFit:
     """Fit a plane to ``depth[frame]`` over the (2r+1)^2 window around each integer ``centre``
     (N, 2) as (u, v). ``depth`` is (F, H, W) metres, 0 where invalid."""
-    F, H, W = depth.shape
+    _, H, W = depth.shape
     d = np.arange(-radius, radius + 1)
     dv, du = (g.ravel() for g in np.meshgrid(d, d, indexing="ij"))
     u = centre[:, 0:1] + du[None, :]
@@ -147,7 +147,7 @@ def associate_pair(
     min_points: int,
 ) -> PairCheck:
     """Project i's points into j at ``T_j_i`` and keep those on j's clean surfaces."""
-    F, H, W = depth_j.shape
+    _, H, W = depth_j.shape
     p = src.X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
     front = p[:, 2] > 0.05
     uv = project(K_j, np.where(front[:, None], p, 1.0))

@@ -85,6 +85,26 @@ def batch_from_scene(scene: Scene, options: SolveOptions, frames: list[int] | No
     )
 
 
+def rig_batch(
+    camera_ids: list[str],
+    K: list[FloatArray],
+    reference: int,
+    depths: list[FloatArray | None],
+    images: list[NDArray[np.uint8] | None] | None = None,
+) -> RigBatch:
+    """One synchronized capture as a batch: per camera a (H, W) depth map in metres (0 invalid;
+    None without depth) and optionally a BGR image."""
+    imgs = images if images is not None else [None] * len(camera_ids)
+    return RigBatch(
+        camera_ids=list(camera_ids),
+        K=list(K),
+        reference=reference,
+        depths=[None if d is None else DepthStack(raw=np.asarray(d, dtype=np.float64)[None]) for d in depths],
+        images=[None if im is None else [im] for im in imgs],
+        n_frames=1,
+    )
+
+
 @dataclass
 class CameraSamples:
     frame: IntArray  # (N,)
