@@ -14,9 +14,10 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from gmac_graph.engine import EngineOptions
 from gmac_graph.metrics import depth_disagreement, pose_errors
 from gmac_graph.options import NoiseOptions, SolveOptions
-from gmac_graph.pipeline import PRIOR_SOURCES, calibrate_scene
+from gmac_graph.pipeline import PRIOR_SOURCES, calibrate_scene, calibrate_stream
 from gmac_graph.scene import SceneError, load_scene, read_calibration, write_scene
 from gmac_graph.solve import batch_from_scene
 
@@ -71,7 +72,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     scene = load_scene(args.scene_dir)
     if args.out and not Path(args.out).absolute().parent.is_dir():
         raise UsageError(f"--out: {args.out}: expected a file in an existing folder")
-    calib = calibrate_scene(scene, _options(args), prior=args.prior)
+    if args.records and not args.stream:
+        raise UsageError("--records: only with --stream")
+    if args.stream:
+        records = Path(args.records) if args.records else None
+        if records is not None and records.exists() and not records.is_dir():
+            raise UsageError(f"--records: {records}: expected a folder")
+        calib = calibrate_stream(scene, EngineOptions(solve=_options(args)), args.prior, records)
+    else:
+        calib = calibrate_scene(scene, _options(args), prior=args.prior)
     text = json.dumps(_finite(calib.to_json()), indent=1, default=_json_default)
     if args.out:
         try:
@@ -182,6 +191,14 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--points", type=int, default=None, help="depth points per camera pair and frame")
     c.add_argument("--schedule", choices=("auto", "fine", "coarse"), default="auto")
     c.add_argument("--seed", type=int, default=0)
+    c.add_argument(
+        "--stream",
+        action="store_true",
+        help="feed the frames one batch at a time through the incremental engine (iSAM2)",
+    )
+    c.add_argument(
+        "--records", default=None, help="with --stream: write each batch's measurements into this folder"
+    )
     c.add_argument("--out", default=None, help="write the calibration here (default: stdout)")
     c.set_defaults(func=cmd_calibrate)
 

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
+from gmac_graph.engine import Engine, EngineOptions
 from gmac_graph.options import SolveOptions
 from gmac_graph.scene import Calibration, CameraEstimate, Scene, SceneError
 from gmac_graph.solve import SolveResult, batch_from_scene, sigmas_from_cov, solve_batch
@@ -37,3 +40,45 @@ def calibrate_scene(scene: Scene, options: SolveOptions | None = None, prior: st
     T_init = initial_poses(scene, prior)
     result = solve_batch(batch_from_scene(scene, opt), T_init, opt)
     return calibration_from_result(scene, result, prior)
+
+
+def calibrate_stream(
+    scene: Scene,
+    options: EngineOptions | None = None,
+    prior: str = "scene",
+    records_dir: Path | None = None,
+) -> Calibration:
+    """Feed a scene's frames one batch at a time through the incremental engine. With
+    ``records_dir``, each batch's measurements are written there as ``batch-NNNNNN.npz``."""
+    opt = options or EngineOptions()
+    T_init = initial_poses(scene, prior)
+    ids = scene.camera_ids
+    engine = Engine(ids, [c.K for c in scene.cameras], ids.index(scene.reference), T_init, opt)
+    if records_dir is not None:
+        records_dir.mkdir(parents=True, exist_ok=True)
+    records = []
+    for f in range(len(scene.frames)):
+        rec = engine.add_batch(batch_from_scene(scene, opt.solve, frames=[f]), t=scene.frames[f].t)
+        records.append(rec)
+        if records_dir is not None:
+            (records_dir / f"batch-{rec.index:06d}.npz").write_bytes(rec.to_bytes())
+    est = engine.estimate
+    assert est is not None
+    cams = {}
+    for c, cid in enumerate(ids):
+        rot, trans = est.sigmas(c)
+        cams[cid] = CameraEstimate(
+            T_ref_cam=est.T_ref_cam[c], sigma_rot_deg=rot, sigma_trans_m=trans, cov=est.cov[c]
+        )
+    stats = {
+        "batches": len(records),
+        "frames": len(scene.frames),
+        "batch_seconds": list(engine.batch_seconds),
+        "events": list(engine.events),
+        "version": est.version,
+        "epochs": {cid: est.epochs[c] for c, cid in enumerate(ids)},
+        "points": [r.stats["points"] for r in records],
+        "unconstrained": [r.stats["unconstrained"] for r in records],
+        "seconds": float(sum(engine.batch_seconds)),
+    }
+    return Calibration(reference=scene.reference, cameras=cams, prior_source=prior, stats=stats)

@@ -1,0 +1,172 @@
+"""The incremental engine on synthetic streams: accuracy, shrinking marginals, no false events on a
+still rig, a knocked camera detected and recovered, degenerate batches, bounded graph size, and an
+engine rebuilt from stored records equal to the live one."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from gmac_graph.engine import BatchRecord, Engine, EngineError, EngineOptions
+from gmac_graph.geometry import rotation_error_deg, translation_error_mm
+from gmac_graph.solve import rig_batch
+from gmac_graph.synthetic import Knock, SyntheticOptions, SyntheticStream
+
+KNOCK_BATCH = 4
+
+
+def worst_error(gt: dict, T: list[np.ndarray], ids: list[str]) -> tuple[float, float]:
+    rot = max(rotation_error_deg(gt[c], T[i]) for i, c in enumerate(ids))
+    trans = max(translation_error_mm(gt[c], T[i]) for i, c in enumerate(ids))
+    return rot, trans
+
+
+class Run:
+    """A stream fed through an engine, keeping what the tests look at."""
+
+    def __init__(self, kind: str, n_batches: int, knocks: tuple[Knock, ...] = (), seed: int = 100) -> None:
+        stream = SyntheticStream(SyntheticOptions(kind=kind, seed=seed, n_frames=1), knocks)
+        scene = stream.scene()
+        self.ids = scene.camera_ids
+        self.K = [c.K for c in scene.cameras]
+        assert scene.priors is not None
+        self.T_prior = [scene.priors[c] for c in self.ids]
+        self.engine = Engine(self.ids, self.K, 0, self.T_prior, EngineOptions())
+        self.records: list[BatchRecord] = []
+        self.errors: list[tuple[float, float]] = []
+        self.sigmas: list[float] = []
+        self.factor_counts: list[int] = []
+        self.frames = []
+        try:
+            for k in range(n_batches):
+                frame, gt = stream.batch(k)
+                self.frames.append(frame)
+                rec = self.engine.add_batch(self.batch(frame.depths))
+                self.records.append(rec)
+                est = self.engine.estimate
+                assert est is not None
+                self.errors.append(worst_error(gt, est.T_ref_cam, self.ids))
+                self.sigmas.append(max(est.sigmas(c)[1] for c in range(1, len(self.ids))))
+                self.factor_counts.append(self.engine.factor_count)
+        finally:
+            stream.close()
+
+    def batch(self, depths: dict):
+        return rig_batch(self.ids, self.K, 0, [depths[c] for c in self.ids])
+
+
+@pytest.fixture(scope="module")
+def still():
+    return Run("inward", 7)
+
+
+@pytest.fixture(scope="module")
+def knocked():
+    return Run("bar", 8, (Knock("c3", KNOCK_BATCH, 2.0, 0.03, seed=1),))
+
+
+def test_still_stream_is_accurate_and_raises_no_event(still):
+    assert still.engine.events == []
+    assert all(r.stats["events"] == [] and r.stats["suspect"] == [] for r in still.records)
+    rot, trans = still.errors[-1]
+    assert rot <= 0.1 and trans <= 5.0
+    assert still.engine.estimate.version == 7
+    assert still.engine.estimate.epochs == [0] * 6
+
+
+def test_marginals_shrink_as_batches_add_information(still):
+    s = still.sigmas
+    assert all(b < a for a, b in itertools.pairwise(s)), s
+    assert s[-1] < 0.6 * s[0]
+
+
+def test_history_is_summarized_so_the_graph_stays_bounded(still):
+    # priors + the window's nonlinear batches + one summary: the same count once the window is full
+    counts = still.factor_counts
+    assert counts[3] == counts[-1], counts
+    assert still.engine.opt.window == 2
+
+
+def test_updates_after_the_bootstrap_are_cheap(still):
+    """Not a timing test (those live in benchmarks/): the first batch runs the batch solve, later
+    ones only associate and update, which should be far cheaper on any machine."""
+    secs = still.engine.batch_seconds
+    assert len(secs) == 7
+    assert np.median(secs[1:]) < 0.25 * secs[0]
+
+
+def test_knocked_camera_is_flagged_and_recovered(knocked):
+    events = knocked.engine.events
+    assert len(events) == 1, events
+    ev = events[0]
+    assert ev["type"] == "camera_moved" and ev["camera"] == "c3"
+    assert KNOCK_BATCH <= ev["batch"] <= KNOCK_BATCH + 1
+    assert knocked.engine.estimate.epochs == [0, 0, 0, 1, 0, 0]
+    # back within the core's accuracy within 3 batches of the knock, and until the end
+    for rot, trans in knocked.errors[KNOCK_BATCH + 2 :]:
+        assert rot <= 0.1 and trans <= 5.0
+    # before the knock the estimate was good too; the knock's ground truth differs by 2 deg
+    assert knocked.errors[KNOCK_BATCH - 1][0] <= 0.1
+
+
+def test_engine_rebuilt_from_record_files_matches_the_live_one(knocked, tmp_path):
+    paths = []
+    for rec in knocked.records:
+        p = tmp_path / f"batch-{rec.index:06d}.npz"
+        p.write_bytes(rec.to_bytes())
+        paths.append(p)
+    assert max(p.stat().st_size for p in paths) < 400_000  # compact: a few numbers per point
+    loaded = [BatchRecord.from_bytes(p.read_bytes(), str(p)) for p in paths]
+    rebuilt = Engine.replay(knocked.ids, knocked.K, 0, knocked.T_prior, loaded, EngineOptions())
+    live, again = knocked.engine.estimate, rebuilt.estimate
+    assert again.version == live.version and again.epochs == live.epochs
+    for a, b in zip(live.T_ref_cam, again.T_ref_cam, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-12)
+    for a, b in zip(live.cov, again.cov, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-15)
+    assert rebuilt.events == knocked.engine.events
+    # the rebuilt engine goes on like the live one: its next batch sees no change
+    frame = knocked.frames[-1]
+    rec = rebuilt.add_batch(knocked.batch(frame.depths))
+    assert rec.stats["events"] == [] and rec.index == len(knocked.records)
+
+
+def test_degenerate_batches_add_nothing_and_are_flagged(still):
+    """A camera with no depth, or with an empty depth map, adds no factors, is listed as
+    unconstrained, and its estimate does not drift; nothing is called a move."""
+    eng = Engine.replay(still.ids, still.K, 0, still.T_prior, still.records, EngineOptions())
+    before = eng.estimate
+    depths = dict(still.frames[-1].depths)
+    for blank in (None, np.zeros_like(depths["c2"])):
+        d = dict(depths)
+        d["c2"] = blank
+        rec = eng.add_batch(still.batch(d))
+        assert rec.stats["unconstrained"] == ["c2"]
+        assert rec.stats["events"] == []
+        assert not np.any((rec.source == 2) | (rec.target == 2))
+        after = eng.estimate
+        assert rotation_error_deg(before.T_ref_cam[2], after.T_ref_cam[2]) < 0.01
+        assert translation_error_mm(before.T_ref_cam[2], after.T_ref_cam[2]) < 0.5
+    # every camera blank: nothing at all, and the estimate stays put
+    prev = eng.estimate
+    rec = eng.add_batch(still.batch(dict.fromkeys(still.ids)))
+    assert rec.stats["points"] == 0 and sorted(rec.stats["unconstrained"]) == sorted(still.ids)
+    for a, b in zip(prev.T_ref_cam, eng.estimate.T_ref_cam, strict=True):
+        assert translation_error_mm(a, b) < 0.05
+
+
+def test_bad_batches_and_records_are_refused(still):
+    eng = Engine(still.ids, still.K, 0, still.T_prior)
+    wrong = rig_batch(still.ids[::-1], still.K, 0, [None] * 6)
+    with pytest.raises(EngineError, match="camera_ids"):
+        eng.add_batch(wrong)
+    with pytest.raises(EngineError, match=r"record\.index: expected 0, got 3"):
+        eng.apply(still.records[3])
+    with pytest.raises(EngineError, match="not a gmac-batch/1 file"):
+        BatchRecord.from_bytes(b"not a zip", "x.npz")
+    with pytest.raises(EngineError, match="cameras: expected at least 2"):
+        Engine(still.ids[:1], still.K[:1], 0, still.T_prior[:1])
+    with pytest.raises(EngineError, match="reference"):
+        Engine(still.ids, still.K, 9, still.T_prior)
