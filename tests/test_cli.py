@@ -575,3 +575,41 @@ def test_e2e_evaluate_json(seg_a_run: dict[str, Any]) -> None:
     assert 0 < report["mean_rot_deg"] < 3.0
     dd = report["depth_disagreement_mm"]
     assert 0 < dd["calibration"] < dd["ground_truth"]
+
+
+# --------------------------------------------------------------------------------------------
+# --stream: the incremental engine over a scene's frames
+
+
+def test_stream_writes_batch_stats_and_records(tmp_path: Path) -> None:
+    scene = make_rig(SyntheticOptions(kind="bar", n_frames=3, seed=7))
+    root = tmp_path / "scene"
+    write_scene(scene, root)
+    out = tmp_path / "cal.json"
+    records = tmp_path / "records"
+    assert main(["calibrate", str(root), "--stream", "--records", str(records), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["format"] == CALIBRATION_FORMAT
+    stats = doc["stats"]
+    assert stats["batches"] == 3 and stats["version"] == 3
+    assert len(stats["batch_seconds"]) == 3 and all(s > 0 for s in stats["batch_seconds"])
+    assert stats["events"] == []
+    assert sorted(p.name for p in records.iterdir()) == [f"batch-{k:06d}.npz" for k in range(3)]
+    assert scene.ground_truth is not None
+    est = {c: np.array(v["T_ref_cam"]) for c, v in doc["cameras"].items()}
+    errs = pose_errors(scene.ground_truth, est, scene.reference)
+    assert max(errs.rot_deg.values()) <= 0.1 and max(errs.trans_mm.values()) <= 5.0
+    assert all(v["sigma_trans_m"] > 0 for c, v in doc["cameras"].items() if c != scene.reference)
+
+
+def test_records_need_stream(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    root = write_valid(tmp_path)
+    assert main(["calibrate", str(root), "--records", str(tmp_path / "r")]) == 2
+    assert "--records: only with --stream" in capsys.readouterr().err
+
+
+def test_records_must_be_a_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    root = write_valid(tmp_path)
+    (tmp_path / "file").write_text("x")
+    assert main(["calibrate", str(root), "--stream", "--records", str(tmp_path / "file")]) == 2
+    assert "--records" in capsys.readouterr().err
