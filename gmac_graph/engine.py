@@ -7,11 +7,14 @@ One batch is one synchronized capture (one or more frames per camera). For each 
    each landing pixel is frozen as a local plane (:mod:`gmac_graph.factors.plane`), so a batch's
    measurements are a few numbers per point: a :class:`BatchRecord`, which serializes to a compact
    file and replays into an identical engine;
-2. tests the batch against the estimate before folding it in: a camera whose pairs stop agreeing
-   (their inlier share falls well under its recent level) is re-solved from the batch with the
-   others held; when that re-solve moves it and restores the agreement, the camera is *moved*: it
-   gets a new variable (an epoch; the old one keeps its history apart) and a ``camera_moved``
-   event. Otherwise its pairs are left out of this batch (a dynamic object, an occlusion);
+2. tests the batch against the estimate before folding it in: per camera, one robust Gauss-Newton
+   step over its pairs with the others held (:meth:`Engine.move_test`) says where this batch alone
+   wants it, and the step's chi-square how strongly. A camera far above its usual value (a knock,
+   a loose mount) is re-solved with the core's batch solve, the others held; when that moves it
+   and the batch agrees with the new pose, the camera is *moved*: it gets a new variable (an
+   epoch; the old one keeps its history apart) and a ``camera_moved`` event. Otherwise its pairs
+   are left out of this batch and it is listed as ``suspect``. Objects that move in the scene
+   are seen consistently by synchronized cameras and do not pull any camera away;
 3. updates iSAM2 and summarizes old batches: the batch that leaves the window of recent
    (nonlinear) batches is linearized at the current estimate and merged with the running summary
    into one ``LinearContainerFactor(HessianFactor)``. The graph therefore holds a bounded number
