@@ -41,7 +41,7 @@ from numpy.typing import NDArray
 
 from gmac_graph.depth import DepthStack
 from gmac_graph.factors.common import robust_unit
-from gmac_graph.factors.plane import PlaneMeasurement, plane_factor, plane_residual
+from gmac_graph.factors.plane import PlaneMeasurement, plane_factor
 from gmac_graph.factors.prior import gauge_prior_factor, pose_prior_factor
 from gmac_graph.geometry import (
     check_intrinsics,
@@ -53,7 +53,16 @@ from gmac_graph.geometry import (
     translation_error_mm,
 )
 from gmac_graph.options import SolveOptions
-from gmac_graph.planes import PairCheck, SourcePoints, associate_pair, sample_sources
+from gmac_graph.planes import (
+    NormalEquations,
+    PairCheck,
+    SourcePoints,
+    StepTerm,
+    associate_pair,
+    pair_normal_equations,
+    sample_sources,
+    solve_step,
+)
 from gmac_graph.solve import RigBatch, sigmas_from_cov, solve_batch
 
 FloatArray = NDArray[np.float64]
@@ -190,10 +199,6 @@ class Estimate:
         return sigmas_from_cov(self.cov[c])
 
 
-def _parts(T: FloatArray) -> tuple[FloatArray, FloatArray]:
-    return T[:3, :3], T[:3, 3]
-
-
 def _pair_name(i: int, j: int) -> str:
     return f"{i}-{j}"
 
@@ -310,9 +315,11 @@ class Engine:
         else:
             self._recent.clear()
         record = self._record(batch, t, checks, epochs, new_values, priors, suspect, events, stats)
+        t_apply = time.perf_counter()
         self.apply(record)
         seconds = time.perf_counter() - t0
         record.stats["seconds"] = seconds
+        record.stats["seconds_update"] = time.perf_counter() - t_apply  # iSAM2, summary, marginals
         self.batch_seconds[-1] = seconds
         return record
 
@@ -383,38 +390,38 @@ class Engine:
                     out[(i, j)] = inl / cand
         return out
 
+    def _normal_equations(
+        self, checks: dict[tuple[int, int], PairCheck], T: list[FloatArray]
+    ) -> dict[tuple[int, int], NormalEquations]:
+        k = self.opt.solve.noise.huber_k
+        return {
+            (i, j): pair_normal_equations(StepTerm(chk.points, self.K[j], T[i], T[j], True, chk.scale), k)
+            for (i, j), chk in checks.items()
+            if chk.points is not None
+        }
+
+    @staticmethod
+    def _step_of(
+        normal: dict[tuple[int, int], NormalEquations], c: int, exclude: set[int]
+    ) -> tuple[float, FloatArray]:
+        H = np.zeros((6, 6))
+        g = np.zeros(6)
+        for (i, j), (H_s, g_s, H_t, g_t) in normal.items():
+            if c not in (i, j) or i in exclude or j in exclude:
+                continue
+            H += H_s if i == c else H_t
+            g += g_s if i == c else g_t
+        delta, chi2 = solve_step(H, g)
+        return chi2, delta
+
     def move_test(
         self, checks: dict[tuple[int, int], PairCheck], T: list[FloatArray], c: int, exclude: set[int]
     ) -> tuple[float, FloatArray]:
         """What this batch alone says about camera ``c`` with the others held at ``T``: one robust
         Gauss-Newton step ``delta`` (6, [rot, trans]) over c's pairs and its chi-square
         ``delta^T H delta`` (large when the batch wants c somewhere else)."""
-        H = np.zeros((6, 6))
-        g = np.zeros(6)
-        k = self.opt.solve.noise.huber_k
-        for (i, j), chk in checks.items():
-            p = chk.points
-            if p is None or c not in (i, j) or i in exclude or j in exclude:
-                continue
-            m = PlaneMeasurement(
-                X=p.X,
-                source=np.zeros(len(p.X), dtype=np.int64),
-                uv0=p.uv0,
-                z0=p.z0,
-                grad=p.grad,
-                inv_sigma=p.inv_sigma,
-                K_j=self.K[j],
-            )
-            r, J_s, J_t = plane_residual([_parts(T[i])], _parts(T[j]), m, True)
-            assert J_s is not None and J_t is not None
-            J = J_s if i == c else J_t
-            w = np.minimum(1.0, k * max(chk.scale, 1.0) / np.maximum(np.abs(r), 1e-12))
-            H += (J * w[:, None]).T @ J
-            g += J.T @ (w * r)
-        if not np.any(H):
-            return 0.0, np.zeros(6)
-        delta = np.asarray(-np.linalg.solve(H + 1e-9 * np.eye(6), g), dtype=np.float64)
-        return float(delta @ H @ delta), delta
+        mine = {p: chk for p, chk in checks.items() if c in p}
+        return self._step_of(self._normal_equations(mine, T), c, exclude)
 
     def _threshold(self, c: int) -> float:
         """The move test's limit for camera ``c``: well above what its recent batches gave."""
@@ -429,8 +436,9 @@ class Engine:
         all its pairs, a neighbour only the one it shares with it: the worst camera (relative to
         its limit) is taken first and its pairs set aside before the rest are judged again."""
         flagged: list[int] = []
+        normal = self._normal_equations(checks, T)
         while True:
-            tests = [self.move_test(checks, T, c, set(flagged))[0] for c in range(self.n)]
+            tests = [self._step_of(normal, c, set(flagged))[0] for c in range(self.n)]
             free = [c for c in range(self.n) if c not in flagged]
             worst = max(free, key=lambda c: tests[c] / self._threshold(c))
             if tests[worst] <= self._threshold(worst):

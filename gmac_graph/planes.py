@@ -10,10 +10,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.geometry import backproject, project
+from gmac_graph.factors.plane import PlaneMeasurement, plane_residual
+from gmac_graph.geometry import backproject, matrix_from_pose, pose_from_matrix, project
 from gmac_graph.options import NoiseOptions
 
 FloatArray = NDArray[np.float64]
@@ -37,18 +39,22 @@ def fit_planes(depth: FloatArray, frame: IntArray, centre: IntArray, radius: int
     _, H, W = depth.shape
     d = np.arange(-radius, radius + 1)
     dv, du = (g.ravel() for g in np.meshgrid(d, d, indexing="ij"))
-    u = centre[:, 0:1] + du[None, :]
-    v = centre[:, 1:2] + dv[None, :]
     inside = (centre[:, 0] >= radius) & (centre[:, 0] < W - radius)
     inside &= (centre[:, 1] >= radius) & (centre[:, 1] < H - radius)
-    vals = depth[frame[:, None], np.clip(v, 0, H - 1), np.clip(u, 0, W - 1)]
+    # one flat gather: the window's offsets added to each centre's linear index
+    base = (frame * H + np.clip(centre[:, 1], radius, H - 1 - radius)) * W
+    base += np.clip(centre[:, 0], radius, W - 1 - radius)
+    vals = depth.reshape(-1)[base[:, None] + (dv * W + du)[None, :]]
     valid = inside & np.all(vals > 0, axis=1)
+    n = float(len(du))
     s2 = float(np.sum(du.astype(np.float64) ** 2))
     a = vals.mean(axis=1)
     b = vals @ du / s2
     c = vals @ dv / s2
-    fit = a[:, None] + b[:, None] * du[None, :] + c[:, None] * dv[None, :]
-    rms = np.sqrt(np.mean((vals - fit) ** 2, axis=1))
+    # 1, du and dv are orthogonal over the window: the residual energy follows without the fit
+    centred = vals - a[:, None]
+    ms = np.einsum("nk,nk->n", centred, centred) / n - (b**2 + c**2) * s2 / n
+    rms = np.sqrt(np.maximum(ms, 0.0))
     return PlaneFit(a=a, slope=np.stack([b, c], axis=1), rms=rms, valid=valid)
 
 
@@ -182,3 +188,117 @@ def associate_pair(
         raw_m=raw[ok],
     )
     return PairCheck(candidates=n_cand, inliers=n_in, points=pts, scale=scale)
+
+
+@dataclass(frozen=True)
+class StepTerm:
+    """One ordered pair's points in a one-camera Gauss-Newton step: the moving camera is the
+    pair's source (``moving_source``) or its target."""
+
+    points: PairPoints
+    K_j: FloatArray
+    T_ref_i: FloatArray
+    T_ref_j: FloatArray
+    moving_source: bool
+    scale: float  # the Huber threshold's scale (robust spread of the pair, >= 1)
+
+
+NormalEquations = tuple[FloatArray, FloatArray, FloatArray, FloatArray]
+
+
+def pair_normal_equations(term: StepTerm, huber_k: float) -> NormalEquations:
+    """A pair's robust Gauss-Newton normal equations ``(H_source, g_source, H_target, g_target)``
+    for moving its source or its target alone (``moving_source`` is ignored here)."""
+    p = term.points
+    m = PlaneMeasurement(
+        X=p.X,
+        source=np.zeros(len(p.X), dtype=np.int64),
+        uv0=p.uv0,
+        z0=p.z0,
+        grad=p.grad,
+        inv_sigma=p.inv_sigma,
+        K_j=term.K_j,
+    )
+    Ti, Tj = term.T_ref_i, term.T_ref_j
+    r, J_s, J_t = plane_residual([(Ti[:3, :3], Ti[:3, 3])], (Tj[:3, :3], Tj[:3, 3]), m, True)
+    assert J_s is not None and J_t is not None
+    w = np.minimum(1.0, huber_k * max(term.scale, 1.0) / np.maximum(np.abs(r), 1e-12))
+    wr = w * r
+    return (J_s * w[:, None]).T @ J_s, J_s.T @ wr, (J_t * w[:, None]).T @ J_t, J_t.T @ wr
+
+
+def solve_step(H: FloatArray, g: FloatArray) -> tuple[FloatArray, float]:
+    """``delta = -H^-1 g`` and its chi-square ``delta^T H delta`` (zero without information)."""
+    if not np.any(H):
+        return np.zeros(6), 0.0
+    delta = np.asarray(-np.linalg.solve(H + 1e-9 * np.eye(6), g), dtype=np.float64)
+    return delta, float(delta @ H @ delta)
+
+
+def pose_step(terms: list[StepTerm], huber_k: float) -> tuple[FloatArray, FloatArray, float]:
+    """One robust Gauss-Newton step for one camera against fixed others, over the plane
+    residuals of ``terms``: ``(delta (6, [rot, trans], right perturbation), H (6x6), chi2)`` with
+    ``chi2 = delta^T H delta``. ``delta`` is zero and ``H`` zero without points."""
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    for term in terms:
+        H_s, g_s, H_t, g_t = pair_normal_equations(term, huber_k)
+        H += H_s if term.moving_source else H_t
+        g += g_s if term.moving_source else g_t
+    delta, chi2 = solve_step(H, g)
+    return delta, H, chi2
+
+
+@dataclass(frozen=True)
+class Registration:
+    """A pair's relative pose from depth alone (point-to-plane ICP over local planes)."""
+
+    T_j_i: FloatArray  # maps points of i into j
+    share: float  # inliers / candidates at the result
+    candidates: int
+    H: FloatArray  # (6, 6) information of T_j_i (right perturbation, [rot, trans])
+    iterations: int
+
+
+# (loose gate in metres, iterations): wide first, to pull in from a rough start
+ICP_SCHEDULE: tuple[tuple[float, int], ...] = ((0.30, 8), (0.10, 6), (0.04, 6))
+
+
+def register_pair(
+    src: SourcePoints,
+    depth_j: FloatArray,
+    K_j: FloatArray,
+    T_j_i: FloatArray,
+    noise: NoiseOptions,
+    radius: int = 3,
+    schedule: tuple[tuple[float, int], ...] = ICP_SCHEDULE,
+    min_points: int = 30,
+) -> Registration | None:
+    """Refine ``T_j_i`` so that i's points lie on j's depth (robust Gauss-Newton on the plane
+    residual, re-associating every iteration, the gate narrowing as in ``schedule``). None when
+    the pair loses its overlap on the way."""
+    T = np.asarray(T_j_i, dtype=np.float64)
+    eye = np.eye(4)
+    iterations = 0
+    chk: PairCheck | None = None
+    H = np.zeros((6, 6))
+    for gate_m, n_it in schedule:
+        for _ in range(n_it):
+            chk = associate_pair(src, T, depth_j, K_j, radius, noise, gate_m, 4.0, 3.0, 2000, min_points)
+            if chk.points is None:
+                return None
+            delta, H, _chi2 = pose_step([StepTerm(chk.points, K_j, T, eye, True, chk.scale)], noise.huber_k)
+            T = matrix_from_pose(pose_from_matrix(T).compose(gtsam.Pose3.Expmap(delta)))
+            iterations += 1
+            if np.linalg.norm(delta[:3]) < 1e-5 and np.linalg.norm(delta[3:]) < 1e-5:
+                break
+    final = associate_pair(src, T, depth_j, K_j, radius, noise, schedule[-1][0], 4.0, 3.0, 2000, min_points)
+    if final.points is None or final.candidates == 0:
+        return None
+    return Registration(
+        T_j_i=T,
+        share=final.inliers / final.candidates,
+        candidates=final.candidates,
+        H=H,
+        iterations=iterations,
+    )

@@ -33,7 +33,7 @@ def test_fit_planes_recovers_a_plane_and_marks_edges_and_holes():
     fit = fit_planes(D[None], np.zeros(len(centre), dtype=np.int64), centre, radius=3)
     np.testing.assert_allclose(fit.a[0], D[60, 50], atol=1e-12)
     np.testing.assert_allclose(fit.slope[0], [0.004, -0.003], atol=1e-12)
-    assert fit.rms[0] < 1e-12 and fit.rms[4] < 1e-12
+    assert fit.rms[0] < 1e-6 and fit.rms[4] < 1e-6
     assert fit.rms[1] > 0.05  # the window straddles the step
     assert list(fit.valid) == [True, True, False, False, True]  # hole; window leaves the image
     clean = clean_surface(fit, 150.0, NoiseOptions())
@@ -43,7 +43,7 @@ def test_fit_planes_recovers_a_plane_and_marks_edges_and_holes():
 def test_clean_surface_rejects_grazing_planes():
     steep = tilted_plane(b=0.2)  # 0.2 m per pixel at 2 m, 150 px focal: slope 15, grazing
     fit = fit_planes(steep[None], np.zeros(1, dtype=np.int64), np.array([[80, 60]]), radius=3)
-    assert fit.valid[0] and fit.rms[0] < 1e-9
+    assert fit.valid[0] and fit.rms[0] < 1e-6
     assert not clean_surface(fit, 150.0, NoiseOptions())[0]
 
 

@@ -1,0 +1,135 @@
+"""Similarity alignment of pose sets (Umeyama) and the metric scale of a non-metric prior
+against sensor depth."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from gmac_graph.geometry import invert
+from gmac_graph.options import NoiseOptions
+from gmac_graph.planes import associate_pair, sample_sources
+from gmac_graph.solve import RigBatch
+
+FloatArray = NDArray[np.float64]
+
+
+def umeyama(
+    src: FloatArray, dst: FloatArray, with_scale: bool = True
+) -> tuple[float, FloatArray, FloatArray]:
+    """``(s, R, t)`` minimizing ``sum |dst - (s R src + t)|^2`` over points (N, 3), N >= 3 (or
+    N >= 2 without scale, which then leaves the rotation about their line free)."""
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < 2:
+        raise ValueError(f"umeyama: expected two (N, 3) arrays with N >= 2, got {src.shape} and {dst.shape}")
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    U, d, Vt = np.linalg.svd(cov)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1.0
+    R = U @ S @ Vt
+    var_s = float(np.mean(np.sum(xs**2, axis=1)))
+    s = float(np.trace(np.diag(d) @ S) / var_s) if with_scale and var_s > 0 else 1.0
+    t = mu_d - s * R @ mu_s
+    return s, R, t
+
+
+def align_poses(
+    T_src: list[FloatArray], T_dst: list[FloatArray], with_scale: bool = True
+) -> tuple[float, FloatArray]:
+    """The similarity ``(s, T)`` taking pose set ``T_src`` (camera-to-frame) onto ``T_dst``:
+    camera centres by Umeyama; with fewer than 3 cameras (or centres all in one spot) rotation
+    from the mean of the relative rotations. Apply with :func:`apply_similarity`."""
+    C_src = np.array([T[:3, 3] for T in T_src])
+    C_dst = np.array([T[:3, 3] for T in T_dst])
+    spread = np.linalg.norm(C_src - C_src.mean(axis=0), axis=1).max() if len(C_src) else 0.0
+    if len(T_src) >= 3 and spread > 1e-9:
+        s, R, t = umeyama(C_src, C_dst, with_scale)
+    else:
+        M = np.sum([Td[:3, :3] @ Ts[:3, :3].T for Ts, Td in zip(T_src, T_dst, strict=True)], axis=0)
+        U, _d, Vt = np.linalg.svd(M)
+        R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+        s = 1.0
+        if with_scale and len(T_src) >= 2 and spread > 1e-9:
+            d_src = np.linalg.norm(C_src[1] - C_src[0])
+            s = float(np.linalg.norm(C_dst[1] - C_dst[0]) / d_src)
+        t = np.mean(C_dst - s * (C_src @ R.T), axis=0)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t
+    return s, T
+
+
+def apply_similarity(s: float, T: FloatArray, poses: list[FloatArray]) -> list[FloatArray]:
+    """Map camera-to-frame poses through ``x -> s R x + t`` (rotations unscaled)."""
+    out = []
+    for P in poses:
+        Q = np.eye(4)
+        Q[:3, :3] = T[:3, :3] @ P[:3, :3]
+        Q[:3, 3] = s * T[:3, :3] @ P[:3, 3] + T[:3, 3]
+        out.append(Q)
+    return out
+
+
+def rescale(poses: list[FloatArray], scale: float, reference: int) -> list[FloatArray]:
+    """Scale every translation relative to the reference camera by ``scale``."""
+    T_ref = invert(poses[reference])
+    out = []
+    for P in poses:
+        Q = T_ref @ P
+        Q[:3, 3] *= scale
+        out.append(Q)
+    return out
+
+
+def metric_scale(
+    batch: RigBatch,
+    T_ref_cam: list[FloatArray],
+    noise: NoiseOptions,
+    lo: float = 0.05,
+    hi: float = 20.0,
+    source_points: int = 300,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """The scale that makes non-metric poses agree best with metric sensor depth: the share of
+    points that land on the other cameras' depth within 3 sigmas, searched over a log grid in
+    ``[lo, hi]`` then refined. Returns ``(scale, share at it)``; ``(nan, 0)`` without two cameras
+    with depth."""
+    rng = np.random.default_rng(seed)
+    cams = [c for c, d in enumerate(batch.depths) if d is not None]
+    if len(cams) < 2:
+        return float("nan"), 0.0
+    sources = {}
+    for c in cams:
+        stack = batch.depths[c]
+        assert stack is not None
+        sources[c] = sample_sources(stack.raw, batch.K[c], source_points, 3, noise, rng)
+
+    def share(scale: float) -> float:
+        T = rescale(T_ref_cam, scale, batch.reference)
+        cand = inl = 0
+        for i in cams:
+            for j in cams:
+                if i == j:
+                    continue
+                stack = batch.depths[j]
+                assert stack is not None
+                chk = associate_pair(
+                    sources[i], invert(T[j]) @ T[i], stack.raw, batch.K[j], 3, noise, 0.5, 4.0, 3.0, 10, 1
+                )
+                cand += chk.candidates
+                inl += chk.inliers
+        # points that leave every other view count against a scale too (a share of all sources)
+        total = sum(len(s.X) for s in sources.values()) * (len(cams) - 1)
+        return inl / max(total, 1) + 1e-3 * cand / max(total, 1)
+
+    grid = np.geomspace(lo, hi, 41)
+    scores = [share(float(s)) for s in grid]
+    k = int(np.argmax(scores))
+    fine = np.geomspace(grid[max(k - 1, 0)], grid[min(k + 1, len(grid) - 1)], 21)
+    fine_scores = [share(float(s)) for s in fine]
+    m = int(np.argmax(fine_scores))
+    return float(fine[m]), float(fine_scores[m])
