@@ -28,9 +28,18 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.geometry import backproject, invert, matrix_from_pose, pose_from_matrix
+from gmac_graph.depth import DepthStack
+from gmac_graph.geometry import (
+    backproject,
+    invert,
+    matrix_from_pose,
+    pose_from_matrix,
+    project,
+    rotation_error_deg,
+    translation_error_mm,
+)
 from gmac_graph.options import NoiseOptions
-from gmac_graph.planes import SourcePoints, register_pair, sample_sources
+from gmac_graph.planes import ICP_SCHEDULE, SourcePoints, register_pair, sample_sources
 from gmac_graph.priors.base import PriorEstimate
 from gmac_graph.solve import RigBatch, sigmas_from_cov
 
@@ -40,6 +49,7 @@ FloatArray = NDArray[np.float64]
 @dataclass(frozen=True)
 class FeaturesOptions:
     detector: str = "sift"  # "sift" or "orb"
+    max_frames: int = 1  # frames of the batch used (the first ones): one capture is enough
     max_features: int = 2000
     contrast_threshold: float = 0.02  # SIFT: low, for weakly textured scenes
     ratio: float = 0.85
@@ -50,7 +60,9 @@ class FeaturesOptions:
     icp_points: int = 500  # per camera and frame
     min_share: float = 0.6  # depth agreement an edge needs after ICP
     min_candidates: int = 150  # landing points an edge needs after ICP
-    try_identity: bool = True  # pairs without a PnP pose: ICP from the identity too
+    try_identity: bool = False  # pairs without a PnP pose: ICP from the identity too (rarely
+    # right: on plane-dominated scenes ICP settles where the big planes agree)
+    min_ncc: float = 0.1  # band-passed image correlation an edge needs at its pose
     noise: NoiseOptions = field(default_factory=NoiseOptions)
     seed: int = 0
 
@@ -146,8 +158,45 @@ class FeaturesPrior:
 
     # ----- the estimate -------------------------------------------------------------------------
 
+    def _gray(self, batch: RigBatch, c: int) -> list[FloatArray] | None:
+        if c not in self._gray_cache:
+            imgs = batch.images[c]
+            self._gray_cache[c] = None if imgs is None else [_band_pass(im) for im in imgs]
+        return self._gray_cache[c]
+
+    def _photometric(self, batch: RigBatch, i: int, j: int, src: SourcePoints, T_j_i: FloatArray) -> float:
+        """Correlation of the images at i's points and where they land in j: near 1 when the
+        pose is right, near 0 when depth agrees only because the surfaces are alike."""
+        gi, gj = self._gray(batch, i), self._gray(batch, j)
+        if gi is None or gj is None:
+            return 1.0  # nothing to check with
+        p = src.X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
+        uv = project(batch.K[j], np.where(p[:, 2:3] > 0.05, p, 1.0))
+        H, W = gj[0].shape
+        ok = (p[:, 2] > 0.05) & (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1)
+        if ok.sum() < 30:
+            return 0.0
+        stack_j = batch.depths[j]
+        assert stack_j is not None
+        c = np.round(uv[ok]).astype(np.int64)
+        z_j = stack_j.raw[src.frame[ok], c[:, 1], c[:, 0]]
+        agree = np.abs(z_j - p[ok, 2]) < 3.0 * self.opt.noise.depth_sigma(p[ok, 2]) + 0.01
+        if agree.sum() < 30:
+            return 0.0
+        ui = src.uv[ok][agree].astype(np.int64)
+        f = src.frame[ok][agree]
+        a = np.array([gi[ff][v, u] for ff, (u, v) in zip(f, ui, strict=True)])
+        b = np.array([gj[ff][v, u] for ff, (u, v) in zip(f, c[agree], strict=True)])
+        if a.std() < 1e-6 or b.std() < 1e-6:
+            return 0.0
+        return float(np.corrcoef(a, b)[0, 1])
+
     def estimate(self, batch: RigBatch) -> PriorEstimate:
         t0 = time.perf_counter()
+        if batch.n_frames > self.opt.max_frames:
+            batch = _first_frames(batch, self.opt.max_frames)
+        self._gray_cache: dict[int, list[FloatArray] | None] = {}
+        self.checked: list[dict[str, Any]] = []  # every candidate that passed the depth check
         n = len(batch.camera_ids)
         feats: list[list[tuple[FloatArray, NDArray[Any] | None]] | None] = []
         for imgs in batch.images:
@@ -226,12 +275,28 @@ class FeaturesPrior:
             return Edge(i, j, T, float(n_inl), *_pnp_sigmas(n_inl), how)
         if self.opt.try_identity and not candidates:
             candidates.append((np.eye(4), 0, "icp"))
+        # both directions usually agree: refine the second only when it is another pose
+        if len(candidates) == 2 and _close(candidates[0][0], candidates[1][0]):
+            candidates = [max(candidates, key=lambda c: c[1])]
         best: tuple[float, Edge] | None = None
         for T0, n_inl, how in candidates:
-            reg = register_pair(si, stack_j.raw, batch.K[j], T0, self.opt.noise)
+            schedule = ICP_SCHEDULE if how == "icp" else ICP_FROM_PNP
+            reg = register_pair(si, stack_j.raw, batch.K[j], T0, self.opt.noise, schedule=schedule)
             if reg is None or reg.share < self.opt.min_share or reg.candidates < self.opt.min_candidates:
                 continue
-            score = reg.share * reg.candidates
+            ncc = self._photometric(batch, i, j, si, reg.T_j_i)
+            self.checked.append(
+                {
+                    "pair": [batch.camera_ids[i], batch.camera_ids[j]],
+                    "from": how,
+                    "depth_share": round(reg.share, 3),
+                    "ncc": round(ncc, 3),
+                    "T_j_i": reg.T_j_i,
+                }
+            )
+            if ncc < self.opt.min_ncc:
+                continue
+            score = ncc
             if best is None or score > best[0]:
                 cov = np.asarray(np.linalg.inv(reg.H + 1e-9 * np.eye(6)), dtype=np.float64)
                 rot, trans = sigmas_from_cov(cov)
@@ -304,6 +369,14 @@ class FeaturesPrior:
         return out, covs, unplaced
 
 
+# a PnP pose is within a few centimetres: a short, narrow ICP
+ICP_FROM_PNP: tuple[tuple[float, int], ...] = ((0.10, 4), (0.04, 4))
+
+
+def _close(T_a: FloatArray, T_b: FloatArray) -> bool:
+    return rotation_error_deg(T_a, T_b) < 0.5 and translation_error_mm(T_a, T_b) < 10.0
+
+
 def _passes(m: Any, ratio: float) -> bool:
     return len(m) == 2 and m[0].distance < ratio * m[1].distance
 
@@ -312,3 +385,23 @@ def _pnp_sigmas(n_inliers: int) -> tuple[float, float]:
     """A PnP pose's sigma from its inlier count alone (about 1 deg / 5 cm at 30 inliers)."""
     k = np.sqrt(30.0 / max(n_inliers, 1))
     return float(1.0 * k), float(0.05 * k)
+
+
+def _band_pass(image: NDArray[np.uint8]) -> FloatArray:
+    """Texture at a few pixels' scale (a difference of Gaussians): shading and exposure drop out."""
+    gray = (image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)).astype(np.float32)
+    out: FloatArray = (cv2.GaussianBlur(gray, (0, 0), 1.0) - cv2.GaussianBlur(gray, (0, 0), 4.0)).astype(
+        np.float64
+    )
+    return out
+
+
+def _first_frames(batch: RigBatch, k: int) -> RigBatch:
+    return RigBatch(
+        camera_ids=batch.camera_ids,
+        K=batch.K,
+        reference=batch.reference,
+        depths=[None if d is None else DepthStack(raw=d.raw[:k]) for d in batch.depths],
+        images=[None if im is None else im[:k] for im in batch.images],
+        n_frames=k,
+    )
