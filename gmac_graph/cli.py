@@ -14,10 +14,11 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from gmac_graph.engine import EngineOptions
+from gmac_graph.engine import EngineError, EngineOptions
 from gmac_graph.metrics import depth_disagreement, pose_errors
 from gmac_graph.options import NoiseOptions, SolveOptions
 from gmac_graph.pipeline import PRIOR_SOURCES, calibrate_scene, calibrate_stream
+from gmac_graph.priors import PriorError
 from gmac_graph.scene import SceneError, load_scene, read_calibration, write_scene
 from gmac_graph.solve import batch_from_scene
 
@@ -72,15 +73,20 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     scene = load_scene(args.scene_dir)
     if args.out and not Path(args.out).absolute().parent.is_dir():
         raise UsageError(f"--out: {args.out}: expected a file in an existing folder")
+    checkpoint = Path(args.backbone_checkpoint) if args.backbone_checkpoint else None
+    if checkpoint is not None and args.prior not in ("vggt", "mapanything"):
+        raise UsageError("--backbone-checkpoint: only with --prior vggt or --prior mapanything")
     if args.records and not args.stream:
         raise UsageError("--records: only with --stream")
     if args.stream:
         records = Path(args.records) if args.records else None
         if records is not None and records.exists() and not records.is_dir():
             raise UsageError(f"--records: {records}: expected a folder")
-        calib = calibrate_stream(scene, EngineOptions(solve=_options(args)), args.prior, records)
+        calib = calibrate_stream(
+            scene, EngineOptions(solve=_options(args)), args.prior, records, checkpoint, args.device
+        )
     else:
-        calib = calibrate_scene(scene, _options(args), prior=args.prior)
+        calib = calibrate_scene(scene, _options(args), args.prior, checkpoint, args.device)
     text = json.dumps(_finite(calib.to_json()), indent=1, default=_json_default)
     if args.out:
         try:
@@ -157,7 +163,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             write_scene(make_rig(SyntheticOptions(kind=kind, seed=args.seed)), scene_dir)
             scene = load_scene(scene_dir)
             assert scene.priors is not None and scene.ground_truth is not None
-            calib = calibrate_scene(scene, SolveOptions(seed=args.seed))
+            calib = calibrate_scene(scene, SolveOptions(seed=args.seed), prior="scene")
             before = pose_errors(scene.ground_truth, scene.priors, scene.reference)
             after = pose_errors(scene.ground_truth, calib.poses(), scene.reference)
             print(
@@ -180,8 +186,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     c.add_argument("scene_dir")
     c.add_argument(
-        "--prior", choices=PRIOR_SOURCES, default="scene", help="where the initial poses come from"
+        "--prior",
+        choices=PRIOR_SOURCES,
+        default="features",
+        help="where the initial poses come from: features (default; no weights), scene (the scene's "
+        "'priors'), vggt or mapanything (a network from --backbone-checkpoint)",
     )
+    c.add_argument("--backbone-checkpoint", default=None, help="local checkpoint of the network prior")
+    c.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where the network prior runs")
     c.add_argument("--no-rc", action="store_true", help="drop the reprojection-depth factors")
     c.add_argument("--no-mc", action="store_true", help="drop the multi-view cycle factors")
     c.add_argument("--no-kp", action="store_true", help="drop the keypoint factors")
@@ -232,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         code: int = args.func(args)
         return code
-    except (SceneError, UsageError) as exc:
+    except (SceneError, UsageError, PriorError, EngineError) as exc:
         print(f"gmac {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -2,28 +2,58 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from gmac_graph.engine import Engine, EngineOptions
-from gmac_graph.options import SolveOptions
-from gmac_graph.scene import Calibration, CameraEstimate, Scene, SceneError
-from gmac_graph.solve import SolveResult, batch_from_scene, sigmas_from_cov, solve_batch
+from gmac_graph.options import NoiseOptions, SolveOptions
+from gmac_graph.priors import PRIOR_KINDS, PriorEstimate, make_prior, to_metric
+from gmac_graph.scene import Calibration, CameraEstimate, Scene
+from gmac_graph.solve import RigBatch, SolveResult, batch_from_scene, sigmas_from_cov, solve_batch
 
-PRIOR_SOURCES = ("scene",)
+PRIOR_SOURCES = PRIOR_KINDS
+
+
+def initial_estimate(
+    scene: Scene,
+    batch: RigBatch,
+    prior: str,
+    checkpoint: Path | None = None,
+    device: str = "cpu",
+    noise: NoiseOptions | None = None,
+) -> PriorEstimate:
+    """The chosen provider's initial poses for ``batch`` (never the ground truth), brought to
+    metric scale against sensor depth when the provider's scale is not metric."""
+    provider = make_prior(prior, scene_priors=scene.priors, checkpoint=checkpoint, device=device)
+    t0 = time.perf_counter()
+    est = to_metric(provider.estimate(batch), batch, noise)
+    est.stats["seconds_total"] = time.perf_counter() - t0
+    return est
 
 
 def initial_poses(scene: Scene, prior: str) -> list[np.ndarray]:
-    """Initial ``T_ref_cam`` per camera from the chosen prior source (never the ground truth)."""
-    if prior != "scene":
-        raise SceneError(f"--prior: expected one of {', '.join(PRIOR_SOURCES)}, got {prior!r}")
-    if not scene.priors:
-        raise SceneError("priors: the scene has no 'priors' (expected {cam_id: T_ref_cam} for --prior scene)")
-    missing = [c for c in scene.camera_ids if c not in scene.priors and c != scene.reference]
-    if missing:
-        raise SceneError(f"priors: no prior for camera(s) {', '.join(missing)} (expected one per camera)")
-    return [scene.priors.get(c, np.eye(4)) for c in scene.camera_ids]
+    """Initial ``T_ref_cam`` per camera from the chosen prior source (all of the scene's frames)."""
+    return initial_estimate(scene, batch_from_scene(scene, SolveOptions()), prior).T_ref_cam
+
+
+def prior_stats(scene: Scene, prior: str, est: PriorEstimate) -> dict[str, Any]:
+    """What the calibration's ``stats.prior`` says about the initial poses."""
+    ids = scene.camera_ids
+    out: dict[str, Any] = {
+        "source": prior,
+        "metric": est.metric,
+        "seconds": est.stats.get("seconds_total"),
+        "unplaced": [cid for cid, ok in zip(ids, est.placed, strict=True) if not ok],
+        "sigma_rot_deg": dict(zip(ids, est.sigma_rot_deg, strict=True)),
+        "sigma_trans_m": dict(zip(ids, est.sigma_trans_m, strict=True)),
+    }
+    for key in ("edges", "tried", "metric_scale", "kept_parameters", "total_parameters"):
+        if key in est.stats:
+            out[key] = est.stats[key]
+    return out
 
 
 def calibration_from_result(scene: Scene, result: SolveResult, prior_source: str) -> Calibration:
@@ -34,24 +64,36 @@ def calibration_from_result(scene: Scene, result: SolveResult, prior_source: str
     return Calibration(reference=scene.reference, cameras=cams, prior_source=prior_source, stats=result.stats)
 
 
-def calibrate_scene(scene: Scene, options: SolveOptions | None = None, prior: str = "scene") -> Calibration:
-    """Batch-solve all of a scene's frames from the chosen prior."""
+def calibrate_scene(
+    scene: Scene,
+    options: SolveOptions | None = None,
+    prior: str = "features",
+    checkpoint: Path | None = None,
+    device: str = "cpu",
+) -> Calibration:
+    """Batch-solve all of a scene's frames from the chosen prior (see :mod:`gmac_graph.priors`)."""
     opt = options or SolveOptions()
-    T_init = initial_poses(scene, prior)
-    result = solve_batch(batch_from_scene(scene, opt), T_init, opt)
+    batch = batch_from_scene(scene, opt)
+    est = initial_estimate(scene, batch, prior, checkpoint, device, opt.noise)
+    result = solve_batch(batch, est.T_ref_cam, opt)
+    result.stats["prior"] = prior_stats(scene, prior, est)
     return calibration_from_result(scene, result, prior)
 
 
 def calibrate_stream(
     scene: Scene,
     options: EngineOptions | None = None,
-    prior: str = "scene",
+    prior: str = "features",
     records_dir: Path | None = None,
+    checkpoint: Path | None = None,
+    device: str = "cpu",
 ) -> Calibration:
-    """Feed a scene's frames one batch at a time through the incremental engine. With
-    ``records_dir``, each batch's measurements are written there as ``batch-NNNNNN.npz``."""
+    """Feed a scene's frames one batch at a time through the incremental engine, from the chosen
+    prior on the first batch. With ``records_dir``, each batch's measurements are written there as
+    ``batch-NNNNNN.npz``."""
     opt = options or EngineOptions()
-    T_init = initial_poses(scene, prior)
+    start = initial_estimate(scene, batch_from_scene(scene, opt.solve, frames=[0]), prior, checkpoint, device)
+    T_init = start.T_ref_cam
     ids = scene.camera_ids
     engine = Engine(ids, [c.K for c in scene.cameras], ids.index(scene.reference), T_init, opt)
     if records_dir is not None:
@@ -80,5 +122,6 @@ def calibrate_stream(
         "points": [r.stats["points"] for r in records],
         "unconstrained": [r.stats["unconstrained"] for r in records],
         "seconds": float(sum(engine.batch_seconds)),
+        "prior": prior_stats(scene, prior, start),
     }
     return Calibration(reference=scene.reference, cameras=cams, prior_source=prior, stats=stats)

@@ -160,7 +160,7 @@ def test_unknown_camera_in_priors(tmp_path: Path, capsys: pytest.CaptureFixture[
 def test_prior_missing_for_a_camera(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     root = write_valid(tmp_path)
     edit_json(root / "scene.json", lambda d: d["priors"].pop("c2"))
-    msg = one_error_line(capsys, "calibrate", root)
+    msg = one_error_line(capsys, "calibrate", root, "--prior", "scene")
     assert "priors" in msg and "c2" in msg
 
 
@@ -284,8 +284,11 @@ def test_no_priors_with_prior_scene(tmp_path: Path, capsys: pytest.CaptureFixtur
     edit_json(root / "scene.json", lambda d: d.pop("priors"))
     msg = one_error_line(capsys, "calibrate", root, "--prior", "scene")
     assert "priors" in msg and "--prior scene" in msg
-    # the default prior source is the scene too
-    assert one_error_line(capsys, "calibrate", root) == msg
+    # the default prior (features) needs none
+    out = tmp_path / "cal.json"
+    assert main(["calibrate", str(root), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["prior_source"] == "features" and doc["stats"]["prior"]["source"] == "features"
 
 
 @pytest.mark.parametrize(
@@ -429,7 +432,10 @@ def seg_a_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         pytest.skip(f"console script {GMAC} not installed")
     out = tmp_path_factory.mktemp("seg_a") / "calibration.json"
     r = subprocess.run(
-        [str(GMAC), "calibrate", str(SEG_A), "--out", str(out)], capture_output=True, text=True, timeout=300
+        [str(GMAC), "calibrate", str(SEG_A), "--prior", "scene", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert r.returncode == 0, r.stderr
     assert r.stdout == ""  # the document went to --out
@@ -524,7 +530,7 @@ def test_e2e_never_reads_ground_truth(
     edit_json(copy / "scene.json", lambda d: d.pop("ground_truth"))
     assert load_scene(copy, load_images=False).ground_truth is None
     out = tmp_path / "cal.json"
-    code, stdout, err = run_main(capsys, "calibrate", copy, "--out", out)  # in-process this time
+    code, stdout, err = run_main(capsys, "calibrate", copy, "--prior", "scene", "--out", out)  # in-process
     assert (code, stdout, err) == (0, "", "")
     doc = json.loads(out.read_text())
     ref = seg_a_run["doc"]
@@ -613,3 +619,28 @@ def test_records_must_be_a_folder(tmp_path: Path, capsys: pytest.CaptureFixture[
     (tmp_path / "file").write_text("x")
     assert main(["calibrate", str(root), "--stream", "--records", str(tmp_path / "file")]) == 2
     assert "--records" in capsys.readouterr().err
+
+
+@needs_seg_a
+def test_e2e_features_prior_without_priors_or_ground_truth(tmp_path: Path) -> None:
+    """The default prior on a scene stripped of its priors and ground truth: the refined poses
+    agree with the depth better than the ground truth does, and lie within 20 mm of it."""
+    copy = tmp_path / "seg_a_bare"
+    shutil.copytree(SEG_A, copy)
+    edit_json(copy / "scene.json", lambda d: (d.pop("ground_truth"), d.pop("priors")))
+    out = tmp_path / "cal.json"
+    assert main(["calibrate", str(copy), "--out", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["prior_source"] == "features"
+    prior = doc["stats"]["prior"]
+    assert prior["unplaced"] == [] and len(prior["edges"]) >= 5
+    scene = load_scene(SEG_A)
+    assert scene.ground_truth is not None
+    est = {c: np.array(v["T_ref_cam"]) for c, v in doc["cameras"].items()}
+    errs = pose_errors(scene.ground_truth, est, scene.reference)
+    assert max(errs.trans_mm.values()) <= 20.0, errs.trans_mm
+    batch = batch_from_scene(scene, SolveOptions())
+    ids = scene.camera_ids
+    dd_gt = depth_disagreement(batch.K, batch.depths, [scene.ground_truth[c] for c in ids])
+    dd_est = depth_disagreement(batch.K, batch.depths, [est[c] for c in ids])
+    assert dd_est < dd_gt

@@ -64,7 +64,7 @@ def test_ablation_switches_drop_their_factors():
         "no_mc": dataclasses.replace(base, use_cycle=False),
         "no_kp": dataclasses.replace(base, use_keypoints=False),
     }.items():
-        counts[name] = calibrate_scene(scene, opt).stats["factors"]
+        counts[name] = calibrate_scene(scene, opt, prior="scene").stats["factors"]
     assert counts["full"]["depth"] > 0 and counts["full"]["cycle"] > 0
     assert counts["no_rc"]["depth"] == 0 and counts["no_rc"]["cycle"] > 0
     assert counts["no_mc"]["cycle"] == 0 and counts["no_mc"]["depth"] > 0
@@ -74,8 +74,8 @@ def test_ablation_switches_drop_their_factors():
 def test_more_frames_shrink_the_uncertainty():
     one = make_rig(SyntheticOptions(kind="bar", n_frames=1, seed=8))
     three = make_rig(SyntheticOptions(kind="bar", n_frames=3, seed=8))
-    s1 = calibrate_scene(one, SolveOptions(use_keypoints=False))
-    s3 = calibrate_scene(three, SolveOptions(use_keypoints=False))
+    s1 = calibrate_scene(one, SolveOptions(use_keypoints=False), prior="scene")
+    s3 = calibrate_scene(three, SolveOptions(use_keypoints=False), prior="scene")
     for cid in one.camera_ids[1:]:
         assert s3.cameras[cid].sigma_trans_m < s1.cameras[cid].sigma_trans_m
         assert s3.cameras[cid].sigma_rot_deg < s1.cameras[cid].sigma_rot_deg
@@ -88,7 +88,7 @@ def test_camera_without_depth_or_overlap_stays_at_its_prior():
     for fr in scene.frames:
         fr.depths.pop(blind)
         fr.images[blind] = np.zeros_like(fr.images[blind])  # nothing to match either
-    cal = calibrate_scene(scene, SolveOptions())
+    cal = calibrate_scene(scene, SolveOptions(), prior="scene")
     assert blind in cal.stats["unconstrained"]
     np.testing.assert_allclose(cal.cameras[blind].T_ref_cam, scene.priors[blind], atol=1e-6)
     # its uncertainty is the prior's, far larger than a constrained camera's
