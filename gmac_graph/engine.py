@@ -63,6 +63,8 @@ from gmac_graph.planes import (
     sample_sources,
     solve_step,
 )
+from gmac_graph.priors.align import align_poses, apply_similarity
+from gmac_graph.priors.base import PriorEstimate
 from gmac_graph.solve import RigBatch, sigmas_from_cov, solve_batch
 
 FloatArray = NDArray[np.float64]
@@ -120,7 +122,8 @@ class BatchRecord:
     epochs: list[int]  # each camera's epoch after this batch (its factors bind these)
     kernel_scale: float  # the Huber threshold's scale for this batch (robust residual spread)
     new_values: list[tuple[int, int, FloatArray]]  # (camera, epoch, T_ref_cam) inserted
-    priors: list[tuple[str, int, int, FloatArray]]  # ("gauge"|"prior", camera, epoch, T_ref_cam)
+    # ("gauge"|"prior", camera, epoch, T_ref_cam, sigma scale of the weak prior)
+    priors: list[tuple[str, int, int, FloatArray, float]]
     source: NDArray[np.int16]
     target: NDArray[np.int16]
     X: NDArray[np.float32]
@@ -138,7 +141,7 @@ class BatchRecord:
             "epochs": self.epochs,
             "kernel_scale": self.kernel_scale,
             "new_values": [[c, e, T.tolist()] for c, e, T in self.new_values],
-            "priors": [[k, c, e, T.tolist()] for k, c, e, T in self.priors],
+            "priors": [[k, c, e, T.tolist(), sc] for k, c, e, T, sc in self.priors],
             "stats": self.stats,
         }
         buf = io.BytesIO()
@@ -172,7 +175,8 @@ class BatchRecord:
             kernel_scale=float(meta["kernel_scale"]),
             new_values=[(int(c), int(e), np.asarray(T, dtype=np.float64)) for c, e, T in meta["new_values"]],
             priors=[
-                (str(k), int(c), int(e), np.asarray(T, dtype=np.float64)) for k, c, e, T in meta["priors"]
+                (str(k), int(c), int(e), np.asarray(T, dtype=np.float64), float(sc))
+                for k, c, e, T, sc in meta["priors"]
             ],
             stats=meta["stats"],
             source=arrays["source"].astype(np.int16),
@@ -257,25 +261,39 @@ class Engine:
         self._baselines: dict[int, deque[float]] = {}
         self._recent: deque[RigBatch] = deque(maxlen=self.opt.max_suspect_batches)
         self._suspect_streak = [0] * self.n
+        self._batch_prior_count = 0
         self._theta: list[FloatArray] = list(self.T_prior)
         self.estimate: Estimate | None = None
 
     # ----- live path -----------------------------------------------------------------------------
 
-    def add_batch(self, batch: RigBatch, t: float | None = None) -> BatchRecord:
-        """Sample, test, fold in and publish one batch; returns its record (store it to rebuild)."""
+    def add_batch(
+        self, batch: RigBatch, t: float | None = None, prior: PriorEstimate | None = None
+    ) -> BatchRecord:
+        """Sample, test, fold in and publish one batch; returns its record (store it to rebuild).
+
+        ``prior`` (optional) is this batch's own prior: on the first batch it replaces the
+        engine's ``T_prior``; later it is aligned to the current estimate (a similarity where its
+        scale is not metric, a rigid motion otherwise) and added as weak prior factors whose
+        sigmas grow with the number of batch priors so far (the k-th counts 1/(k+1) of a weak
+        prior, so their total information grows only like log k and the data wins)."""
         t0 = time.perf_counter()
         self._check_batch(batch)
+        if prior is not None and len(prior.T_ref_cam) != self.n:
+            raise EngineError(f"prior.T_ref_cam: expected {self.n} poses, got {len(prior.T_ref_cam)}")
+        if prior is not None and self.version == 0:
+            T_ref = invert(prior.T_ref_cam[self.reference])
+            self.T_prior = [T_ref @ check_pose_matrix(T, "prior.T_ref_cam") for T in prior.T_ref_cam]
         stats: dict[str, Any] = {}
         new_values: list[tuple[int, int, FloatArray]] = []
-        priors: list[tuple[str, int, int, FloatArray]] = []
+        priors: list[tuple[str, int, int, FloatArray, float]] = []
         epochs = list(self.epochs)
         if self.version == 0:
             boot = solve_batch(batch, self.T_prior, self.opt.solve)
             T = [np.asarray(x) for x in boot.T_ref_cam]
             new_values = [(c, 0, T[c]) for c in range(self.n)]
-            priors = [("gauge", self.reference, 0, np.eye(4))]
-            priors += [("prior", c, 0, self.T_prior[c]) for c in range(self.n) if c != self.reference]
+            priors = [("gauge", self.reference, 0, np.eye(4), 1.0)]
+            priors += [("prior", c, 0, self.T_prior[c], 1.0) for c in range(self.n) if c != self.reference]
             stats["bootstrap"] = {
                 "seconds": boot.stats["seconds"],
                 "iterations": boot.stats["iterations"],
@@ -297,7 +315,7 @@ class Engine:
                     T = T_moved
                     epochs[c] += 1
                     new_values.append((c, epochs[c], T[c]))
-                    priors.append(("prior", c, epochs[c], T[c]))
+                    priors.append(("prior", c, epochs[c], T[c], 1.0))
                     events.append(
                         {"type": "camera_moved", "camera": self.camera_ids[c], "batch": self.version}
                     )
@@ -314,6 +332,10 @@ class Engine:
             self._recent.append(batch)
         else:
             self._recent.clear()
+        if prior is not None and self.version > 0:
+            batch_priors = self._batch_priors(prior, T, epochs)
+            priors += batch_priors
+            stats["batch_prior"] = len(batch_priors)
         record = self._record(batch, t, checks, epochs, new_values, priors, suspect, events, stats)
         t_apply = time.perf_counter()
         self.apply(record)
@@ -322,6 +344,17 @@ class Engine:
         record.stats["seconds_update"] = time.perf_counter() - t_apply  # iSAM2, summary, marginals
         self.batch_seconds[-1] = seconds
         return record
+
+    def _batch_priors(
+        self, prior: PriorEstimate, T: list[FloatArray], epochs: list[int]
+    ) -> list[tuple[str, int, int, FloatArray, float]]:
+        placed = [c for c in range(self.n) if prior.placed[c]]
+        if len(placed) < 2:
+            return []
+        s, S = align_poses([prior.T_ref_cam[c] for c in placed], [T[c] for c in placed], not prior.metric)
+        aligned = apply_similarity(s, S, prior.T_ref_cam)
+        scale = float(np.sqrt(2.0 + self._batch_prior_count))
+        return [("prior", c, epochs[c], aligned[c], scale) for c in placed if c != self.reference]
 
     def _check_batch(self, batch: RigBatch) -> None:
         if batch.camera_ids != self.camera_ids:
@@ -492,7 +525,7 @@ class Engine:
         checks: dict[tuple[int, int], PairCheck],
         epochs: list[int],
         new_values: list[tuple[int, int, FloatArray]],
-        priors: list[tuple[str, int, int, FloatArray]],
+        priors: list[tuple[str, int, int, FloatArray, float]],
         suspect: list[int],
         events: list[dict[str, Any]],
         stats: dict[str, Any],
@@ -580,12 +613,12 @@ class Engine:
         """The record's prior factors (the gauge, and a weak prior on each new variable)."""
         noise = self.opt.solve.noise
         g = gtsam.NonlinearFactorGraph()
-        for kind, c, e, T in rec.priors:
+        for kind, c, e, T, scale in rec.priors:
             key = camera_key(c, e)
             g.add(
                 gauge_prior_factor(key, noise)
                 if kind == "gauge"
-                else pose_prior_factor(key, pose_from_matrix(T), noise)
+                else pose_prior_factor(key, pose_from_matrix(T), noise, scale)
             )
         return g
 
@@ -623,6 +656,8 @@ class Engine:
             c = self.camera_ids.index(cid)
             self._baselines.setdefault(c, deque(maxlen=self.opt.baseline_batches)).append(float(stat))
         self.events.extend(rec.stats.get("events", []))
+        if rec.stats.get("batch_prior"):
+            self._batch_prior_count += 1
         self._publish()
         self.batch_seconds.append(float(rec.stats.get("seconds", time.perf_counter() - t0)))
 

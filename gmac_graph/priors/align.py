@@ -40,26 +40,25 @@ def umeyama(
 def align_poses(
     T_src: list[FloatArray], T_dst: list[FloatArray], with_scale: bool = True
 ) -> tuple[float, FloatArray]:
-    """The similarity ``(s, T)`` taking pose set ``T_src`` (camera-to-frame) onto ``T_dst``:
-    camera centres by Umeyama; with fewer than 3 cameras (or centres all in one spot) rotation
-    from the mean of the relative rotations. Apply with :func:`apply_similarity`."""
-    C_src = np.array([T[:3, 3] for T in T_src])
+    """The similarity ``(s, T)`` taking pose set ``T_src`` (camera-to-frame) onto ``T_dst``: the
+    rotation from the cameras' orientations (the chordal mean of ``R_dst R_src^T``; camera centres
+    alone leave it free on a straight bar), then scale and translation from the centres by least
+    squares. Apply with :func:`apply_similarity`."""
+    if len(T_src) != len(T_dst) or not T_src:
+        raise ValueError(
+            f"align_poses: expected two equally long, non-empty pose lists, got {len(T_src)}, {len(T_dst)}"
+        )
+    M = np.sum([Td[:3, :3] @ Ts[:3, :3].T for Ts, Td in zip(T_src, T_dst, strict=True)], axis=0)
+    U, _d, Vt = np.linalg.svd(M)
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    C_src = np.array([T[:3, 3] for T in T_src]) @ R.T
     C_dst = np.array([T[:3, 3] for T in T_dst])
-    spread = np.linalg.norm(C_src - C_src.mean(axis=0), axis=1).max() if len(C_src) else 0.0
-    if len(T_src) >= 3 and spread > 1e-9:
-        s, R, t = umeyama(C_src, C_dst, with_scale)
-    else:
-        M = np.sum([Td[:3, :3] @ Ts[:3, :3].T for Ts, Td in zip(T_src, T_dst, strict=True)], axis=0)
-        U, _d, Vt = np.linalg.svd(M)
-        R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-        s = 1.0
-        if with_scale and len(T_src) >= 2 and spread > 1e-9:
-            d_src = np.linalg.norm(C_src[1] - C_src[0])
-            s = float(np.linalg.norm(C_dst[1] - C_dst[0]) / d_src)
-        t = np.mean(C_dst - s * (C_src @ R.T), axis=0)
+    xs, xd = C_src - C_src.mean(axis=0), C_dst - C_dst.mean(axis=0)
+    var = float(np.sum(xs**2))
+    s = float(np.sum(xs * xd) / var) if with_scale and var > 1e-18 else 1.0
     T = np.eye(4)
     T[:3, :3] = R
-    T[:3, 3] = t
+    T[:3, 3] = C_dst.mean(axis=0) - s * C_src.mean(axis=0)
     return s, T
 
 

@@ -59,7 +59,7 @@ class FeaturesOptions:
     min_inliers: int = 8
     icp_points: int = 500  # per camera and frame
     min_share: float = 0.6  # depth agreement an edge needs after ICP
-    min_candidates: int = 150  # landing points an edge needs after ICP
+    min_candidates: int = 80  # landing points an edge needs after ICP
     try_identity: bool = False  # pairs without a PnP pose: ICP from the identity too (rarely
     # right: on plane-dominated scenes ICP settles where the big planes agree)
     min_ncc: float = 0.1  # band-passed image correlation an edge needs at its pose
