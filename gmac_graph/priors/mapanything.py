@@ -341,6 +341,7 @@ class MapAnythingPrior:
         return self._model
 
     def estimate(self, batch: RigBatch) -> PriorEstimate:
+        t_start = time.perf_counter()
         n = len(batch.camera_ids)
         order = [batch.reference] + [c for c in range(n) if c != batch.reference]
         views = build_views(batch, order)
@@ -349,5 +350,11 @@ class MapAnythingPrior:
         outputs = run_mapanything(model, views, self.device)
         forward_s = time.perf_counter() - t0
         est = estimate_from_outputs(batch, views, outputs, self.sigma_rot_deg, self.sigma_trans_m)
-        est.stats.update(prior=self.name, load_s=self.load_s, forward_s=forward_s, device=self.device)
+        est.stats.update(
+            prior=self.name,
+            load_s=self.load_s,
+            forward_s=forward_s,
+            seconds=time.perf_counter() - t_start,
+            device=self.device,
+        )
         return est

@@ -495,8 +495,9 @@ class VggtPrior:
 
     def load(self, keep_depth: bool = False) -> Any:
         """Build VGGT without its point and track heads (and without the depth head unless
-        ``keep_depth``), load the pruned checkpoint (strict) and move it to the device. Cached."""
-        if self._model is not None and self._model_depth == keep_depth:
+        ``keep_depth``), load the pruned checkpoint (strict) and move it to the device. Cached (a
+        model loaded with the depth head serves both)."""
+        if self._model is not None and (self._model_depth or not keep_depth):
             return self._model
         torch = import_torch(self.device)
         VGGT = _import_vggt_class()
@@ -543,6 +544,7 @@ class VggtPrior:
         return enc, depth
 
     def estimate(self, batch: RigBatch) -> PriorEstimate:
+        t_start = time.perf_counter()
         images = _first_images(batch, self.name)
         n = len(batch.camera_ids)
         order = [batch.reference] + [c for c in range(n) if c != batch.reference]
@@ -557,7 +559,13 @@ class VggtPrior:
             batch, order, geoms, enc, depth if keep_depth else None, self.sigma_rot_deg, self.sigma_trans
         )
         est.stats.update(self.load_stats)
-        est.stats.update(prior=self.name, forward_s=forward_s, mode=self.mode, device=self.device)
+        est.stats.update(
+            prior=self.name,
+            forward_s=forward_s,
+            seconds=time.perf_counter() - t_start,
+            mode=self.mode,
+            device=self.device,
+        )
         return est
 
 
