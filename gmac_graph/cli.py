@@ -11,6 +11,7 @@ import json
 import math
 import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -175,11 +176,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(extend: Callable[[Any], None] | None = None) -> argparse.ArgumentParser:
+    """The ``gmac`` parser; ``extend(subparsers)`` adds commands from outside the library (the
+    service adds ``serve``)."""
     p = argparse.ArgumentParser(
         prog="gmac", description="Target-free extrinsic calibration of multi-camera rigs."
     )
     sub = p.add_subparsers(dest="command", required=True)
+    if extend is not None:
+        extend(sub)
 
     c = sub.add_parser(
         "calibrate", help="batch-solve a gmac-scene/1 folder into a gmac-calibration/1 document"
@@ -239,8 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def main(argv: list[str] | None = None, extend: Callable[[Any], None] | None = None) -> int:
+    args = build_parser(extend).parse_args(argv)
     try:
         code: int = args.func(args)
         return code

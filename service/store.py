@@ -70,7 +70,7 @@ CREATE TABLE IF NOT EXISTS events (
 """
 
 
-class QueueFull(Exception):
+class QueueFullError(Exception):
     """The rig already has as many batches waiting as the settings allow."""
 
 
@@ -194,9 +194,13 @@ class Store:
         config = json.loads(row["config"])
         counts = {
             r["status"]: r["n"]
-            for r in self.query("SELECT status, COUNT(*) AS n FROM batches WHERE rig_id = ? GROUP BY status", (row["id"],))
+            for r in self.query(
+                "SELECT status, COUNT(*) AS n FROM batches WHERE rig_id = ? GROUP BY status", (row["id"],)
+            )
         }
-        version = self.query("SELECT MAX(version) AS v FROM calibrations WHERE rig_id = ?", (row["id"],))[0]["v"]
+        version = self.query("SELECT MAX(version) AS v FROM calibrations WHERE rig_id = ?", (row["id"],))[0][
+            "v"
+        ]
         return {
             "id": row["id"],
             "name": row["name"],
@@ -233,7 +237,7 @@ class Store:
     ) -> tuple[dict[str, Any], bool]:
         """Store a batch durably: payload files (fsynced) first, then its row. Returns the
         acknowledgement and whether it is new (False: the idempotency key was seen before).
-        Raises :class:`QueueFull` (nothing stored) when the rig has ``queue_length`` waiting."""
+        Raises :class:`QueueFullError` (nothing stored) when the rig has ``queue_length`` waiting."""
         if idempotency_key is not None:
             seen = self._by_key(rig_id, idempotency_key)
             if seen is not None:
@@ -258,8 +262,10 @@ class Store:
                     "SELECT COUNT(*) FROM batches WHERE rig_id = ? AND status = 'queued'", (rig_id,)
                 ).fetchone()[0]
                 if queued >= queue_length:
-                    raise QueueFull()
-                idx = db.execute("SELECT COALESCE(MAX(idx) + 1, 0) FROM batches WHERE rig_id = ?", (rig_id,)).fetchone()[0]
+                    raise QueueFullError()
+                idx = db.execute(
+                    "SELECT COALESCE(MAX(idx) + 1, 0) FROM batches WHERE rig_id = ?", (rig_id,)
+                ).fetchone()[0]
                 db.execute(
                     "INSERT INTO batches (id, rig_id, idx, t, status, created, meta, idem) "
                     "VALUES (?, ?, ?, ?, 'queued', ?, ?, ?)",
@@ -295,7 +301,9 @@ class Store:
         return [_batch_row(r) for r in rows]
 
     def rigs_with_queued(self) -> list[str]:
-        return [r["rig_id"] for r in self.query("SELECT DISTINCT rig_id FROM batches WHERE status = 'queued'")]
+        return [
+            r["rig_id"] for r in self.query("SELECT DISTINCT rig_id FROM batches WHERE status = 'queued'")
+        ]
 
     def finish_batch(
         self,
@@ -313,11 +321,19 @@ class Store:
             db.execute(
                 "UPDATE batches SET status = ?, error = ?, applied_at = ?, stats = ?, record_version = ? "
                 "WHERE id = ? AND status = 'queued'",
-                (status, error, now, json.dumps(stats) if stats is not None else None, record_version, row.id),
+                (
+                    status,
+                    error,
+                    now,
+                    json.dumps(stats) if stats is not None else None,
+                    record_version,
+                    row.id,
+                ),
             )
             if calibration is not None:
                 db.execute(
-                    "INSERT OR REPLACE INTO calibrations (rig_id, version, batch_idx, created, doc) VALUES (?, ?, ?, ?, ?)",
+                    "INSERT OR REPLACE INTO calibrations (rig_id, version, batch_idx, created, doc) "
+                    "VALUES (?, ?, ?, ?, ?)",
                     (row.rig_id, int(calibration["version"]), row.index, now, json.dumps(calibration)),
                 )
             for ev in events:
@@ -358,7 +374,10 @@ class Store:
         ]
 
     def counts(self) -> dict[str, int]:
-        return {r["status"]: r["n"] for r in self.query("SELECT status, COUNT(*) AS n FROM batches GROUP BY status")}
+        return {
+            r["status"]: r["n"]
+            for r in self.query("SELECT status, COUNT(*) AS n FROM batches GROUP BY status")
+        }
 
     def remove_orphans(self) -> int:
         """Payload folders with no batch row (a crash between writing and committing)."""

@@ -1,0 +1,285 @@
+"""Validation and decoding of what clients send: rig definitions and frame batches.
+
+Everything here raises :class:`InputError` with a message that names the field and what was
+expected; nothing here touches state. The worker decodes stored payloads with the same functions.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from gmac_graph.geometry import check_pose_matrix
+from gmac_graph.solve import RigBatch, rig_batch
+
+FloatArray = NDArray[np.float64]
+CAMERA_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+PRIOR_KINDS = ("features", "scene")
+META_KEYS = {"t", "depth_scale", "priors", "idempotency_key"}
+NPY_MAGIC = b"\x93NUMPY"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+JPEG_MAGIC = b"\xff\xd8\xff"
+
+
+class InputError(Exception):
+    """Bad input: ``status`` (400 malformed, 413 too large, 422 invalid) and a message."""
+
+    def __init__(self, message: str, status: int = 422) -> None:
+        super().__init__(message)
+        self.status = status
+        self.message = message
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    id: str
+    width: int
+    height: int
+    K: FloatArray
+
+
+def _number(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(float(value)):
+        raise InputError(f"{where}: expected a finite number, got {value!r:.40}")
+    return float(value)
+
+
+def check_rig(body: Any, max_cameras: int, max_pixels: int) -> dict[str, Any]:
+    """A rig definition (see API.md) checked and normalized; returns the stored config."""
+    if not isinstance(body, dict):
+        raise InputError("body: expected a JSON object with 'cameras' and 'reference'")
+    unknown = sorted(set(body) - {"cameras", "reference", "prior", "name"})
+    if unknown:
+        raise InputError(f"{unknown[0]}: unexpected field (expected cameras, reference, prior, name)")
+    cams = body.get("cameras")
+    if not isinstance(cams, list):
+        raise InputError("cameras: expected a list of {id, width, height, K}")
+    if len(cams) < 2:
+        raise InputError(f"cameras: expected at least 2 cameras, got {len(cams)}")
+    if len(cams) > max_cameras:
+        raise InputError(f"cameras: expected at most {max_cameras} cameras, got {len(cams)}")
+    out = []
+    seen: set[str] = set()
+    for k, cam in enumerate(cams):
+        where = f"cameras[{k}]"
+        if not isinstance(cam, dict):
+            raise InputError(f"{where}: expected an object with id, width, height, K")
+        extra = sorted(set(cam) - {"id", "width", "height", "K"})
+        if extra:
+            raise InputError(f"{where}.{extra[0]}: unexpected field")
+        cid = cam.get("id")
+        if not isinstance(cid, str) or not CAMERA_ID.match(cid):
+            raise InputError(f"{where}.id: expected 1-64 characters of A-Z a-z 0-9 _ . -, got {cid!r:.40}")
+        if cid in seen:
+            raise InputError(f"{where}.id: duplicate camera id {cid!r}")
+        seen.add(cid)
+        size = []
+        for key in ("width", "height"):
+            v = cam.get(key)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 16:
+                raise InputError(f"{where}.{key}: expected an integer of at least 16 pixels, got {v!r:.40}")
+            size.append(v)
+        if size[0] * size[1] > max_pixels:
+            raise InputError(
+                f"{where}: {size[0]}x{size[1]} exceeds the limit of {max_pixels} pixels per image"
+            )
+        K = check_K(cam.get("K"), f"{where}.K", size[0], size[1])
+        out.append({"id": cid, "width": size[0], "height": size[1], "K": K.tolist()})
+    ref = body.get("reference")
+    if not isinstance(ref, str) or ref not in seen:
+        raise InputError(f"reference: expected one of the camera ids {sorted(seen)}, got {ref!r:.40}")
+    prior = body.get("prior", "features")
+    if prior not in PRIOR_KINDS:
+        raise InputError(f"prior: expected one of {', '.join(PRIOR_KINDS)}, got {prior!r:.40}")
+    name = body.get("name")
+    if name is not None and (not isinstance(name, str) or len(name) > 200):
+        raise InputError("name: expected a string of at most 200 characters")
+    return {"cameras": out, "reference": ref, "prior": prior, "name": name}
+
+
+def check_K(value: Any, where: str, width: int, height: int) -> FloatArray:
+    try:
+        K = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{where}: expected a 3x3 matrix of numbers") from exc
+    if K.shape != (3, 3):
+        raise InputError(f"{where}: expected a 3x3 matrix, got shape {K.shape}")
+    if not np.all(np.isfinite(K)):
+        raise InputError(f"{where}: expected finite numbers")
+    if not (K[0, 0] > 0 and K[1, 1] > 0) or abs(np.linalg.det(K)) < 1e-9:
+        raise InputError(f"{where}: singular, expected positive focal lengths fx, fy")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or abs(K[1, 0]) > 1e-9:
+        raise InputError(f"{where}: expected a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+    if not (-width <= K[0, 2] <= 2 * width and -height <= K[1, 2] <= 2 * height):
+        raise InputError(
+            f"{where}: principal point ({K[0, 2]:g}, {K[1, 2]:g}) far outside the {width}x{height} image"
+        )
+    return K
+
+
+def cameras_of(config: dict[str, Any]) -> list[CameraSpec]:
+    return [
+        CameraSpec(id=c["id"], width=c["width"], height=c["height"], K=np.asarray(c["K"], dtype=np.float64))
+        for c in config["cameras"]
+    ]
+
+
+def parse_meta(text: str | None, config: dict[str, Any], first_batch: bool) -> dict[str, Any]:
+    """The batch's ``meta`` field: t, depth scales, priors, idempotency key."""
+    if text is None:
+        raise InputError("meta: required (a JSON object with at least 't')")
+    try:
+        meta = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"meta: not valid JSON ({exc.msg} at character {exc.pos})") from exc
+    if not isinstance(meta, dict):
+        raise InputError("meta: expected a JSON object")
+    extra = sorted(set(meta) - META_KEYS)
+    if extra:
+        raise InputError(f"meta.{extra[0]}: unexpected field (expected {', '.join(sorted(META_KEYS))})")
+    ids = [c["id"] for c in config["cameras"]]
+    out: dict[str, Any] = {"t": _number(meta.get("t"), "meta.t")}
+    scales = meta.get("depth_scale", {})
+    if not isinstance(scales, dict):
+        raise InputError("meta.depth_scale: expected an object {camera id: units per metre}")
+    for cid, v in scales.items():
+        if cid not in ids:
+            raise InputError(f"meta.depth_scale.{cid}: unknown camera id")
+        if _number(v, f"meta.depth_scale.{cid}") <= 0:
+            raise InputError(f"meta.depth_scale.{cid}: expected a positive number, got {v!r}")
+    out["depth_scale"] = {cid: float(v) for cid, v in scales.items()}
+    priors = meta.get("priors")
+    if priors is not None:
+        if not isinstance(priors, dict):
+            raise InputError("meta.priors: expected an object {camera id: 4x4 T_ref_cam}")
+        checked = {}
+        for cid, T in priors.items():
+            if cid not in ids:
+                raise InputError(f"meta.priors.{cid}: unknown camera id")
+            try:
+                checked[cid] = check_pose_matrix(T, f"meta.priors.{cid}").tolist()
+            except (ValueError, TypeError) as exc:
+                raise InputError(str(exc)) from exc
+        missing = [c for c in ids if c not in checked and c != config["reference"]]
+        if missing:
+            raise InputError(
+                f"meta.priors: no prior for camera(s) {', '.join(missing)} (expected one per camera)"
+            )
+        out["priors"] = checked
+    elif first_batch and config["prior"] == "scene":
+        raise InputError("meta.priors: required on the first batch of a rig whose prior is 'scene'")
+    key = meta.get("idempotency_key")
+    if key is not None and (not isinstance(key, str) or not 1 <= len(key) <= 128):
+        raise InputError("meta.idempotency_key: expected a string of 1-128 characters")
+    out["idempotency_key"] = key
+    return out
+
+
+def decode_image(data: bytes, where: str, cam: CameraSpec) -> NDArray[np.uint8]:
+    if not (data.startswith(PNG_MAGIC) or data.startswith(JPEG_MAGIC)):
+        raise InputError(f"{where}: expected a PNG or JPEG image")
+    decoded = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if decoded is None:
+        raise InputError(f"{where}: could not decode the image (truncated or corrupt)")
+    if data.startswith(JPEG_MAGIC) and not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
+        raise InputError(f"{where}: truncated JPEG (no end-of-image marker)")
+    img: NDArray[np.uint8] = np.asarray(decoded, dtype=np.uint8)
+    if (img.shape[1], img.shape[0]) != (cam.width, cam.height):
+        got = f"{img.shape[1]}x{img.shape[0]}"
+        raise InputError(f"{where}: expected {cam.width}x{cam.height} for camera {cam.id}, got {got}")
+    return img
+
+
+def decode_depth(data: bytes, where: str, cam: CameraSpec, scale: float) -> FloatArray:
+    """A depth map in metres from a 16-bit PNG (``scale`` units per metre) or a float ``.npy``."""
+    if data.startswith(NPY_MAGIC):
+        try:
+            arr = np.load(io.BytesIO(data), allow_pickle=False)
+        except (ValueError, OSError, EOFError) as exc:
+            raise InputError(f"{where}: could not read the .npy array ({exc})") from exc
+        if arr.dtype not in (np.float32, np.float64) or arr.ndim != 2:
+            raise InputError(
+                f"{where}: expected a float32 (H, W) array in metres, got {arr.dtype} {arr.shape}"
+            )
+        if not np.all(np.isfinite(arr)):
+            raise InputError(f"{where}: expected finite depths (0 for no depth), got NaN or inf")
+        if np.any(arr < 0):
+            raise InputError(f"{where}: expected non-negative depths in metres")
+        depth = arr.astype(np.float64)
+    elif data.startswith(PNG_MAGIC):
+        img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise InputError(f"{where}: could not decode the PNG (truncated or corrupt)")
+        if img.dtype != np.uint16 or img.ndim != 2:
+            raise InputError(
+                f"{where}: expected a 16-bit single-channel PNG, got {img.dtype} with "
+                f"{1 if img.ndim == 2 else img.shape[2]} channel(s)"
+            )
+        depth = img.astype(np.float64) / scale
+    else:
+        raise InputError(f"{where}: expected a 16-bit PNG or a float32 .npy array")
+    if (depth.shape[1], depth.shape[0]) != (cam.width, cam.height):
+        got = f"{depth.shape[1]}x{depth.shape[0]}"
+        raise InputError(f"{where}: expected {cam.width}x{cam.height} for camera {cam.id}, got {got}")
+    return depth
+
+
+def image_name(cid: str, data: bytes) -> str:
+    return f"image.{cid}.{'png' if data.startswith(PNG_MAGIC) else 'jpg'}"
+
+
+def depth_name(cid: str, data: bytes) -> str:
+    return f"depth.{cid}.{'npy' if data.startswith(NPY_MAGIC) else 'png'}"
+
+
+def check_files(files: dict[str, bytes], config: dict[str, Any], meta: dict[str, Any]) -> dict[str, bytes]:
+    """Every upload decoded once to check it; returns the files to store, by stored name."""
+    cams = {c.id: c for c in cameras_of(config)}
+    stored: dict[str, bytes] = {}
+    for field in files:
+        kind, _, cid = field.partition(".")
+        if kind not in ("image", "depth") or not cid:
+            raise InputError(
+                f"{field}: unexpected field (expected meta, image.<camera id>, depth.<camera id>)"
+            )
+        if cid not in cams:
+            raise InputError(f"{field}: unknown camera id {cid!r} (the rig has {', '.join(cams)})")
+    missing = [cid for cid in cams if f"image.{cid}" not in files]
+    if missing:
+        raise InputError(f"image.{missing[0]}: missing (every camera of the rig needs an image)")
+    for cid, cam in cams.items():
+        data = files[f"image.{cid}"]
+        decode_image(data, f"image.{cid}", cam)
+        stored[image_name(cid, data)] = data
+        if f"depth.{cid}" in files:
+            ddata = files[f"depth.{cid}"]
+            decode_depth(ddata, f"depth.{cid}", cam, meta["depth_scale"].get(cid, 1000.0))
+            stored[depth_name(cid, ddata)] = ddata
+    return stored
+
+
+def load_batch(root: Path, config: dict[str, Any], meta: dict[str, Any]) -> RigBatch:
+    """A stored batch's payload decoded into a :class:`RigBatch` (for the worker)."""
+    cams = cameras_of(config)
+    images: list[NDArray[np.uint8] | None] = []
+    depths: list[FloatArray | None] = []
+    for cam in cams:
+        img_path = next(p for p in (root / f"image.{cam.id}.png", root / f"image.{cam.id}.jpg") if p.exists())
+        images.append(decode_image(img_path.read_bytes(), img_path.name, cam))
+        dpaths = [p for p in (root / f"depth.{cam.id}.npy", root / f"depth.{cam.id}.png") if p.exists()]
+        depths.append(
+            decode_depth(dpaths[0].read_bytes(), dpaths[0].name, cam, meta["depth_scale"].get(cam.id, 1000.0))
+            if dpaths
+            else None
+        )
+    ids = [c.id for c in cams]
+    return rig_batch(ids, [c.K for c in cams], ids.index(config["reference"]), depths, images)
