@@ -187,6 +187,16 @@ BATCH_BODY = {
 }
 
 
+def _caused_by(exc: BaseException, cls: type[BaseException]) -> bool:
+    """Whether ``exc`` is, wraps (an exception group) or was raised from a ``cls``."""
+    if isinstance(exc, cls):
+        return True
+    if isinstance(exc, BaseExceptionGroup):
+        return any(_caused_by(e, cls) for e in exc.exceptions)
+    inner = exc.__cause__ or exc.__context__
+    return inner is not None and _caused_by(inner, cls)
+
+
 def _location(loc: tuple[Any, ...]) -> str:
     parts = [str(p) for p in loc if p not in ("body",)]
     return ".".join(parts) or "body"
@@ -342,10 +352,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             raise ApiError(415, f"body: expected multipart/form-data, got {ctype or 'no content type'}")
         try:
             form = await request.form(max_files=2 * cfg.max_cameras + 4, max_fields=8)
-        except BodyTooLargeError:
-            raise
         except Exception as exc:
             metrics.rejected += 1
+            if _caused_by(exc, BodyTooLargeError):
+                raise BodyTooLargeError() from exc
             raise ApiError(400, f"body: malformed multipart/form-data ({exc})") from exc
         try:
             meta_text: str | None = None

@@ -32,5 +32,8 @@ class GmacArgumentError(GmacError, ValueError):
     def __init__(self, message: str) -> None:
         super().__init__(0, message)
 
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.message!r})"
+
     def __reduce__(self) -> tuple[type[GmacArgumentError], tuple[str]]:
         return (type(self), (self.message,))
