@@ -107,7 +107,7 @@ Answer = tuple[int, dict[str, str], Any]
 
 class FakeServer(ThreadingHTTPServer):
     """Answers scripted per ``(method, path)``: a list is answered in order (its last answer
-    repeats), a callable is called with the request."""
+    repeats), a callable is called with the request; status 0 hangs up without answering."""
 
     daemon_threads = True
 
@@ -144,6 +144,9 @@ class _Handler(BaseHTTPRequestHandler):
         body = self.rfile.read(n) if n else b""
         headers = {k.lower(): v for k, v in self.headers.items()}
         status, extra, payload = self.server.answer(Seen(self.command, self.path, headers, body))
+        if status == 0:  # lose the answer: hang up without responding
+            self.close_connection = True
+            return
         data = b"" if payload is None else json.dumps(payload).encode()
         self.send_response(status)
         for k, v in extra.items():
@@ -416,6 +419,16 @@ def test_429_is_retried_with_the_same_idempotency_key(server: FakeServer) -> Non
         client.submit_frames("r1", images=images, t=3.0)  # a new call, a new key
         keys = {p.multipart()[0]["idempotency_key"] for p in server.requests("POST", "/rigs/r1/batches")}
         assert len(keys) == 2 and len(server.requests("GET", "/rigs/r1")) == 1
+
+
+def test_lost_answer_is_retried_with_the_same_idempotency_key(server: FakeServer) -> None:
+    server.routes[("POST", "/rigs/r1/batches")] = [(0, {}, None), (202, {}, ACK)]
+    images, _ = _frames()
+    with Client(server.url, backoff_s=0.01) as client:
+        assert client.submit_frames("r1", images=images, t=4.0).batch_id == "b0"
+    posts = server.requests("POST", "/rigs/r1/batches")
+    assert len(posts) == 2
+    assert posts[0].multipart()[0]["idempotency_key"] == posts[1].multipart()[0]["idempotency_key"]
 
 
 def test_429_gives_up_after_the_cap(server: FakeServer) -> None:

@@ -1,0 +1,218 @@
+"""End to end through the real server (uvicorn on 127.0.0.1, SQLite WAL on disk, worker processes)
+and the real SDK: a TUM segment to the core's bound, a synthetic stream, kill -9 mid-stream with
+nothing acknowledged lost, the queue bound, reads while a solve runs, and the API key."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+from gmac_client import Client, GmacError
+
+from gmac_graph.geometry import rotation_error_deg, translation_error_mm
+from gmac_graph.metrics import depth_disagreement
+from gmac_graph.options import SolveOptions
+from gmac_graph.scene import Scene, load_scene
+from gmac_graph.solve import batch_from_scene
+from gmac_graph.synthetic import SyntheticOptions, SyntheticStream, make_rig
+from tests.servers import GMAC, Server
+
+pytestmark = pytest.mark.skipif(not GMAC.is_file(), reason=f"console script {GMAC} not installed")
+SEG_A = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr3_cabinet" / "seg_a"
+
+
+@pytest.fixture
+def server(tmp_path: Path) -> Iterator[Server]:
+    srv = Server(tmp_path / "data").start()
+    yield srv
+    srv.stop()
+
+
+def cameras_of(scene: Scene) -> list[dict[str, Any]]:
+    return [{"id": c.id, "width": c.width, "height": c.height, "K": c.K.tolist()} for c in scene.cameras]
+
+
+def worst(gt: dict[str, np.ndarray], poses: dict[str, np.ndarray]) -> tuple[float, float]:
+    return (
+        max(rotation_error_deg(gt[c], poses[c]) for c in gt),
+        max(translation_error_mm(gt[c], poses[c]) for c in gt),
+    )
+
+
+def rgb(bgr: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
+def test_tum_segment_through_the_sdk(server: Server) -> None:
+    if not (SEG_A / "scene.json").is_file():
+        pytest.skip(f"real data not available: {SEG_A}/scene.json is absent")
+    scene = load_scene(SEG_A)
+    with Client(server.url) as client:
+        rig = client.create_rig(cameras=cameras_of(scene), reference=scene.reference, prior="scene")
+        acks = client.submit_scene(rig.id, SEG_A)
+        assert len(acks) == len(scene.frames)
+        cal = client.wait(rig.id, timeout=180)
+    doc = cal.model_dump()
+    assert doc["format"] == "gmac-calibration/1" and doc["version"] == 1 and doc["rig_id"] == rig.id
+    assert doc["stats"]["batches"] == 1
+    poses = {c: np.array(v["T_ref_cam"]) for c, v in doc["cameras"].items()}
+    assert scene.ground_truth is not None
+    _rot, trans = worst(scene.ground_truth, poses)
+    assert trans <= 20.0
+    batch = batch_from_scene(scene, SolveOptions())
+    ids = scene.camera_ids
+    ours = depth_disagreement(batch.K, batch.depths, [poses[c] for c in ids])
+    truth = depth_disagreement(batch.K, batch.depths, [scene.ground_truth[c] for c in ids])
+    assert ours < truth
+
+
+def test_synthetic_stream_through_the_sdk(server: Server) -> None:
+    stream = SyntheticStream(SyntheticOptions(kind="bar", seed=21, n_frames=1))
+    scene = stream.scene()
+    n = 4
+    try:
+        with Client(server.url) as client:
+            rig = client.create_rig(cameras=cameras_of(scene), reference=scene.reference, prior="features")
+            acks = []
+            for k in range(n):
+                frame, gt = stream.batch(k)
+                images = {c: rgb(frame.images[c]) for c in scene.camera_ids}
+                depths = {c: frame.depths[c].astype(np.float32) for c in scene.camera_ids}
+                acks.append(client.submit_frames(rig.id, images=images, depths=depths, t=float(k)))
+            assert [a.index for a in acks] == list(range(n))
+            cal = client.wait(rig.id, timeout=180)
+            statuses = [client.batch(rig.id, a.batch_id) for a in acks]
+            history = client.history(rig.id)
+            events = client.events(rig.id)
+    finally:
+        stream.close()
+    assert all(s.status == "applied" for s in statuses)
+    assert [h.version for h in history] == list(range(1, n + 1))
+    assert events == []
+    doc = cal.model_dump()
+    assert doc["version"] == n and doc["stats"]["batches"] == n
+    rot, trans = worst(gt, {c: np.array(v["T_ref_cam"]) for c, v in doc["cameras"].items()})
+    assert rot <= 0.1 and trans <= 5.0
+    # the uncertainty shrinks as batches add information
+    first, last = history[0].cameras["c3"].sigma_trans_m, history[-1].cameras["c3"].sigma_trans_m
+    assert first is not None and last is not None and last < first
+
+
+def batches_of(scene: Scene) -> list[dict[str, Any]]:
+    return [
+        {
+            "images": {c: rgb(f.images[c]) for c in scene.camera_ids},
+            "depths": {c: f.depths[c].astype(np.float32) for c in scene.camera_ids},
+            "t": float(k),
+        }
+        for k, f in enumerate(scene.frames)
+    ]
+
+
+def test_kill_9_mid_stream_loses_no_acknowledged_batch(tmp_path: Path) -> None:
+    scene = make_rig(SyntheticOptions(kind="outward", seed=5, n_frames=6, width=320, height=240, fx=262.5))
+    batches = batches_of(scene)
+    data = tmp_path / "data"
+    first = Server(data).start()
+    acked = []
+    try:
+        with Client(first.url) as client:
+            rig = client.create_rig(cameras=cameras_of(scene), reference=scene.reference)
+            for b in batches[:4]:
+                acked.append(client.submit_frames(rig.id, **b))
+            pending = client.rig(rig.id)
+        # kill -9 while acknowledged batches are still waiting (the first is still bootstrapping)
+        first.kill()
+        assert pending.applied < pending.batches == 4
+    finally:
+        first.stop()
+    second = Server(data).start()
+    try:
+        with Client(second.url) as client:
+            assert client.rig(rig.id).batches == 4
+            for b in batches[4:]:
+                acked.append(client.submit_frames(rig.id, **b))
+            cal = client.wait(rig.id, timeout=240)
+            statuses = [client.batch(rig.id, a.batch_id).status for a in acked]
+    finally:
+        second.stop()
+    assert len({a.batch_id for a in acked}) == len(batches)
+    assert statuses == ["applied"] * len(batches)
+    doc = cal.model_dump()
+    assert doc["stats"]["batches"] == len(batches) and doc["version"] == len(batches)
+    assert scene.ground_truth is not None
+    rot, trans = worst(scene.ground_truth, {c: np.array(v["T_ref_cam"]) for c, v in doc["cameras"].items()})
+    assert rot <= 0.2 and trans <= 10.0  # half-resolution images: looser than the core's bound
+
+
+def raw_batch(images: dict[str, np.ndarray]) -> tuple[dict[str, str], list[Any]]:
+    files = [
+        (f"image.{c}", (f"{c}.png", cv2.imencode(".png", im)[1].tobytes(), "image/png"))
+        for c, im in images.items()
+    ]
+    return {"meta": json.dumps({"t": 0.0})}, files
+
+
+def test_full_queue_answers_429_and_reads_go_on_while_solving(tmp_path: Path) -> None:
+    scene = make_rig(SyntheticOptions(kind="bar", seed=8, n_frames=3))
+    srv = Server(tmp_path / "data", env={"GMAC_QUEUE_LENGTH": "1"}).start()
+    try:
+        r = httpx.post(srv.url + "/rigs", json={"cameras": cameras_of(scene), "reference": scene.reference})
+        rig_id = r.json()["id"]
+        codes, retry_after = [], []
+        for f in scene.frames:
+            data, files = raw_batch(f.images)
+            resp = httpx.post(f"{srv.url}/rigs/{rig_id}/batches", data=data, files=files, timeout=30)
+            codes.append(resp.status_code)
+            retry_after.append(resp.headers.get("retry-after"))
+        assert 202 in codes and 429 in codes, codes
+        assert all(
+            ra is not None and int(ra) >= 1 for c, ra in zip(codes, retry_after, strict=True) if c == 429
+        )
+        # while the first batch bootstraps, reads answer (the solver runs in another process)
+        t0 = time.perf_counter()
+        info = httpx.get(f"{srv.url}/rigs/{rig_id}").json()
+        calib = httpx.get(f"{srv.url}/rigs/{rig_id}/calibration")
+        assert time.perf_counter() - t0 < 2.0
+        assert (
+            info["queued"] >= 1
+            and calib.status_code == 404
+            and "no calibration yet" in calib.json()["detail"]
+        )
+        # the SDK retries on 429 until the queue drains
+        with Client(srv.url, retries=60) as client:
+            ack = client.submit_frames(
+                rig_id, images={c: rgb(im) for c, im in scene.frames[2].images.items()}, t=2.0
+            )
+            assert ack.status == "queued"
+    finally:
+        srv.stop()
+
+
+def test_api_key_guards_every_route_but_healthz(tmp_path: Path) -> None:
+    srv = Server(tmp_path / "data", api_key="s3cret").start()
+    try:
+        assert httpx.get(srv.url + "/healthz").status_code == 200
+        for path in ("/rigs", "/metrics", "/rigs/x", "/rigs/x/calibration"):
+            r = httpx.get(srv.url + path)
+            assert r.status_code == 401 and "X-API-Key" in r.json()["detail"], path
+            assert httpx.get(srv.url + path, headers={"X-API-Key": "wrong"}).status_code == 401
+        scene = make_rig(SyntheticOptions(kind="bar", seed=1, n_frames=1, width=64, height=48, fx=50.0))
+        with Client(srv.url) as anonymous, pytest.raises(GmacError) as err:
+            anonymous.create_rig(cameras=cameras_of(scene), reference=scene.reference)
+        assert err.value.status_code == 401
+        with Client(srv.url, api_key="s3cret") as client:
+            rig = client.create_rig(cameras=cameras_of(scene), reference=scene.reference)
+            assert [r.id for r in client.rigs()] == [rig.id]
+            assert "gmac_rigs 1" in httpx.get(srv.url + "/metrics", headers={"X-API-Key": "s3cret"}).text
+            client.delete_rig(rig.id)
+            assert client.rigs() == []
+    finally:
+        srv.stop()
