@@ -20,7 +20,6 @@ from fastapi import Depends, FastAPI, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse
 from starlette.concurrency import run_in_threadpool
-from starlette.datastructures import UploadFile
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.models import (
@@ -35,6 +34,7 @@ from service.models import (
     RigCreate,
     RigList,
 )
+from service.multipart import read_multipart
 from service.payload import InputError, check_files, check_rig, parse_meta
 from service.settings import Settings
 from service.store import QueueFullError, Store
@@ -351,7 +351,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             metrics.rejected += 1
             raise ApiError(415, f"body: expected multipart/form-data, got {ctype or 'no content type'}")
         try:
-            form = await request.form(max_files=2 * cfg.max_cameras + 4, max_fields=8)
+            parts = await read_multipart(ctype, request.stream(), max_parts=2 * cfg.max_cameras + 4)
         except Exception as exc:
             metrics.rejected += 1
             if _caused_by(exc, BodyTooLargeError):
@@ -360,26 +360,21 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         try:
             meta_text: str | None = None
             files: dict[str, bytes] = {}
-            for key, value in form.multi_items():
-                if key == "meta":
-                    if isinstance(value, UploadFile):
-                        meta_text = (await value.read()).decode("utf-8", errors="replace")
-                    else:
-                        meta_text = value
-                elif isinstance(value, UploadFile):
-                    if key in files:
-                        raise InputError(f"{key}: sent twice")
-                    files[key] = await value.read()
+            for part in parts:
+                if part.name == "meta":
+                    meta_text = part.data.decode("utf-8", errors="replace")
+                elif part.filename is not None:
+                    if part.name in files:
+                        raise InputError(f"{part.name}: sent twice")
+                    files[part.name] = bytes(part.data)
                 else:
                     raise InputError(
-                        f"{key}: unexpected field (expected meta, image.<camera id>, depth.<camera id>)"
+                        f"{part.name}: unexpected field (expected meta, image.<camera id>, depth.<camera id>)"
                     )
             accepted = await run_in_threadpool(_accept, store, rig, meta_text, files)
         except InputError:
             metrics.rejected += 1
             raise
-        finally:
-            await form.close()
         ack, is_new = accepted
         if is_new:
             metrics.acknowledged += 1

@@ -10,8 +10,10 @@ import io
 import json
 import math
 import re
+import zlib
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import cv2
@@ -184,6 +186,100 @@ def parse_meta(text: str | None, config: dict[str, Any], first_batch: bool) -> d
     return out
 
 
+PNG_COLOUR_TYPES = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # colour type -> channels
+
+
+def png_header(data: bytes, where: str) -> tuple[int, int, int, int]:
+    """(width, height, bit depth, channels) of a PNG, after checking its chunk structure and every
+    chunk's CRC up to IEND (catches truncated and corrupted files without decoding pixels)."""
+    if not data.startswith(PNG_MAGIC):
+        raise InputError(f"{where}: expected a PNG")
+    pos = len(PNG_MAGIC)
+    header: tuple[int, int, int, int] | None = None
+    while pos + 12 <= len(data):
+        length = int.from_bytes(data[pos : pos + 4], "big")
+        kind = data[pos + 4 : pos + 8]
+        end = pos + 12 + length
+        if end > len(data):
+            raise InputError(f"{where}: truncated PNG (the {kind.decode(errors='replace')} chunk is cut off)")
+        if zlib.crc32(data[pos + 4 : pos + 8 + length]) != int.from_bytes(data[end - 4 : end], "big"):
+            raise InputError(f"{where}: corrupt PNG (bad CRC in its {kind.decode(errors='replace')} chunk)")
+        if kind == b"IHDR":
+            if length != 13:
+                raise InputError(f"{where}: corrupt PNG (IHDR)")
+            body = data[pos + 8 : pos + 8 + 13]
+            colour = body[9]
+            if colour not in PNG_COLOUR_TYPES:
+                raise InputError(f"{where}: corrupt PNG (colour type {colour})")
+            header = (
+                int.from_bytes(body[0:4], "big"),
+                int.from_bytes(body[4:8], "big"),
+                body[8],
+                PNG_COLOUR_TYPES[colour],
+            )
+        elif kind == b"IEND":
+            if header is None:
+                raise InputError(f"{where}: corrupt PNG (no IHDR)")
+            return header
+        pos = end
+    raise InputError(f"{where}: truncated PNG (no IEND chunk)")
+
+
+def jpeg_size(data: bytes, where: str) -> tuple[int, int]:
+    """(width, height) from a JPEG's SOF marker, after checking that it decodes and ends properly."""
+    if not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
+        raise InputError(f"{where}: truncated JPEG (no end-of-image marker)")
+    pos = 2
+    while pos + 4 <= len(data):
+        if data[pos] != 0xFF:
+            raise InputError(f"{where}: corrupt JPEG (no marker at byte {pos})")
+        marker = data[pos + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            pos += 2
+            continue
+        seg = int.from_bytes(data[pos + 2 : pos + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            if pos + 9 > len(data):
+                break
+            height = int.from_bytes(data[pos + 5 : pos + 7], "big")
+            width = int.from_bytes(data[pos + 7 : pos + 9], "big")
+            # a quick decode at 1/8 scale proves the entropy-coded data is readable
+            small = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
+            if small is None:
+                raise InputError(f"{where}: could not decode the JPEG (corrupt)")
+            return width, height
+        pos += 2 + seg
+    raise InputError(f"{where}: corrupt JPEG (no frame header)")
+
+
+def check_image(data: bytes, where: str, cam: CameraSpec) -> None:
+    """Accept a PNG or JPEG of the camera's size without decoding every pixel (the worker does)."""
+    if data.startswith(PNG_MAGIC):
+        w, h, depth, _channels = png_header(data, where)
+        if depth not in (8, 16):
+            raise InputError(f"{where}: expected an 8- or 16-bit PNG, got {depth}-bit")
+    elif data.startswith(JPEG_MAGIC):
+        w, h = jpeg_size(data, where)
+    else:
+        raise InputError(f"{where}: expected a PNG or JPEG image")
+    if (w, h) != (cam.width, cam.height):
+        raise InputError(f"{where}: expected {cam.width}x{cam.height} for camera {cam.id}, got {w}x{h}")
+
+
+def check_depth(data: bytes, where: str, cam: CameraSpec, scale: float) -> None:
+    """Accept a 16-bit single-channel PNG (structure checked) or a float .npy (values checked)."""
+    if data.startswith(PNG_MAGIC):
+        w, h, depth, channels = png_header(data, where)
+        if depth != 16 or channels != 1:
+            raise InputError(
+                f"{where}: expected a 16-bit single-channel PNG, got {depth}-bit with {channels} channel(s)"
+            )
+        if (w, h) != (cam.width, cam.height):
+            raise InputError(f"{where}: expected {cam.width}x{cam.height} for camera {cam.id}, got {w}x{h}")
+    else:
+        decode_depth(data, where, cam, scale)
+
+
 def decode_image(data: bytes, where: str, cam: CameraSpec) -> NDArray[np.uint8]:
     if not (data.startswith(PNG_MAGIC) or data.startswith(JPEG_MAGIC)):
         raise InputError(f"{where}: expected a PNG or JPEG image")
@@ -256,30 +352,35 @@ def check_files(files: dict[str, bytes], config: dict[str, Any], meta: dict[str,
     missing = [cid for cid in cams if f"image.{cid}" not in files]
     if missing:
         raise InputError(f"image.{missing[0]}: missing (every camera of the rig needs an image)")
+    # checks run in threads (the .npy value checks and JPEG decodes release the GIL)
+    checks: list[tuple[Callable[..., Any], tuple[Any, ...]]] = []
     for cid, cam in cams.items():
+        checks.append((check_image, (files[f"image.{cid}"], f"image.{cid}", cam)))
+        if f"depth.{cid}" in files:
+            scale = meta["depth_scale"].get(cid, 1000.0)
+            checks.append((check_depth, (files[f"depth.{cid}"], f"depth.{cid}", cam, scale)))
+    with ThreadPoolExecutor(max_workers=min(4, len(checks))) as pool:
+        futures = [pool.submit(fn, *fn_args) for fn, fn_args in checks]
+    for fut in futures:
+        fut.result()  # the first failure, in camera order
+    for cid in cams:
         data = files[f"image.{cid}"]
-        decode_image(data, f"image.{cid}", cam)
         stored[image_name(cid, data)] = data
         if f"depth.{cid}" in files:
-            ddata = files[f"depth.{cid}"]
-            decode_depth(ddata, f"depth.{cid}", cam, meta["depth_scale"].get(cid, 1000.0))
-            stored[depth_name(cid, ddata)] = ddata
+            stored[depth_name(cid, files[f"depth.{cid}"])] = files[f"depth.{cid}"]
     return stored
 
 
-def load_batch(root: Path, config: dict[str, Any], meta: dict[str, Any]) -> RigBatch:
-    """A stored batch's payload decoded into a :class:`RigBatch` (for the worker)."""
+def load_batch(payload: dict[str, bytes], config: dict[str, Any], meta: dict[str, Any]) -> RigBatch:
+    """A stored batch's payload (stored name -> bytes) decoded into a :class:`RigBatch`."""
     cams = cameras_of(config)
     images: list[NDArray[np.uint8] | None] = []
     depths: list[FloatArray | None] = []
     for cam in cams:
-        img_path = next(p for p in (root / f"image.{cam.id}.png", root / f"image.{cam.id}.jpg") if p.exists())
-        images.append(decode_image(img_path.read_bytes(), img_path.name, cam))
-        dpaths = [p for p in (root / f"depth.{cam.id}.npy", root / f"depth.{cam.id}.png") if p.exists()]
-        depths.append(
-            decode_depth(dpaths[0].read_bytes(), dpaths[0].name, cam, meta["depth_scale"].get(cam.id, 1000.0))
-            if dpaths
-            else None
-        )
+        name = next(n for n in (f"image.{cam.id}.png", f"image.{cam.id}.jpg") if n in payload)
+        images.append(decode_image(payload[name], name, cam))
+        dnames = [n for n in (f"depth.{cam.id}.npy", f"depth.{cam.id}.png") if n in payload]
+        scale = meta["depth_scale"].get(cam.id, 1000.0)
+        depths.append(decode_depth(payload[dnames[0]], dnames[0], cam, scale) if dnames else None)
     ids = [c.id for c in cams]
     return rig_batch(ids, [c.K for c in cams], ids.index(config["reference"]), depths, images)

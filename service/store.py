@@ -4,13 +4,13 @@ measurement records as files beside it.
 Layout::
 
     DATA/gmac.sqlite3                      rigs, batches, calibrations, events
-    DATA/rigs/<rig_id>/batches/<batch_id>/ image.<cam>.<ext>, depth.<cam>.png|npy (as received)
+    DATA/rigs/<rig_id>/batches/<batch_id>.payload   the uploads as received, in one file
     DATA/rigs/<rig_id>/records/record-<version>.npz   the engine's per-batch measurements
     DATA/rigs/<rig_id>/worker.lock         held by the rig's one worker process
 
-A batch's files are written and fsynced *before* its row is committed, so a committed (and so
-acknowledged) batch always has its payload; a crash between the two leaves only an orphan folder,
-removed at the next start.
+A batch's payload (every image and depth map, bundled in one file: one fsync) is written and
+fsynced *before* its row is committed, so a committed (and so acknowledged) batch always has its
+payload; a crash between the two leaves only an orphan file, removed at the next start.
 """
 
 from __future__ import annotations
@@ -160,8 +160,11 @@ class Store:
     def rig_dir(self, rig_id: str) -> Path:
         return self.data_dir / "rigs" / rig_id
 
-    def batch_dir(self, rig_id: str, batch_id: str) -> Path:
-        return self.rig_dir(rig_id) / "batches" / batch_id
+    def payload_path(self, rig_id: str, batch_id: str) -> Path:
+        return self.rig_dir(rig_id) / "batches" / f"{batch_id}.payload"
+
+    def read_payload(self, rig_id: str, batch_id: str) -> dict[str, bytes]:
+        return unbundle(self.payload_path(rig_id, batch_id).read_bytes())
 
     def record_path(self, rig_id: str, version: int) -> Path:
         return self.rig_dir(rig_id) / "records" / f"record-{version:06d}.npz"
@@ -243,20 +246,17 @@ class Store:
             if seen is not None:
                 return seen, False
         batch_id = uuid.uuid4().hex
-        folder = self.batch_dir(rig_id, batch_id)
-        folder.mkdir(parents=True)
+        path = self.payload_path(rig_id, batch_id)
         try:
-            for name, data in files.items():
-                write_durably(folder / name, data)
-            _fsync_dir(folder)
-            _fsync_dir(folder.parent)
+            write_durably(path, bundle(files))
+            _fsync_dir(path.parent)
             with self.transaction() as db:
                 if idempotency_key is not None:
                     row = db.execute(
                         "SELECT id, idx FROM batches WHERE rig_id = ? AND idem = ?", (rig_id, idempotency_key)
                     ).fetchone()
                     if row is not None:
-                        shutil.rmtree(folder, ignore_errors=True)
+                        path.unlink(missing_ok=True)
                         return self._ack(rig_id, row["id"], row["idx"]), False
                 queued = db.execute(
                     "SELECT COUNT(*) FROM batches WHERE rig_id = ? AND status = 'queued'", (rig_id,)
@@ -272,7 +272,7 @@ class Store:
                     (batch_id, rig_id, idx, t, time.time(), json.dumps(meta), idempotency_key),
                 )
         except BaseException:
-            shutil.rmtree(folder, ignore_errors=True)
+            path.unlink(missing_ok=True)
             raise
         return self._ack(rig_id, batch_id, idx), True
 
@@ -380,15 +380,38 @@ class Store:
         }
 
     def remove_orphans(self) -> int:
-        """Payload folders with no batch row (a crash between writing and committing)."""
+        """Payload files with no batch row (a crash between writing and committing)."""
         known = {r["id"] for r in self.query("SELECT id FROM batches")}
         n = 0
         for rig in (self.data_dir / "rigs").glob("*"):
-            for folder in (rig / "batches").glob("*"):
-                if folder.name not in known:
-                    shutil.rmtree(folder, ignore_errors=True)
+            for path in (rig / "batches").glob("*.payload"):
+                if path.stem not in known:
+                    path.unlink(missing_ok=True)
                     n += 1
         return n
+
+
+BUNDLE_MAGIC = b"GMACPAY1"
+
+
+def bundle(files: dict[str, bytes]) -> bytes:
+    """Several named blobs in one: magic, header length, a JSON header {name: [offset, size]}."""
+    header: dict[str, list[int]] = {}
+    offset = 0
+    for name, data in files.items():
+        header[name] = [offset, len(data)]
+        offset += len(data)
+    head = json.dumps(header).encode()
+    return b"".join([BUNDLE_MAGIC, len(head).to_bytes(4, "big"), head, *files.values()])
+
+
+def unbundle(data: bytes) -> dict[str, bytes]:
+    if not data.startswith(BUNDLE_MAGIC):
+        raise ValueError("payload: not a GMAC payload bundle")
+    n = int.from_bytes(data[8:12], "big")
+    header = json.loads(data[12 : 12 + n])
+    base = 12 + n
+    return {name: data[base + off : base + off + size] for name, (off, size) in header.items()}
 
 
 def _batch_row(r: sqlite3.Row) -> BatchRow:

@@ -94,7 +94,7 @@ class RigWorker:
     def process(self, row: BatchRow) -> None:
         t0 = time.perf_counter()
         try:
-            batch = load_batch(self.store.batch_dir(self.rig_id, row.id), self.config, row.meta)
+            batch = load_batch(self.store.read_payload(self.rig_id, row.id), self.config, row.meta)
             prior = self.prior_for(row, batch)
             rec = self.engine.add_batch(batch, t=row.t, prior=prior)
             path = self.store.record_path(self.rig_id, rec.index)

@@ -46,6 +46,7 @@ class Server:
         ]
         if self.api_key:
             cmd += ["--api-key", self.api_key]
+        self.log.parent.mkdir(parents=True, exist_ok=True)
         with open(self.log, "ab") as log:
             self.proc = subprocess.Popen(cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + timeout
