@@ -115,19 +115,23 @@ def main(argv: Sequence[str] | None = None) -> int:
                     client.wait(rig.id, timeout=300)  # idle server for the next one
                 rows.append(("ack latency, median (ms)", f"{1000 * pct(acks, 50):.1f}", ""))
                 rows.append(("ack latency, p99 (ms)", f"{1000 * pct(acks, 99):.1f}", "< 100"))
-                # reads while the worker folds in a burst of batches
-                for k in range(args.acks // 3 + 5):
+                # reads while the workers solve: a second rig bootstraps (the longest solve) and
+                # the first folds in a burst of batches
+                other = client.create_rig(cameras=cams, reference=ref, prior="features")
+                client.submit_frames(other.id, **pool[1])
+                for k in range(30):
                     client.submit_frames(rig.id, **pool[k % len(pool)])
                 reads = []
                 while True:
                     info = client.rig(rig.id)
-                    if info.applied + info.failed >= info.batches:
+                    if info.applied + info.failed >= info.batches and client.rig(other.id).version >= 1:
                         break
-                    t0 = time.perf_counter()
-                    r = http.get(f"{srv.url}/rigs/{rig.id}/calibration")
-                    reads.append(time.perf_counter() - t0)
-                    assert r.status_code == 200
-                    time.sleep(0.01)
+                    for _ in range(10):
+                        t0 = time.perf_counter()
+                        r = http.get(f"{srv.url}/rigs/{rig.id}/calibration")
+                        reads.append(time.perf_counter() - t0)
+                        assert r.status_code == 200
+                        time.sleep(0.003)
                 client.wait(rig.id, timeout=300)
                 rows.append(
                     (

@@ -98,3 +98,13 @@ def pair_factor(
     """Bind a pure two-pose residual ``residual(R_i, t_i, R_j, t_j, m, want_jacobians)`` and its
     measurement to keys (i, j) as one ``CustomFactor``."""
     return gtsam.CustomFactor(noise, [key_i, key_j], partial(_pair_error, residual, key_i, key_j, m))
+
+
+def fill_grouped(
+    H: list[FloatArray], J_target: FloatArray, J_source: FloatArray, source: NDArray[np.int64], n_sources: int
+) -> None:
+    """Jacobians of a grouped factor (keys: the target, then its sources): each source's block
+    holds the rows of its own points and zeros elsewhere."""
+    H[0] = J_target
+    for n in range(n_sources):
+        H[n + 1] = np.where((source == n)[:, None], J_source, 0.0)

@@ -20,7 +20,7 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.factors.common import pose_parts, source_jacobian, target_jacobian
+from gmac_graph.factors.common import fill_grouped, pose_parts, source_jacobian, target_jacobian
 from gmac_graph.geometry import project, project_jacobian
 
 FloatArray = NDArray[np.float64]
@@ -78,9 +78,7 @@ def _plane_error(
     r, J_s, J_t = plane_residual(sources, pose_parts(values, key_j), m, H is not None)
     if H is not None:
         assert J_s is not None and J_t is not None
-        H[0] = J_t
-        for n in range(len(source_keys)):
-            H[n + 1] = np.where((m.source == n)[:, None], J_s, 0.0)
+        fill_grouped(H, J_t, J_s, m.source, len(source_keys))
     return r
 
 

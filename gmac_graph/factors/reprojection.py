@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 from gmac_graph.depth import DepthLevel, sample_level
 from gmac_graph.factors.common import (
+    fill_grouped,
     pair_factor,
     pose_parts,
     relative_rotation,
@@ -152,9 +153,7 @@ def _target_error(
     r, _valid, J_s, J_t = depth_target_residual(sources, pose_parts(values, key_j), m, H is not None)
     if H is not None:
         assert J_s is not None and J_t is not None
-        H[0] = J_t
-        for n in range(len(source_keys)):
-            H[n + 1] = np.where((m.source == n)[:, None], J_s, 0.0)
+        fill_grouped(H, J_t, J_s, m.source, len(source_keys))
     return r
 
 
