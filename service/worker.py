@@ -75,6 +75,9 @@ class RigWorker:
             self.ids, self.K, self.reference, [np.eye(4)] * len(self.ids), records, EngineOptions()
         )
         self.events = self.store.events(self.rig_id)
+        applied = self.store.applied_batches(self.rig_id)
+        first = applied[0].stats if applied and applied[0].stats else {}
+        self.prior_info: dict[str, Any] | None = first.get("prior")
         log.info(
             "rig %s: engine rebuilt from %d records in %.2f s",
             self.rig_id,
@@ -109,7 +112,7 @@ class RigWorker:
             {"type": e["type"], "camera": e["camera"], "batch": row.index, "batch_index": row.index}
             for e in rec.stats["events"]
         ]
-        stats = {
+        stats: dict[str, Any] = {
             "record": rec.index,
             "seconds": time.perf_counter() - t0,
             "engine_seconds": rec.stats.get("seconds"),
@@ -119,8 +122,16 @@ class RigWorker:
             "events": [{k: e[k] for k in ("type", "camera", "batch")} for e in new_events],
             "prior": None
             if prior is None
-            else {"unplaced": prior.stats.get("unplaced", []), "metric": prior.metric},
+            else {
+                "source": "scene" if row.meta.get("priors") is not None else self.config["prior"],
+                "T_ref_cam": {cid: T.tolist() for cid, T in zip(self.ids, prior.T_ref_cam, strict=True)},
+                "unplaced": prior.stats.get("unplaced", []),
+                "metric": prior.metric,
+                "seconds": prior.stats.get("seconds"),
+            },
         }
+        if rec.index == 0:
+            self.prior_info = stats["prior"]
         self.events = self.events + [{k: e[k] for k in ("type", "camera", "batch")} for e in new_events]
         doc = self.calibration(row, stats)
         self.store.finish_batch(row, "applied", None, _finite(stats), rec.index, doc, new_events)
@@ -147,6 +158,7 @@ class RigWorker:
                 "version": est.version,
                 "events": [{k: e[k] for k in ("type", "camera", "batch")} for e in self.events],
                 "epochs": dict(zip(self.ids, est.epochs, strict=True)),
+                "prior": self.prior_info,
                 "last_batch": {"index": row.index, **stats},
             },
             "version": est.version,

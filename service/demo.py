@@ -1,0 +1,209 @@
+"""``gmac demo``: the whole product on one machine, in about a minute.
+
+Starts the real service (``gmac serve``) on a free loopback port with a fresh data directory,
+creates two rigs through the SDK, streams a real RGB-D scene (the TUM segment shipped in
+``data/``) and a rendered synthetic rig batch by batch with a progress bar, waits until every
+batch is folded in, prints per camera the prior's and GMAC's error against the ground truth with
+GMAC's uncertainty, and writes a report (HTML and PNG plots) per rig into ``--out``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from gmac_graph.geometry import rotation_error_deg, translation_error_mm
+from gmac_graph.scene import Scene, load_scene
+from gmac_graph.synthetic import SyntheticOptions, SyntheticStream
+
+REPO = Path(__file__).resolve().parents[1]
+TUM_SCENES = (REPO / "data" / "tum_fr3_cabinet_seg_a", REPO.parent / "shared" / "data" / "tum_fr3_cabinet" / "seg_a")
+
+
+class DemoError(Exception):
+    """The demo could not run (names what is missing)."""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _progress(label: str, done: int, total: int, width: int = 30) -> None:
+    filled = int(width * done / max(total, 1))
+    sys.stderr.write(f"\r  {label:<28} [{'#' * filled}{'.' * (width - filled)}] {done}/{total}")
+    if done >= total:
+        sys.stderr.write("\n")
+    sys.stderr.flush()
+
+
+class LocalServer:
+    """``gmac serve`` in a child process on 127.0.0.1."""
+
+    def __init__(self, data_dir: Path) -> None:
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log = data_dir.parent / "server.log"
+        data_dir.mkdir(parents=True, exist_ok=True)
+        with open(self.log, "ab") as log:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), "--data-dir", str(data_dir)],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                cwd=str(REPO),
+            )
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise DemoError(f"the service exited with status {self.proc.returncode}; see {self.log}")
+            try:
+                if httpx.get(self.url + "/healthz", timeout=1.0).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        self.stop()
+        raise DemoError(f"the service did not answer /healthz within 60 s; see {self.log}")
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+def _cameras(scene: Scene) -> list[dict[str, Any]]:
+    return [{"id": c.id, "width": c.width, "height": c.height, "K": c.K.tolist()} for c in scene.cameras]
+
+
+def _rgb(bgr: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
+def _wait(client: Any, rig_id: str, label: str, total: int, timeout: float = 300.0) -> Any:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        rig = client.rig(rig_id)
+        _progress(label, rig.applied + rig.failed, total)
+        if rig.applied + rig.failed >= total and rig.version >= 1:
+            return client.calibration(rig_id)
+        time.sleep(0.2)
+    raise DemoError(f"{label}: not every batch was folded in within {timeout:.0f} s")
+
+
+def _table(name: str, doc: dict[str, Any], truth: dict[str, np.ndarray], reference: str) -> list[str]:
+    prior = (doc["stats"].get("prior") or {}).get("T_ref_cam") or {}
+    lines = [
+        f"{name}: prior '{(doc['stats'].get('prior') or {}).get('source', doc['prior_source'])}', "
+        f"{doc['stats']['batches']} batch(es) folded in, calibration version {doc['version']}",
+        f"  {'camera':<10}{'prior deg':>10}{'prior mm':>10}{'GMAC deg':>10}{'GMAC mm':>10}{'1-sigma deg':>13}{'1-sigma mm':>12}",
+    ]
+    for cid, cam in doc["cameras"].items():
+        if cid == reference:
+            continue
+        T = np.array(cam["T_ref_cam"])
+        p_rot = p_tr = float("nan")
+        if cid in prior:
+            P = np.array(prior[cid])
+            p_rot, p_tr = rotation_error_deg(truth[cid], P), translation_error_mm(truth[cid], P)
+        s_rot = cam["sigma_rot_deg"] if cam["sigma_rot_deg"] is not None else float("nan")
+        s_tr = 1000 * cam["sigma_trans_m"] if cam["sigma_trans_m"] is not None else float("nan")
+        lines.append(
+            f"  {cid:<10}{p_rot:>10.3f}{p_tr:>10.1f}{rotation_error_deg(truth[cid], T):>10.3f}"
+            f"{translation_error_mm(truth[cid], T):>10.2f}{s_rot:>13.3f}{s_tr:>12.2f}"
+        )
+    return lines
+
+
+def run_demo(out: Path, synthetic_batches: int = 8, kind: str = "inward", seed: int = 100) -> int:
+    """Run the demo into ``out`` (replaced if it holds a previous demo). Returns 0."""
+    from gmac_client import Client
+
+    from gmac_graph.report import write_report
+
+    t0 = time.perf_counter()
+    tum = next((p for p in TUM_SCENES if (p / "scene.json").is_file()), None)
+    if tum is None:
+        raise DemoError(f"no TUM scene found (looked in {', '.join(str(p) for p in TUM_SCENES)})")
+    if out.exists() and (out / "server.log").exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"GMAC demo: the service on a free loopback port, data in {out / 'data'}")
+    server = LocalServer(out / "data")
+    print(f"  serving at {server.url} (prior: 'features', the embedded default; no network weights)")
+    results = []
+    try:
+        with Client(server.url, timeout=60.0, retries=20) as client:
+            # 1. the real scene: six frames of one Kinect, each a camera of a virtual rig
+            scene = load_scene(tum)
+            rig = client.create_rig(cameras=_cameras(scene), reference=scene.reference, prior="features", name="TUM fr3/cabinet")
+            for k, frame in enumerate(scene.frames):
+                client.submit_frames(
+                    rig.id,
+                    images={c: _rgb(frame.images[c]) for c in scene.camera_ids},
+                    depths={c: frame.depths[c].astype(np.float32) for c in scene.camera_ids},
+                    t=frame.t,
+                )
+                _progress("TUM fr3/cabinet: upload", k + 1, len(scene.frames))
+            cal = _wait(client, rig.id, "TUM fr3/cabinet: solve", len(scene.frames))
+            results.append(("TUM fr3/cabinet seg_a", rig.id, cal.model_dump(), scene, client.history(rig.id)))
+            # 2. a rendered synthetic rig, streamed batch by batch
+            stream = SyntheticStream(SyntheticOptions(kind=kind, seed=seed, n_frames=1))  # type: ignore[arg-type]
+            try:
+                syn = stream.scene()
+                srig = client.create_rig(cameras=_cameras(syn), reference=syn.reference, prior="features", name=f"synthetic {kind}")
+                gt = syn.ground_truth
+                last = None
+                for k in range(synthetic_batches):
+                    frame, gt = stream.batch(k)
+                    last = frame
+                    client.submit_frames(
+                        srig.id,
+                        images={c: _rgb(frame.images[c]) for c in syn.camera_ids},
+                        depths={c: frame.depths[c].astype(np.float32) for c in syn.camera_ids},
+                        t=float(k),
+                    )
+                    _progress(f"synthetic {kind}: render+upload", k + 1, synthetic_batches)
+            finally:
+                stream.close()
+            scal = _wait(client, srig.id, f"synthetic {kind}: solve", synthetic_batches)
+            assert gt is not None and last is not None
+            syn = dataclasses.replace(syn, frames=[last], ground_truth=gt)
+            results.append((f"synthetic {kind} rig", srig.id, scal.model_dump(), syn, client.history(srig.id)))
+    finally:
+        server.stop()
+    print()
+    links = []
+    for name, rig_id, doc, sc, history in results:
+        assert sc.ground_truth is not None
+        print("\n".join(_table(name, doc, sc.ground_truth, sc.reference)))
+        print()
+        folder = out / ("tum" if name.startswith("TUM") else "synthetic")
+        folder.mkdir(exist_ok=True)
+        (folder / "calibration.json").write_text(json.dumps(doc, indent=1) + "\n")
+        hist = [h.model_dump() for h in history]
+        (folder / "history.json").write_text(json.dumps(hist, indent=1) + "\n")
+        page = write_report(doc, folder, scene=sc, history=hist)
+        links.append((name, page.relative_to(out)))
+    index = out / "index.html"
+    index.write_text(
+        "<!doctype html><html><head><meta charset='utf-8'><title>GMAC demo</title></head><body>"
+        "<h1>GMAC demo</h1><ul>"
+        + "".join(f"<li><a href='{link}'>{name}</a></li>" for name, link in links)
+        + "</ul></body></html>\n"
+    )
+    print(f"report: {index}  ({time.perf_counter() - t0:.0f} s in all)")
+    return 0
