@@ -1,4 +1,5 @@
-"""The ``gmac`` command: ``calibrate``, ``evaluate``, ``synth`` and ``demo``.
+"""The library's ``gmac`` commands: ``calibrate``, ``evaluate``, ``synth``, ``report`` and ``export``
+(``serve`` and ``demo`` need the service and are added by :mod:`service.cli`).
 
 Bad input exits with status 2 and one line on stderr naming the file or field at fault.
 """
@@ -10,7 +11,6 @@ import dataclasses
 import json
 import math
 import sys
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -153,26 +153,57 @@ def cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_demo(args: argparse.Namespace) -> int:
-    """Until the service demo lands: a synthetic rig written to disk, calibrated from priors
-    1.1 deg / 50 mm off, and scored against its ground truth."""
-    from gmac_graph.synthetic import SyntheticOptions, make_rig
+def cmd_report(args: argparse.Namespace) -> int:
+    """``gmac report``: an HTML page with plots of a calibration (see :mod:`gmac_graph.report`)."""
+    from gmac_graph.report import parse_history, write_report
 
-    with tempfile.TemporaryDirectory(prefix="gmac-demo-") as tmp:
-        for kind in args.kinds:
-            scene_dir = Path(tmp) / kind
-            write_scene(make_rig(SyntheticOptions(kind=kind, seed=args.seed)), scene_dir)
-            scene = load_scene(scene_dir)
-            assert scene.priors is not None and scene.ground_truth is not None
-            calib = calibrate_scene(scene, SolveOptions(seed=args.seed), prior="scene")
-            before = pose_errors(scene.ground_truth, scene.priors, scene.reference)
-            after = pose_errors(scene.ground_truth, calib.poses(), scene.reference)
-            print(
-                f"{kind:>8} rig, {len(scene.cameras)} cameras x {len(scene.frames)} frames: "
-                f"prior {before.mean_rot_deg:.3f} deg / {before.mean_trans_mm:.1f} mm -> "
-                f"GMAC {after.mean_rot_deg:.3f} deg / {after.mean_trans_mm:.2f} mm "
-                f"in {calib.stats['seconds']:.2f} s"
-            )
+    calib = read_calibration(args.calibration)
+    history = None
+    if args.history is not None:
+        hist_path = Path(args.history)
+        if not hist_path.is_file():
+            raise UsageError(f"--history: {hist_path}: file not found (expected a JSON list of versions)")
+        try:
+            doc = json.loads(hist_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise UsageError(f"--history: {hist_path}: not valid JSON ({exc})") from exc
+        history = parse_history(doc, str(hist_path))
+    scene = load_scene(args.scene, load_images=False) if args.scene is not None else None
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out: {out}: expected a folder, found a file")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        index = write_report(calib, out, scene, history)
+    except OSError as exc:
+        raise UsageError(f"--out: {out}: cannot write the report ({exc.strerror or exc})") from exc
+    print(index)
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """``gmac export``: a calibration in another tool's format (see :mod:`gmac_graph.export`)."""
+    from gmac_graph.export import EXPORT_FORMATS, ExportError, export_calibration
+
+    if args.format not in EXPORT_FORMATS:
+        raise UsageError(
+            f"--format: unknown format {args.format!r} (expected one of {', '.join(EXPORT_FORMATS)})"
+        )
+    calib = read_calibration(args.calibration)
+    scene = load_scene(args.scene, load_images=False) if args.scene is not None else None
+    if args.out and not Path(args.out).absolute().parent.is_dir():
+        raise UsageError(f"--out: {args.out}: expected a file in an existing folder")
+    try:
+        text = export_calibration(calib, args.format, scene)
+    except ExportError as exc:
+        raise UsageError(str(exc)) from exc
+    if args.out:
+        try:
+            Path(args.out).write_text(text)
+        except OSError as exc:
+            raise UsageError(f"--out: could not write {args.out} ({exc.strerror or exc})") from exc
+    else:
+        sys.stdout.write(text)
     return 0
 
 
@@ -235,12 +266,23 @@ def build_parser(extend: Callable[[Any], None] | None = None) -> argparse.Argume
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=cmd_synth)
 
-    d = sub.add_parser("demo", help="calibrate synthetic rigs and print the errors")
-    d.add_argument(
-        "--kinds", nargs="+", choices=("inward", "bar", "outward"), default=["inward", "bar", "outward"]
+    r = sub.add_parser("report", help="write an HTML report with plots of a gmac-calibration/1 document")
+    r.add_argument("calibration")
+    r.add_argument("--scene", default=None, help="the rig's gmac-scene/1 folder: depth residual plots")
+    r.add_argument(
+        "--history", default=None, help="calibration versions (JSON, as the service's history): convergence"
     )
-    d.add_argument("--seed", type=int, default=0)
-    d.set_defaults(func=cmd_demo)
+    r.add_argument("--out", required=True, help="folder for index.html and its PNGs")
+    r.set_defaults(func=cmd_report)
+
+    x = sub.add_parser("export", help="write a calibration in another tool's format")
+    x.add_argument("calibration")
+    x.add_argument(
+        "--format", required=True, metavar="{json,opencv-yaml,kalibr,colmap-rig}", help="the output format"
+    )
+    x.add_argument("--scene", default=None, help="the rig's gmac-scene/1 folder: the cameras' intrinsics")
+    x.add_argument("--out", default=None, help="write here (default: stdout)")
+    x.set_defaults(func=cmd_export)
     return p
 
 

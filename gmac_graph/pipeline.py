@@ -49,6 +49,7 @@ def prior_stats(scene: Scene, prior: str, est: PriorEstimate) -> dict[str, Any]:
         "unplaced": [cid for cid, ok in zip(ids, est.placed, strict=True) if not ok],
         "sigma_rot_deg": dict(zip(ids, est.sigma_rot_deg, strict=True)),
         "sigma_trans_m": dict(zip(ids, est.sigma_trans_m, strict=True)),
+        "T_ref_cam": {cid: T.tolist() for cid, T in zip(ids, est.T_ref_cam, strict=True)},
     }
     for key in ("edges", "tried", "metric_scale", "kept_parameters", "total_parameters"):
         if key in est.stats:

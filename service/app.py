@@ -20,6 +20,8 @@ from fastapi import Depends, FastAPI, Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, PlainTextResponse
 from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.models import (
@@ -159,6 +161,16 @@ def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
     return {c: ERRORS[c] for c in codes}
 
 
+# /metrics answers text/plain, but its 401 is JSON like every error (with ``model``, FastAPI would
+# document the 401 in the route's text/plain media type)
+METRICS_ERRORS: dict[int | str, dict[str, Any]] = {
+    401: {
+        "description": ERRORS[401]["description"],
+        "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}},
+    }
+}
+
+
 BATCH_BODY = {
     "requestBody": {
         "required": True,
@@ -195,6 +207,17 @@ def _caused_by(exc: BaseException, cls: type[BaseException]) -> bool:
         return any(_caused_by(e, cls) for e in exc.exceptions)
     inner = exc.__cause__ or exc.__context__
     return inner is not None and _caused_by(inner, cls)
+
+
+def _allowed_methods(app: FastAPI, scope: Scope) -> str:
+    """Every method of every route whose path matches the request's (for a 405's ``Allow``): FastAPI
+    has one route per method, and Starlette's 405 names only the first route's methods."""
+    methods: set[str] = set()
+    for route in app.router.routes:
+        match, _ = route.matches(scope)
+        if match != Match.NONE:
+            methods |= getattr(route, "methods", None) or set()
+    return ", ".join(sorted(methods))
 
 
 def _location(loc: tuple[Any, ...]) -> str:
@@ -248,6 +271,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
         return _err(exc.status, exc.message, exc.headers)
 
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:
+            headers["Allow"] = _allowed_methods(request.app, request.scope)
+        return _err(exc.status_code, str(exc.detail), headers)
+
     @app.exception_handler(InputError)
     async def _input_error(request: Request, exc: InputError) -> JSONResponse:
         return _err(exc.status, exc.message)
@@ -292,7 +322,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         "/metrics",
         response_class=PlainTextResponse,
         dependencies=guarded,
-        responses=_errors(401),
+        responses=METRICS_ERRORS,
         tags=["service"],
     )
     def get_metrics(request: Request) -> str:

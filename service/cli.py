@@ -24,6 +24,27 @@ def _add_serve(sub: Any) -> None:
         "--log-level", default="warning", choices=("critical", "error", "warning", "info", "debug")
     )
     s.set_defaults(func=cmd_serve)
+    d = sub.add_parser(
+        "demo", help="start the service, stream a TUM scene and a synthetic rig through it, write a report"
+    )
+    d.add_argument(
+        "--out", default="gmac-demo", help="where the report and the data go (default ./gmac-demo)"
+    )
+    d.add_argument("--batches", type=int, default=8, help="batches of the synthetic rig")
+    d.add_argument("--kind", choices=("inward", "bar", "outward"), default="inward", help="the synthetic rig")
+    d.add_argument("--seed", type=int, default=100)
+    d.set_defaults(func=cmd_demo)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from service.demo import DemoError, run_demo
+
+    if args.batches < 1:
+        raise library_cli.UsageError(f"--batches: expected at least 1, got {args.batches}")
+    try:
+        return run_demo(Path(args.out), synthetic_batches=args.batches, kind=args.kind, seed=args.seed)
+    except DemoError as exc:
+        raise library_cli.UsageError(str(exc)) from exc
 
 
 def cmd_serve(args: argparse.Namespace) -> int:

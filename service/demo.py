@@ -23,11 +23,17 @@ import httpx
 import numpy as np
 
 from gmac_graph.geometry import rotation_error_deg, translation_error_mm
+from gmac_graph.metrics import depth_disagreement
+from gmac_graph.options import SolveOptions
 from gmac_graph.scene import Scene, load_scene
+from gmac_graph.solve import batch_from_scene
 from gmac_graph.synthetic import SyntheticOptions, SyntheticStream
 
 REPO = Path(__file__).resolve().parents[1]
-TUM_SCENES = (REPO / "data" / "tum_fr3_cabinet_seg_a", REPO.parent / "shared" / "data" / "tum_fr3_cabinet" / "seg_a")
+TUM_SCENES = (
+    REPO / "data" / "tum_fr3_cabinet_seg_a",
+    REPO.parent / "shared" / "data" / "tum_fr3_cabinet" / "seg_a",
+)
 
 
 class DemoError(Exception):
@@ -58,7 +64,16 @@ class LocalServer:
         data_dir.mkdir(parents=True, exist_ok=True)
         with open(self.log, "ab") as log:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "service.cli", "serve", "--port", str(self.port), "--data-dir", str(data_dir)],
+                [
+                    sys.executable,
+                    "-m",
+                    "service.cli",
+                    "serve",
+                    "--port",
+                    str(self.port),
+                    "--data-dir",
+                    str(data_dir),
+                ],
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 cwd=str(REPO),
@@ -95,13 +110,33 @@ def _rgb(bgr: np.ndarray) -> np.ndarray:
 
 def _wait(client: Any, rig_id: str, label: str, total: int, timeout: float = 300.0) -> Any:
     deadline = time.monotonic() + timeout
+    shown = -1
     while time.monotonic() < deadline:
         rig = client.rig(rig_id)
-        _progress(label, rig.applied + rig.failed, total)
+        if rig.applied + rig.failed != shown:
+            shown = rig.applied + rig.failed
+            _progress(label, shown, total)
         if rig.applied + rig.failed >= total and rig.version >= 1:
             return client.calibration(rig_id)
         time.sleep(0.2)
     raise DemoError(f"{label}: not every batch was folded in within {timeout:.0f} s")
+
+
+def _depth_line(doc: dict[str, Any], scene: Scene) -> str:
+    """Median depth disagreement between cameras under the prior, GMAC and the ground truth."""
+    batch = batch_from_scene(scene, SolveOptions())
+    ids = scene.camera_ids
+    prior = (doc["stats"].get("prior") or {}).get("T_ref_cam") or {}
+    assert scene.ground_truth is not None
+    parts = []
+    for label, poses in (
+        ("prior", [np.array(prior[c]) for c in ids] if all(c in prior for c in ids) else None),
+        ("GMAC", [np.array(doc["cameras"][c]["T_ref_cam"]) for c in ids]),
+        ("ground truth", [scene.ground_truth[c] for c in ids]),
+    ):
+        if poses is not None:
+            parts.append(f"{label} {1000 * depth_disagreement(batch.K, batch.depths, poses):.2f} mm")
+    return "  median depth disagreement between cameras: " + ", ".join(parts)
 
 
 def _table(name: str, doc: dict[str, Any], truth: dict[str, np.ndarray], reference: str) -> list[str]:
@@ -109,7 +144,8 @@ def _table(name: str, doc: dict[str, Any], truth: dict[str, np.ndarray], referen
     lines = [
         f"{name}: prior '{(doc['stats'].get('prior') or {}).get('source', doc['prior_source'])}', "
         f"{doc['stats']['batches']} batch(es) folded in, calibration version {doc['version']}",
-        f"  {'camera':<10}{'prior deg':>10}{'prior mm':>10}{'GMAC deg':>10}{'GMAC mm':>10}{'1-sigma deg':>13}{'1-sigma mm':>12}",
+        f"  {'camera':<10}{'prior deg':>10}{'prior mm':>10}{'GMAC deg':>10}{'GMAC mm':>10}"
+        f"{'1-sigma deg':>13}{'1-sigma mm':>12}",
     ]
     for cid, cam in doc["cameras"].items():
         if cid == reference:
@@ -149,7 +185,9 @@ def run_demo(out: Path, synthetic_batches: int = 8, kind: str = "inward", seed: 
         with Client(server.url, timeout=60.0, retries=20) as client:
             # 1. the real scene: six frames of one Kinect, each a camera of a virtual rig
             scene = load_scene(tum)
-            rig = client.create_rig(cameras=_cameras(scene), reference=scene.reference, prior="features", name="TUM fr3/cabinet")
+            rig = client.create_rig(
+                cameras=_cameras(scene), reference=scene.reference, prior="features", name="TUM fr3/cabinet"
+            )
             for k, frame in enumerate(scene.frames):
                 client.submit_frames(
                     rig.id,
@@ -164,7 +202,9 @@ def run_demo(out: Path, synthetic_batches: int = 8, kind: str = "inward", seed: 
             stream = SyntheticStream(SyntheticOptions(kind=kind, seed=seed, n_frames=1))  # type: ignore[arg-type]
             try:
                 syn = stream.scene()
-                srig = client.create_rig(cameras=_cameras(syn), reference=syn.reference, prior="features", name=f"synthetic {kind}")
+                srig = client.create_rig(
+                    cameras=_cameras(syn), reference=syn.reference, prior="features", name=f"synthetic {kind}"
+                )
                 gt = syn.ground_truth
                 last = None
                 for k in range(synthetic_batches):
@@ -182,14 +222,17 @@ def run_demo(out: Path, synthetic_batches: int = 8, kind: str = "inward", seed: 
             scal = _wait(client, srig.id, f"synthetic {kind}: solve", synthetic_batches)
             assert gt is not None and last is not None
             syn = dataclasses.replace(syn, frames=[last], ground_truth=gt)
-            results.append((f"synthetic {kind} rig", srig.id, scal.model_dump(), syn, client.history(srig.id)))
+            results.append(
+                (f"synthetic {kind} rig", srig.id, scal.model_dump(), syn, client.history(srig.id))
+            )
     finally:
         server.stop()
     print()
     links = []
-    for name, rig_id, doc, sc, history in results:
+    for name, _rig_id, doc, sc, history in results:
         assert sc.ground_truth is not None
         print("\n".join(_table(name, doc, sc.ground_truth, sc.reference)))
+        print(_depth_line(doc, sc))
         print()
         folder = out / ("tum" if name.startswith("TUM") else "synthetic")
         folder.mkdir(exist_ok=True)

@@ -50,9 +50,15 @@ class CameraSpec:
 
 
 def _number(value: Any, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(float(value)):
+    if isinstance(value, bool) or not isinstance(value, int | float):
         raise InputError(f"{where}: expected a finite number, got {value!r:.40}")
-    return float(value)
+    try:
+        number = float(value)
+    except OverflowError:  # a JSON integer beyond the float range
+        number = math.inf
+    if not math.isfinite(number):
+        raise InputError(f"{where}: expected a finite number, got {value!r:.40}")
+    return number
 
 
 def check_rig(body: Any, max_cameras: int, max_pixels: int) -> dict[str, Any]:
@@ -143,6 +149,10 @@ def parse_meta(text: str | None, config: dict[str, Any], first_batch: bool) -> d
         meta = json.loads(text)
     except json.JSONDecodeError as exc:
         raise InputError(f"meta: not valid JSON ({exc.msg} at character {exc.pos})") from exc
+    except ValueError as exc:  # an integer of more than 4300 digits
+        raise InputError(f"meta: not valid JSON ({str(exc).split(';')[0]})") from exc
+    except RecursionError as exc:
+        raise InputError("meta: not valid JSON (nested too deeply)") from exc
     if not isinstance(meta, dict):
         raise InputError("meta: expected a JSON object")
     extra = sorted(set(meta) - META_KEYS)
@@ -169,7 +179,9 @@ def parse_meta(text: str | None, config: dict[str, Any], first_batch: bool) -> d
                 raise InputError(f"meta.priors.{cid}: unknown camera id")
             try:
                 checked[cid] = check_pose_matrix(T, f"meta.priors.{cid}").tolist()
-            except (ValueError, TypeError) as exc:
+            except (ValueError, TypeError, OverflowError) as exc:
+                if isinstance(exc, OverflowError):  # a JSON integer beyond the float range
+                    raise InputError(f"meta.priors.{cid}: expected finite numbers") from exc
                 raise InputError(str(exc)) from exc
         missing = [c for c in ids if c not in checked and c != config["reference"]]
         if missing:
@@ -300,7 +312,7 @@ def decode_depth(data: bytes, where: str, cam: CameraSpec, scale: float) -> Floa
     if data.startswith(NPY_MAGIC):
         try:
             arr = np.load(io.BytesIO(data), allow_pickle=False)
-        except (ValueError, OSError, EOFError) as exc:
+        except (ValueError, OSError, EOFError, MemoryError) as exc:  # MemoryError: a header's huge shape
             raise InputError(f"{where}: could not read the .npy array ({exc})") from exc
         if arr.dtype not in (np.float32, np.float64) or arr.ndim != 2:
             raise InputError(
