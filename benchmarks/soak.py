@@ -1,0 +1,853 @@
+"""Soak and fault run of the service: concurrent clients, kill -9 of the server, malformed requests.
+
+    python benchmarks/soak.py [--rigs 3] [--batches 40] [--kills 12] [--clients 3] [--malformed-every 5]
+                              [--width 640 --height 480] [--seed 0] [--quick]
+
+What it does:
+
+* ``--rigs`` synthetic rigs (``gmac_graph.synthetic``, kinds ``bar`` and ``outward`` in turn, a
+  different seed each), each to receive ``--batches`` distinct frames;
+* ``--clients`` threads, each feeding its rig(s) through the SDK (``gmac_client.Client`` with
+  generous ``retries``: connection failures and 429 are retried with the batch's idempotency key);
+* the real ``gmac serve`` (``tests.servers.Server``) killed with SIGKILL ``--kills`` times at random
+  points of the stream (after a random number of acknowledgements, plus a random delay of up to
+  0.5 s, so kills land mid-upload and mid-solve) and restarted on the SAME data directory. Every
+  start gets a new port; every client's ``httpx`` transport sends each request, retries included,
+  to the live server's port, so the SDK's own retry (same idempotency key) of a batch whose 202 was
+  lost to a kill reaches the new server. Every other kill is an *ack-lost* kill: the transport
+  swallows the next 202 (the batch is committed, the client never hears of it, as when the server
+  dies while answering), the server is killed and restarted, then the SDK sees a dropped
+  connection and retries: the new server must answer the same ``batch_id`` and store nothing new;
+* after every ``--malformed-every`` batches a client sends one malformed request (raw ``httpx``: bad
+  meta JSON, truncated or corrupt PNG, wrong image size, oversize body, unknown rig, unknown camera
+  file, missing image, not multipart, truncated multipart, NaN depth, ...) whose answer must be
+  the expected 4xx (one arriving while the server is down is sent again once it is up).
+
+Every acknowledged batch (202) is counted by ``batch_id`` on the client side and every status code
+of every response is recorded (a refused connection while the server is down is not a response).
+At the end, for every rig: ``GET /rigs/{id}`` ``batches``/``applied`` and the calibration's
+``stats.batches`` and ``version`` must equal the number of distinct acknowledged batches (0 lost,
+0 duplicated), every batch must be ``applied``, the history must hold versions 1..n, and the
+calibration must be finite and within the core's accuracy of the ground truth: <= 0.1 deg and
+<= 5 mm at 640x480, scaled by 640/width for smaller images (``--quick``: 320x240, 0.2 deg, 10 mm).
+No response may be 5xx. Exit status 0 when every invariant holds, 1 otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import io
+import json
+import math
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import httpx
+import numpy as np
+from gmac_client import Client, GmacError
+from gmac_client.encoding import encode_batch
+
+from gmac_graph.geometry import rotation_error_deg, translation_error_mm
+from gmac_graph.synthetic import SyntheticOptions, SyntheticStream
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for tests.servers
+from tests.servers import Server
+
+KINDS = ("bar", "outward")
+CORE_ROT_DEG = 0.1  # the core's accuracy at 640x480
+CORE_TRANS_MM = 5.0
+
+
+@dataclass(frozen=True)
+class SoakConfig:
+    """What :func:`run_soak` does (see the module docstring)."""
+
+    rigs: int = 3
+    batches: int = 40
+    kills: int = 12
+    clients: int = 3
+    malformed_every: int = 5
+    width: int = 640
+    height: int = 480
+    seed: int = 0
+    retries: int = 200
+    max_request_bytes: int = 32 * 1024 * 1024
+    wait_timeout_s: float = 900.0
+
+    @property
+    def fx(self) -> float:
+        return 525.0 * self.width / 640.0
+
+    @property
+    def rot_bound_deg(self) -> float:
+        return CORE_ROT_DEG * max(1.0, 640.0 / self.width)
+
+    @property
+    def trans_bound_mm(self) -> float:
+        return CORE_TRANS_MM * max(1.0, 640.0 / self.width)
+
+
+#: The short form (tests/test_soak.py): a malformed request after every batch, so all kinds are sent.
+QUICK = SoakConfig(
+    rigs=2,
+    batches=8,
+    kills=3,
+    clients=2,
+    malformed_every=1,
+    width=320,
+    height=240,
+    max_request_bytes=8 * 1024 * 1024,
+)
+
+
+@dataclass
+class RigResult:
+    """The end state of one rig against what its clients were told."""
+
+    name: str
+    rig_id: str
+    acknowledged: int
+    stored: int
+    applied: int
+    failed: int
+    lost: int
+    calib_batches: int | None
+    calib_version: int | None
+    history_ok: bool
+    not_applied: int
+    finite: bool
+    rot_deg: float
+    trans_mm: float
+
+
+@dataclass
+class SoakResult:
+    """Everything the run saw; :attr:`problems` lists every broken invariant (empty: success)."""
+
+    config: SoakConfig
+    kills: int = 0
+    restarts_s: list[float] = field(default_factory=list)
+    statuses: collections.Counter[int] = field(default_factory=collections.Counter)
+    server_errors: list[str] = field(default_factory=list)
+    connection_failures: int = 0
+    malformed: list[tuple[str, int, int]] = field(default_factory=list)  # (kind, expected, got)
+    dropped_acks: list[str] = field(default_factory=list)  # batch ids whose 202 was swallowed
+    ack_replays: int = 0  # 202 answers naming a batch id already answered (idempotent retries)
+    client_errors: list[str] = field(default_factory=list)
+    rigs: list[RigResult] = field(default_factory=list)
+    rig_acks: dict[str, set[str]] = field(default_factory=dict)  # rig name -> acknowledged batch ids
+    wall_s: float = 0.0
+
+    @property
+    def acknowledged(self) -> int:
+        return sum(r.acknowledged for r in self.rigs)
+
+    @property
+    def stored(self) -> int:
+        return sum(r.stored for r in self.rigs)
+
+    @property
+    def lost(self) -> int:
+        return sum(r.lost for r in self.rigs)
+
+    @property
+    def duplicated(self) -> int:
+        """Batches stored that no client was acknowledged (a retry stored twice, or an accepted
+        malformed request)."""
+        return sum(max(0, r.stored - (r.acknowledged - r.lost)) for r in self.rigs)
+
+    @property
+    def five_xx(self) -> int:
+        return sum(n for code, n in self.statuses.items() if code >= 500)
+
+    @property
+    def malformed_4xx(self) -> int:
+        return sum(1 for _, _, got in self.malformed if 400 <= got < 500)
+
+    @property
+    def problems(self) -> list[str]:
+        cfg = self.config
+        out = list(self.client_errors)
+        if self.kills < cfg.kills:
+            out.append(f"kills: {self.kills} done, {cfg.kills} asked")
+        if self.five_xx:
+            out.append(f"{self.five_xx} response(s) 5xx: {self.server_errors[:5]}")
+        received = {b for r in self.rig_acks.values() for b in r}
+        for batch_id in self.dropped_acks:
+            if batch_id not in received:
+                out.append(
+                    f"ack-lost kill: batch {batch_id} never acknowledged to its client after the retry"
+                )
+        for kind, expected, got in self.malformed:
+            if got != expected:
+                out.append(f"malformed {kind}: answered {got}, expected {expected}")
+        if len(self.rigs) != cfg.rigs:
+            out.append(f"rigs: {len(self.rigs)} verified of {cfg.rigs}")
+        for r in self.rigs:
+            n = r.acknowledged
+            if n != cfg.batches:
+                out.append(f"{r.name}: {n} batches acknowledged of {cfg.batches} sent")
+            if r.lost:
+                out.append(f"{r.name}: {r.lost} acknowledged batch(es) lost")
+            if r.stored != n - r.lost:
+                out.append(f"{r.name}: {r.stored} stored for {n} acknowledged")
+            if r.applied != n or r.failed or r.not_applied:
+                out.append(f"{r.name}: {r.applied} applied, {r.failed} failed, {r.not_applied} not applied")
+            if r.calib_batches != n or r.calib_version != n:
+                out.append(
+                    f"{r.name}: calibration stats.batches {r.calib_batches}, version {r.calib_version}, "
+                    f"expected {n}"
+                )
+            if not r.history_ok:
+                out.append(f"{r.name}: history is not versions 1..{n}")
+            if not r.finite:
+                out.append(f"{r.name}: calibration not finite")
+            if not (r.rot_deg <= cfg.rot_bound_deg and r.trans_mm <= cfg.trans_bound_mm):
+                out.append(
+                    f"{r.name}: {r.rot_deg:.3f} deg / {r.trans_mm:.2f} mm from the truth, bound "
+                    f"{cfg.rot_bound_deg:g} deg / {cfg.trans_bound_mm:g} mm"
+                )
+        return out
+
+
+class Hub:
+    """The live server (it changes port at every restart) and every status code seen."""
+
+    def __init__(self, result: SoakResult) -> None:
+        self._lock = threading.Lock()
+        self.result = result
+        self.port = 0
+        self.acked = 0  # acknowledgements so far, all rigs (the killer's clock)
+        self.up = threading.Event()
+        self.malformed_sent = 0
+        self._drop_next_ack = False
+        self._ack_ids: set[str] = set()
+        self.swallowed = threading.Event()  # a 202 was swallowed (an ack-lost kill may go on)
+        self.restarted = threading.Event()  # the server killed after a swallowed 202 is back
+
+    def set_server(self, server: Server) -> None:
+        with self._lock:
+            self.port = server.port
+        self.up.set()
+
+    def record(self, request: httpx.Request, status: int) -> None:
+        with self._lock:
+            self.result.statuses[status] += 1
+            if status >= 500:
+                self.result.server_errors.append(f"{status} {request.method} {request.url.path}")
+
+    def acknowledged(self) -> None:
+        with self._lock:
+            self.acked += 1
+
+    def next_malformed(self) -> int:
+        """A counter across clients, so the malformed kinds come in turn."""
+        with self._lock:
+            self.malformed_sent += 1
+            return self.malformed_sent - 1
+
+    def drop_next_ack(self) -> None:
+        with self._lock:
+            self.swallowed.clear()
+            self.restarted.clear()
+            self._drop_next_ack = True
+
+    def cancel_drop(self) -> None:
+        with self._lock:
+            self._drop_next_ack = False
+        self.restarted.set()
+
+    def saw_ack(self, batch_id: str) -> bool:
+        """Note a 202 for ``batch_id``; True when this one is to be swallowed."""
+        with self._lock:
+            if batch_id in self._ack_ids:
+                self.result.ack_replays += 1
+            self._ack_ids.add(batch_id)
+            if self._drop_next_ack:
+                self._drop_next_ack = False
+                self.result.dropped_acks.append(batch_id)
+                return True
+            return False
+
+    def connection_failed(self) -> None:
+        with self._lock:
+            self.result.connection_failures += 1
+
+
+class FollowServer(httpx.BaseTransport):
+    """An ``httpx`` transport that sends every request to the live server's port (so the SDK's
+    retries follow a restart) and records the status code of every response."""
+
+    def __init__(self, hub: Hub) -> None:
+        self.hub = hub
+        self.inner = httpx.HTTPTransport()
+
+    def handle_request(self, request: httpx.Request) -> httpx.Response:
+        port = self.hub.port
+        if request.url.port != port:
+            request.url = request.url.copy_with(port=port)
+            request.headers["Host"] = f"{request.url.host}:{port}"
+        try:
+            response = self.inner.handle_request(request)
+        except httpx.TransportError:
+            self.hub.connection_failed()
+            raise
+        self.hub.record(request, response.status_code)
+        if request.method == "POST" and request.url.path.endswith("/batches") and response.status_code == 202:
+            response.read()
+            if self.hub.saw_ack(json.loads(response.content)["batch_id"]):
+                # the batch is committed but its client never hears of it: the server "dies while
+                # answering" (the killer kills it now), then the SDK sees a dropped connection
+                response.close()
+                self.hub.swallowed.set()
+                self.hub.restarted.wait(timeout=300)
+                raise httpx.ReadError("soak: the acknowledgement was lost to a kill", request=request)
+        return response
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+@dataclass
+class RigFeed:
+    """One rig: its synthetic stream (frames rendered on demand, in order) and what was acknowledged."""
+
+    name: str
+    rig_id: str
+    stream: SyntheticStream
+    cameras: list[dict[str, Any]]
+    total: int
+    next_k: int = 0
+    acked: dict[str, int] = field(default_factory=dict)  # batch_id -> index
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def take(self) -> tuple[int, dict[str, Any]] | None:
+        """The next frame (index, SDK arguments), or None when every frame was handed out."""
+        with self.lock:
+            if self.next_k >= self.total:
+                return None
+            k = self.next_k
+            self.next_k += 1
+            frame, _gt = self.stream.batch(k)
+        ids = [c["id"] for c in self.cameras]
+        return k, {
+            "images": {c: np.ascontiguousarray(frame.images[c][:, :, ::-1]) for c in ids},
+            "depths": {c: frame.depths[c].astype(np.float32) for c in ids},
+            "t": float(k),
+        }
+
+
+# ----- malformed requests ------------------------------------------------------------------------
+
+
+def _png(shape: tuple[int, ...]) -> bytes:
+    return bytes(cv2.imencode(".png", np.full(shape, 90, np.uint8))[1].tobytes())
+
+
+def _npy(arr: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, arr)
+    return buf.getvalue()
+
+
+Malformed = Callable[[str, str, dict[str, Any], list[Any], SoakConfig], tuple[int, dict[str, Any]]]
+
+
+def _files_with(files: list[Any], name: str, data: bytes | None) -> list[Any]:
+    """``files`` with the part ``name`` replaced by ``data`` (dropped when None)."""
+    out = []
+    for f in files:
+        if f[0] == name:
+            if data is not None:
+                out.append((name, (f[1][0], data, f[1][2])))
+        else:
+            out.append(f)
+    return out
+
+
+def _file(files: list[Any], name: str) -> bytes:
+    data: bytes = next(f[1][1] for f in files if f[0] == name)
+    return data
+
+
+def _multipart(meta: dict[str, Any] | str, files: list[Any]) -> dict[str, Any]:
+    text = meta if isinstance(meta, str) else json.dumps(meta)
+    return {"data": {"meta": text}, "files": files}
+
+
+def _raw_body(meta: dict[str, Any], files: list[Any]) -> tuple[bytes, str]:
+    req = httpx.Request("POST", "http://x/", data={"meta": json.dumps(meta)}, files=files)
+    return req.read(), req.headers["content-type"]
+
+
+def m_bad_meta_json(base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig) -> Any:
+    return 422, {"url": f"{base}/rigs/{rig}/batches", **_multipart('{"t": 0.0, "depth_scale": {', files)}
+
+
+def m_meta_without_t(base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig) -> Any:
+    return 422, {"url": f"{base}/rigs/{rig}/batches", **_multipart({"depth_scale": {}}, files)}
+
+
+def m_t_beyond_float(base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig) -> Any:
+    return 422, {"url": f"{base}/rigs/{rig}/batches", **_multipart('{"t": 1' + "0" * 400 + "}", files)}
+
+
+def m_t_too_many_digits(base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig) -> Any:
+    return 422, {"url": f"{base}/rigs/{rig}/batches", **_multipart('{"t": 1' + "0" * 4400 + "}", files)}
+
+
+def m_meta_too_deep(base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig) -> Any:
+    deep = '{"t": 0.0, "priors": ' + "[" * 100_000 + "]" * 100_000 + "}"
+    return 422, {"url": f"{base}/rigs/{rig}/batches", **_multipart(deep, files)}
+
+
+def m_prior_beyond_float(base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig) -> Any:
+    huge = "1" + "0" * 400
+    T = f"[[{huge}, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]"
+    cams = sorted({f[0].partition(".")[2] for f in files} - {"c0"})
+    text = '{"t": 0.0, "priors": {' + ", ".join(f'"{c}": {T}' for c in cams) + "}}"
+    return 422, {"url": f"{base}/rigs/{rig}/batches", **_multipart(text, files)}
+
+
+def m_npy_huge_shape(base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig) -> Any:
+    header = "{'descr': '<f4', 'fortran_order': False, 'shape': (200000, 200000), }"
+    header += " " * (63 - (len(header) + 10) % 64) + "\n"
+    npy = b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header.encode() + b"\0" * 64
+    return 422, {"url": f"{base}/rigs/{rig}/batches", **_multipart(meta, _files_with(files, "depth.c5", npy))}
+
+
+def m_truncated_png(base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig) -> Any:
+    png = _file(files, "image.c0")
+    return 422, {
+        "url": f"{base}/rigs/{rig}/batches",
+        **_multipart(meta, _files_with(files, "image.c0", png[: len(png) // 2])),
+    }
+
+
+def m_corrupt_png(base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig) -> Any:
+    png = bytearray(_file(files, "image.c1"))
+    png[len(png) // 2] ^= 0x5A  # inside the image data: its chunk's CRC no longer matches
+    return 422, {
+        "url": f"{base}/rigs/{rig}/batches",
+        **_multipart(meta, _files_with(files, "image.c1", bytes(png))),
+    }
+
+
+def m_wrong_image_size(base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig) -> Any:
+    small = _png((cfg.height // 2, cfg.width // 2, 3))
+    return 422, {
+        "url": f"{base}/rigs/{rig}/batches",
+        **_multipart(meta, _files_with(files, "image.c2", small)),
+    }
+
+
+def m_oversize_body(base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig) -> Any:
+    junk = b"\0" * (cfg.max_request_bytes + 1024)
+    return 413, {
+        "url": f"{base}/rigs/{rig}/batches",
+        **_multipart(meta, _files_with(files, "image.c0", junk)),
+    }
+
+
+def m_unknown_rig(base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig) -> Any:
+    return 404, {"url": f"{base}/rigs/{uuid.uuid4().hex}/batches", **_multipart(meta, files)}
+
+
+def m_unknown_camera(base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig) -> Any:
+    extra = [*files, ("image.nope", ("nope.png", _file(files, "image.c0"), "image/png"))]
+    return 422, {"url": f"{base}/rigs/{rig}/batches", **_multipart(meta, extra)}
+
+
+def m_missing_image(base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig) -> Any:
+    return 422, {
+        "url": f"{base}/rigs/{rig}/batches",
+        **_multipart(meta, _files_with(files, "image.c3", None)),
+    }
+
+
+def m_nan_depth(base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig) -> Any:
+    depth = np.full((cfg.height, cfg.width), np.nan, np.float32)
+    return 422, {
+        "url": f"{base}/rigs/{rig}/batches",
+        **_multipart(meta, _files_with(files, "depth.c4", _npy(depth))),
+    }
+
+
+def m_not_multipart(base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig) -> Any:
+    return 415, {"url": f"{base}/rigs/{rig}/batches", "json": meta}
+
+
+def m_truncated_multipart(
+    base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig
+) -> Any:
+    body, ctype = _raw_body(meta, files)
+    return 400, {
+        "url": f"{base}/rigs/{rig}/batches",
+        "content": body[: len(body) // 2],
+        "headers": {"content-type": ctype},
+    }
+
+
+def m_bad_rig(base: str, rig: str, meta: dict[str, Any], files: list[Any], cfg: SoakConfig) -> Any:
+    cams = [
+        {"id": "a", "width": 64, "height": 48, "K": [[0, 0, 32], [0, 0, 24], [0, 0, 1]]},
+        {"id": "b", "width": 64, "height": 48, "K": [[50, 0, 32], [0, 50, 24], [0, 0, 1]]},
+    ]
+    return 422, {"url": f"{base}/rigs", "json": {"cameras": cams, "reference": "a"}}
+
+
+MALFORMED: dict[str, Malformed] = {
+    "bad meta JSON": m_bad_meta_json,
+    "truncated PNG": m_truncated_png,
+    "wrong image size": m_wrong_image_size,
+    "oversize body": m_oversize_body,
+    "unknown rig": m_unknown_rig,
+    "unknown camera file": m_unknown_camera,
+    "missing image": m_missing_image,
+    "corrupt PNG (CRC)": m_corrupt_png,
+    "not multipart": m_not_multipart,
+    "truncated multipart": m_truncated_multipart,
+    "NaN depth": m_nan_depth,
+    "meta without t": m_meta_without_t,
+    "t beyond float range": m_t_beyond_float,
+    "t of 4400 digits": m_t_too_many_digits,
+    "meta nested too deeply": m_meta_too_deep,
+    "prior beyond float range": m_prior_beyond_float,
+    ".npy header with a huge shape": m_npy_huge_shape,
+    "singular K (POST /rigs)": m_bad_rig,
+}
+
+
+def send_malformed(
+    http: httpx.Client, hub: Hub, kind: str, rig: RigFeed, batch: dict[str, Any], cfg: SoakConfig
+) -> tuple[int, int]:
+    """One malformed request of ``kind`` (sent again while the server is down); (expected, got)."""
+    meta, files = encode_batch(rig.cameras, batch["images"], batch["depths"], batch["t"], None)
+    expected, request = MALFORMED[kind]("http://127.0.0.1:1", rig.rig_id, meta, files, cfg)
+    url = request.pop("url")
+    deadline = time.monotonic() + 300
+    while True:
+        try:
+            return expected, http.post(url, **request).status_code
+        except httpx.TransportError:
+            if time.monotonic() > deadline:
+                raise
+            hub.up.wait(timeout=30)
+            time.sleep(0.2)
+
+
+# ----- the run -----------------------------------------------------------------------------------
+
+
+def _client_loop(c: int, feeds: list[RigFeed], hub: Hub, cfg: SoakConfig, result: SoakResult) -> None:
+    """Client thread ``c``: feed its rigs in turn; a malformed request after every
+    ``malformed_every`` batches."""
+    mine = [f for i, f in enumerate(feeds) if i % cfg.clients == c] or [feeds[c % len(feeds)]]
+    sent = 0
+    kinds = list(MALFORMED)
+    with (
+        Client("http://127.0.0.1:1", retries=cfg.retries, backoff_s=0.1, timeout=60.0,
+               transport=FollowServer(hub)) as client,
+        httpx.Client(transport=FollowServer(hub), timeout=60.0) as http,
+    ):  # fmt: skip
+        while mine:
+            for feed in list(mine):
+                job = feed.take()
+                if job is None:
+                    mine.remove(feed)
+                    continue
+                k, batch = job
+                try:
+                    ack = client.submit_frames(feed.rig_id, **batch)
+                except GmacError as exc:
+                    result.client_errors.append(f"{feed.name} batch {k}: {exc}")
+                    continue
+                with feed.lock:
+                    feed.acked[ack.batch_id] = ack.index
+                hub.acknowledged()
+                sent += 1
+                if cfg.malformed_every and sent % cfg.malformed_every == 0:
+                    kind = kinds[hub.next_malformed() % len(kinds)]
+                    try:
+                        expected, got = send_malformed(http, hub, kind, feed, batch, cfg)
+                    except httpx.TransportError as exc:
+                        result.client_errors.append(f"malformed {kind}: no answer ({exc})")
+                        continue
+                    result.malformed.append((kind, expected, got))
+
+
+def _killer(
+    data: Path, env: dict[str, str], box: list[Server], hub: Hub, cfg: SoakConfig, result: SoakResult,
+    done: threading.Event, rng: np.random.Generator,
+) -> None:  # fmt: skip
+    """SIGKILL the server after a random number of acknowledgements, restart it on the same data
+    directory, ``cfg.kills`` times: even kills after a random delay of up to 0.5 s, odd ones right
+    after the next 202 leaves the server (swallowed by the transport until the restart)."""
+    total = cfg.rigs * cfg.batches
+    n = min(cfg.kills, max(0, total - 1))
+    thresholds = sorted(rng.choice(np.arange(1, total), size=n, replace=False).tolist()) if n else []
+    for i, threshold in enumerate(thresholds):
+        while hub.acked < threshold and not done.is_set():
+            time.sleep(0.02)
+        if done.is_set():
+            return
+        ack_lost = i % 2 == 1
+        if ack_lost:
+            hub.drop_next_ack()
+            while not hub.swallowed.wait(timeout=0.1):
+                if done.is_set():
+                    hub.cancel_drop()
+                    return
+        else:
+            time.sleep(float(rng.uniform(0.0, 0.5)))
+        hub.up.clear()
+        box[0].kill()
+        result.kills += 1
+        t0 = time.perf_counter()
+        box[0] = Server(data, env=env).start(timeout=120)
+        result.restarts_s.append(time.perf_counter() - t0)
+        hub.set_server(box[0])
+        hub.restarted.set()
+
+
+def _verify(client: Client, feed: RigFeed, cfg: SoakConfig) -> RigResult:
+    rig = client.rig(feed.rig_id)
+    n = len(feed.acked)
+    lost = not_applied = 0
+    for batch_id in feed.acked:
+        try:
+            status = client.batch(feed.rig_id, batch_id).status
+        except GmacError as exc:
+            if exc.status_code != 404:
+                raise
+            lost += 1
+            continue
+        not_applied += status != "applied"
+    try:
+        doc = client.calibration(feed.rig_id).model_dump()
+    except GmacError:
+        doc = None
+    history = client.history(feed.rig_id)
+    gt = feed.stream.ground_truth()
+    finite, rot, trans = False, math.inf, math.inf
+    if doc is not None:
+        cams = doc["cameras"]
+        poses = {c: np.asarray(v["T_ref_cam"], dtype=np.float64) for c, v in cams.items()}
+        finite = all(
+            np.all(np.isfinite(T))
+            and cams[c]["sigma_rot_deg"] is not None
+            and cams[c]["sigma_trans_m"] is not None
+            and math.isfinite(cams[c]["sigma_rot_deg"])
+            and math.isfinite(cams[c]["sigma_trans_m"])
+            for c, T in poses.items()
+        )
+        if set(poses) == set(gt):
+            rot = max(rotation_error_deg(gt[c], poses[c]) for c in gt)
+            trans = max(translation_error_mm(gt[c], poses[c]) for c in gt)
+    return RigResult(
+        name=feed.name,
+        rig_id=feed.rig_id,
+        acknowledged=n,
+        stored=rig.batches,
+        applied=rig.applied,
+        failed=rig.failed,
+        lost=lost,
+        calib_batches=None if doc is None else int(doc["stats"]["batches"]),
+        calib_version=None if doc is None else int(doc["version"]),
+        history_ok=[h.version for h in history] == list(range(1, n + 1)),
+        not_applied=not_applied,
+        finite=finite,
+        rot_deg=float(rot),
+        trans_mm=float(trans),
+    )
+
+
+def run_soak(
+    cfg: SoakConfig, workdir: Path | None = None, log: Callable[[str], None] | None = None
+) -> SoakResult:
+    """Run the soak (see the module docstring) in ``workdir`` (a temporary folder by default)."""
+    say = log or (lambda _msg: None)
+    result = SoakResult(config=cfg)
+    hub = Hub(result)
+    rng = np.random.default_rng(cfg.seed)
+    t_start = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="gmac-soak-") as tmp:
+        root = workdir or Path(tmp)
+        data = root / "data"
+        env = {"GMAC_MAX_REQUEST_BYTES": str(cfg.max_request_bytes)}
+        box = [Server(data, env=env).start(timeout=120)]
+        hub.set_server(box[0])
+        feeds: list[RigFeed] = []
+        try:
+            with Client("http://127.0.0.1:1", retries=cfg.retries, transport=FollowServer(hub)) as admin:
+                for r in range(cfg.rigs):
+                    kind = KINDS[r % len(KINDS)]
+                    opts = SyntheticOptions(
+                        kind=kind,  # type: ignore[arg-type]
+                        seed=cfg.seed * 1000 + 17 * r + 1,
+                        n_frames=1,
+                        width=cfg.width,
+                        height=cfg.height,
+                        fx=cfg.fx,
+                    )
+                    stream = SyntheticStream(opts)
+                    scene = stream.scene()
+                    cams = [
+                        {"id": c.id, "width": c.width, "height": c.height, "K": c.K.tolist()}
+                        for c in scene.cameras
+                    ]
+                    rig = admin.create_rig(cameras=cams, reference=scene.reference, name=f"soak-{r}-{kind}")
+                    feeds.append(RigFeed(f"rig {r} ({kind})", rig.id, stream, cams, cfg.batches))
+                say(f"{cfg.rigs} rigs created; {cfg.clients} clients, {cfg.kills} kills to come")
+                done = threading.Event()
+                killer = threading.Thread(
+                    target=_killer, args=(data, env, box, hub, cfg, result, done, rng), daemon=True
+                )
+                clients = [
+                    threading.Thread(target=_client_loop, args=(c, feeds, hub, cfg, result), daemon=True)
+                    for c in range(cfg.clients)
+                ]
+                killer.start()
+                for t in clients:
+                    t.start()
+                for t in clients:
+                    t.join()
+                done.set()
+                killer.join()
+                say(f"stream done: {hub.acked} acknowledged, {result.kills} kills; waiting for the workers")
+                for feed in feeds:
+                    try:
+                        admin.wait(feed.rig_id, timeout=cfg.wait_timeout_s)
+                    except GmacError as exc:
+                        result.client_errors.append(f"{feed.name}: {exc}")
+                for feed in feeds:
+                    result.rig_acks[feed.name] = set(feed.acked)
+                    result.rigs.append(_verify(admin, feed, cfg))
+        finally:
+            box[0].stop()
+            for feed in feeds:
+                feed.stream.close()
+    result.wall_s = time.perf_counter() - t_start
+    return result
+
+
+def table(result: SoakResult) -> str:
+    """The run as a plain-text table."""
+    cfg = result.config
+    codes = ", ".join(f"{code}: {n}" for code, n in sorted(result.statuses.items()))
+    kinds = collections.Counter(kind for kind, _, _ in result.malformed)
+    restarts = result.restarts_s
+    received = {b for ids in result.rig_acks.values() for b in ids}
+    same = sum(1 for b in result.dropped_acks if b in received)
+    rows: list[tuple[str, str, str]] = [
+        (
+            "run",
+            f"{cfg.rigs} rigs x {cfg.batches} batches, {cfg.clients} clients, {cfg.width}x{cfg.height}, "
+            f"malformed every {cfg.malformed_every}",
+            "",
+        ),
+        (
+            "kills (SIGKILL) done",
+            str(result.kills)
+            + (
+                f" (restart to /healthz: median {np.median(restarts):.1f} s, max {max(restarts):.1f} s)"
+                if restarts
+                else ""
+            ),
+            f">= {cfg.kills}",
+        ),
+        ("batches acknowledged (distinct ids)", str(result.acknowledged), str(cfg.rigs * cfg.batches)),
+        (
+            "acks lost to a kill, then retried",
+            f"{len(result.dropped_acks)} ({same} answered with the same batch id by the restarted server; "
+            f"{result.ack_replays} idempotent replays)",
+            "all, same id",
+        ),
+        ("batches stored (GET /rigs/{id})", str(result.stored), "= acknowledged"),
+        ("lost", str(result.lost), "0"),
+        ("duplicated", str(result.duplicated), "0"),
+        ("responses 5xx", str(result.five_xx), "0"),
+        ("responses by status", codes, ""),
+        ("connection failures (server down)", str(result.connection_failures), "not responses"),
+        (
+            "malformed answered 4xx (as expected)",
+            f"{result.malformed_4xx} of {len(result.malformed)} "
+            f"({sum(1 for _, e, g in result.malformed if e == g)} with the expected code; "
+            f"{len(kinds)} kinds)",
+            "all",
+        ),
+    ]
+    for r in result.rigs:
+        rows.append(
+            (
+                f"{r.name}",
+                f"{r.acknowledged} acked, {r.stored} stored, {r.applied} applied, calib batches "
+                f"{r.calib_batches} v{r.calib_version}; {r.rot_deg:.4f} deg, {r.trans_mm:.2f} mm",
+                f"<= {cfg.rot_bound_deg:g} deg, {cfg.trans_bound_mm:g} mm",
+            )
+        )
+    rows.append(("wall time", f"{result.wall_s:.1f} s", ""))
+    problems = result.problems
+    rows.append(("result", "PASS" if not problems else f"FAIL ({len(problems)} problem(s))", ""))
+    widths = [max(len(row[i]) for row in rows) for i in range(3)]
+    head = ("quantity", "value", "target")
+    widths = [max(w, len(h)) for w, h in zip(widths, head, strict=True)]
+    lines = [
+        "  ".join(h.ljust(w) for h, w in zip(head, widths, strict=True)),
+        "  ".join("-" * w for w in widths),
+    ]
+    lines += ["  ".join(v.ljust(w) for v, w in zip(row, widths, strict=True)) for row in rows]
+    lines += [f"  problem: {p}" for p in problems]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--rigs", type=int, default=SoakConfig.rigs)
+    p.add_argument("--batches", type=int, default=SoakConfig.batches, help="batches per rig")
+    p.add_argument("--kills", type=int, default=SoakConfig.kills)
+    p.add_argument("--clients", type=int, default=SoakConfig.clients)
+    p.add_argument("--malformed-every", type=int, default=SoakConfig.malformed_every)
+    p.add_argument("--width", type=int, default=SoakConfig.width)
+    p.add_argument("--height", type=int, default=SoakConfig.height)
+    p.add_argument("--seed", type=int, default=SoakConfig.seed)
+    p.add_argument("--workdir", type=Path, default=None, help="keep the data and server logs here")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="2 rigs x 8 batches, 3 kills, 2 clients, 320x240, a malformed request after every batch",
+    )
+    args = p.parse_args(argv)
+    if args.quick:
+        cfg = SoakConfig(**{**QUICK.__dict__, "seed": args.seed})
+    else:
+        cfg = SoakConfig(
+            rigs=args.rigs,
+            batches=args.batches,
+            kills=args.kills,
+            clients=args.clients,
+            malformed_every=args.malformed_every,
+            width=args.width,
+            height=args.height,
+            seed=args.seed,
+        )
+    if args.workdir is not None:
+        args.workdir.mkdir(parents=True, exist_ok=True)
+    result = run_soak(
+        cfg, args.workdir, log=lambda msg: print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+    )
+    print(table(result))
+    return 0 if not result.problems else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
