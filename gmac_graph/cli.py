@@ -20,7 +20,7 @@ from gmac_graph.metrics import depth_disagreement, pose_errors
 from gmac_graph.options import NoiseOptions, SolveOptions
 from gmac_graph.pipeline import PRIOR_SOURCES, calibrate_scene, calibrate_stream
 from gmac_graph.priors import PriorError
-from gmac_graph.scene import SceneError, load_scene, read_calibration, write_scene
+from gmac_graph.scene import SceneError, json_safe, load_scene, read_calibration, write_scene
 from gmac_graph.solve import batch_from_scene
 
 
@@ -34,17 +34,6 @@ def _json_default(o: Any) -> Any:
     if isinstance(o, float) and not math.isfinite(o):
         return None
     return str(o)
-
-
-def _finite(o: Any) -> Any:
-    """JSON has no NaN: turn non-finite floats into null."""
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [_finite(v) for v in o]
-    return o
 
 
 def _options(args: argparse.Namespace) -> SolveOptions:
@@ -88,7 +77,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         )
     else:
         calib = calibrate_scene(scene, _options(args), args.prior, checkpoint, args.device)
-    text = json.dumps(_finite(calib.to_json()), indent=1, default=_json_default)
+    text = json.dumps(json_safe(calib.to_json()), indent=1, default=_json_default)
     if args.out:
         try:
             Path(args.out).write_text(text + "\n")
@@ -124,7 +113,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         "depth_disagreement_mm": {"ground_truth": dd_gt * 1000, "calibration": dd_est * 1000},
     }
     if args.json:
-        print(json.dumps(_finite(report), indent=1))
+        print(json.dumps(json_safe(report), indent=1))
         return 0
     print(f"{'camera':<12}{'rot (deg)':>12}{'trans (mm)':>12}")
     for c in errs.rot_deg:

@@ -207,19 +207,6 @@ def _pair_name(i: int, j: int) -> str:
     return f"{i}-{j}"
 
 
-def _mean_pose(Ts: list[FloatArray]) -> FloatArray:
-    """Chordal mean of rigid transforms."""
-    U, _s, Vt = np.linalg.svd(np.mean([T[:3, :3] for T in Ts], axis=0))
-    R = U @ Vt
-    if np.linalg.det(R) < 0:
-        U[:, -1] *= -1
-        R = U @ Vt
-    out = np.eye(4)
-    out[:3, :3] = R
-    out[:3, 3] = np.mean([T[:3, 3] for T in Ts], axis=0)
-    return out
-
-
 class Engine:
     """One rig's incremental calibration. Feed it with :meth:`add_batch` (live) or :meth:`apply`
     (replaying stored :class:`BatchRecord`s, which rebuilds the same state)."""
@@ -495,7 +482,9 @@ class Engine:
         res = solve_batch(rb, T, opt)
         others = [d for d in range(self.n) if d != c]
         T_new = list(T)
-        T_new[c] = _mean_pose([T[d] @ invert(res.T_ref_cam[d]) for d in others])
+        # their chordal mean: the rigid alignment of identities onto those estimates
+        estimates = [T[d] @ invert(res.T_ref_cam[d]) for d in others]
+        _scale, T_new[c] = align_poses([np.eye(4)] * len(others), estimates, with_scale=False)
         return T_new
 
     def _confirm(

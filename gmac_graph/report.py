@@ -35,7 +35,7 @@ from gmac_graph.geometry import (
 )
 from gmac_graph.metrics import pose_errors
 from gmac_graph.options import SolveOptions
-from gmac_graph.scene import Calibration, Scene, SceneError, calibration_from_json
+from gmac_graph.scene import Calibration, Scene, SceneError, calibration_from_json, json_safe
 from gmac_graph.solve import batch_from_scene
 
 FloatArray = NDArray[np.float64]
@@ -932,20 +932,6 @@ def _fmt(v: Any, digits: int = 3) -> str:
     return html.escape(str(v))
 
 
-def _json_safe(o: Any) -> Any:
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {str(k): _json_safe(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [_json_safe(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return _json_safe(o.tolist())
-    if isinstance(o, np.generic):
-        return _json_safe(o.item())
-    return o
-
-
 _CSS = """
 body { font-family: sans-serif; margin: 2em auto; max-width: 1100px; color: #222; }
 table { border-collapse: collapse; margin: 0.5em 0 1.5em; }
@@ -1185,5 +1171,5 @@ def write_report(
     index = out / "index.html"
     index.write_text("\n".join(p for p in parts if p) + "\n")
     summary["notes"] = notes
-    (out / "summary.json").write_text(json.dumps(_json_safe(summary), indent=1) + "\n")
+    (out / "summary.json").write_text(json.dumps(json_safe(summary), indent=1) + "\n")
     return index

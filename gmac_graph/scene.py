@@ -25,6 +25,22 @@ CALIBRATION_FORMAT = "gmac-calibration/1"
 FloatArray = NDArray[np.float64]
 
 
+def json_safe(o: Any) -> Any:
+    """``o`` made JSON-safe: non-finite floats become null (JSON has no NaN), numpy arrays and
+    scalars become lists and numbers, mapping keys become strings."""
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {str(k): json_safe(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [json_safe(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return json_safe(o.tolist())
+    if isinstance(o, np.generic):
+        return json_safe(o.item())
+    return o
+
+
 class SceneError(ValueError):
     """Bad scene or calibration input; the message names the file or field."""
 

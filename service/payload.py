@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.geometry import check_pose_matrix
+from gmac_graph.geometry import check_intrinsics, check_pose_matrix
 from gmac_graph.solve import RigBatch, rig_batch
 
 FloatArray = NDArray[np.float64]
@@ -115,17 +115,15 @@ def check_rig(body: Any, max_cameras: int, max_pixels: int) -> dict[str, Any]:
 
 
 def check_K(value: Any, where: str, width: int, height: int) -> FloatArray:
+    """The library's pinhole check, plus what a rig definition needs beyond it: positive focal
+    lengths, no [1, 0] term, and a principal point near the image."""
     try:
-        K = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"{where}: expected a 3x3 matrix of numbers") from exc
-    if K.shape != (3, 3):
-        raise InputError(f"{where}: expected a 3x3 matrix, got shape {K.shape}")
-    if not np.all(np.isfinite(K)):
-        raise InputError(f"{where}: expected finite numbers")
-    if not (K[0, 0] > 0 and K[1, 1] > 0) or abs(np.linalg.det(K)) < 1e-9:
+        K = check_intrinsics(value, where)
+    except ValueError as exc:
+        raise InputError(str(exc)) from exc
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
         raise InputError(f"{where}: singular, expected positive focal lengths fx, fy")
-    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or abs(K[1, 0]) > 1e-9:
+    if abs(K[1, 0]) > 1e-9:
         raise InputError(f"{where}: expected a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
     if not (-width <= K[0, 2] <= 2 * width and -height <= K[1, 2] <= 2 * height):
         raise InputError(

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import fcntl
 import logging
-import math
 import os
 import time
 from pathlib import Path
@@ -26,25 +25,11 @@ from gmac_graph.engine import BatchRecord, Engine, EngineOptions
 from gmac_graph.priors.base import PriorEstimate
 from gmac_graph.priors.features import FeaturesPrior
 from gmac_graph.priors.scene_prior import ScenePrior
-from gmac_graph.scene import CALIBRATION_FORMAT
+from gmac_graph.scene import CALIBRATION_FORMAT, json_safe
 from service.payload import cameras_of, load_batch
 from service.store import BatchRow, Store, _fsync_dir, write_durably
 
 log = logging.getLogger("gmac.worker")
-
-
-def _finite(o: Any) -> Any:
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [_finite(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return _finite(o.tolist())
-    if isinstance(o, np.floating | np.integer):
-        return _finite(o.item())
-    return o
 
 
 class RigWorker:
@@ -67,7 +52,8 @@ class RigWorker:
         """The engine from the rig's stored records (every applied batch, in order)."""
         t0 = time.perf_counter()
         records = []
-        for row in self.store.applied_batches(self.rig_id):
+        applied = self.store.applied_batches(self.rig_id)
+        for row in applied:
             assert row.record_version is not None
             path = self.store.record_path(self.rig_id, row.record_version)
             records.append(BatchRecord.from_bytes(path.read_bytes(), str(path)))
@@ -75,7 +61,6 @@ class RigWorker:
             self.ids, self.K, self.reference, [np.eye(4)] * len(self.ids), records, EngineOptions()
         )
         self.events = self.store.events(self.rig_id)
-        applied = self.store.applied_batches(self.rig_id)
         first = applied[0].stats if applied and applied[0].stats else {}
         self.prior_info: dict[str, Any] | None = first.get("prior")
         log.info(
@@ -134,7 +119,7 @@ class RigWorker:
             self.prior_info = stats["prior"]
         self.events = self.events + [{k: e[k] for k in ("type", "camera", "batch")} for e in new_events]
         doc = self.calibration(row, stats)
-        self.store.finish_batch(row, "applied", None, _finite(stats), rec.index, doc, new_events)
+        self.store.finish_batch(row, "applied", None, json_safe(stats), rec.index, doc, new_events)
 
     def calibration(self, row: BatchRow, stats: dict[str, Any]) -> dict[str, Any]:
         est = self.engine.estimate
@@ -164,7 +149,7 @@ class RigWorker:
             "version": est.version,
             "rig_id": self.rig_id,
         }
-        out: dict[str, Any] = _finite(doc)
+        out: dict[str, Any] = json_safe(doc)
         return out
 
 
