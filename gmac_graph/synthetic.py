@@ -44,6 +44,15 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from gmac_graph.artefacts import (
+    check_artefacts,
+    correlated_noise,
+    fixed_pattern,
+    low_texture,
+    missing_regions,
+    occlusion_edges,
+    speckle,
+)
 from gmac_graph.geometry import FloatArray, invert, perturb
 from gmac_graph.scene import Camera, Frame, Scene
 
@@ -84,6 +93,18 @@ class SyntheticOptions:
     max_range_m: float = 6.0  # depth beyond this (and rays that hit nothing) -> 0
     depth_scale: float = 1000.0
     seed: int = 0
+    # sensor artefacts (names from gmac_graph.artefacts.ARTEFACTS, or "all"); () renders clean depth
+    artefacts: tuple[str, ...] = ()
+    speckle_fraction: float = 0.02  # "speckle": share of pixels dropped
+    fixed_pattern: float = 0.003  # "correlated": relative scale error of the per-camera pattern
+    fov_deg: float | None = None  # horizontal field of view; overrides fx when given
+    spacing_deg: float | None = None  # inward rigs: angle between neighbouring cameras
+
+    @property
+    def focal(self) -> float:
+        if self.fov_deg is None:
+            return self.fx
+        return (self.width / 2.0) / math.tan(math.radians(self.fov_deg) / 2.0)
 
 
 def depth_noise_sigma(z: FloatArray) -> FloatArray:
@@ -531,12 +552,14 @@ class _Layout:
     description: str
 
 
-def _inward_layout(n: int, rng: np.random.Generator) -> _Layout:
+def _inward_layout(n: int, rng: np.random.Generator, spacing_deg: float | None = None) -> _Layout:
     centre = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3)])
     half = np.array([rng.uniform(4.6, 5.2), rng.uniform(4.6, 5.2)])
     height = float(rng.uniform(2.6, 3.0))
     radius = float(rng.uniform(2.0, 2.5))
     span = _deg(rng, 120.0, 180.0)
+    if spacing_deg is not None:
+        span = math.radians(spacing_deg) * (n - 1)
     a0 = float(rng.uniform(0.0, 2.0 * math.pi))
     target_z = float(rng.uniform(0.0, 0.15))
     poses = []
@@ -697,6 +720,15 @@ def _check(opts: SyntheticOptions) -> None:
         raise ValueError(f"width, height: expected at least 16 pixels, got {opts.width}x{opts.height}")
     if not opts.fx > 0:
         raise ValueError(f"fx: expected a positive focal length, got {opts.fx}")
+    if opts.fov_deg is not None and not 10.0 <= opts.fov_deg <= 150.0:
+        raise ValueError(f"fov_deg: expected 10-150 degrees, got {opts.fov_deg}")
+    if opts.spacing_deg is not None and not 0.0 < opts.spacing_deg * (opts.n_cameras - 1) <= 360.0:
+        raise ValueError(
+            f"spacing_deg: expected the cameras to span at most 360 degrees, got {opts.spacing_deg}"
+        )
+    if not 0.0 <= opts.speckle_fraction < 0.5:
+        raise ValueError(f"speckle_fraction: expected 0 to 0.5, got {opts.speckle_fraction}")
+    check_artefacts(opts.artefacts)
     if not opts.max_range_m > 0 or not opts.depth_scale > 0:
         raise ValueError("max_range_m and depth_scale: expected positive numbers")
     if opts.prior_rot_deg < 0 or opts.prior_trans_m < 0:
@@ -718,18 +750,43 @@ class _RigSetup:
     ray_inv_norm: FloatArray
     rng_rig: np.random.Generator
     rng_noise: np.random.Generator
+    rng_art: np.random.Generator
+    artefacts: tuple[str, ...]
+    patterns: list[FloatArray | None]  # "correlated": each camera's fixed relative depth error
 
 
 def _setup(opts: SyntheticOptions) -> _RigSetup:
     _check(opts)
-    rng_rig, rng_prior, rng_noise = np.random.default_rng(opts.seed).spawn(3)
+    rng_rig, rng_prior, rng_noise, rng_art = np.random.default_rng(opts.seed).spawn(4)
     n = opts.n_cameras
-    layouts = {"inward": _inward_layout, "bar": _bar_layout, "outward": _outward_layout}
-    layout = layouts[opts.kind](n, rng_rig)
+    if opts.kind == "inward":
+        layout = _inward_layout(n, rng_rig, opts.spacing_deg)
+    else:
+        layout = {"bar": _bar_layout, "outward": _outward_layout}[opts.kind](n, rng_rig)
+    artefacts = check_artefacts(opts.artefacts)
+    if "far" in artefacts:
+        # far walls: the room grows about the cameras until its walls are 4-8 m away
+        centre = 0.5 * (layout.room_lo + layout.room_hi)
+        centre[2] = 0.0
+        reach = float(rng_art.uniform(6.5, 8.0))
+        half = 0.5 * (layout.room_hi - layout.room_lo)
+        grow = np.array([max(1.0, reach / max(half[0], 1e-6)), max(1.0, reach / max(half[1], 1e-6)), 1.0])
+        layout.room_lo = centre + (layout.room_lo - centre) * grow
+        layout.room_hi = centre + (layout.room_hi - centre) * grow
+    patterns = [
+        fixed_pattern((opts.height, opts.width), opts.fixed_pattern, rng_art)
+        if "correlated" in artefacts
+        else None
+        for _ in range(n)
+    ]
     room_colors = np.stack([_random_color(rng_rig) for _ in range(6)])
     room = _room_faces(layout.room_lo, layout.room_hi, room_colors)
     K = np.array(
-        [[opts.fx, 0.0, (opts.width - 1) / 2.0], [0.0, opts.fx, (opts.height - 1) / 2.0], [0.0, 0.0, 1.0]]
+        [
+            [opts.focal, 0.0, (opts.width - 1) / 2.0],
+            [0.0, opts.focal, (opts.height - 1) / 2.0],
+            [0.0, 0.0, 1.0],
+        ]
     )
     ids = [f"c{k}" for k in range(n)]
     T_ref_world = invert(layout.T_world_cams[0])
@@ -751,6 +808,9 @@ def _setup(opts: SyntheticOptions) -> _RigSetup:
         ray_inv_norm=1.0 / np.linalg.norm(rays_cam, axis=0),
         rng_rig=rng_rig,
         rng_noise=rng_noise,
+        rng_art=rng_art,
+        artefacts=artefacts,
+        patterns=patterns,
     )
 
 
@@ -764,15 +824,27 @@ def _render_frame(
     views = list(pool.map(render, T_world_cams))
     images: dict[str, NDArray[np.uint8]] = {}
     depths: dict[str, FloatArray] = {}
-    for cid, view in zip(rig.ids, views, strict=True):
+    art = rig.artefacts
+    max_range = max(opts.max_range_m, 8.5) if "far" in art else opts.max_range_m
+    for c, (cid, view) in enumerate(zip(rig.ids, views, strict=True)):
         z = view.depth
-        valid = np.isfinite(z) & (z > 0) & (z <= opts.max_range_m)
+        valid = np.isfinite(z) & (z > 0) & (z <= max_range)
         z = np.where(valid, z, 0.0)
         noise = rig.rng_noise.standard_normal(z.shape)  # always drawn: the stream never depends on hits
+        pattern = rig.patterns[c]
+        if pattern is not None:
+            z = z * (1.0 + pattern)
+            noise = correlated_noise(z.shape, rig.rng_art)
         if opts.depth_noise:
             z = np.where(valid, z + noise * depth_noise_sigma(z), 0.0)
-            z[(view.cos_incidence < _GRAZING_COS) | (z <= 0) | (z > opts.max_range_m)] = 0.0
-        images[cid] = view.image
+            z[(view.cos_incidence < _GRAZING_COS) | (z <= 0) | (z > max_range)] = 0.0
+        if "edges" in art:
+            z = occlusion_edges(z, rig.rng_art)
+        if "holes" in art:
+            z = missing_regions(z, rig.rng_art)
+        if "speckle" in art:
+            z = speckle(z, opts.speckle_fraction, rig.rng_art)
+        images[cid] = low_texture(view.image, rig.rng_art) if "lowtex" in art else view.image
         depths[cid] = z
     return Frame(t=t, images=images, depths=depths)
 
@@ -780,6 +852,8 @@ def _render_frame(
 def _scene(rig: _RigSetup, frames: list[Frame], ground_truth: dict[str, FloatArray]) -> Scene:
     opts = rig.opts
     noise_text = "with structured-light depth noise" if opts.depth_noise else "noise-free depth"
+    if rig.artefacts:
+        noise_text += ", sensor artefacts: " + ", ".join(rig.artefacts)
     return Scene(
         reference=rig.ids[0],
         depth_scale=float(opts.depth_scale),
@@ -790,7 +864,7 @@ def _scene(rig: _RigSetup, frames: list[Frame], ground_truth: dict[str, FloatArr
         extra={
             "description": (
                 f"synthetic {rig.layout.description}; {len(frames)} frame(s) at {opts.width}x{opts.height}, "
-                f"fx={opts.fx:g}, {noise_text}, seed {opts.seed}"
+                f"fx={opts.focal:g}, {noise_text}, seed {opts.seed}"
             )
         },
     )
