@@ -1,20 +1,31 @@
-"""The embedded default prior, which needs no weights: features, PnP, depth ICP, a pose graph.
+"""The embedded default prior, which needs no weights and no GPU: pair hypotheses from several
+sources, one verification for all of them, cycle consistency, a robust pose graph.
 
-1. SIFT (or ORB) keypoints on contrast-equalized images, matched per camera pair and frame with
-   a ratio test (and optionally a mutual check).
-2. Each pair's matches, lifted with sensor depth on one side, give a relative pose by EPnP inside
-   RANSAC (OpenCV), then refined on the LM solver of ``solvePnPRansac``.
-3. Where both cameras have depth, every candidate (the PnP pose in either direction and, for
-   pairs whose matches are too few, the identity) is refined by point-to-plane ICP on the two
-   depth maps (:func:`gmac_graph.planes.register_pair`) and kept only if the depths then agree
-   (``min_share`` of the landing points within 3 sigmas). On weakly textured scenes (the TUM
-   cabinet) few pairs survive the features, and this depth check both rejects wrong PnP poses
-   and polishes right ones. A pair with no candidate, or none that agrees, adds no edge.
-4. A robust pose graph in GTSAM (Huber between-factors, sigmas from each edge's inliers) over all
-   accepted edges, initialized along a maximum spanning tree from the reference, gives every
-   connected camera a pose and a marginal uncertainty. A camera with no accepted edge to the
-   reference's component is left at the reference's pose with an infinite sigma and listed in
-   ``stats["unplaced"]``: the GMAC refinement then has only its weak prior to start from there.
+1. Per camera (first frame of the batch): depth as points with normals and a band-passed image
+   (:mod:`gmac_graph.priors.views`), its largest planes, those planes as rectified metric images,
+   SIFT keypoints on the contrast-equalized image, and FPFH descriptors of its depth.
+2. Per pair, hypotheses ``T_j_i`` from
+   * ``pnp``: SIFT matches lifted with one side's depth, EPnP in RANSAC (both directions);
+   * ``plane-sift``: SIFT between rectified planes with a 2-D rigid RANSAC
+     (:func:`gmac_graph.priors.planes_reg.rectified_plane_hypotheses`): wide baselines over a
+     textured floor or wall;
+   * ``planes``: three non-parallel plane pairs, or two with a search along their common line
+     (textureless rooms and furniture);
+   * ``fpfh``: FPFH descriptors of the depth with RANSAC (:mod:`gmac_graph.priors.fpfh`), when
+     the sources above found nothing that verifies;
+   * ``chain``: through a third camera, ``T_j_k T_k_i``, for pairs still without a pose.
+   Every hypothesis is verified the same way (:func:`gmac_graph.priors.verify.verify_pair`: a
+   short point-to-plane refinement, then depth agreement, free-space violations and band-passed
+   image NCC in both directions). When two clearly different poses of a pair both verify with
+   about the same score, the pair is *ambiguous* (a symmetric scene) and gives no edge.
+3. Cycle consistency (:mod:`gmac_graph.priors.cycles`): every triangle of verified pairs must
+   close; pairs that break triangles are dropped.
+4. A robust pose graph in GTSAM (Huber between-factors), started along a maximum spanning tree
+   from the reference. A camera without a verified path to the reference is left at the
+   reference's pose with an infinite sigma, listed in ``stats["unplaced"]`` and given a reason
+   in ``stats["unplaced_reasons"]``.
+
+Convention: ``T_j_i`` maps points of camera i into camera j; poses are ``T_ref_cam``.
 """
 
 from __future__ import annotations
@@ -28,42 +39,50 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.depth import DepthStack
 from gmac_graph.geometry import (
     backproject,
     invert,
     matrix_from_pose,
     pose_from_matrix,
-    project,
     rotation_error_deg,
     translation_error_mm,
 )
-from gmac_graph.options import NoiseOptions
-from gmac_graph.planes import ICP_SCHEDULE, SourcePoints, register_pair, sample_sources
-from gmac_graph.priors.base import PriorEstimate
-from gmac_graph.solve import RigBatch, sigmas_from_cov
+from gmac_graph.priors.base import PriorEstimate, RigBatch
+from gmac_graph.priors.cycles import CycleOptions, check_cycles
+from gmac_graph.priors.fpfh import FpfhFeatures, fpfh_features, fpfh_hypotheses
+from gmac_graph.priors.planes_reg import (
+    Plane,
+    RectifiedPlane,
+    extract_planes,
+    plane_pair_hypotheses,
+    plane_triplet_hypotheses,
+    rectified_plane_hypotheses,
+    rectify_plane,
+)
+from gmac_graph.priors.verify import Verdict, VerifyOptions, coarse_scores, verify_pair
+from gmac_graph.priors.views import View, make_view
 
 FloatArray = NDArray[np.float64]
+
+SOURCES = ("pnp", "plane-sift", "planes", "fpfh", "chain")
 
 
 @dataclass(frozen=True)
 class FeaturesOptions:
-    detector: str = "sift"  # "sift" or "orb"
-    max_frames: int = 1  # frames of the batch used (the first ones): one capture is enough
     max_features: int = 2000
     contrast_threshold: float = 0.02  # SIFT: low, for weakly textured scenes
     ratio: float = 0.85
-    mutual: bool = False
     pnp_reprojection_px: float = 6.0
     ransac_iterations: int = 500
     min_inliers: int = 8
-    icp_points: int = 500  # per camera and frame
-    min_share: float = 0.6  # depth agreement an edge needs after ICP
-    min_candidates: int = 80  # landing points an edge needs after ICP
-    try_identity: bool = False  # pairs without a PnP pose: ICP from the identity too (rarely
-    # right: on plane-dominated scenes ICP settles where the big planes agree)
-    min_ncc: float = 0.1  # band-passed image correlation an edge needs at its pose
-    noise: NoiseOptions = field(default_factory=NoiseOptions)
+    view_points: int = 800  # sampled points per camera for verification and refinement
+    rectified_planes: int = 2  # largest planes per camera resampled for plane-sift
+    per_source: int = 3  # hypotheses of one source refined and verified per pair
+    ambiguity_margin: float = 0.08  # a second, different pose within this score: ambiguous
+    use_fpfh: bool = True
+    use_chain: bool = True
+    verify: VerifyOptions = field(default_factory=VerifyOptions)
+    cycles: CycleOptions = field(default_factory=CycleOptions)
     seed: int = 0
 
 
@@ -72,10 +91,32 @@ class Edge:
     i: int
     j: int
     T_j_i: FloatArray
-    weight: float  # inlier count (for the spanning tree)
+    weight: float  # for the spanning tree
     sigma_rot_deg: float
     sigma_trans_m: float
-    source: str  # "pnp", "pnp+icp" or "icp"
+    source: str  # one of SOURCES
+    share: float = 1.0
+    ncc: float = 1.0
+
+
+@dataclass
+class PairOutcome:
+    """What was learned about one pair: its edge, or why there is none."""
+
+    edge: Edge | None = None
+    reason: str = "no hypothesis from any source"
+    tried: dict[str, int] = field(default_factory=dict)
+    ambiguous: bool = False
+
+
+@dataclass
+class _Camera:
+    view: View
+    kp: FloatArray
+    des: NDArray[Any] | None
+    planes: list[Plane]
+    rect: list[RectifiedPlane]
+    fpfh: FpfhFeatures | None = None
 
 
 class FeaturesPrior:
@@ -85,61 +126,64 @@ class FeaturesPrior:
 
     def __init__(self, options: FeaturesOptions | None = None) -> None:
         self.opt = options or FeaturesOptions()
-        if self.opt.detector not in ("sift", "orb"):
-            raise ValueError(f"detector: expected 'sift' or 'orb', got {self.opt.detector!r}")
+        sift = cv2.SIFT_create  # type: ignore[attr-defined]
+        self._sift = sift(nfeatures=self.opt.max_features, contrastThreshold=self.opt.contrast_threshold)
+        self._sift_planes = sift(nfeatures=1000, contrastThreshold=self.opt.contrast_threshold)
 
-    # ----- features -----------------------------------------------------------------------------
+    # ----- per camera ---------------------------------------------------------------------------
 
-    def _detect(self, image: NDArray[np.uint8]) -> tuple[FloatArray, NDArray[Any] | None]:
-        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
-        gray = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(gray)
-        det: Any
-        if self.opt.detector == "sift":
-            sift = cv2.SIFT_create  # type: ignore[attr-defined]
-            det = sift(nfeatures=self.opt.max_features, contrastThreshold=self.opt.contrast_threshold)
-        else:
-            det = cv2.ORB_create(nfeatures=self.opt.max_features)  # type: ignore[attr-defined]
-        kp, des = det.detectAndCompute(gray, None)
-        return np.array([k.pt for k in kp], dtype=np.float64).reshape(-1, 2), des
+    def _camera(self, batch: RigBatch, c: int, rng: np.random.Generator) -> _Camera:
+        stack = batch.depths[c]
+        imgs = batch.images[c]
+        depth = None if stack is None else np.asarray(stack.raw[0], dtype=np.float64)
+        image = None if imgs is None else imgs[0]
+        view = make_view(depth, image, batch.K[c], self.opt.view_points, rng)
+        kp = np.zeros((0, 2))
+        des = None
+        if image is not None:
+            gray = view.gray
+            assert gray is not None
+            eq = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(gray)
+            k, des = self._sift.detectAndCompute(eq, None)
+            kp = np.array([p.pt for p in k], dtype=np.float64).reshape(-1, 2)
+        planes = extract_planes(view, rng, min_share=0.01) if view.has_depth else []
+        rect: list[RectifiedPlane] = []
+        for p in planes[: self.opt.rectified_planes]:
+            r = rectify_plane(view, p, self._sift_planes)
+            if r is not None:
+                rect.append(r)
+        return _Camera(view=view, kp=kp, des=des, planes=planes, rect=rect)
+
+    # ----- sources ------------------------------------------------------------------------------
 
     def _match(self, da: NDArray[Any] | None, db: NDArray[Any] | None) -> NDArray[np.int64]:
         if da is None or db is None or len(da) < 2 or len(db) < 2:
             return np.zeros((0, 2), dtype=np.int64)
-        norm = cv2.NORM_L2 if self.opt.detector == "sift" else cv2.NORM_HAMMING
-        bf = cv2.BFMatcher(norm)
-        fwd = {m[0].queryIdx: m[0].trainIdx for m in bf.knnMatch(da, db, k=2) if _passes(m, self.opt.ratio)}
-        if self.opt.mutual:
-            back = {
-                m[0].queryIdx: m[0].trainIdx for m in bf.knnMatch(db, da, k=2) if _passes(m, self.opt.ratio)
-            }
-            fwd = {a: b for a, b in fwd.items() if back.get(b) == a}
-        return np.array(sorted(fwd.items()), dtype=np.int64).reshape(-1, 2)
+        bf = cv2.BFMatcher(cv2.NORM_L2)
+        fwd = [
+            (m[0].queryIdx, m[0].trainIdx)
+            for m in bf.knnMatch(da, db, k=2)
+            if len(m) == 2 and m[0].distance < self.opt.ratio * m[1].distance
+        ]
+        return np.array(fwd, dtype=np.int64).reshape(-1, 2)
 
     def _pnp(
-        self, batch: RigBatch, src: int, dst: int, uv_src: list[FloatArray], uv_dst: list[FloatArray]
+        self, src: _Camera, dst: _Camera, uv_src: FloatArray, uv_dst: FloatArray
     ) -> tuple[FloatArray, int] | None:
-        """``T_dst_src`` from src's keypoints lifted with its depth (every frame pooled)."""
-        stack = batch.depths[src]
-        if stack is None:
+        """``T_dst_src`` from src's keypoints lifted with its depth."""
+        if not src.view.has_depth or len(uv_src) < self.opt.min_inliers:
             return None
-        Xs, uvs = [], []
-        for f, (us, ud) in enumerate(zip(uv_src, uv_dst, strict=True)):
-            if not len(us):
-                continue
-            c = np.round(us).astype(np.int64)
-            z = stack.raw[f, c[:, 1], c[:, 0]]
-            ok = z > 0
-            Xs.append(backproject(batch.K[src], us[ok], z[ok]))
-            uvs.append(ud[ok])
-        if not Xs:
-            return None
-        X, uv = np.concatenate(Xs), np.concatenate(uvs)
+        c = np.round(uv_src).astype(np.int64)
+        z = src.view.depth[c[:, 1], c[:, 0]]
+        ok = z > 0
+        X = backproject(src.view.K, uv_src[ok], z[ok])
+        uv = uv_dst[ok]
         if len(X) < max(self.opt.min_inliers, 6):
             return None
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+        ok_, rvec, tvec, inl = cv2.solvePnPRansac(
             X,
             uv,
-            batch.K[dst],
+            dst.view.K,
             None,
             iterationsCount=self.opt.ransac_iterations,
             reprojectionError=self.opt.pnp_reprojection_px,
@@ -147,79 +191,178 @@ class FeaturesPrior:
             flags=cv2.SOLVEPNP_EPNP,
         )
         n_inl = 0 if inl is None else len(inl)
-        if not ok or n_inl < self.opt.min_inliers:
+        if not ok_ or n_inl < self.opt.min_inliers:
             return None
         idx = inl.ravel()
-        rvec, tvec = cv2.solvePnPRefineLM(X[idx], uv[idx], batch.K[dst], None, rvec, tvec)
+        rvec, tvec = cv2.solvePnPRefineLM(X[idx], uv[idx], dst.view.K, None, rvec, tvec)
         T = np.eye(4)
         T[:3, :3] = cv2.Rodrigues(rvec)[0]
         T[:3, 3] = tvec.ravel()
         return T, n_inl
 
+    def _pnp_hypotheses(self, ci: _Camera, cj: _Camera) -> list[tuple[FloatArray, int]]:
+        m = self._match(ci.des, cj.des)
+        if len(m) < self.opt.min_inliers:
+            return []
+        uv_i, uv_j = ci.kp[m[:, 0]], cj.kp[m[:, 1]]
+        out = []
+        fwd = self._pnp(ci, cj, uv_i, uv_j)
+        if fwd is not None:
+            out.append(fwd)
+        bwd = self._pnp(cj, ci, uv_j, uv_i)
+        if bwd is not None:
+            out.append((invert(bwd[0]), bwd[1]))
+        return out
+
+    def _hypotheses(
+        self, cams: list[_Camera], i: int, j: int, source: str, rng: np.random.Generator
+    ) -> list[FloatArray]:
+        ci, cj = cams[i], cams[j]
+        vi, vj = ci.view, cj.view
+        vo = self.opt.verify
+        if source == "pnp":
+            return [T for T, _n in sorted(self._pnp_hypotheses(ci, cj), key=lambda h: -h[1])]
+        if source == "plane-sift":
+            return [
+                T for T, _n in sorted(rectified_plane_hypotheses(ci.rect, cj.rect, rng), key=lambda h: -h[1])
+            ]
+        if source == "planes":
+            hyps = plane_triplet_hypotheses(ci.planes, cj.planes)
+            hyps += plane_pair_hypotheses(
+                vi, vj, ci.planes, cj.planes, lambda T: coarse_scores(vi, vj, T, vo)
+            )
+            return hyps
+        if source == "fpfh":
+            if ci.fpfh is None:
+                ci.fpfh = fpfh_features(vi, rng)
+            if cj.fpfh is None:
+                cj.fpfh = fpfh_features(vj, rng)
+            return fpfh_hypotheses(ci.fpfh, cj.fpfh, rng)
+        raise ValueError(f"source: expected one of {SOURCES}, got {source!r}")
+
+    # ----- one pair -----------------------------------------------------------------------------
+
+    def _rank(self, vi: View, vj: View, hyps: list[FloatArray], k: int) -> list[FloatArray]:
+        """The ``k`` best-scoring distinct hypotheses (coarse score, no refinement)."""
+        if not hyps:
+            return []
+        H = np.stack(hyps)
+        s = coarse_scores(vi, vj, H, self.opt.verify)
+        out: list[FloatArray] = []
+        for idx in np.argsort(-s):
+            if s[idx] <= 0.0 or len(out) >= k:
+                break
+            if any(_close(H[idx], T, 2.0, 50.0) for T in out):
+                continue
+            out.append(H[idx])
+        return out
+
+    def _verify(self, vi: View, vj: View, hyps: list[FloatArray]) -> list[Verdict]:
+        return [verify_pair(vi, vj, T, self.opt.verify) for T in hyps]
+
+    def _decide(self, i: int, j: int, verdicts: list[tuple[str, Verdict]], outcome: PairOutcome) -> None:
+        passed = [(s, v) for s, v in verdicts if v.ok]
+        if not passed:
+            if verdicts:
+                best = max(verdicts, key=lambda sv: sv[1].score)
+                outcome.reason = f"no hypothesis verified (best, from {best[0]}: {best[1].reason})"
+            return
+        passed.sort(key=lambda sv: -sv[1].score)
+        src, best = passed[0]
+        rivals = [v for _s, v in passed[1:] if not _close(v.T_j_i, best.T_j_i, 5.0, 150.0)]
+        if rivals and rivals[0].score > best.score - self.opt.ambiguity_margin:
+            r = rivals[0]
+            outcome.ambiguous = True
+            outcome.reason = (
+                "ambiguous: two poses "
+                f"{rotation_error_deg(best.T_j_i, r.T_j_i):.0f} deg / "
+                f"{translation_error_mm(best.T_j_i, r.T_j_i) / 1000:.2f} m apart both fit "
+                f"(scores {best.score:.2f}, {r.score:.2f}): a symmetric scene"
+            )
+            outcome.edge = None
+            return
+        cov = np.linalg.inv(best.H + 1e-9 * np.eye(6)) if np.any(best.H) else np.full((6, 6), np.nan)
+        rot, trans = _sigmas(cov)
+        # ICP's formal sigma ignores bias and correlated noise: floor it
+        outcome.edge = Edge(
+            i,
+            j,
+            best.T_j_i,
+            weight=best.score * min(best.ij.agree, best.ji.agree),
+            sigma_rot_deg=max(rot * 10.0, 0.5) if np.isfinite(rot) else 1.0,
+            sigma_trans_m=max(trans * 10.0, 0.02) if np.isfinite(trans) else 0.05,
+            source=src,
+            share=best.share,
+            ncc=best.ncc,
+        )
+        outcome.reason = "verified"
+
+    def _pair(self, cams: list[_Camera], i: int, j: int, rng: np.random.Generator) -> PairOutcome:
+        out = PairOutcome()
+        vi, vj = cams[i].view, cams[j].view
+        if not (vi.has_depth and vj.has_depth):
+            # nothing to verify with: a PnP pose only, trusted by its inlier count
+            if cams[i].des is None or cams[j].des is None:
+                out.reason = "no depth and no image on one side"
+                return out
+            hyps = self._pnp_hypotheses(cams[i], cams[j])
+            out.tried["pnp"] = len(hyps)
+            if hyps:
+                T, n_inl = max(hyps, key=lambda h: h[1])
+                k = np.sqrt(30.0 / max(n_inl, 1))
+                out.edge = Edge(i, j, T, float(n_inl), 1.0 * k, 0.05 * k, "pnp")
+                out.reason = "unverified PnP (no depth on one side)"
+            else:
+                out.reason = "no depth on one side and too few feature matches"
+            return out
+        verdicts: list[tuple[str, Verdict]] = []
+        for source in ("pnp", "plane-sift", "planes", "fpfh"):
+            if source == "fpfh" and (not self.opt.use_fpfh or any(v.ok for _s, v in verdicts)):
+                continue
+            hyps = self._hypotheses(cams, i, j, source, rng)
+            out.tried[source] = len(hyps)
+            ranked = self._rank(vi, vj, hyps, self.opt.per_source)
+            verdicts += [(source, v) for v in self._verify(vi, vj, ranked)]
+            # a textured pair that verifies well needs no plane search
+            if source == "pnp" and any(v.ok and v.ncc > 0.6 and v.share > 0.8 for _s, v in verdicts):
+                break
+        self._decide(i, j, verdicts, out)
+        return out
+
     # ----- the estimate -------------------------------------------------------------------------
-
-    def _gray(self, batch: RigBatch, c: int) -> list[FloatArray] | None:
-        if c not in self._gray_cache:
-            imgs = batch.images[c]
-            self._gray_cache[c] = None if imgs is None else [_band_pass(im) for im in imgs]
-        return self._gray_cache[c]
-
-    def _photometric(self, batch: RigBatch, i: int, j: int, src: SourcePoints, T_j_i: FloatArray) -> float:
-        """Correlation of the images at i's points and where they land in j: near 1 when the
-        pose is right, near 0 when depth agrees only because the surfaces are alike."""
-        gi, gj = self._gray(batch, i), self._gray(batch, j)
-        if gi is None or gj is None:
-            return 1.0  # nothing to check with
-        p = src.X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
-        uv = project(batch.K[j], np.where(p[:, 2:3] > 0.05, p, 1.0))
-        H, W = gj[0].shape
-        ok = (p[:, 2] > 0.05) & (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= H - 1)
-        if ok.sum() < 30:
-            return 0.0
-        stack_j = batch.depths[j]
-        assert stack_j is not None
-        c = np.round(uv[ok]).astype(np.int64)
-        z_j = stack_j.raw[src.frame[ok], c[:, 1], c[:, 0]]
-        agree = np.abs(z_j - p[ok, 2]) < 3.0 * self.opt.noise.depth_sigma(p[ok, 2]) + 0.01
-        if agree.sum() < 30:
-            return 0.0
-        ui = src.uv[ok][agree].astype(np.int64)
-        f = src.frame[ok][agree]
-        a = np.array([gi[ff][v, u] for ff, (u, v) in zip(f, ui, strict=True)])
-        b = np.array([gj[ff][v, u] for ff, (u, v) in zip(f, c[agree], strict=True)])
-        if a.std() < 1e-6 or b.std() < 1e-6:
-            return 0.0
-        return float(np.corrcoef(a, b)[0, 1])
 
     def estimate(self, batch: RigBatch) -> PriorEstimate:
         t0 = time.perf_counter()
-        if batch.n_frames > self.opt.max_frames:
-            batch = _first_frames(batch, self.opt.max_frames)
-        self._gray_cache: dict[int, list[FloatArray] | None] = {}
-        self.checked: list[dict[str, Any]] = []  # every candidate that passed the depth check
-        n = len(batch.camera_ids)
-        feats: list[list[tuple[FloatArray, NDArray[Any] | None]] | None] = []
-        for imgs in batch.images:
-            feats.append(None if imgs is None else [self._detect(im) for im in imgs])
-        t_detect = time.perf_counter() - t0
         rng = np.random.default_rng(self.opt.seed)
-        sources: list[SourcePoints | None] = []
-        for c, stack in enumerate(batch.depths):
-            sources.append(
-                None
-                if stack is None
-                else sample_sources(stack.raw, batch.K[c], self.opt.icp_points, 3, self.opt.noise, rng)
-            )
-        edges: list[Edge] = []
-        tried: dict[str, int] = {"pairs": 0, "pnp": 0, "icp_accepted": 0, "identity_accepted": 0}
+        n = len(batch.camera_ids)
+        ids = batch.camera_ids
+        cams = [self._camera(batch, c, rng) for c in range(n)]
+        t_cams = time.perf_counter() - t0
+        outcomes: dict[tuple[int, int], PairOutcome] = {}
         for i in range(n):
             for j in range(i + 1, n):
-                tried["pairs"] += 1
-                edge = self._pair(batch, feats, sources, i, j, tried)
-                if edge is not None:
-                    edges.append(edge)
-        T, covs, unplaced = self._pose_graph(n, batch.reference, edges)
-        sig = [sigmas_from_cov(c) if c is not None else (float("inf"), float("inf")) for c in covs]
+                outcomes[(i, j)] = self._pair(cams, i, j, rng)
+        if self.opt.use_chain:
+            self._chain(cams, outcomes)
+        t_pairs = time.perf_counter() - t0 - t_cams
+        edges = {e: o.edge for e, o in outcomes.items() if o.edge is not None}
+        cyc = check_cycles({e: ed.T_j_i for e, ed in edges.items()}, self.opt.cycles)
+        for e, why in cyc.dropped.items():
+            outcomes[e].reason = f"dropped by the cycle check ({why})"
+            outcomes[e].edge = None
+        kept = [edges[e] for e in cyc.kept]
+        T, covs, unplaced, placed_by = _pose_graph(n, batch.reference, kept)
+        sig = [_sigmas(c) if c is not None else (float("inf"), float("inf")) for c in covs]
+        for c in unplaced:
+            sig[c] = (float("inf"), float("inf"))
+        reasons = {ids[c]: _unplaced_reason(c, n, ids, outcomes, cams, unplaced) for c in unplaced}
+        by_source = {s: 0 for s in SOURCES}
+        for c, s in placed_by.items():
+            if c != batch.reference:
+                by_source[s] += 1
+        verified = {s: 0 for s in SOURCES}
+        for ed in kept:
+            verified[ed.source] += 1
         return PriorEstimate(
             T_ref_cam=T,
             sigma_rot_deg=[s[0] for s in sig],
@@ -228,180 +371,166 @@ class FeaturesPrior:
             stats={
                 "edges": [
                     {
-                        "pair": [batch.camera_ids[e.i], batch.camera_ids[e.j]],
+                        "pair": [ids[e.i], ids[e.j]],
                         "via": e.source,
-                        "weight": e.weight,
+                        "depth_share": round(e.share, 3),
+                        "ncc": round(e.ncc, 3),
                     }
-                    for e in edges
+                    for e in kept
                 ],
-                "unplaced": [batch.camera_ids[c] for c in unplaced],
-                "tried": tried,
-                "seconds_detect": t_detect,
+                "unplaced": [ids[c] for c in unplaced],
+                "unplaced_reasons": reasons,
+                "placed_by": {ids[c]: s for c, s in placed_by.items()},
+                "placed_by_source": by_source,
+                "verified_by_source": verified,
+                "ambiguous": [[ids[i], ids[j]] for (i, j), o in outcomes.items() if o.ambiguous],
+                "cycle_dropped": [[ids[i], ids[j]] for (i, j) in cyc.dropped],
+                "triangles": {"checked": cyc.triangles, "closed": cyc.closed},
+                "tried": {s: sum(o.tried.get(s, 0) for o in outcomes.values()) for s in SOURCES},
+                "seconds_cameras": t_cams,
+                "seconds_pairs": t_pairs,
                 "seconds": time.perf_counter() - t0,
             },
         )
 
-    def _pair(
-        self,
-        batch: RigBatch,
-        feats: list[list[tuple[FloatArray, NDArray[Any] | None]] | None],
-        sources: list[SourcePoints | None],
-        i: int,
-        j: int,
-        tried: dict[str, int],
-    ) -> Edge | None:
-        """The best verified relative pose of pair (i, j), or None."""
-        candidates: list[tuple[FloatArray, int, str]] = []  # (T_j_i, inliers, how)
-        fi, fj = feats[i], feats[j]
-        if fi is not None and fj is not None:
-            uv_i, uv_j = [], []
-            for f in range(batch.n_frames):
-                m = self._match(fi[f][1], fj[f][1])
-                uv_i.append(fi[f][0][m[:, 0]])
-                uv_j.append(fj[f][0][m[:, 1]])
-            fwd = self._pnp(batch, i, j, uv_i, uv_j)
-            if fwd is not None:
-                candidates.append((fwd[0], fwd[1], "pnp"))
-            bwd = self._pnp(batch, j, i, uv_j, uv_i)
-            if bwd is not None:
-                candidates.append((invert(bwd[0]), bwd[1], "pnp"))
-            tried["pnp"] += len(candidates)
-        si, stack_j = sources[i], batch.depths[j]
-        if si is None or stack_j is None:
-            # no depth on both sides: the PnP pose as it is, trusted by its inlier count
-            if not candidates:
+    def _chain(self, cams: list[_Camera], outcomes: dict[tuple[int, int], PairOutcome]) -> None:
+        """Pairs without an edge, tried at ``T_j_k T_k_i`` through every third camera k with
+        edges to both (repeated while new edges appear)."""
+        n = len(cams)
+
+        def rel(a: int, b: int) -> FloatArray | None:  # T_b_a
+            o = outcomes[(min(a, b), max(a, b))]
+            if o.edge is None:
                 return None
-            T, n_inl, how = max(candidates, key=lambda c: c[1])
-            return Edge(i, j, T, float(n_inl), *_pnp_sigmas(n_inl), how)
-        if self.opt.try_identity and not candidates:
-            candidates.append((np.eye(4), 0, "icp"))
-        # both directions usually agree: refine the second only when it is another pose
-        if len(candidates) == 2 and _close(candidates[0][0], candidates[1][0]):
-            candidates = [max(candidates, key=lambda c: c[1])]
-        best: tuple[float, Edge] | None = None
-        for T0, n_inl, how in candidates:
-            schedule = ICP_SCHEDULE if how == "icp" else ICP_FROM_PNP
-            reg = register_pair(si, stack_j.raw, batch.K[j], T0, self.opt.noise, schedule=schedule)
-            if reg is None or reg.share < self.opt.min_share or reg.candidates < self.opt.min_candidates:
-                continue
-            ncc = self._photometric(batch, i, j, si, reg.T_j_i)
-            self.checked.append(
-                {
-                    "pair": [batch.camera_ids[i], batch.camera_ids[j]],
-                    "from": how,
-                    "depth_share": round(reg.share, 3),
-                    "ncc": round(ncc, 3),
-                    "T_j_i": reg.T_j_i,
-                }
-            )
-            if ncc < self.opt.min_ncc:
-                continue
-            score = ncc
-            if best is None or score > best[0]:
-                cov = np.asarray(np.linalg.inv(reg.H + 1e-9 * np.eye(6)), dtype=np.float64)
-                rot, trans = sigmas_from_cov(cov)
-                # ICP's formal sigma ignores bias and correlated noise: floor it
-                edge = Edge(
-                    i,
-                    j,
-                    reg.T_j_i,
-                    float(max(n_inl, 1) + reg.share * reg.candidates / 10.0),
-                    max(rot * 10.0, 0.2),
-                    max(trans * 10.0, 0.01),
-                    "pnp+icp" if how == "pnp" else "icp",
-                )
-                best = (score, edge)
-        if best is None:
-            return None
-        tried["icp_accepted" if best[1].source == "pnp+icp" else "identity_accepted"] += 1
-        return best[1]
+            return o.edge.T_j_i if a < b else invert(o.edge.T_j_i)
 
-    @staticmethod
-    def _pose_graph(
-        n: int, reference: int, edges: list[Edge]
-    ) -> tuple[list[FloatArray], list[FloatArray | None], list[int]]:
-        """Maximum spanning tree from the reference for the start, then a robust pose graph."""
-        T: list[FloatArray | None] = [None] * n
-        T[reference] = np.eye(4)
-        remaining = sorted(edges, key=lambda e: -e.weight)
-        grown = True
-        while grown:
+        for _round in range(2):
             grown = False
-            for e in remaining:
-                if (T[e.i] is None) == (T[e.j] is None):
+            for (i, j), o in outcomes.items():
+                if o.edge is not None or o.ambiguous:
                     continue
-                if T[e.i] is not None:
-                    Ti = T[e.i]
-                    assert Ti is not None
-                    T[e.j] = Ti @ invert(e.T_j_i)
-                else:
-                    Tj = T[e.j]
-                    assert Tj is not None
-                    T[e.i] = Tj @ e.T_j_i
-                grown = True
+                vi, vj = cams[i].view, cams[j].view
+                if not (vi.has_depth and vj.has_depth):
+                    continue
+                hyps = []
+                for k in range(n):
+                    if k in (i, j):
+                        continue
+                    a, b = rel(i, k), rel(k, j)
+                    if a is not None and b is not None:
+                        hyps.append(b @ a)
+                if not hyps:
+                    continue
+                o.tried["chain"] = o.tried.get("chain", 0) + len(hyps)
+                ranked = self._rank(vi, vj, hyps, 2)
+                verdicts = [("chain", v) for v in self._verify(vi, vj, ranked)]
+                before = o.reason
+                self._decide(i, j, verdicts, o)
+                if o.edge is not None:
+                    grown = True
+                elif not verdicts:
+                    o.reason = before
+            if not grown:
                 break
-        placed = [c for c in range(n) if T[c] is not None]
-        unplaced = [c for c in range(n) if T[c] is None]
-        graph = gtsam.NonlinearFactorGraph()
-        graph.add(gtsam.PriorFactorPose3(reference, gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
-        huber = gtsam.noiseModel.mEstimator.Huber.Create(1.345)
-        for e in edges:
-            if T[e.i] is None or T[e.j] is None:
+
+
+def _close(T_a: FloatArray, T_b: FloatArray, rot_deg: float, trans_mm: float) -> bool:
+    return rotation_error_deg(T_a, T_b) < rot_deg and translation_error_mm(T_a, T_b) < trans_mm
+
+
+def _sigmas(cov: FloatArray) -> tuple[float, float]:
+    """1-sigma (largest axis) rotation (deg) and translation (m) of a 6x6 [rot, trans] covariance."""
+    if not np.all(np.isfinite(cov)):
+        return float("nan"), float("nan")
+    rot = float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3]).max(), 0.0))))
+    trans = float(np.sqrt(max(np.linalg.eigvalsh(cov[3:, 3:]).max(), 0.0)))
+    return rot, trans
+
+
+def _unplaced_reason(
+    c: int,
+    n: int,
+    ids: list[str],
+    outcomes: dict[tuple[int, int], PairOutcome],
+    cams: list[_Camera],
+    unplaced: list[int],
+) -> str:
+    """One line on why camera ``c`` has no verified path to the reference."""
+    if not cams[c].view.has_depth and cams[c].des is None:
+        return "no depth and no image"
+    mine = [(o, k) for (a, b), o in outcomes.items() if c in (a, b) for k in (b if a == c else a,)]
+    linked = [k for o, k in mine if o.edge is not None]
+    if linked:
+        return (
+            "its verified pairs (with " + ", ".join(ids[k] for k in linked) + ") reach no camera placed "
+            "from the reference"
+        )
+    amb = [(o, k) for o, k in mine if o.ambiguous]
+    if amb:
+        o, k = amb[0]
+        return f"with {ids[k]}: {o.reason}"
+    dropped = [(o, k) for o, k in mine if o.reason.startswith("dropped")]
+    if dropped:
+        o, k = dropped[0]
+        return f"its pair with {ids[k]} was {o.reason}"
+    tried = [(o, k) for o, k in mine if o.reason.startswith("no hypothesis verified")]
+    if tried:
+        o, k = tried[0]
+        return f"no verified pair; with {ids[k]}: {o.reason}"
+    return "no verified pair: no source gave a hypothesis (no overlap with any other camera?)"
+
+
+def _pose_graph(
+    n: int, reference: int, edges: list[Edge]
+) -> tuple[list[FloatArray], list[FloatArray | None], list[int], dict[int, str]]:
+    """Maximum spanning tree from the reference for the start, then a robust pose graph:
+    ``(T_ref_cam, covariances, unplaced cameras, source of the edge that placed each camera)``."""
+    T: list[FloatArray | None] = [None] * n
+    T[reference] = np.eye(4)
+    placed_by: dict[int, str] = {reference: "reference"}
+    remaining = sorted(edges, key=lambda e: -e.weight)
+    grown = True
+    while grown:
+        grown = False
+        for e in remaining:
+            if (T[e.i] is None) == (T[e.j] is None):
                 continue
-            sig = np.array([np.radians(e.sigma_rot_deg)] * 3 + [e.sigma_trans_m] * 3)
-            noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(sig))
-            # between(j, i) measures T_ref_j^-1 T_ref_i = T_j_i
-            graph.add(gtsam.BetweenFactorPose3(e.j, e.i, pose_from_matrix(e.T_j_i), noise))
-        values = gtsam.Values()
-        for c in placed:
-            Tc = T[c]
-            assert Tc is not None
-            values.insert(c, pose_from_matrix(Tc))
-        result = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
-        try:
-            marg = gtsam.Marginals(graph, result)
-            covs: list[FloatArray | None] = [
-                np.asarray(marg.marginalCovariance(c)) if c in placed else None for c in range(n)
-            ]
-        except RuntimeError:
-            covs = [None] * n
-        out = [matrix_from_pose(result.atPose3(c)) if c in placed else np.eye(4) for c in range(n)]
-        return out, covs, unplaced
-
-
-# a PnP pose is within a few centimetres: a short, narrow ICP
-ICP_FROM_PNP: tuple[tuple[float, int], ...] = ((0.10, 4), (0.04, 4))
-
-
-def _close(T_a: FloatArray, T_b: FloatArray) -> bool:
-    return rotation_error_deg(T_a, T_b) < 0.5 and translation_error_mm(T_a, T_b) < 10.0
-
-
-def _passes(m: Any, ratio: float) -> bool:
-    return len(m) == 2 and m[0].distance < ratio * m[1].distance
-
-
-def _pnp_sigmas(n_inliers: int) -> tuple[float, float]:
-    """A PnP pose's sigma from its inlier count alone (about 1 deg / 5 cm at 30 inliers)."""
-    k = np.sqrt(30.0 / max(n_inliers, 1))
-    return float(1.0 * k), float(0.05 * k)
-
-
-def _band_pass(image: NDArray[np.uint8]) -> FloatArray:
-    """Texture at a few pixels' scale (a difference of Gaussians): shading and exposure drop out."""
-    gray = (image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)).astype(np.float32)
-    out: FloatArray = (cv2.GaussianBlur(gray, (0, 0), 1.0) - cv2.GaussianBlur(gray, (0, 0), 4.0)).astype(
-        np.float64
-    )
-    return out
-
-
-def _first_frames(batch: RigBatch, k: int) -> RigBatch:
-    return RigBatch(
-        camera_ids=batch.camera_ids,
-        K=batch.K,
-        reference=batch.reference,
-        depths=[None if d is None else DepthStack(raw=d.raw[:k]) for d in batch.depths],
-        images=[None if im is None else im[:k] for im in batch.images],
-        n_frames=k,
-    )
+            if T[e.i] is not None:
+                Ti = T[e.i]
+                assert Ti is not None
+                T[e.j] = Ti @ invert(e.T_j_i)
+                placed_by[e.j] = e.source
+            else:
+                Tj = T[e.j]
+                assert Tj is not None
+                T[e.i] = Tj @ e.T_j_i
+                placed_by[e.i] = e.source
+            grown = True
+            break
+    placed = [c for c in range(n) if T[c] is not None]
+    unplaced = [c for c in range(n) if T[c] is None]
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.PriorFactorPose3(reference, gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+    huber = gtsam.noiseModel.mEstimator.Huber.Create(1.345)
+    for e in edges:
+        if T[e.i] is None or T[e.j] is None:
+            continue
+        sig = np.array([np.radians(e.sigma_rot_deg)] * 3 + [e.sigma_trans_m] * 3)
+        noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Diagonal.Sigmas(sig))
+        # between(j, i) measures T_ref_j^-1 T_ref_i = T_j_i
+        graph.add(gtsam.BetweenFactorPose3(e.j, e.i, pose_from_matrix(e.T_j_i), noise))
+    values = gtsam.Values()
+    for c in placed:
+        Tc = T[c]
+        assert Tc is not None
+        values.insert(c, pose_from_matrix(Tc))
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, gtsam.LevenbergMarquardtParams()).optimize()
+    try:
+        marg = gtsam.Marginals(graph, result)
+        covs: list[FloatArray | None] = [
+            np.asarray(marg.marginalCovariance(c)) if c in placed else None for c in range(n)
+        ]
+    except RuntimeError:
+        covs = [None] * n
+    out = [matrix_from_pose(result.atPose3(c)) if c in placed else np.eye(4) for c in range(n)]
+    return out, covs, unplaced, {c: s for c, s in placed_by.items() if c in placed}
