@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -19,11 +20,35 @@ def _add_serve(sub: Any) -> None:
         default=None,
         help="SQLite database and payloads (default: $GMAC_DATA_DIR or ./gmac-data)",
     )
-    s.add_argument("--api-key", default=None, help="require this X-API-Key on every route but /healthz")
+    s.add_argument(
+        "--api-key-file",
+        default=None,
+        help="a file whose first line is the admin key (keeps the key out of `ps`; or $GMAC_API_KEY)",
+    )
+    s.add_argument(
+        "--api-key",
+        default=None,
+        help="the admin key itself (visible in `ps`: prefer --api-key-file or $GMAC_API_KEY)",
+    )
+    s.add_argument("--no-access-log", action="store_true", help="no JSON access log line per request")
     s.add_argument(
         "--log-level", default="warning", choices=("critical", "error", "warning", "info", "debug")
     )
     s.set_defaults(func=cmd_serve)
+    k = sub.add_parser("keys", help="manage the service's API keys (stored hashed in the data directory)")
+    k.add_argument("--data-dir", default=None, help="the service's data directory (default: $GMAC_DATA_DIR)")
+    ks = k.add_subparsers(dest="keys_command", required=True)
+    kc = ks.add_parser("create", help="a new key, printed once")
+    kc.add_argument("--role", choices=("admin", "write", "read"), default="write")
+    kc.add_argument(
+        "--tenant", default=None, help="whose rigs the key sees (default: a new tenant named after the key)"
+    )
+    kc.add_argument("--like", default=None, help="rotate: same tenant and role as this key id")
+    kc.add_argument("--name", default=None, help="a label for the listing")
+    ks.add_parser("list", help="every key (id, tenant, role, created, revoked); never the secrets")
+    kr = ks.add_parser("revoke", help="revoke a key at once (the server checks keys on every request)")
+    kr.add_argument("key_id")
+    k.set_defaults(func=cmd_keys)
     d = sub.add_parser(
         "demo", help="start the service, stream a TUM scene and a synthetic rig through it, write a report"
     )
@@ -47,26 +72,95 @@ def cmd_demo(args: argparse.Namespace) -> int:
         raise library_cli.UsageError(str(exc)) from exc
 
 
+def _settings(**overrides: Any) -> Any:
+    from pydantic import ValidationError
+
+    from service.settings import Settings
+
+    try:
+        return Settings(**{k: v for k, v in overrides.items() if v is not None})
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        raise library_cli.UsageError(str(first.get("msg", exc)).removeprefix("Value error, ")) from exc
+
+
+def cmd_keys(args: argparse.Namespace) -> int:
+    from service.store import Store
+
+    settings = _settings(data_dir=Path(args.data_dir) if args.data_dir else None)
+    if not (settings.data_dir / "gmac.sqlite3").is_file():
+        raise library_cli.UsageError(f"--data-dir: {settings.data_dir}: no gmac database there")
+    store = Store(settings.data_dir)
+    try:
+        if args.keys_command == "create":
+            tenant, role = args.tenant, args.role
+            if args.like is not None:
+                like = [k for k in store.list_keys() if k.id == args.like and k.revoked is None]
+                if not like:
+                    raise library_cli.UsageError(f"--like: no active key {args.like!r}")
+                tenant, role = like[0].tenant, like[0].role
+            key, row = store.create_key(tenant or "pending", role, args.name)
+            if tenant is None:  # a tenant of its own, named after the key
+                store.query("UPDATE keys SET tenant = ? WHERE id = ?", (f"key-{row.id}", row.id))
+                row = next(k for k in store.list_keys() if k.id == row.id)
+            store.audit("cli", row.tenant, "key.create", detail=f"key {row.id} role {row.role}")
+            print(key)
+            print(
+                f"id {row.id}  tenant {row.tenant}  role {row.role}  (the key is shown only now)",
+                file=sys.stderr,
+            )
+        elif args.keys_command == "list":
+            print(f"{'id':10} {'tenant':24} {'role':6} {'created':20} {'revoked':20} name")
+            for k in store.list_keys():
+                created = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(k.created))
+                revoked = time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime(k.revoked)) if k.revoked else "-"
+                print(f"{k.id:10} {k.tenant:24} {k.role:6} {created:20} {revoked:20} {k.name or ''}")
+        else:
+            if not store.revoke_key(args.key_id):
+                raise library_cli.UsageError(f"key_id: no active key {args.key_id!r}")
+            store.audit("cli", "-", "key.revoke", detail=f"key {args.key_id}")
+            print(f"revoked {args.key_id}")
+    finally:
+        store.close()
+    return 0
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
+    import logging
+
     import uvicorn
 
     from service.app import create_app
-    from service.settings import Settings
+    from service.store import DataDirLock, DataDirLockedError
 
-    overrides: dict[str, Any] = {}
-    if args.data_dir is not None:
-        overrides["data_dir"] = Path(args.data_dir)
-    if args.api_key is not None:
-        overrides["api_key"] = args.api_key
     if not 0 < args.port < 65536:
         raise library_cli.UsageError(f"--port: expected 1-65535, got {args.port}")
-    settings = Settings(**overrides)
+    if args.api_key is not None:
+        print("gmac serve: warning: --api-key shows the key in `ps`; prefer --api-key-file", file=sys.stderr)
+    settings = _settings(
+        data_dir=Path(args.data_dir) if args.data_dir else None,
+        api_key=args.api_key,
+        api_key_file=Path(args.api_key_file) if args.api_key_file else None,
+    )
     try:
         settings.data_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise library_cli.UsageError(
             f"--data-dir: {settings.data_dir}: cannot create ({exc.strerror})"
         ) from exc
+    probe = DataDirLock(settings.data_dir)  # a clear message now rather than a failed startup
+    try:
+        probe.acquire()
+    except DataDirLockedError as exc:
+        raise library_cli.UsageError(f"--data-dir: {exc}") from exc
+    probe.release()
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    access = logging.getLogger("gmac.access")
+    access.addHandler(handler)
+    access.propagate = False
+    access.setLevel(logging.WARNING if args.no_access_log else logging.INFO)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
     return 0
 

@@ -47,7 +47,9 @@ class BatchAck(BaseModel):
     batch_id: str
     rig_id: str
     index: int
-    status: Literal["queued"]
+    status: Literal["queued", "applied", "failed"] = Field(
+        description="queued for a new batch; a replayed idempotency key answers the batch's current status"
+    )
 
 
 class BatchStatus(BaseModel):
@@ -56,7 +58,10 @@ class BatchStatus(BaseModel):
     index: int
     t: float
     status: Literal["queued", "applied", "failed"]
-    error: str | None
+    error: str | None = Field(
+        description="why it failed, or (still queued) why the last attempt did not finish"
+    )
+    attempts: int = Field(description="attempts started at applying it (a crash counts)")
     created: float
     applied_at: float | None
     stats: dict[str, Any] | None
@@ -95,23 +100,53 @@ class HistoryEntry(BaseModel):
     cameras: dict[str, HistoryCamera]
 
 
+class BatchList(BaseModel):
+    batches: list[BatchStatus]
+    next: int | None = Field(description="pass as `after` for the next page; null on the last page")
+
+
 class History(BaseModel):
     versions: list[HistoryEntry]
+    next: int | None = Field(description="pass as `after` for the next page; null on the last page")
 
 
 class Event(BaseModel):
-    type: Literal["camera_moved"]
-    camera: str
+    id: int = Field(description="the cursor: pass the last one as `after`")
+    type: Literal["camera_moved", "batch_failed"]
+    camera: str | None = Field(description="the camera that moved (null for batch_failed)")
     batch: int
     created: float
 
 
 class Events(BaseModel):
     events: list[Event]
+    next: int | None = Field(description="pass as `after` for the next page; null on the last page")
+
+
+class AuditEntry(BaseModel):
+    id: int
+    created: float
+    key_id: str = Field(description="the key's id (env: the bootstrap key; open: no keys configured)")
+    tenant: str
+    action: Literal["rig.create", "rig.delete", "batch.submit"]
+    rig_id: str | None
+    batch_id: str | None
+    request_id: str | None
+    detail: str | None
+
+
+class AuditLog(BaseModel):
+    entries: list[AuditEntry]
+    next: int | None
 
 
 class Health(BaseModel):
     status: Literal["ok"]
+
+
+class Ready(BaseModel):
+    status: Literal["ready"]
+    checks: dict[str, str]
 
 
 class ErrorBody(BaseModel):

@@ -24,9 +24,10 @@ from gmac_graph.geometry import check_intrinsics, check_pose_matrix
 from gmac_graph.solve import RigBatch, rig_batch
 
 FloatArray = NDArray[np.float64]
-CAMERA_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+CAMERA_ID = re.compile(r"[A-Za-z0-9_.-]{1,64}")
 PRIOR_KINDS = ("features", "scene")
 META_KEYS = {"t", "depth_scale", "priors", "idempotency_key"}
+DEPTH_SCALE_MIN, DEPTH_SCALE_MAX = 1e-3, 1e9  # units per metre: from km steps to nanometres
 NPY_MAGIC = b"\x93NUMPY"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 JPEG_MAGIC = b"\xff\xd8\xff"
@@ -85,7 +86,7 @@ def check_rig(body: Any, max_cameras: int, max_pixels: int) -> dict[str, Any]:
         if extra:
             raise InputError(f"{where}.{extra[0]}: unexpected field")
         cid = cam.get("id")
-        if not isinstance(cid, str) or not CAMERA_ID.match(cid):
+        if not isinstance(cid, str) or not CAMERA_ID.fullmatch(cid):
             raise InputError(f"{where}.id: expected 1-64 characters of A-Z a-z 0-9 _ . -, got {cid!r:.40}")
         if cid in seen:
             raise InputError(f"{where}.id: duplicate camera id {cid!r}")
@@ -164,8 +165,11 @@ def parse_meta(text: str | None, config: dict[str, Any], first_batch: bool) -> d
     for cid, v in scales.items():
         if cid not in ids:
             raise InputError(f"meta.depth_scale.{cid}: unknown camera id")
-        if _number(v, f"meta.depth_scale.{cid}") <= 0:
-            raise InputError(f"meta.depth_scale.{cid}: expected a positive number, got {v!r}")
+        if not DEPTH_SCALE_MIN <= _number(v, f"meta.depth_scale.{cid}") <= DEPTH_SCALE_MAX:
+            raise InputError(
+                f"meta.depth_scale.{cid}: expected a positive number of {DEPTH_SCALE_MIN:g} to "
+                f"{DEPTH_SCALE_MAX:g} units per metre, got {v!r}"
+            )
     out["depth_scale"] = {cid: float(v) for cid, v in scales.items()}
     priors = meta.get("priors")
     if priors is not None:

@@ -4,21 +4,62 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
 class Settings(BaseSettings):
-    """``GMAC_DATA_DIR``, ``GMAC_API_KEY``, ``GMAC_MAX_REQUEST_BYTES``, ``GMAC_MAX_CAMERAS``,
-    ``GMAC_MAX_PIXELS``, ``GMAC_QUEUE_LENGTH``, ``GMAC_WORKER_POLL_S``; command-line flags of
-    ``gmac serve`` override them."""
+    """``GMAC_DATA_DIR``, ``GMAC_API_KEY`` / ``GMAC_API_KEY_FILE``, ``GMAC_MAX_REQUEST_BYTES``,
+    ``GMAC_MAX_CAMERAS``, ``GMAC_MAX_PIXELS``, ``GMAC_QUEUE_LENGTH``, ``GMAC_WORKER_POLL_S``,
+    ``GMAC_WORKER_IDLE_S``, ``GMAC_MAX_ATTEMPTS``, ``GMAC_ORPHAN_AGE_S``,
+    ``GMAC_PAYLOAD_RETENTION_S``, ``GMAC_REQUEST_TIMEOUT_S``; command-line flags of ``gmac serve``
+    override them."""
 
     model_config = SettingsConfigDict(env_prefix="GMAC_", extra="ignore")
 
     data_dir: Path = Field(default=Path("gmac-data"), description="SQLite database and payload files")
-    api_key: str | None = Field(default=None, description="when set, every route but /healthz needs it")
+    api_key: str | None = Field(
+        default=None,
+        description="the bootstrap admin key: with it (or with keys made by `gmac keys create`) every "
+        "route but /healthz and /readyz needs X-API-Key",
+    )
+    api_key_file: Path | None = Field(default=None, description="a file whose first line is the admin key")
     max_request_bytes: int = Field(default=64 * 1024 * 1024, gt=0, description="bytes per request body")
     max_cameras: int = Field(default=16, ge=2, description="cameras per rig")
     max_pixels: int = Field(default=4096 * 3072, gt=0, description="pixels per image (width x height)")
     queue_length: int = Field(default=32, ge=1, description="batches waiting per rig before 429")
-    worker_poll_s: float = Field(default=0.05, gt=0, description="how often an idle worker looks for work")
+    worker_poll_s: float = Field(default=0.05, gt=0, description="how often a busy worker looks for work")
+    worker_idle_s: float = Field(
+        default=60.0, gt=0, description="an idle worker exits after this long; it comes back on demand"
+    )
+    max_attempts: int = Field(default=3, ge=1, description="attempts at a batch before it is failed")
+    orphan_age_s: float = Field(
+        default=3600.0, ge=0, description="payload files with no row are removed once this old"
+    )
+    payload_retention_s: float = Field(
+        default=0.0, ge=-1, description="seconds a finished batch's payload is kept (-1: forever)"
+    )
+    request_timeout_s: float = Field(
+        default=30.0, gt=0, description="an upload that sends nothing for this long is answered 408"
+    )
+
+    @field_validator("api_key")
+    @classmethod
+    def _not_empty(cls, value: str | None) -> str | None:
+        if value is not None and not value.strip():
+            raise ValueError("GMAC_API_KEY is set but empty (unset it for a service without keys)")
+        return value
+
+    @model_validator(mode="after")
+    def _key_from_file(self) -> Settings:
+        if self.api_key_file is not None:
+            try:
+                text = self.api_key_file.read_text().strip().splitlines()
+            except OSError as exc:
+                raise ValueError(
+                    f"GMAC_API_KEY_FILE: {self.api_key_file}: cannot read ({exc.strerror})"
+                ) from exc
+            if not text or not text[0].strip():
+                raise ValueError(f"GMAC_API_KEY_FILE: {self.api_key_file}: empty")
+            self.api_key = text[0].strip()
+        return self

@@ -5,9 +5,15 @@ process per rig with queued batches. The worker holds ``worker.lock`` on the rig
 orphan from a killed server finishes its batch and exits before a new one starts), rebuilds the
 engine from the rig's stored measurement records, then loops: take the lowest queued batch,
 decode its payload, ``Engine.add_batch``, write the measurement record (fsynced), and commit the
-batch's status, the new calibration version and its events in one transaction. A batch that
-fails is marked ``failed`` with the error and the engine is rebuilt from the records (it may be
-half-updated). The worker exits when its parent dies or its rig is deleted.
+batch's status, the new calibration version and its events in one transaction.
+
+Every attempt at a batch is counted in its row *before* it starts, so a batch that kills its
+worker (a crash the worker cannot catch) is failed once it has used ``max_attempts``. A batch whose
+own data is at fault (it does not decode, the engine refuses it) fails at once; a transient error
+(the disk refused a write) leaves it queued with the error shown and is retried after a backoff,
+up to the same cap. After any failure the engine is rebuilt from the records (it may be
+half-updated). The worker exits when its parent dies, its rig is deleted, or it has been idle for
+``idle_s`` (the API process starts it again when a batch comes).
 """
 
 from __future__ import annotations
@@ -27,16 +33,25 @@ from gmac_graph.priors.features import FeaturesPrior
 from gmac_graph.priors.scene_prior import ScenePrior
 from gmac_graph.scene import CALIBRATION_FORMAT, json_safe
 from service.payload import cameras_of, load_batch
-from service.store import BatchRow, Store, _fsync_dir, write_durably
+from service.store import BatchRow, Store, _fsync_dir, frame_record, unframe_record, write_durably
 
 log = logging.getLogger("gmac.worker")
+
+
+class MissingPriorError(ValueError):
+    """A ``prior: "scene"`` rig's first applied batch has no priors (the batch that had them failed)."""
+
+
+class RecordError(Exception):
+    """A stored measurement record cannot be read (truncated, corrupt, unknown format)."""
 
 
 class RigWorker:
     """The engine of one rig and how batches go through it."""
 
-    def __init__(self, store: Store, rig_id: str) -> None:
+    def __init__(self, store: Store, rig_id: str, max_attempts: int = 3) -> None:
         self.store = store
+        self.max_attempts = max_attempts
         self.rig_id = rig_id
         config = store.rig_config(rig_id)
         if config is None:
@@ -56,11 +71,16 @@ class RigWorker:
         for row in applied:
             assert row.record_version is not None
             path = self.store.record_path(self.rig_id, row.record_version)
-            records.append(BatchRecord.from_bytes(path.read_bytes(), str(path)))
+            try:
+                records.append(
+                    BatchRecord.from_bytes(unframe_record(path.read_bytes(), str(path)), str(path))
+                )
+            except Exception as exc:  # name the file: the operator has to find it
+                raise RecordError(f"{path.name}: {type(exc).__name__}: {exc}") from exc
         engine = Engine.replay(
             self.ids, self.K, self.reference, [np.eye(4)] * len(self.ids), records, EngineOptions()
         )
-        self.events = self.store.events(self.rig_id)
+        self.events = [{k: e[k] for k in ("type", "camera", "batch")} for e in self.store.moves(self.rig_id)]
         first = applied[0].stats if applied and applied[0].stats else {}
         self.prior_info: dict[str, Any] | None = first.get("prior")
         log.info(
@@ -77,22 +97,39 @@ class RigWorker:
             return ScenePrior({c: np.asarray(T) for c, T in priors.items()}).estimate(batch)
         if self.engine.version == 0 and self.config["prior"] == "features":
             return FeaturesPrior().estimate(batch)
+        if self.engine.version == 0 and self.config["prior"] == "scene":
+            # the API asked for priors on the first *acknowledged* batch; if that one failed, this
+            # would be solved from identity poses and reported with confident sigmas
+            raise MissingPriorError(
+                "meta.priors: required on the first batch folded into a rig whose prior is 'scene' "
+                "(no earlier batch of this rig was applied; resend this one with priors)"
+            )
         return None
 
-    def process(self, row: BatchRow) -> None:
+    def process(self, row: BatchRow, attempt: int = 1) -> bool:
+        """One attempt at ``row``; returns False when it should be retried (transient error)."""
         t0 = time.perf_counter()
         try:
             batch = load_batch(self.store.read_payload(self.rig_id, row.id), self.config, row.meta)
             prior = self.prior_for(row, batch)
             rec = self.engine.add_batch(batch, t=row.t, prior=prior)
             path = self.store.record_path(self.rig_id, rec.index)
-            write_durably(path, rec.to_bytes())
+            write_durably(path, frame_record(rec.to_bytes()))
             _fsync_dir(path.parent)
-        except Exception as exc:  # the batch fails, the rig goes on
+        except OSError as exc:  # the disk, not the batch: retry after a backoff, up to the cap
+            error = f"attempt {attempt} of {self.max_attempts}: {type(exc).__name__}: {exc}"
+            log.warning("rig %s: batch %d: %s", self.rig_id, row.index, error)
+            if attempt >= self.max_attempts:
+                self.store.finish_batch(row, "failed", error, None, None, None, [])
+            else:
+                self.store.note_error(row, error)
+            self.engine = self.rebuild()
+            return attempt >= self.max_attempts
+        except Exception as exc:  # the batch's own data is at fault: it fails, the rig goes on
             log.exception("rig %s: batch %d failed", self.rig_id, row.index)
             self.store.finish_batch(row, "failed", f"{type(exc).__name__}: {exc}", None, None, None, [])
             self.engine = self.rebuild()
-            return
+            return True
         new_events = [
             {"type": e["type"], "camera": e["camera"], "batch": row.index, "batch_index": row.index}
             for e in rec.stats["events"]
@@ -120,6 +157,7 @@ class RigWorker:
         self.events = self.events + [{k: e[k] for k in ("type", "camera", "batch")} for e in new_events]
         doc = self.calibration(row, stats)
         self.store.finish_batch(row, "applied", None, json_safe(stats), rec.index, doc, new_events)
+        return True
 
     def calibration(self, row: BatchRow, stats: dict[str, Any]) -> dict[str, Any]:
         est = self.engine.estimate
@@ -157,8 +195,11 @@ def _parent_alive(parent_pid: int) -> bool:
     return os.getppid() == parent_pid
 
 
-def worker_main(data_dir: str, rig_id: str, parent_pid: int, poll_s: float) -> None:
-    """Entry point of a rig's worker process (spawned by :class:`service.workers.WorkerPool`)."""
+def worker_main(
+    data_dir: str, rig_id: str, parent_pid: int, poll_s: float, idle_s: float = 60.0, max_attempts: int = 3
+) -> None:
+    """Entry point of a rig's worker process (spawned by :class:`service.workers.WorkerPool`).
+    Exits 0 when done (idle, rig deleted, parent gone) and 1 when the engine cannot be rebuilt."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     store = Store(Path(data_dir))
     lock_path = store.rig_dir(rig_id) / "worker.lock"
@@ -173,10 +214,30 @@ def worker_main(data_dir: str, rig_id: str, parent_pid: int, poll_s: float) -> N
                 if not _parent_alive(parent_pid):
                     return
                 time.sleep(0.05)
+        first = store.next_queued(rig_id)
+        if first is not None and _give_up(store, first, max_attempts):
+            first = None
+        if first is not None:
+            store.claim(first)  # a rebuild that kills the process counts as an attempt at this batch
         try:
-            worker = RigWorker(store, rig_id)
+            worker = RigWorker(store, rig_id, max_attempts)
         except LookupError:
             return
+        except Exception as exc:  # a corrupt record: the batch that needs the engine shows why
+            log.exception("rig %s: cannot rebuild the engine", rig_id)
+            if first is not None:
+                error = f"engine rebuild failed: {type(exc).__name__}: {exc}"
+                if store.batch(rig_id, first.id) is not None:
+                    attempts = (store.batch(rig_id, first.id) or first).attempts
+                    if attempts >= max_attempts:
+                        store.finish_batch(
+                            first, "failed", f"after {attempts} attempts: {error}", None, None, None, []
+                        )
+                    else:
+                        store.note_error(first, error)
+            raise SystemExit(1) from exc
+        claimed = first
+        last_work = time.monotonic()
         idle = 0
         while _parent_alive(parent_pid):
             row = store.next_queued(rig_id)
@@ -184,7 +245,32 @@ def worker_main(data_dir: str, rig_id: str, parent_pid: int, poll_s: float) -> N
                 idle += 1
                 if idle % 20 == 0 and store.rig_config(rig_id) is None:
                     return  # the rig was deleted
+                if time.monotonic() - last_work > idle_s:
+                    log.info("rig %s: idle for %.0f s, exiting", rig_id, idle_s)
+                    return
                 time.sleep(poll_s)
                 continue
             idle = 0
-            worker.process(row)
+            if claimed is not None and claimed.id == row.id:
+                before, claimed = row.attempts - 1, None  # counted before the rebuild
+            else:
+                before = store.claim(row)
+                if before < 0:
+                    continue  # deleted meanwhile
+            if before >= max_attempts:
+                _give_up(store, row, max_attempts)
+                continue
+            done = worker.process(row, attempt=before + 1)
+            if not done:
+                time.sleep(min(2.0**before, 30.0))
+            last_work = time.monotonic()
+
+
+def _give_up(store: Store, row: BatchRow, max_attempts: int) -> bool:
+    """Fail ``row`` if its attempts are used up (earlier workers died in it); returns whether."""
+    if row.attempts < max_attempts:
+        return False
+    why = row.error or "the worker died while applying it"
+    store.finish_batch(row, "failed", f"gave up after {row.attempts} attempts: {why}", None, None, None, [])
+    log.error("rig %s: batch %d failed after %d attempts: %s", row.rig_id, row.index, row.attempts, why)
+    return True

@@ -8,6 +8,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import httpx
@@ -24,10 +25,19 @@ def free_port() -> int:
 class Server:
     """``gmac serve --data-dir DIR`` on a free loopback port; :meth:`kill` sends SIGKILL."""
 
-    def __init__(self, data_dir: Path, api_key: str | None = None, env: dict[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        data_dir: Path,
+        api_key: str | None = None,
+        env: dict[str, str] | None = None,
+        preexec: Callable[[], None] | None = None,
+    ) -> None:
         self.data_dir = data_dir
         self.api_key = api_key
         self.env = {**os.environ, **(env or {})}
+        if api_key:  # through the environment: a flag would show the key in `ps`
+            self.env["GMAC_API_KEY"] = api_key
+        self.preexec = preexec
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.proc: subprocess.Popen[bytes] | None = None
@@ -44,11 +54,11 @@ class Server:
             "--log-level",
             "warning",
         ]
-        if self.api_key:
-            cmd += ["--api-key", self.api_key]
         self.log.parent.mkdir(parents=True, exist_ok=True)
         with open(self.log, "ab") as log:
-            self.proc = subprocess.Popen(cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT)
+            self.proc = subprocess.Popen(
+                cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT, preexec_fn=self.preexec
+            )
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -61,6 +71,9 @@ class Server:
             except httpx.HTTPError:
                 time.sleep(0.1)
         raise RuntimeError(f"gmac serve did not answer /healthz within {timeout} s")
+
+    def log_text(self) -> str:
+        return self.log.read_text(errors="replace") if self.log.is_file() else ""
 
     def kill(self) -> None:
         """kill -9 of the server process (its workers notice and exit on their own)."""
