@@ -142,22 +142,29 @@ def cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _read_history(path: str | None) -> list[dict[str, Any]] | None:
+    """``--history FILE``: calibration versions (the service's history JSON), validated."""
+    from gmac_graph.report import parse_history
+
+    if path is None:
+        return None
+    hist_path = Path(path)
+    if not hist_path.is_file():
+        raise UsageError(f"--history: {hist_path}: file not found (expected a JSON list of versions)")
+    try:
+        doc = json.loads(hist_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise UsageError(f"--history: {hist_path}: not valid JSON ({exc})") from exc
+    return parse_history(doc, str(hist_path))
+
+
 def cmd_report(args: argparse.Namespace) -> int:
     """``gmac report``: an HTML page with plots of a calibration (see :mod:`gmac_graph.report`)."""
-    from gmac_graph.report import parse_history, write_report
+    from gmac_graph.report import write_report
 
     calib = read_calibration(args.calibration)
-    history = None
-    if args.history is not None:
-        hist_path = Path(args.history)
-        if not hist_path.is_file():
-            raise UsageError(f"--history: {hist_path}: file not found (expected a JSON list of versions)")
-        try:
-            doc = json.loads(hist_path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise UsageError(f"--history: {hist_path}: not valid JSON ({exc})") from exc
-        history = parse_history(doc, str(hist_path))
-    scene = load_scene(args.scene, load_images=False) if args.scene is not None else None
+    history = _read_history(args.history)
+    scene = load_scene(args.scene) if args.scene is not None else None  # images: the image agreement
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {out}: expected a folder, found a file")
@@ -172,17 +179,24 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     """``gmac export``: a calibration in another tool's format (see :mod:`gmac_graph.export`)."""
-    from gmac_graph.export import EXPORT_FORMATS, ExportError, export_calibration
+    from gmac_graph.export import EXPORT_FORMATS, FILE_FORMATS, ExportError, export_calibration, to_rerun
 
-    if args.format not in EXPORT_FORMATS:
-        raise UsageError(
-            f"--format: unknown format {args.format!r} (expected one of {', '.join(EXPORT_FORMATS)})"
-        )
+    known = EXPORT_FORMATS + FILE_FORMATS
+    if args.format not in known:
+        raise UsageError(f"--format: unknown format {args.format!r} (expected one of {', '.join(known)})")
+    if args.format in FILE_FORMATS and not args.out:
+        raise UsageError(f"--out: format {args.format} writes a binary file: name it with --out FILE.rrd")
+    if args.history is not None and args.format != "rerun":
+        raise UsageError("--history: only with --format rerun")
     calib = read_calibration(args.calibration)
-    scene = load_scene(args.scene, load_images=False) if args.scene is not None else None
+    scene = load_scene(args.scene, load_images=args.format == "rerun") if args.scene is not None else None
     if args.out and not Path(args.out).absolute().parent.is_dir():
         raise UsageError(f"--out: {args.out}: expected a file in an existing folder")
     try:
+        if args.format == "rerun":
+            to_rerun(calib, Path(args.out), scene, _read_history(args.history))
+            print(args.out)
+            return 0
         text = export_calibration(calib, args.format, scene)
     except ExportError as exc:
         raise UsageError(str(exc)) from exc
@@ -267,9 +281,15 @@ def build_parser(extend: Callable[[Any], None] | None = None) -> argparse.Argume
     x = sub.add_parser("export", help="write a calibration in another tool's format")
     x.add_argument("calibration")
     x.add_argument(
-        "--format", required=True, metavar="{json,opencv-yaml,kalibr,colmap-rig}", help="the output format"
+        "--format",
+        required=True,
+        metavar="{json,opencv-yaml,kalibr,colmap-rig,rerun}",
+        help="the output format (rerun: a .rrd recording, needs the rerun extra and --out)",
     )
-    x.add_argument("--scene", default=None, help="the rig's gmac-scene/1 folder: the cameras' intrinsics")
+    x.add_argument(
+        "--scene", default=None, help="the rig's gmac-scene/1 folder: intrinsics (rerun: also point clouds)"
+    )
+    x.add_argument("--history", default=None, help="rerun only: calibration versions on a timeline")
     x.add_argument("--out", default=None, help="write here (default: stdout)")
     x.set_defaults(func=cmd_export)
     return p

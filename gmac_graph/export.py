@@ -1,5 +1,6 @@
 """A ``gmac-calibration/1`` document in the formats rig users load: plain JSON, OpenCV
-FileStorage YAML, a Kalibr camchain and a COLMAP rig configuration.
+FileStorage YAML, a Kalibr camchain and a COLMAP rig configuration (text), and a Rerun recording
+(:func:`to_rerun`, a binary ``.rrd`` file; needs the ``rerun`` extra).
 
 Conventions: the calibration holds ``T_ref_cam`` (camera-to-reference, OpenCV camera axes,
 metres); ``T_cam_ref`` is its inverse. Intrinsics are not part of a calibration, so they come from
@@ -13,19 +14,21 @@ from __future__ import annotations
 import json
 import math
 import re
+from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.geometry import invert
+from gmac_graph.geometry import backproject, invert
 from gmac_graph.scene import Calibration, Camera, Scene
 
 FloatArray = NDArray[np.float64]
 
 EXPORT_FORMATS = ("json", "opencv-yaml", "kalibr", "colmap-rig")
 NEEDS_INTRINSICS = frozenset({"opencv-yaml", "kalibr"})
+FILE_FORMATS = ("rerun",)  # binary: written to a file by their own function, not returned as text
 
 
 class ExportError(ValueError):
@@ -291,3 +294,87 @@ def export_calibration(calib: Calibration, fmt: str, scene: Scene | None = None)
         assert scene is not None
         return to_kalibr(calib, scene)
     return to_colmap_rig(calib, scene)
+
+
+# --------------------------------------------------------------------------------------------
+# a Rerun recording
+
+
+def to_rerun(
+    calib: Calibration,
+    path: Path,
+    scene: Scene | None = None,
+    versions: list[dict[str, Any]] | None = None,
+    stride: int = 4,
+) -> Path:
+    """A Rerun recording (``.rrd``) of the rig at ``path``. Entity ``world`` is the reference
+    camera's frame (OpenCV axes, ``RDF``); under it ``world/<id>`` holds each camera's
+    ``T_ref_cam`` as a transform, ``world/<id>/image`` its pinhole (the frustum: the scene's K and
+    size, a 60 x 45 deg 640 x 480 camera without one) and its first frame's image, and
+    ``world/<id>/points`` the first frame's depth lifted in the camera's frame (every ``stride``-th
+    pixel, coloured by the image where there is one), so the clouds sit where the calibration puts
+    them; ``world/<id>/uncertainty`` is the 2-sigma position ellipsoid of its covariance (camera
+    axes). With ``versions`` (the service's history, as :func:`gmac_graph.report.parse_history`
+    returns it) the transforms are logged per version on the ``version`` timeline, the
+    calibration's own after the last. Raises :class:`ExportError` without rerun-sdk."""
+    try:
+        import rerun as rr
+    except ImportError as exc:
+        raise ExportError("--format rerun: needs the rerun-sdk package (pip install 'gmac[rerun]')") from exc
+    order = camera_order(calib)
+    cams = scene_cameras(calib, scene)
+    poses = _poses(calib)
+    rec = rr.RecordingStream("gmac")
+    rec.save(str(path))
+    rec.log("world", rr.ViewCoordinates.RDF, static=True)
+
+    def pose(entity: str, T: FloatArray, static: bool) -> None:
+        rec.log(entity, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]), static=static)
+
+    last = -1
+    for v in versions or []:
+        rec.set_time("version", sequence=int(v["version"]))
+        T0 = (
+            invert(v["cameras"][calib.reference]["T_ref_cam"])
+            if calib.reference in v["cameras"]
+            else np.eye(4)
+        )
+        for cid in order:
+            if cid in v["cameras"]:
+                pose(f"world/{cid}", T0 @ v["cameras"][cid]["T_ref_cam"], static=False)
+        last = max(last, int(v["version"]))
+    if versions:
+        rec.set_time("version", sequence=last + 1)
+    for cid in order:
+        pose(f"world/{cid}", poses[cid], static=not versions)
+        cam = cams.get(cid)
+        K = (
+            cam.K
+            if cam is not None
+            else np.array([[554.0, 0.0, 319.5], [0.0, 554.0, 239.5], [0.0, 0.0, 1.0]])
+        )
+        size = (cam.width, cam.height) if cam is not None else (640, 480)
+        rec.log(f"world/{cid}/image", rr.Pinhole(image_from_camera=K, resolution=size), static=True)
+        C = np.asarray(calib.cameras[cid].cov, dtype=np.float64)[3:, 3:]
+        if np.all(np.isfinite(C)):
+            w, V = np.linalg.eigh((C + C.T) / 2)
+            V[:, 2] *= np.sign(np.linalg.det(V))  # a rotation
+            q = quaternion_from_rotation(V)
+            half = 2.0 * np.sqrt(np.clip(w, 0.0, None))
+            ell = rr.Ellipsoids3D(half_sizes=[half], quaternions=[rr.Quaternion(xyzw=[*q[1:], q[0]])])
+            rec.log(f"world/{cid}/uncertainty", ell, static=True)
+        frame = scene.frames[0] if scene is not None and scene.frames else None
+        if cam is None or frame is None or cid not in frame.depths:
+            continue
+        D, img = frame.depths[cid], frame.images.get(cid)
+        rows, cols = (g.reshape(-1) for g in np.mgrid[0 : D.shape[0] : stride, 0 : D.shape[1] : stride])
+        ok = D[rows, cols] > 0
+        uv = np.stack([cols[ok], rows[ok]], axis=1).astype(np.float64)
+        X = backproject(K, uv, D[rows[ok], cols[ok]])
+        colors = None if img is None else img[rows[ok], cols[ok]][:, ::-1]
+        rec.log(f"world/{cid}/points", rr.Points3D(X, colors=colors), static=True)
+        if img is not None:
+            rec.log(f"world/{cid}/image", rr.Image(np.ascontiguousarray(img[:, :, ::-1])), static=True)
+    rec.flush()
+    rec.disconnect()
+    return path

@@ -1,5 +1,6 @@
-"""Tests of ``gmac export`` (gmac_graph.export: every format read back to the calibration's poses)
-and ``gmac report`` (gmac_graph.report: the page and its plots, the numbers behind them, errors)."""
+"""Tests of ``gmac export`` (gmac_graph.export: every format read back to the calibration's poses,
+the Rerun recording read back with rerun-sdk's own reader) and ``gmac report`` (gmac_graph.report:
+the page, its plots checked for what they show, the numbers behind them, errors)."""
 
 from __future__ import annotations
 
@@ -24,21 +25,35 @@ from gmac_graph.export import (
     rotation_from_quaternion,
 )
 from gmac_graph.geometry import invert, perturb, so3_exp
-from gmac_graph.report import (
-    RigDepth,
-    before_poses,
-    depth_residuals,
-    ellipse_axes,
-    nice_ticks,
-    parse_history,
-    plot_plane,
-    write_report,
-)
+from gmac_graph.report import parse_history, write_report
+from gmac_graph.report.depth import RigDepth, before_poses, pooled
+from gmac_graph.report.plotting import camera_color
+from gmac_graph.report.rig import ellipse_axes, plot_plane
+from gmac_graph.report.status import camera_status
 from gmac_graph.scene import Calibration, CameraEstimate, Scene, SceneError, write_scene
 from gmac_graph.synthetic import SyntheticOptions, make_rig
 
 TOL = 1e-9
-PNGS = ("rig_3d.png", "rig_top.png", "residuals.png", "reprojection.png", "convergence.png")
+PNGS = (
+    "rig_3d.png",
+    "rig_top.png",
+    "status.png",
+    "residuals.png",
+    "reprojection.png",
+    "pairs.png",
+    "convergence.png",
+    "timeline.png",
+)
+STATUS = {
+    "c0": {"status": "ok", "weakest": {"kind": "rotation", "axis": [0, 2, 0], "sigma": 0.01}, "points": 900},
+    "c1": {
+        "status": "weak",
+        "weakest": {"kind": "translation", "axis": [1, 0, 0], "sigma": 0.004, "eigenvalue": 1.6e-5},
+        "points": 300,
+        "pairs": ["c0"],
+    },
+    "c2": {"status": "unconstrained", "weakest": {"kind": "translation", "axis": None, "sigma": None}},
+}
 
 
 # --------------------------------------------------------------------------------------------
@@ -327,6 +342,85 @@ def test_export_cli_errors_exit_2_with_one_line(
 
 
 # --------------------------------------------------------------------------------------------
+# export: a Rerun recording
+
+
+def read_rrd(path: Path) -> dict[str, dict[str, list[Any]]]:
+    """Every entity of a .rrd file with its columns (rerun-sdk's own reader)."""
+    from rerun.chunk import RrdReader
+
+    out: dict[str, dict[str, list[Any]]] = {}
+    for chunk in RrdReader(path).stream().to_chunks():
+        cols = out.setdefault(chunk.entity_path, {})
+        rb = chunk.to_record_batch()
+        for name in rb.schema.names:
+            if ":" in name or name == "version":  # components and our timeline (not log_time)
+                cols.setdefault(name, []).extend(rb.column(name).to_pylist())
+    return out
+
+
+def test_rerun_recording_holds_the_rig_frustums_and_clouds(
+    files: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pytest.importorskip("rerun", reason="rerun-sdk not installed (pip install 'gmac[rerun]')")
+    out = tmp_path / "rig.rrd"
+    argv = ["export", str(files["calib"]), "--format", "rerun", "--scene", str(files["scene"])]
+    code, stdout, err = run_cli([*argv, "--out", str(out)], capsys)
+    assert code == 0, err
+    assert stdout.strip() == str(out) and out.stat().st_size > 10_000
+    rec = read_rrd(out)
+    scene = small_rig()
+    assert scene.ground_truth is not None
+    for cid in scene.camera_ids:
+        T = rec[f"/world/{cid}"]
+        R = np.array(T["Transform3D:mat3x3"][0][0]).reshape(3, 3).T  # column-major
+        np.testing.assert_allclose(R, scene.ground_truth[cid][:3, :3], atol=1e-6)
+        np.testing.assert_allclose(
+            T["Transform3D:translation"][0][0], scene.ground_truth[cid][:3, 3], atol=1e-6
+        )
+        pin = rec[f"/world/{cid}/image"]
+        assert pin["Pinhole:resolution"][0][0] == [160.0, 120.0]
+        K = np.array(pin["Pinhole:image_from_camera"][0][0]).reshape(3, 3).T
+        np.testing.assert_allclose(K, scene.camera(cid).K)
+        pts = np.array(rec[f"/world/{cid}/points"]["Points3D:positions"][0])
+        colors = rec[f"/world/{cid}/points"]["Points3D:colors"][0]
+        # the cloud is camera cid's depth in its own frame: every point projects back inside its image
+        assert len(pts) > 500 and len(colors) == len(pts)
+        uv = pts[:, :2] / pts[:, 2:] * 130.0 + [79.5, 59.5]
+        assert np.all((uv >= -0.5) & (uv <= [159.5, 119.5]))
+        assert len(set(colors)) > 10  # coloured from the image, not one flat colour
+    # the uncertainty: c2's sigma is twice c1's (2-sigma half sizes 4 and 8 mm), none on the reference
+    half = {c: rec[f"/world/{c}/uncertainty"]["Ellipsoids3D:half_sizes"][0][0] for c in ("c0", "c1", "c2")}
+    np.testing.assert_allclose(half["c1"], [0.004] * 3, rtol=1e-5)
+    np.testing.assert_allclose(half["c2"], [0.008] * 3, rtol=1e-5)
+
+
+def test_rerun_recording_of_a_stream_has_a_version_timeline(
+    files: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pytest.importorskip("rerun", reason="rerun-sdk not installed (pip install 'gmac[rerun]')")
+    out = tmp_path / "stream.rrd"
+    argv = ["export", str(files["calib"]), "--format", "rerun", "--history", str(files["history"])]
+    code, _, err = run_cli([*argv, "--out", str(out)], capsys)
+    assert code == 0, err
+    cam = read_rrd(out)["/world/c1"]
+    assert cam["version"] == [1, 2, 3, 4]  # three history versions, then the calibration
+    hist = make_history(small_rig())
+    np.testing.assert_allclose(
+        cam["Transform3D:translation"][0][0],
+        np.array(hist[0]["cameras"]["c1"]["T_ref_cam"])[:3, 3],
+        atol=1e-6,
+    )
+
+
+def test_rerun_export_errors(files: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run_cli(["export", str(files["calib"]), "--format", "rerun"], capsys)
+    assert_one_line_error(code, err, "--out", ".rrd")
+    code, _, err = run_cli(["export", str(files["calib"]), "--format", "json", "--history", "h.json"], capsys)
+    assert_one_line_error(code, err, "--history", "rerun")
+
+
+# --------------------------------------------------------------------------------------------
 # report: helpers
 
 
@@ -334,17 +428,16 @@ def test_ellipse_grows_with_the_covariance() -> None:
     base = np.diag([1e-6, 1e-6, 1e-6, 1e-6, 4e-6, 9e-6])
     e1 = ellipse_axes(base)
     e4 = ellipse_axes(base * 4)
-    assert e1 is not None and e4 is not None
     # x-z plane: variances 1e-6 and 9e-6 -> 2-sigma semi-axes 2 mm and 6 mm
-    assert e1.major_m == pytest.approx(0.006) and e1.minor_m == pytest.approx(0.002)
-    assert e4.major_m == pytest.approx(2 * e1.major_m) and e4.minor_m == pytest.approx(2 * e1.minor_m)
-    assert abs(abs(e1.angle_deg) - 90) < 1e-6  # the major axis along z
+    assert e1["major_m"] == pytest.approx(0.006) and e1["minor_m"] == pytest.approx(0.002)
+    assert e4["major_m"] == pytest.approx(2 * e1["major_m"]) and e4["minor_m"] == pytest.approx(0.004)
+    assert abs(abs(e1["angle_deg"]) - 90) < 1e-6  # the major axis along z
     # the translation block is in camera axes: a camera turned 90 deg about y swaps x and z
     T = np.eye(4)
     T[:3, :3] = so3_exp(np.array([0.0, math.pi / 2, 0.0]))
     er = ellipse_axes(base, T)
-    assert er is not None and er.major_m == pytest.approx(0.006)
-    assert min(abs(er.angle_deg), abs(abs(er.angle_deg) - 180)) < 1e-6  # now along x
+    assert er["major_m"] == pytest.approx(0.006)
+    assert min(abs(er["angle_deg"]), abs(abs(er["angle_deg"]) - 180)) < 1e-6  # now along x
     nan = base.copy()
     nan[4, 4] = np.nan
     assert ellipse_axes(nan) is None
@@ -355,31 +448,27 @@ def test_plot_plane_prefers_the_largest_spread() -> None:
     assert plot_plane(np.array([[0, 0, 0], [1, 2, 0], [0.5, 1, 0.01]])) == (0, 1)
 
 
-def test_nice_ticks() -> None:
-    assert nice_ticks(0, 100, 5) == [0, 20, 40, 60, 80, 100]
-    t = nice_ticks(-0.13, 0.41, 5)
-    assert t[0] >= -0.13 and t[-1] <= 0.41 and len(t) >= 3
-
-
-def test_residual_median_lower_under_ground_truth() -> None:
-    scene = small_rig()
-    assert scene.ground_truth is not None
-    gt = depth_residuals(scene, scene.ground_truth)
-    off = depth_residuals(scene, perturbed(scene, 2.0))
-    assert len(gt) > 1000 and len(off) > 100
-    assert np.all(gt < 0.10) and np.all(off < 0.10)
-    assert np.median(gt) < 0.5 * np.median(off)
-
-
-def test_warp_lands_on_the_target_depth_under_the_truth() -> None:
+def test_pair_agreement_is_better_under_the_ground_truth() -> None:
     scene = small_rig()
     assert scene.ground_truth is not None
     rig = RigDepth(scene)
-    D = rig.stacks["c1"].raw[0]
-    W = rig.warp("c0", "c1", scene.ground_truth, fill=False)
-    both = (W > 0) & (D > 0)
-    assert both.sum() > 500
-    assert np.median(np.abs(W[both] - D[both])) < 0.03
+    gt, off = rig.pair_residuals(scene.ground_truth), rig.pair_residuals(perturbed(scene, 2.0))
+    assert len(gt) == len(off) == 6  # every ordered pair of 3 cameras
+    assert len(pooled(gt)) > 1000 and len(pooled(off)) > 100
+    assert np.all(pooled(gt) < 0.10) and np.all(pooled(off) < 0.10)
+    assert np.median(pooled(gt)) < 0.5 * np.median(pooled(off))
+    # the images agree too: the grey levels both cameras see at the shared points correlate
+    assert [(g.source, g.target) for g in gt] == [(o.source, o.target) for o in off]
+    assert all(g.image_zncc > 0.8 and g.image_zncc > o.image_zncc for g, o in zip(gt, off, strict=True))
+    assert np.mean([g.image_zncc for g in gt]) > np.mean([o.image_zncc for o in off]) + 0.1
+
+
+def test_pair_projection_lands_on_the_target_depth_under_the_truth() -> None:
+    scene = small_rig()
+    assert scene.ground_truth is not None
+    _, _, q, d, ok = RigDepth(scene).project_pair("c0", "c1", scene.ground_truth)
+    assert ok.sum() > 500 and np.all((q[ok] >= -1) & (q[ok] <= [160, 120]))
+    assert np.median(d[ok]) < 0.03
 
 
 def test_before_poses_sources() -> None:
@@ -402,27 +491,72 @@ def test_parse_history_names_the_bad_entry() -> None:
         parse_history(hist, "h.json")
     with pytest.raises(SceneError, match="expected a JSON list"):
         parse_history({"something": 1})
+    hist = make_history(small_rig())
+    hist[0]["cameras"]["c2"]["sigma_trans_m"] = "small"
+    with pytest.raises(SceneError, match=r"versions\[0\]\.cameras\.c2\.sigma_trans_m: expected a number"):
+        parse_history(hist)
+
+
+def test_camera_status_reads_what_is_there() -> None:
+    calib = make_calibration(small_rig())
+    assert camera_status(calib) is None  # not every calibration has one yet
+    calib.stats["camera_status"] = STATUS
+    st = camera_status(calib)
+    assert st is not None
+    assert st["c0"] == {
+        "status": "ok",
+        "kind": "rotation",
+        "axis": [0.0, 1.0, 0.0],
+        "sigma": 0.01,
+        "points": 900,
+        "pairs": [],
+    }
+    assert st["c1"]["sigma"] == pytest.approx(4.0) and st["c1"]["pairs"] == ["c0"]  # m -> mm
+    assert st["c2"]["axis"] is None and st["c2"]["sigma"] is None
 
 
 # --------------------------------------------------------------------------------------------
-# report: the page
+# report: the page and what its pictures show
+
+
+def color_pixels(img: np.ndarray, rgb: tuple[float, ...], tol: int = 40) -> int:
+    """Pixels of a BGR image within ``tol`` of a matplotlib colour."""
+    bgr = np.array([rgb[2], rgb[1], rgb[0]]) * 255
+    return int((np.abs(img.astype(np.int64) - bgr).max(axis=2) < tol).sum())
+
+
+def read_png(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    assert img is not None, path
+    assert img.shape[0] >= 200 and img.shape[1] >= 500, (path, img.shape)
+    # not blank: a good part of the picture is not the white background
+    assert (img.min(axis=2) < 230).mean() > 0.02, path
+    return img
 
 
 def test_report_writes_every_plot_and_the_page(tmp_path: Path) -> None:
     scene = small_rig()
     calib = make_calibration(scene, prior={k: v.tolist() for k, v in perturbed(scene, 2.0).items()})
+    calib.stats["camera_status"] = STATUS
     index = write_report(calib.to_json(), tmp_path / "rep", scene, make_history(scene))
     assert index == tmp_path / "rep" / "index.html"
     page = index.read_text()
     for name in PNGS:
-        img = cv2.imread(str(index.parent / name), cv2.IMREAD_COLOR)
-        assert img is not None, name
-        assert img.shape[0] >= 300 and img.shape[1] >= 500, (name, img.shape)
-        assert float(img.astype(np.float64).var()) > 0, name
+        read_png(index.parent / name)
         assert f'src="{name}"' in page
+    # the rig pictures draw every camera in its colour, and nothing in a colour no camera has
+    for name in ("rig_3d.png", "rig_top.png"):
+        img = read_png(index.parent / name)
+        for n in range(3):
+            assert color_pixels(img, camera_color(n)) > 40, (name, n)
+        assert color_pixels(img, camera_color(4)) < 5, name
+    # the status chart: a green, an orange bar (c2 has no sigma: no bar), no red
+    status = read_png(index.parent / "status.png")
+    assert color_pixels(status, (0.17, 0.63, 0.17)) > 500 and color_pixels(status, (1.0, 0.5, 0.05)) > 500
+    assert color_pixels(status, (0.84, 0.15, 0.16)) < 5
     for cid in scene.camera_ids:
         assert cid in page
-    assert "scene" in page and "camera_moved" in page  # prior_source and the events
+    assert "scene" in page and "camera_moved" in page and "unconstrained" in page
     summary = json.loads((index.parent / "summary.json").read_text())
     med = summary["residual_median_mm"]
     assert med["calibration"] < 0.5 * med["before"]
@@ -432,15 +566,19 @@ def test_report_writes_every_plot_and_the_page(tmp_path: Path) -> None:
     ell = summary["ellipses"]
     assert ell["c1"]["major_m"] == pytest.approx(2 * 0.002)
     assert ell["c2"]["major_m"] == pytest.approx(2 * ell["c1"]["major_m"])
+    pairs = {(p["source"], p["target"]): p for p in summary["pairs"]}
+    assert len(pairs) == 6 and all(p["image_zncc"] > 0.8 and p["median_mm"] < 20 for p in pairs.values())
+    assert summary["camera_status"]["c1"]["status"] == "weak"
 
 
-def test_report_without_scene_or_priors(tmp_path: Path) -> None:
+def test_report_without_scene_status_or_priors(tmp_path: Path) -> None:
     scene = small_rig()
     calib = make_calibration(scene)
     index = write_report(calib, tmp_path / "bare")
     names = sorted(p.name for p in index.parent.glob("*.png"))
     assert names == ["rig_3d.png", "rig_top.png"]
-    assert "No scene given" in index.read_text()
+    page = index.read_text()
+    assert "No scene given" in page and "no camera_status" in page
     # a scene without priors: the 'before' series is skipped and the page says so
     bare = Scene(
         reference=scene.reference,
@@ -470,7 +608,9 @@ def test_report_cli(files: dict[str, Path], tmp_path: Path, capsys: pytest.Captu
     code, stdout, err = run_cli([*argv, "--out", str(out)], capsys)
     assert code == 0, err
     assert stdout.strip() == str(out / "index.html")
-    assert all((out / name).is_file() for name in PNGS)
+    assert all((out / name).is_file() for name in PNGS if name != "status.png")
+    # the CLI loads the scene's images: the image agreement is there
+    assert all(p["image_zncc"] > 0.8 for p in json.loads((out / "summary.json").read_text())["pairs"])
 
 
 def test_report_cli_errors_exit_2_with_one_line(
