@@ -115,7 +115,7 @@ class _Camera:
     kp: FloatArray
     des: NDArray[Any] | None
     planes: list[Plane]
-    rect: list[RectifiedPlane]
+    rect: list[RectifiedPlane] | None = None  # built when a pair first needs them
     fpfh: FpfhFeatures | None = None
 
 
@@ -147,22 +147,19 @@ class FeaturesPrior:
             k, des = self._sift.detectAndCompute(eq, None)
             kp = np.array([p.pt for p in k], dtype=np.float64).reshape(-1, 2)
         planes = extract_planes(view, rng, min_share=0.01) if view.has_depth else []
-        rect: list[RectifiedPlane] = []
-        for p in planes[: self.opt.rectified_planes]:
-            r = rectify_plane(view, p, self._sift_planes)
-            if r is not None:
-                rect.append(r)
-        return _Camera(view=view, kp=kp, des=des, planes=planes, rect=rect)
+        return _Camera(view=view, kp=kp, des=des, planes=planes)
 
     # ----- sources ------------------------------------------------------------------------------
 
     def _match(self, da: NDArray[Any] | None, db: NDArray[Any] | None) -> NDArray[np.int64]:
         if da is None or db is None or len(da) < 2 or len(db) < 2:
             return np.zeros((0, 2), dtype=np.int64)
-        bf = cv2.BFMatcher(cv2.NORM_L2)
+        # a kd-tree forest: ~4x faster than brute force at 2000 descriptors, the same matches
+        # after the ratio test to within a few percent
+        flann = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 48})
         fwd = [
             (m[0].queryIdx, m[0].trainIdx)
-            for m in bf.knnMatch(da, db, k=2)
+            for m in flann.knnMatch(da, db, k=2)
             if len(m) == 2 and m[0].distance < self.opt.ratio * m[1].distance
         ]
         return np.array(fwd, dtype=np.int64).reshape(-1, 2)
@@ -223,9 +220,8 @@ class FeaturesPrior:
         if source == "pnp":
             return [T for T, _n in sorted(self._pnp_hypotheses(ci, cj), key=lambda h: -h[1])]
         if source == "plane-sift":
-            return [
-                T for T, _n in sorted(rectified_plane_hypotheses(ci.rect, cj.rect, rng), key=lambda h: -h[1])
-            ]
+            found = rectified_plane_hypotheses(list(ci.rect or []), list(cj.rect or []), rng)
+            return [T for T, _n in sorted(found, key=lambda h: -h[1])]
         if source == "planes":
             hyps = plane_triplet_hypotheses(ci.planes, cj.planes)
             hyps += plane_pair_hypotheses(
@@ -264,8 +260,8 @@ class FeaturesPrior:
         passed = [(s, v) for s, v in verdicts if v.ok]
         if not passed:
             if verdicts:
-                best = max(verdicts, key=lambda sv: sv[1].score)
-                outcome.reason = f"no hypothesis verified (best, from {best[0]}: {best[1].reason})"
+                top = max(verdicts, key=lambda sv: sv[1].score)
+                outcome.reason = f"no hypothesis verified (best, from {top[0]}: {top[1].reason})"
             return
         passed.sort(key=lambda sv: -sv[1].score)
         src, best = passed[0]
@@ -281,7 +277,11 @@ class FeaturesPrior:
             )
             outcome.edge = None
             return
-        cov = np.linalg.inv(best.H + 1e-9 * np.eye(6)) if np.any(best.H) else np.full((6, 6), np.nan)
+        cov: FloatArray = (
+            np.asarray(np.linalg.inv(best.H + 1e-9 * np.eye(6)), dtype=np.float64)
+            if np.any(best.H)
+            else np.full((6, 6), np.nan)
+        )
         rot, trans = _sigmas(cov)
         # ICP's formal sigma ignores bias and correlated noise: floor it
         outcome.edge = Edge(
@@ -297,37 +297,48 @@ class FeaturesPrior:
         )
         outcome.reason = "verified"
 
-    def _pair(self, cams: list[_Camera], i: int, j: int, rng: np.random.Generator) -> PairOutcome:
+    def _pair_without_depth(self, cams: list[_Camera], i: int, j: int) -> PairOutcome:
+        """A pair where one side has no depth: nothing to verify with, so a PnP pose only,
+        trusted by its inlier count."""
         out = PairOutcome()
-        vi, vj = cams[i].view, cams[j].view
-        if not (vi.has_depth and vj.has_depth):
-            # nothing to verify with: a PnP pose only, trusted by its inlier count
-            if cams[i].des is None or cams[j].des is None:
-                out.reason = "no depth and no image on one side"
-                return out
-            hyps = self._pnp_hypotheses(cams[i], cams[j])
-            out.tried["pnp"] = len(hyps)
-            if hyps:
-                T, n_inl = max(hyps, key=lambda h: h[1])
-                k = np.sqrt(30.0 / max(n_inl, 1))
-                out.edge = Edge(i, j, T, float(n_inl), 1.0 * k, 0.05 * k, "pnp")
-                out.reason = "unverified PnP (no depth on one side)"
-            else:
-                out.reason = "no depth on one side and too few feature matches"
+        if cams[i].des is None or cams[j].des is None:
+            out.reason = "no depth and no image on one side"
             return out
-        verdicts: list[tuple[str, Verdict]] = []
-        for source in ("pnp", "plane-sift", "planes", "fpfh"):
-            if source == "fpfh" and (not self.opt.use_fpfh or any(v.ok for _s, v in verdicts)):
-                continue
-            hyps = self._hypotheses(cams, i, j, source, rng)
-            out.tried[source] = len(hyps)
-            ranked = self._rank(vi, vj, hyps, self.opt.per_source)
-            verdicts += [(source, v) for v in self._verify(vi, vj, ranked)]
-            # a textured pair that verifies well needs no plane search
-            if source == "pnp" and any(v.ok and v.ncc > 0.6 and v.share > 0.8 for _s, v in verdicts):
-                break
-        self._decide(i, j, verdicts, out)
+        hyps = self._pnp_hypotheses(cams[i], cams[j])
+        out.tried["pnp"] = len(hyps)
+        if hyps:
+            T, n_inl = max(hyps, key=lambda h: h[1])
+            k = np.sqrt(30.0 / max(n_inl, 1))
+            out.edge = Edge(i, j, T, float(n_inl), 1.0 * k, 0.05 * k, "pnp")
+            out.reason = "unverified PnP (no depth on one side)"
+        else:
+            out.reason = "no depth on one side and too few feature matches"
         return out
+
+    def _try_source(
+        self, cams: list[_Camera], i: int, j: int, source: str, out: PairOutcome, rng: np.random.Generator
+    ) -> None:
+        """Hypotheses of one source for pair (i, j), verified; ``out`` gets the edge or why not."""
+        vi, vj = cams[i].view, cams[j].view
+        if source == "plane-sift":
+            for c in (cams[i], cams[j]):
+                self._rectify(c)
+        hyps = self._hypotheses(cams, i, j, source, rng)
+        out.tried[source] = len(hyps)
+        ranked = self._rank(vi, vj, hyps, self.opt.per_source)
+        verdicts = [(source, v) for v in self._verify(vi, vj, ranked)]
+        before = out.reason
+        self._decide(i, j, verdicts, out)
+        if not verdicts and before != PairOutcome().reason:
+            out.reason = before
+
+    def _rectify(self, c: _Camera) -> None:
+        if c.rect is None:
+            c.rect = []
+            for p in c.planes[: self.opt.rectified_planes]:
+                r = rectify_plane(c.view, p, self._sift_planes)
+                if r is not None:
+                    c.rect.append(r)
 
     # ----- the estimate -------------------------------------------------------------------------
 
@@ -339,9 +350,29 @@ class FeaturesPrior:
         cams = [self._camera(batch, c, rng) for c in range(n)]
         t_cams = time.perf_counter() - t0
         outcomes: dict[tuple[int, int], PairOutcome] = {}
-        for i in range(n):
-            for j in range(i + 1, n):
-                outcomes[(i, j)] = self._pair(cams, i, j, rng)
+        pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+        for i, j in pairs:
+            if cams[i].view.has_depth and cams[j].view.has_depth:
+                outcomes[(i, j)] = PairOutcome()
+                self._try_source(cams, i, j, "pnp", outcomes[(i, j)], rng)
+            else:
+                outcomes[(i, j)] = self._pair_without_depth(cams, i, j)
+        # the costlier sources only where a pair would join two groups not yet connected: within
+        # a group, the pose through the group (``chain``) is verified instead
+        costly = ["plane-sift", "planes"] + (["fpfh"] if self.opt.use_fpfh else [])
+        for source in costly:
+            for i, j in pairs:
+                o = outcomes[(i, j)]
+                if (
+                    o.edge is not None
+                    or o.ambiguous
+                    or not (cams[i].view.has_depth and cams[j].view.has_depth)
+                ):
+                    continue
+                comp = _components(n, [oo.edge for oo in outcomes.values() if oo.edge is not None])
+                if comp[i] == comp[j]:
+                    continue
+                self._try_source(cams, i, j, source, o, rng)
         if self.opt.use_chain:
             self._chain(cams, outcomes)
         t_pairs = time.perf_counter() - t0 - t_cams
@@ -432,6 +463,21 @@ class FeaturesPrior:
                     o.reason = before
             if not grown:
                 break
+
+
+def _components(n: int, edges: list[Edge]) -> list[int]:
+    """Connected-component label of every camera under ``edges``."""
+    label = list(range(n))
+
+    def root(a: int) -> int:
+        while label[a] != a:
+            label[a] = label[label[a]]
+            a = label[a]
+        return a
+
+    for e in edges:
+        label[root(e.i)] = root(e.j)
+    return [root(c) for c in range(n)]
 
 
 def _close(T_a: FloatArray, T_b: FloatArray, rot_deg: float, trans_mm: float) -> bool:

@@ -62,10 +62,9 @@ def fpfh_features(
 ) -> FpfhFeatures:
     """FPFH (33 bins) of ``view``'s clean points downsampled to ``voxel`` metres, feature radius
     five voxels."""
-    stride = 2
-    clean = view.clean[::stride, ::stride]
-    X = view.P[::stride, ::stride][clean]
-    nrm = view.N[::stride, ::stride][clean]
+    clean = view.clean  # every second pixel
+    X = view.P[::2, ::2][: clean.shape[0], : clean.shape[1]][clean]
+    nrm = view.N[clean]
     if len(X) == 0:
         return FpfhFeatures(X=np.zeros((0, 3)), n=np.zeros((0, 3)), F=np.zeros((0, 3 * _BINS)), voxel=voxel)
     keep = _voxel_indices(X, voxel)

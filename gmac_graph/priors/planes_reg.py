@@ -59,14 +59,16 @@ def extract_planes(
     view: View,
     rng: np.random.Generator,
     max_planes: int = 6,
-    stride: int = 4,
+    stride: int = 3,
     min_share: float = 0.03,
-    seeds: int = 120,
+    seeds: int = 80,
 ) -> list[Plane]:
     """The largest planes of ``view``'s depth (see the module docstring)."""
+    # ``clean`` and ``N`` are on every second pixel already
     clean = view.clean[::stride, ::stride]
-    X = view.P[::stride, ::stride][clean]
+    X = view.P[:: 2 * stride, :: 2 * stride][: clean.shape[0], : clean.shape[1]][clean]
     nrm = view.N[::stride, ::stride][clean]
+    X32, n32 = X.astype(np.float32), nrm.astype(np.float32)
     total = len(X)
     planes: list[Plane] = []
     if total < 50:
@@ -79,11 +81,11 @@ def extract_planes(
             break
         Xa, na = X[idx], nrm[idx]
         seed = rng.choice(len(idx), size=min(seeds, len(idx)), replace=False)
-        n_s = na[seed]
-        d_s = -np.einsum("sk,sk->s", n_s, Xa[seed])
-        dist = np.abs(Xa @ n_s.T + d_s[None, :])  # (M, S)
-        tol = (0.01 + tol_rel * Xa[:, 2])[:, None]
-        inl = (dist < tol) & ((na @ n_s.T) > 0.93)
+        n_s = n32[idx][seed]
+        d_s = -np.einsum("sk,sk->s", n_s, X32[idx][seed])
+        dist = np.abs(X32[idx] @ n_s.T + d_s[None, :])  # (M, S)
+        tol = (0.01 + tol_rel * X32[idx][:, 2])[:, None]
+        inl = (dist < tol) & ((n32[idx] @ n_s.T) > 0.93)
         best = int(np.argmax(inl.sum(axis=0)))
         mask = inl[:, best]
         if mask.sum() < min_share * total:
@@ -163,7 +165,7 @@ def plane_pair_hypotheses(
     max_angle_diff_deg: float = 8.0,
     min_angle_deg: float = 25.0,
     search_m: float = 1.2,
-    step_m: float = 0.04,
+    step_m: float = 0.05,
     keep: int = 2,
 ) -> list[FloatArray]:
     """``T_j_i`` from two non-parallel planes matched between i and j (a floor and one face of a

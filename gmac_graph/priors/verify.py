@@ -116,7 +116,7 @@ def agreement(src: View, dst: View, T_j_i: FloatArray, opt: VerifyOptions) -> Ag
     agree = seen & (np.abs(dz) < tol)
     # agreeing normals too: a point on a wall must not land on a floor at the same depth
     n_rot = src.n @ T_j_i[:3, :3].T
-    agree &= np.einsum("nk,nk->n", n_rot, dst.N[r, c]) > 0.5
+    agree &= np.einsum("nk,nk->n", n_rot, dst.N[r // 2, c // 2]) > 0.5
     violate = seen & (dz > 2.0 * tol)
     ncc = 0.0
     n_agree = int(agree.sum())
@@ -139,7 +139,8 @@ def coarse_scores(
     half the band-passed image correlation at the agreeing points. (M,), -1 where fewer than
     ``opt.min_seen / 3`` points are seen."""
     X = src.X[:n_max]
-    p = np.einsum("mab,nb->mna", T_j_i[:, :3, :3], X) + T_j_i[:, None, :3, 3]
+    Rt = np.ascontiguousarray(T_j_i[:, :3, :3].transpose(0, 2, 1))
+    p = np.matmul(X[None], Rt) + T_j_i[:, None, :3, 3]
     H, W = dst.shape
     K = dst.K
     z = p[..., 2]
@@ -154,8 +155,8 @@ def coarse_scores(
     dz = z_j - z
     tol = 3.0 * _tol(z, opt)
     seen = inside & (z_j > 0) & (dz > -2.0 * tol)
-    n_rot = np.einsum("mab,nb->mna", T_j_i[:, :3, :3], src.n[:n_max])
-    agree = seen & (np.abs(dz) < tol) & (np.einsum("mnk,mnk->mn", n_rot, dst.N[r, c]) > 0.5)
+    n_rot = np.matmul(src.n[:n_max][None], Rt)
+    agree = seen & (np.abs(dz) < tol) & ((n_rot * dst.N[r // 2, c // 2]).sum(axis=2) > 0.5)
     n_seen = seen.sum(axis=1)
     n_agree = agree.sum(axis=1)
     violate = (seen & (dz > 2.0 * tol)).sum(axis=1)
@@ -192,9 +193,9 @@ def refine(
         for _ in range(n_it):
             p = src.X @ T[:3, :3].T + T[:3, 3]
             r, c, inside = _lookup(dst, p)
-            ok = inside & dst.clean[r, c]
+            ok = inside & dst.clean[r // 2, c // 2]
             q = dst.P[r, c]
-            nq = dst.N[r, c]
+            nq = dst.N[r // 2, c // 2]
             res = np.einsum("nk,nk->n", nq, p - q)
             ok &= np.abs(res) < gate
             # a normal facing away is another surface

@@ -24,9 +24,10 @@ class View:
     """One camera's first frame, prepared for registration.
 
     ``P`` (H, W, 3) back-projected points (camera axes, metres; zero where depth is invalid),
-    ``N`` (H, W, 3) unit normals facing the camera (zero where no clean surface), ``clean``
-    (H, W) where both are valid; ``band`` (H, W) the band-passed grey image (None without an
-    image); ``X``/``n``/``uv`` a random sample of clean points with their normals and pixels.
+    ``N`` (H/2, W/2, 3) unit normals facing the camera on every second pixel (zero where no clean
+    surface), ``clean`` (H/2, W/2) where both are valid; ``band`` (H, W) the band-passed grey
+    image (None without an image); ``X``/``n``/``uv`` a random sample of clean points with their
+    normals and (full-resolution) pixels.
     """
 
     K: FloatArray
@@ -62,7 +63,7 @@ def normals_from_points(P: FloatArray, valid: BoolArray, step: int = 2, max_jump
     """Unit normals (H, W, 3) from central differences ``step`` pixels wide, turned to face the
     camera; zero where a neighbour is invalid or the depth jumps by more than ``max_jump`` times
     the depth (an occluding edge, where a difference spans two surfaces)."""
-    H, W, _ = P.shape
+    _, _, _ = P.shape
     N = np.zeros_like(P)
     s = step
     c = P[s:-s, s:-s]
@@ -87,48 +88,62 @@ def normals_from_points(P: FloatArray, valid: BoolArray, step: int = 2, max_jump
     return N
 
 
+_RAYS: dict[tuple[float, ...], FloatArray] = {}
+
+
+def _rays(K: FloatArray, H: int, W: int) -> FloatArray:
+    """``K^-1 [u, v, 1]`` for every pixel (H, W, 3), cached per intrinsics and size."""
+    key = (*np.asarray(K, dtype=np.float64).ravel().tolist(), float(H), float(W))
+    if key not in _RAYS:
+        if len(_RAYS) > 16:
+            _RAYS.clear()
+        uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+        _RAYS[key] = rays(K, np.stack([uu, vv], axis=-1))
+    return _RAYS[key]
+
+
 def make_view(
     depth: FloatArray | None,
     image: NDArray[np.uint8] | None,
     K: FloatArray,
     n_points: int,
     rng: np.random.Generator,
-    shape: tuple[int, int] | None = None,
 ) -> View:
-    """A :class:`View` of one frame (``depth`` in metres, 0 = invalid; either may be missing)."""
+    """A :class:`View` of one frame (``depth`` in metres, 0 = invalid; either may be missing).
+    Normals and the clean mask are computed on every second pixel (``N``, ``clean`` are
+    (H/2, W/2)): the sources and the checks sample surfaces, not pixels."""
     if depth is None:
-        H, W = (
-            shape if shape is not None else (image.shape[0], image.shape[1]) if image is not None else (1, 1)
-        )
+        H, W = (image.shape[0], image.shape[1]) if image is not None else (1, 1)
         depth = np.zeros((H, W))
     H, W = depth.shape
     # a 3x3 median drops isolated speckle before differences are taken
-    d32 = depth.astype(np.float32)
-    med = cv2.medianBlur(d32, 3).astype(np.float64)
+    med = cv2.medianBlur(depth.astype(np.float32), 3).astype(np.float64)
     valid = (depth > 0) & (med > 0) & (np.abs(med - depth) < 0.03 * np.maximum(depth, 0.1))
-    uu, vv = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
-    ray = rays(K, np.stack([uu, vv], axis=-1))
-    P = ray * np.where(valid, med, 0.0)[..., None]
-    N = normals_from_points(P, valid)
-    clean = valid & np.any(N != 0.0, axis=-1)
+    dep = np.where(valid, med, 0.0)
+    P = _rays(K, H, W) * dep[..., None]
+    N = normals_from_points(P[::2, ::2], valid[::2, ::2], step=1, max_jump=0.08)
+    clean = valid[::2, ::2] & np.any(N != 0.0, axis=-1)
+    w = clean.shape[1]
     idx = np.flatnonzero(clean.ravel())
     if len(idx) > n_points:
         idx = np.sort(rng.choice(idx, size=n_points, replace=False))
-    uv = np.stack([idx % W, idx // W], axis=1).astype(np.int64)
+    uv = np.stack([2 * (idx % w), 2 * (idx // w)], axis=1).astype(np.int64)
     gray = None
     band = None
     if image is not None:
-        gray = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        gray = np.asarray(
+            image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY), dtype=np.uint8
+        )
         band = band_pass(gray, 2.0, 6.0)
     return View(
         K=np.asarray(K, dtype=np.float64),
-        depth=np.where(valid, med, 0.0),
+        depth=dep,
         P=P,
         N=N,
         clean=clean,
         gray=gray,
         band=band,
-        X=P.reshape(-1, 3)[idx],
+        X=P[uv[:, 1], uv[:, 0]],
         n=N.reshape(-1, 3)[idx],
         uv=uv,
     )
