@@ -73,6 +73,7 @@ OPEN_PATHS = {"/healthz", "/readyz"}
 ADMIN_PATHS = {"/metrics", "/audit"}
 BATCH_ROUTE = "/rigs/{rig_id}/batches"
 PAGE_MAX = 1000
+CURSOR_MAX = 2**62  # SQLite integers are 64-bit
 
 
 class BodyTooLargeError(Exception):
@@ -179,9 +180,12 @@ class Auth:
     caller who may not send it. Keys: the bootstrap key of the settings (admin) and the hashed keys
     in the database; with neither, the service is open (every caller an admin)."""
 
-    def __init__(self, app: ASGIApp, runtime: Runtime, bootstrap_key: str | None, timeout_s: float) -> None:
+    def __init__(
+        self, app: ASGIApp, runtime: Runtime, bootstrap_key: str | None, timeout_s: float, router: Any
+    ) -> None:
         self.app = app
         self.runtime = runtime
+        self.router = router
         self.bootstrap_hash = hash_key(bootstrap_key) if bootstrap_key else None
         self.timeout_s = timeout_s
 
@@ -195,9 +199,13 @@ class Auth:
             return OPEN
         return None
 
+    def _routed(self, scope: Scope) -> bool:
+        """Whether a route takes this method on this path (else the app answers 404 or 405)."""
+        return any(route.matches(scope)[0] == Match.FULL for route in self.router.routes)
+
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or scope["path"] in OPEN_PATHS:
-            await self.app(scope, receive, send)
+        if scope["type"] != "http" or scope["path"] in OPEN_PATHS or not self._routed(scope):
+            await self.app(scope, receive, send)  # open, or a 404/405 that reads no body
             return
         headers = dict(scope["headers"])
         given = headers.get(b"x-api-key", b"").decode("latin-1") or None
@@ -563,7 +571,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return _err(422, f"{where}: {first['msg']}")
 
     app.add_middleware(BodyLimit, max_bytes=cfg.max_request_bytes, timeout_s=cfg.request_timeout_s)
-    app.add_middleware(Auth, runtime=runtime, bootstrap_key=cfg.api_key, timeout_s=cfg.request_timeout_s)
+    app.add_middleware(
+        Auth, runtime=runtime, bootstrap_key=cfg.api_key, timeout_s=cfg.request_timeout_s, router=app.router
+    )
     app.add_middleware(AccessLog, metrics=metrics)
 
     def rig_or_404(store: Store, rig_id: str, request: Request) -> dict[str, Any]:
@@ -573,7 +583,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return rig
 
     Limit = Query(default=PAGE_MAX, ge=1, le=PAGE_MAX, description="rows per page")
-    After = Query(default=0, ge=0, description="the previous page's `next` (0: from the start)")
+    After = Query(
+        default=0, ge=0, le=CURSOR_MAX, description="the previous page's `next` (0: from the start)"
+    )
 
     @app.get("/healthz", response_model=Health, tags=["service"])
     def healthz() -> dict[str, str]:
@@ -613,7 +625,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     def get_metrics(request: Request) -> str:
         return metrics.render(store_of(request), runtime.pool)
 
-    @app.get("/audit", response_model=AuditLog, responses=_errors(401, 403), tags=["service"])
+    @app.get("/audit", response_model=AuditLog, responses=_errors(401, 403, 422), tags=["service"])
     def get_audit(request: Request, after: int = After, limit: int = Limit) -> Any:
         """Who created, deleted or wrote to which rig (admin keys only), oldest first."""
         rows = store_of(request).audit_log(None, after, limit)
@@ -756,7 +768,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         rig_id: str,
         request: Request,
         status: str | None = Query(default=None, pattern="^(queued|applied|failed)$"),
-        after: int = Query(default=-1, ge=-1, description="the previous page's `next` (-1: from the start)"),
+        after: int = Query(
+            default=-1, ge=-1, le=CURSOR_MAX, description="the previous page's `next` (-1: from the start)"
+        ),
         limit: int = Limit,
     ) -> dict[str, Any]:
         store = store_of(request)

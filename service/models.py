@@ -128,7 +128,7 @@ class AuditEntry(BaseModel):
     created: float
     key_id: str = Field(description="the key's id (env: the bootstrap key; open: no keys configured)")
     tenant: str
-    action: Literal["rig.create", "rig.delete", "batch.submit"]
+    action: Literal["rig.create", "rig.delete", "batch.submit", "key.create", "key.revoke"]
     rig_id: str | None
     batch_id: str | None
     request_id: str | None

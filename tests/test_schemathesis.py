@@ -12,12 +12,14 @@ express). Three runs, a bounded number of examples each, a fixed seed:
    200 answers of every read are checked against their schemas; DELETE is left out (it would
    remove the rig the other operations need);
 2. every operation with generated ids (404 paths, DELETE, random rig bodies);
-3. a server with an API key, no key sent: every guarded route must answer its documented 401.
+3. a server with an API key, no key sent: every guarded route must answer its documented 401 (the
+   document itself needs the key, so this run reads it from a file).
 """
 
 from __future__ import annotations
 
 import importlib.util
+import json
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -28,6 +30,7 @@ import pytest
 from gmac_client import Client
 
 from gmac_graph.synthetic import SyntheticOptions, make_rig
+from service.app import openapi_document
 from tests.servers import GMAC, Server
 
 pytestmark = [
@@ -44,7 +47,7 @@ EXCLUDED_CHECKS = "positive_data_acceptance"
 
 
 def schemathesis(
-    url: str, cwd: Path, *extra: str, config: Path | None = None
+    url: str, cwd: Path, *extra: str, config: Path | None = None, schema: Path | None = None
 ) -> subprocess.CompletedProcess[str]:
     """``schemathesis run URL/openapi.json --checks all ...`` in a subprocess (its CLI is its most
     stable interface across versions)."""
@@ -53,7 +56,7 @@ def schemathesis(
         cmd += ["--config-file", str(config)]
     cmd += [
         "run",
-        f"{url}/openapi.json",
+        *([str(schema), "--url", url] if schema is not None else [f"{url}/openapi.json"]),
         "--checks",
         "all",
         "--exclude-checks",
@@ -114,7 +117,9 @@ def test_schemathesis_finds_nothing(server: Server, tmp_path: Path) -> None:
 
 def test_schemathesis_with_an_api_key_and_none_sent(tmp_path: Path) -> None:
     srv = Server(tmp_path / "data", api_key="s3cret").start()
+    schema = tmp_path / "openapi.json"
+    schema.write_text(json.dumps(openapi_document()))
     try:
-        assert_clean(schemathesis(srv.url, tmp_path))
+        assert_clean(schemathesis(srv.url, tmp_path, schema=schema))
     finally:
         srv.stop()
