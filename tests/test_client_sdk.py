@@ -14,6 +14,8 @@ import email.policy
 import io
 import json
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -544,8 +546,11 @@ def test_submit_scene(server: FakeServer, tmp_path: Path) -> None:
             for cid in ("cam0", "cam1"):
                 bgr = cv2.imdecode(np.frombuffer(files[f"image.{cid}"][1], np.uint8), cv2.IMREAD_COLOR)
                 np.testing.assert_array_equal(bgr, frame.images[cid])
-                depth = np.load(io.BytesIO(files[f"depth.{cid}"][1]))
-                np.testing.assert_array_equal(depth, frame.depths[cid].astype(np.float32))
+                # the scene's 16-bit PNG goes as it is, with the scene's depth scale
+                raw = cv2.imdecode(np.frombuffer(files[f"depth.{cid}"][1], np.uint8), cv2.IMREAD_UNCHANGED)
+                assert raw.dtype == np.uint16
+                np.testing.assert_allclose(raw / 1000.0, frame.depths[cid], atol=1e-9)
+            assert posts[0][0]["depth_scale"] == {"cam0": 1000.0, "cam1": 1000.0}
         other = {
             **RIG_DOC,
             "id": "r2",
@@ -556,6 +561,29 @@ def test_submit_scene(server: FakeServer, tmp_path: Path) -> None:
             client.submit_scene("r2", tmp_path)
     assert len(server.requests("POST", "/rigs/r1/batches")) == 2
     assert not server.requests("POST", "/rigs/r2/batches")
+
+
+def test_the_sdk_reads_a_scene_without_the_library(tmp_path: Path) -> None:
+    """``prepare_scene`` in a fresh interpreter imports nothing of ``gmac_graph``."""
+    from gmac_graph.scene import Camera, Frame, Scene, write_scene
+
+    rng = np.random.default_rng(5)
+    cams = [Camera(id=c, width=W, height=H, K=np.asarray(K)) for c in ("cam0", "cam1")]
+    images = {c: rng.integers(0, 256, (H, W, 3), dtype=np.uint8) for c in ("cam0", "cam1")}
+    frame = Frame(t=0.0, images=images, depths={})
+    write_scene(Scene(reference="cam0", depth_scale=1000.0, cameras=cams, frames=[frame]), tmp_path)
+    code = (
+        "import json, sys\n"
+        "from gmac_client._scene import prepare_scene\n"
+        "from gmac_client.models import Rig\n"
+        f"rig = Rig.model_validate(json.loads({json.dumps(json.dumps(RIG_DOC))}))\n"
+        f"batches = prepare_scene({str(tmp_path)!r}, rig)\n"
+        "assert len(batches) == 1 and sorted(batches[0].images) == ['cam0', 'cam1']\n"
+        "print(sorted(m for m in sys.modules if m.startswith('gmac_graph')))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
 
 
 # -- (5) the asyncio client -----------------------------------------------------------------------

@@ -23,6 +23,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
+from gmac_client import BatchFailedError, Client
 
 from tests.servers import GMAC, Server
 
@@ -132,8 +133,14 @@ def test_d1_scene_rig_whose_prior_batch_failed_is_not_solved_from_identity(serve
     bad = {c["id"]: garbage_png(W, H, k) for k, c in enumerate(CAMS)}
     good = {c["id"]: png(noise(k)) for k, c in enumerate(CAMS)}
     first = post(server.url, rig["id"], {"t": 0.0, "priors": priors}, bad)
-    second = post(server.url, rig["id"], {"t": 1.0}, good)  # accepted: batch 0 may yet succeed
-    assert first.status_code == second.status_code == 202, (first.text, second.text)
+    assert first.status_code == 202, first.text
+    with Client(server.url) as client:  # accepted without priors: batch 0 may yet succeed
+        ack = client.submit_frames(rig["id"], images=good, t=1.0)
+        # the SDK's wait reports the failure of the batch it sent as soon as it happens
+        with pytest.raises(BatchFailedError, match=r"meta\.priors: required") as failed:
+            client.wait(rig["id"], timeout=120)
+    assert failed.value.batch.batch_id == ack.batch_id
+    second = httpx.Response(202, json={"batch_id": ack.batch_id})
     done = until(
         lambda: (r := httpx.get(f"{server.url}/rigs/{rig['id']}").json())["queued"] == 0 and r,
         60,

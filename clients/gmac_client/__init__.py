@@ -13,7 +13,7 @@
 from gmac_client.aio import AsyncClient
 from gmac_client.client import Client
 from gmac_client.encoding import encode_batch
-from gmac_client.errors import GmacArgumentError, GmacError
+from gmac_client.errors import BatchFailedError, GmacArgumentError, GmacError
 from gmac_client.models import (
     BatchAck,
     BatchStatus,
@@ -29,6 +29,7 @@ from gmac_client.models import (
 __all__ = [
     "AsyncClient",
     "BatchAck",
+    "BatchFailedError",
     "BatchStatus",
     "Calibration",
     "CameraCalibration",

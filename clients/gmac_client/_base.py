@@ -17,8 +17,8 @@ import httpx
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
-from gmac_client.errors import GmacArgumentError, GmacError
-from gmac_client.models import Rig, RigCamera
+from gmac_client.errors import BatchFailedError, GmacArgumentError, GmacError
+from gmac_client.models import BatchStatus, Rig, RigCamera
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -192,6 +192,17 @@ def rig_create_body(
     return body
 
 
+def failed_batch_error(rig_id: str, body: Any, since: int) -> BatchFailedError | None:
+    """The error for the first failed batch at index ``since`` or later in a ``GET .../batches``
+    answer, or None."""
+    rows = body.get("batches") if isinstance(body, dict) else None
+    for row in rows or []:
+        if isinstance(row, dict) and row.get("status") == "failed" and int(row.get("index", -1)) >= since:
+            status = BatchStatus.model_validate(row)
+            return BatchFailedError(rig_id, status, status.index, status.error)
+    return None
+
+
 def wait_timeout_error(
     rig_id: str, timeout: float, rig: Rig | None, last_error: GmacError | None
 ) -> GmacError:
@@ -239,6 +250,16 @@ class ClientBase:
         self.timeout: float | None = timeout
         self._headers: dict[str, str] = {"X-API-Key": api_key} if api_key else {}
         self._rigs: dict[str, Rig] = {}
+        self._unwaited: dict[str, int] = {}  # rig id -> lowest batch index sent since the last wait
+
+    def note_ack(self, rig_id: str, index: int) -> None:
+        """Remember that this client sent batch ``index`` of ``rig_id`` (``wait`` watches it)."""
+        self._unwaited[rig_id] = min(index, self._unwaited.get(rig_id, index))
+
+    def watch_from(self, rig_id: str, rig_batches: int) -> int:
+        """The lowest batch index whose failure ``wait`` reports: the first this client sent since
+        its last wait, else the first one sent from now on."""
+        return self._unwaited.pop(rig_id, rig_batches)
 
     # -- rig camera cache ------------------------------------------------------------------------
     def remember_rig(self, rig: Rig) -> None:

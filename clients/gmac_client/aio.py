@@ -14,8 +14,10 @@ import httpx
 
 from gmac_client._base import (
     ClientBase,
+    M,
     connection_error,
     error_from_response,
+    failed_batch_error,
     parse_json,
     parse_list,
     parse_model,
@@ -110,7 +112,20 @@ class AsyncClient(ClientBase):
             if exc.status_code == 404:
                 self.forget_rig(rig_id)
             raise
-        return parse_model(BatchAck, parse_json(response, f"POST {path}"), response, f"POST {path}")
+        ack = parse_model(BatchAck, parse_json(response, f"POST {path}"), response, f"POST {path}")
+        self.note_ack(rig_id, ack.index)
+        return ack
+
+    async def _pages(self, model: type[M], path: str, key: str, after: int) -> list[M]:
+        """Every row of a paginated list, following ``next``."""
+        out: list[M] = []
+        while True:
+            response = await self._request("GET", path, params={"after": after})
+            out += parse_list(model, response, key, f"GET {path}")
+            nxt = parse_json(response, f"GET {path}").get("next")
+            if not isinstance(nxt, int) or isinstance(nxt, bool) or nxt <= after:
+                return out
+            after = nxt
 
     # -- routes ----------------------------------------------------------------------------------
     async def healthz(self) -> bool:
@@ -193,14 +208,16 @@ class AsyncClient(ClientBase):
     async def history(self, rig_id: str) -> list[HistoryEntry]:
         """Every calibration version of the rig."""
         path = f"/rigs/{segment('rig_id', rig_id)}/calibration/history"
-        return parse_list(HistoryEntry, await self._request("GET", path), "versions", f"GET {path}")
+        return await self._pages(HistoryEntry, path, "versions", 0)
 
     async def events(self, rig_id: str) -> list[Event]:
         """What the service noticed about the rig."""
         path = f"/rigs/{segment('rig_id', rig_id)}/events"
-        return parse_list(Event, await self._request("GET", path), "events", f"GET {path}")
+        return await self._pages(Event, path, "events", 0)
 
-    async def wait(self, rig_id: str, timeout: float = 120.0, poll_s: float = 0.2) -> Calibration:
+    async def wait(
+        self, rig_id: str, timeout: float = 120.0, poll_s: float = 0.2, raise_on_failure: bool = True
+    ) -> Calibration:
         """Wait (``asyncio.sleep``) until the rig is settled, then return its calibration; see
         :meth:`Client.wait`. Raises ``GmacError(408, "wait: ...")`` after ``timeout`` seconds."""
         segment("rig_id", rig_id)
@@ -208,6 +225,8 @@ class AsyncClient(ClientBase):
         deadline = time.monotonic() + timeout
         rig: Rig | None = None
         last_error: GmacError | None = None
+        since: int | None = None
+        failed_seen = -1
         while True:
             remaining = deadline - time.monotonic()
             per_request = max(0.05, min(remaining, self.timeout if self.timeout is not None else remaining))
@@ -219,6 +238,23 @@ class AsyncClient(ClientBase):
                     raise
                 last_error = exc
             else:
+                if since is None:
+                    since = self.watch_from(rig_id, rig.batches)
+                if raise_on_failure and rig.failed != failed_seen and rig.failed > 0:
+                    failed_seen = rig.failed
+                    path = f"/rigs/{rig_id}/batches"
+                    params = {"status": "failed", "after": since - 1}
+                    try:
+                        response = await self._request(
+                            "GET", path, params=params, retries=0, timeout=per_request
+                        )
+                    except GmacError as exc:
+                        if exc.status_code != 404:  # 404: a service without the batch listing
+                            raise
+                    else:
+                        failure = failed_batch_error(rig_id, parse_json(response, f"GET {path}"), since)
+                        if failure is not None:
+                            raise failure
                 if rig.settled:
                     return await self.calibration(rig_id)
             remaining = deadline - time.monotonic()

@@ -14,8 +14,10 @@ import httpx
 
 from gmac_client._base import (
     ClientBase,
+    M,
     connection_error,
     error_from_response,
+    failed_batch_error,
     parse_json,
     parse_list,
     parse_model,
@@ -139,7 +141,20 @@ class Client(ClientBase):
             if exc.status_code == 404:
                 self.forget_rig(rig_id)
             raise
-        return parse_model(BatchAck, parse_json(response, f"POST {path}"), response, f"POST {path}")
+        ack = parse_model(BatchAck, parse_json(response, f"POST {path}"), response, f"POST {path}")
+        self.note_ack(rig_id, ack.index)
+        return ack
+
+    def _pages(self, model: type[M], path: str, key: str, after: int) -> list[M]:
+        """Every row of a paginated list, following ``next``."""
+        out: list[M] = []
+        while True:
+            response = self._request("GET", path, params={"after": after})
+            out += parse_list(model, response, key, f"GET {path}")
+            nxt = parse_json(response, f"GET {path}").get("next")
+            if not isinstance(nxt, int) or isinstance(nxt, bool) or nxt <= after:
+                return out
+            after = nxt
 
     # -- routes ----------------------------------------------------------------------------------
     def healthz(self) -> bool:
@@ -233,26 +248,32 @@ class Client(ClientBase):
     def history(self, rig_id: str) -> list[HistoryEntry]:
         """Every calibration version of the rig (``GET /rigs/{rig_id}/calibration/history``)."""
         path = f"/rigs/{segment('rig_id', rig_id)}/calibration/history"
-        return parse_list(HistoryEntry, self._request("GET", path), "versions", f"GET {path}")
+        return self._pages(HistoryEntry, path, "versions", 0)
 
     def events(self, rig_id: str) -> list[Event]:
         """What the service noticed about the rig, e.g. cameras that moved (``GET .../events``)."""
         path = f"/rigs/{segment('rig_id', rig_id)}/events"
-        return parse_list(Event, self._request("GET", path), "events", f"GET {path}")
+        return self._pages(Event, path, "events", 0)
 
-    def wait(self, rig_id: str, timeout: float = 120.0, poll_s: float = 0.2) -> Calibration:
+    def wait(
+        self, rig_id: str, timeout: float = 120.0, poll_s: float = 0.2, raise_on_failure: bool = True
+    ) -> Calibration:
         """Block until every acknowledged batch is folded in (``applied + failed == batches``) and a
         calibration exists (``version >= 1``), then return it.
 
         Polls ``GET /rigs/{rig_id}`` every ``poll_s`` seconds; connection failures and 429/502/503/504
         are ridden out until the deadline. Raises ``GmacError(408, "wait: ...")`` after ``timeout``
-        seconds.
+        seconds, and (``raise_on_failure``) :class:`BatchFailedError` as soon as a batch fails that
+        this client sent since its last ``wait`` on the rig (without one: sent after this wait
+        began), with the service's error.
         """
         segment("rig_id", rig_id)
         check_wait_args(timeout, poll_s)
         deadline = time.monotonic() + timeout
         rig: Rig | None = None
         last_error: GmacError | None = None
+        since: int | None = None
+        failed_seen = -1
         while True:
             remaining = deadline - time.monotonic()
             per_request = max(0.05, min(remaining, self.timeout if self.timeout is not None else remaining))
@@ -264,6 +285,21 @@ class Client(ClientBase):
                     raise
                 last_error = exc
             else:
+                if since is None:
+                    since = self.watch_from(rig_id, rig.batches)
+                if raise_on_failure and rig.failed != failed_seen and rig.failed > 0:
+                    failed_seen = rig.failed
+                    path = f"/rigs/{rig_id}/batches"
+                    params = {"status": "failed", "after": since - 1}
+                    try:
+                        response = self._request("GET", path, params=params, retries=0, timeout=per_request)
+                    except GmacError as exc:
+                        if exc.status_code != 404:  # 404: a service without the batch listing
+                            raise
+                    else:
+                        failure = failed_batch_error(rig_id, parse_json(response, f"GET {path}"), since)
+                        if failure is not None:
+                            raise failure
                 if rig.settled:
                     return self.calibration(rig_id)
             remaining = deadline - time.monotonic()

@@ -37,3 +37,13 @@ class GmacArgumentError(GmacError, ValueError):
 
     def __reduce__(self) -> tuple[type[GmacArgumentError], tuple[str]]:
         return (type(self), (self.message,))
+
+
+class BatchFailedError(GmacError):
+    """``wait`` saw a batch this client sent (or, without one, a batch sent after the wait began)
+    fail: ``batch`` is its status, with the service's ``error`` (``status_code`` is 0: the answer
+    itself was fine)."""
+
+    def __init__(self, rig_id: str, batch: object, index: int, error: str | None) -> None:
+        super().__init__(0, f"wait: batch {index} of rig {rig_id!r} failed: {error or 'no reason given'}")
+        self.batch = batch

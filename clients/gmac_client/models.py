@@ -38,6 +38,7 @@ class Rig(_Model):
     batches: int = 0
     applied: int = 0
     failed: int = 0
+    queued: int = 0
     version: int = 0
 
     @property
@@ -52,7 +53,8 @@ class Rig(_Model):
 
 
 class BatchAck(_Model):
-    """The acknowledgement of an uploaded batch (``status`` is ``"queued"``)."""
+    """The acknowledgement of an uploaded batch (``status`` is ``"queued"``; a retry the service had
+    already stored answers the batch's current status)."""
 
     batch_id: str
     rig_id: str
@@ -69,6 +71,7 @@ class BatchStatus(_Model):
     t: float
     status: str
     error: str | None = None
+    attempts: int = 0
     created: float
     applied_at: float | None = None
     stats: dict[str, Any] | None = None
@@ -149,3 +152,4 @@ class Event(_Model):
     camera: str | None = None
     batch: int | None = None
     created: float
+    id: int | None = None
