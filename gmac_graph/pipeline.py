@@ -51,7 +51,17 @@ def prior_stats(scene: Scene, prior: str, est: PriorEstimate) -> dict[str, Any]:
         "sigma_trans_m": dict(zip(ids, est.sigma_trans_m, strict=True)),
         "T_ref_cam": {cid: T.tolist() for cid, T in zip(ids, est.T_ref_cam, strict=True)},
     }
-    for key in ("edges", "tried", "metric_scale", "kept_parameters", "total_parameters"):
+    for key in (
+        "edges",
+        "tried",
+        "metric_scale",
+        "kept_parameters",
+        "total_parameters",
+        "unplaced_reasons",
+        "placed_by",
+        "ambiguous",
+        "cycle_dropped",
+    ):
         if key in est.stats:
             out[key] = est.stats[key]
     return out
