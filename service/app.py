@@ -37,6 +37,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service import view
 from service.models import (
     AuditLog,
     BatchAck,
@@ -830,6 +831,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         rows = store.events(rig_id, after, limit)
         return {"events": rows, "next": _page(rows, limit, "id")}
 
+    view.install(app, cfg)  # the live pages (service/view.py); last, so its key middleware is outermost
     return app
 
 

@@ -87,7 +87,9 @@ def draw_convergence(series: dict[str, dict[str, FloatArray]], camera_ids: list[
         ax.set(ylabel=label, ylim=(0, None))
         ax.grid(True, alpha=0.4)
     axes[0].legend(fontsize=8, ncols=max(1, min(len(series), 6)))
-    axes[0].set_title("the estimate over calibration versions (errors: against the ground truth)")
+    axes[0].set_title(
+        "the estimate over calibration versions" + " (errors: against the ground truth)" * (len(panels) > 1)
+    )
     axes[-1].set_xlabel("calibration version")
     axes[-1].xaxis.get_major_locator().set_params(integer=True)
     return fig
