@@ -49,11 +49,14 @@ def _options(args: argparse.Namespace) -> SolveOptions:
         use_reprojection=not args.no_rc,
         use_cycle=not args.no_mc,
         use_keypoints=not args.no_kp,
+        use_photo=not args.no_photo,
         schedule=args.schedule,
         seed=args.seed,
     )
     if args.points is not None:
-        opt = dataclasses.replace(opt, points_per_frame=args.points)
+        opt = dataclasses.replace(
+            opt, association=dataclasses.replace(opt.association, points_per_pair=args.points)
+        )
     if not (opt.use_reprojection or opt.use_cycle or opt.use_keypoints):
         raise UsageError("--no-rc --no-mc --no-kp: at least one kind of factor must remain")
     return opt
@@ -85,7 +88,41 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             raise UsageError(f"--out: could not write {args.out} ({exc.strerror or exc})") from exc
     else:
         sys.stdout.write(text + "\n")
-    return 0
+    code = _report_status(calib.stats)
+    return _report_unplaced(calib.stats) or code
+
+
+def _report_unplaced(stats: dict[str, Any]) -> int:
+    """One line per camera the prior could not place, with the prior's reason; 3 when there is
+    one (the calibration is still written), else 0."""
+    prior = stats.get("prior") or {}
+    reasons = prior.get("unplaced_reasons") or {}
+    for cid in prior.get("unplaced") or []:
+        why = reasons.get(cid, "no verified path to the reference camera")
+        sys.stderr.write(f"gmac: camera {cid}: not placed by the {prior.get('source')} prior: {why}\n")
+    return 3 if prior.get("unplaced") else 0
+
+
+def _report_status(stats: dict[str, Any]) -> int:
+    """One warning line per weak or unconstrained camera and per failed stage; 3 when a camera is
+    unconstrained or a stage failed (the calibration is still written), else 0."""
+    incomplete = False
+    for cid, st in (stats.get("camera_status") or {}).items():
+        if st.get("status") == "unconstrained":
+            incomplete = True
+            sys.stderr.write(f"gmac: camera {cid}: unconstrained ({st.get('reason', 'no data')})\n")
+        elif st.get("status") == "weak":
+            w = st.get("weakest", {})
+            unit = "deg" if w.get("kind") == "rotation" else "m"
+            axis = ", ".join(f"{a:+.2f}" for a in w.get("axis", []))
+            sys.stderr.write(
+                f"gmac: camera {cid}: weak: {w.get('kind')} about/along [{axis}] has 1-sigma "
+                f"{w.get('sigma', float('nan')):.4g} {unit} (information {w.get('eigenvalue', 0.0):.3g})\n"
+            )
+    for failure in stats.get("failures") or []:
+        incomplete = True
+        sys.stderr.write(f"gmac: the solve failed: {failure}\n")
+    return 3 if incomplete else 0
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
@@ -236,6 +273,7 @@ def build_parser(extend: Callable[[Any], None] | None = None) -> argparse.Argume
     c.add_argument("--no-rc", action="store_true", help="drop the reprojection-depth factors")
     c.add_argument("--no-mc", action="store_true", help="drop the multi-view cycle factors")
     c.add_argument("--no-kp", action="store_true", help="drop the keypoint factors")
+    c.add_argument("--no-photo", action="store_true", help="drop the photometric factors")
     c.add_argument(
         "--lambda", dest="lambda_", type=float, default=None, help="weight of the cycle term (eq. 12)"
     )

@@ -2,11 +2,10 @@
 
 One batch is one synchronized capture (one or more frames per camera). For each batch the engine
 
-1. samples points on clean surfaces of every camera's depth and associates them, at the current
-   estimate, with every other camera's depth (:mod:`gmac_graph.planes`); the target depth around
-   each landing pixel is frozen as a local plane (:mod:`gmac_graph.factors.plane`), so a batch's
-   measurements are a few numbers per point: a :class:`BatchRecord`, which serializes to a compact
-   file and replays into an identical engine;
+1. samples and associates the batch at the current estimate with the batch solve's measurement
+   model (:mod:`gmac_graph.association`: local depth planes and linearized band-passed images,
+   frozen at association), so a batch's measurements are a few numbers per point: a
+   :class:`BatchRecord`, which serializes to a compact file and replays into an identical engine;
 2. tests the batch against the estimate before folding it in: per camera, one robust Gauss-Newton
    step over its pairs with the others held (:meth:`Engine.move_test`) says where this batch alone
    wants it, and the step's chi-square how strongly. A camera far above its usual value (a knock,
@@ -39,9 +38,8 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.depth import DepthStack
-from gmac_graph.factors.common import robust_unit
-from gmac_graph.factors.plane import PlaneMeasurement, plane_factor
+from gmac_graph.alignment import align_poses, apply_similarity
+from gmac_graph.association import Association, Measured, Rows, associate, prepare, row_factors, rows_of
 from gmac_graph.factors.prior import gauge_prior_factor, pose_prior_factor
 from gmac_graph.geometry import (
     check_intrinsics,
@@ -53,23 +51,14 @@ from gmac_graph.geometry import (
     translation_error_mm,
 )
 from gmac_graph.options import SolveOptions
-from gmac_graph.planes import (
-    NormalEquations,
-    PairCheck,
-    SourcePoints,
-    StepTerm,
-    associate_pair,
-    pair_normal_equations,
-    sample_sources,
-    solve_step,
-)
-from gmac_graph.priors.align import align_poses, apply_similarity
-from gmac_graph.priors.base import PriorEstimate
-from gmac_graph.solve import RigBatch, sigmas_from_cov, solve_batch
+from gmac_graph.planes import NormalEquations, PairCheck, StepTerm, pair_normal_equations, solve_step
+from gmac_graph.rig import PriorEstimate, RigBatch, concat_batches, sigmas_from_cov
+from gmac_graph.solve import solve_batch
 
 FloatArray = NDArray[np.float64]
 
-RECORD_FORMAT = "gmac-batch/1"
+RECORD_FORMAT = "gmac-batch/2"  # /2 adds the photometric rows; /1 records (depth rows only) still load
+_RECORD_FORMATS = ("gmac-batch/1", RECORD_FORMAT)
 
 
 class EngineError(Exception):
@@ -85,14 +74,7 @@ def camera_key(camera: int, epoch: int) -> int:
 class EngineOptions:
     """The stream engine's sampling, iSAM2, summarization and change-detection settings."""
 
-    solve: SolveOptions = field(default_factory=SolveOptions)  # the bootstrap and re-solves
-    source_points: int = 500  # clean points sampled per camera and frame
-    points_per_pair: int = 150  # at most this many per ordered pair and frame
-    plane_radius_px: int = 3  # local planes over (2r+1)^2 windows
-    gate_m: float = 0.10  # loose association gate on |depth residual|
-    gate_sigmas: float = 4.0  # ... then this many sigmas (or 3x the robust spread)
-    inlier_sigmas: float = 3.0  # what "agrees" means for change detection
-    min_pair_points: int = 30
+    solve: SolveOptions = field(default_factory=SolveOptions)  # the bootstrap, re-solves, association
     window: int = 2  # batches kept as nonlinear factors; older ones are summarized
     summarize: bool = True  # False: every batch stays nonlinear (a baseline for benchmarks)
     relinearize_threshold: float = 1e-3
@@ -132,6 +114,10 @@ class BatchRecord:
     grad: NDArray[np.float32]
     inv_sigma: NDArray[np.float32]
     stats: dict[str, Any] = field(default_factory=dict)
+    photo: Rows | None = None  # the batch's photometric rows (None in gmac-batch/1 records)
+
+    def depth_rows(self) -> Rows:
+        return Rows("depth", self.source, self.target, self.X, self.uv0, self.z0, self.grad, self.inv_sigma)
 
     def to_bytes(self) -> bytes:
         meta = {
@@ -155,8 +141,21 @@ class BatchRecord:
             z0=self.z0,
             grad=self.grad,
             inv_sigma=self.inv_sigma,
+            **self._photo_arrays(),
         )
         return buf.getvalue()
+
+    def _photo_arrays(self) -> dict[str, Any]:
+        p = self.photo if self.photo is not None else Rows.empty("photo")
+        return {
+            "p_source": p.source.astype(np.int16),
+            "p_target": p.target.astype(np.int16),
+            "p_X": np.asarray(p.X, dtype=np.float32),
+            "p_uv0": np.asarray(p.uv0, dtype=np.float32),
+            "p_d0": np.asarray(p.level, dtype=np.float32),
+            "p_grad": np.asarray(p.grad, dtype=np.float32),
+            "p_inv_sigma": np.asarray(p.inv_sigma, dtype=np.float32),
+        }
 
     @staticmethod
     def from_bytes(data: bytes, where: str = "record") -> BatchRecord:
@@ -164,10 +163,12 @@ class BatchRecord:
             with np.load(io.BytesIO(data), allow_pickle=False) as z:
                 meta = json.loads(str(z["meta"]))
                 arrays = {k: z[k] for k in ("source", "target", "X", "uv0", "z0", "grad", "inv_sigma")}
+                names = ("p_source", "p_target", "p_X", "p_uv0", "p_d0", "p_grad", "p_inv_sigma")
+                photo = {k: z[k] for k in names} if "p_source" in z.files else None
         except (OSError, ValueError, KeyError) as exc:
             raise EngineError(f"{where}: not a {RECORD_FORMAT} file ({exc})") from exc
-        if meta.get("format") != RECORD_FORMAT:
-            raise EngineError(f"{where}: format: expected '{RECORD_FORMAT}'")
+        if meta.get("format") not in _RECORD_FORMATS:
+            raise EngineError(f"{where}: format: expected one of {list(_RECORD_FORMATS)}")
         return BatchRecord(
             index=int(meta["index"]),
             t=float(meta["t"]),
@@ -186,6 +187,18 @@ class BatchRecord:
             z0=arrays["z0"].astype(np.float32),
             grad=arrays["grad"].astype(np.float32),
             inv_sigma=arrays["inv_sigma"].astype(np.float32),
+            photo=None
+            if photo is None
+            else Rows(
+                "photo",
+                photo["p_source"].astype(np.int16),
+                photo["p_target"].astype(np.int16),
+                photo["p_X"].astype(np.float32),
+                photo["p_uv0"].astype(np.float32),
+                photo["p_d0"].astype(np.float32),
+                photo["p_grad"].astype(np.float32),
+                photo["p_inv_sigma"].astype(np.float32),
+            ),
         )
 
 
@@ -289,8 +302,9 @@ class Engine:
         else:
             T = list(self._theta)
         rng = np.random.default_rng([self.opt.seed, self.version])
-        sources = self._sources(batch, rng)
-        checks = self._associate(batch, sources, T)
+        measured = prepare(batch, self._assoc_opt, self.opt.solve.noise, rng)
+        assoc = self._associate(batch, measured, T)
+        checks = assoc.depth
         events: list[dict[str, Any]] = []
         suspect: list[int] = []
         if self.version > 0 and self.opt.detect:
@@ -298,7 +312,7 @@ class Engine:
             stats["move_test"] = {self.camera_ids[c]: tests[c] for c in range(self.n) if c not in flagged}
             for c in flagged:
                 T_moved = self._resolve(batch, T, c)
-                if self._confirm(batch, sources, T, T_moved, c, flagged):
+                if self._confirm(batch, measured, T, T_moved, c, flagged):
                     T = T_moved
                     epochs[c] += 1
                     new_values.append((c, epochs[c], T[c]))
@@ -311,7 +325,8 @@ class Engine:
                     suspect.append(c)
                     self._suspect_streak[c] += 1
             if events:
-                checks = self._associate(batch, sources, T)
+                assoc = self._associate(batch, measured, T)
+                checks = assoc.depth
         for c in range(self.n):
             if c not in suspect:
                 self._suspect_streak[c] = 0
@@ -323,7 +338,7 @@ class Engine:
             batch_priors = self._batch_priors(prior, T, epochs)
             priors += batch_priors
             stats["batch_prior"] = len(batch_priors)
-        record = self._record(batch, t, checks, epochs, new_values, priors, suspect, events, stats)
+        record = self._record(batch, t, assoc, epochs, new_values, priors, suspect, events, stats)
         t_apply = time.perf_counter()
         self.apply(record)
         seconds = time.perf_counter() - t0
@@ -350,53 +365,18 @@ class Engine:
             if not np.allclose(K_b, K_e):
                 raise EngineError(f"batch.K[{self.camera_ids[c]}]: differs from the rig's intrinsics")
 
-    def _sources(self, batch: RigBatch, rng: np.random.Generator) -> list[SourcePoints | None]:
-        out: list[SourcePoints | None] = []
-        for c, stack in enumerate(batch.depths):
-            if stack is None:
-                out.append(None)
-                continue
-            s = sample_sources(
-                stack.raw,
-                self.K[c],
-                self.opt.source_points,
-                self.opt.plane_radius_px,
-                self.opt.solve.noise,
-                rng,
-            )
-            out.append(s if len(s.X) >= self.opt.min_pair_points else None)
-        return out
+    @property
+    def _assoc_opt(self) -> Any:
+        from dataclasses import replace as _replace
+
+        a = self.opt.solve.association
+        return a if self.opt.solve.use_photo or not a.photo else _replace(a, photo=False)
 
     def _associate(
-        self,
-        batch: RigBatch,
-        sources: list[SourcePoints | None],
-        T: list[FloatArray],
-        only: int | None = None,
-    ) -> dict[tuple[int, int], PairCheck]:
-        """Every ordered pair (i, j) at ``T`` (only those with camera ``only`` when given)."""
-        out: dict[tuple[int, int], PairCheck] = {}
-        o = self.opt
-        for i, src in enumerate(sources):
-            if src is None:
-                continue
-            for j, stack in enumerate(batch.depths):
-                if i == j or stack is None or (only is not None and only not in (i, j)):
-                    continue
-                out[(i, j)] = associate_pair(
-                    src,
-                    invert(T[j]) @ T[i],
-                    stack.raw,
-                    self.K[j],
-                    o.plane_radius_px,
-                    o.solve.noise,
-                    o.gate_m,
-                    o.gate_sigmas,
-                    o.inlier_sigmas,
-                    o.points_per_pair * batch.n_frames,
-                    o.min_pair_points,
-                )
-        return out
+        self, batch: RigBatch, measured: Measured, T: list[FloatArray], only: int | None = None
+    ) -> Association:
+        """The batch's association at ``T`` (only the pairs with camera ``only`` when given)."""
+        return associate(batch, measured, T, self._assoc_opt, self.opt.solve.noise, photo="fine", only=only)
 
     def _pair_ratios(self, checks: dict[tuple[int, int], PairCheck]) -> dict[tuple[int, int], float]:
         """Inlier share per unordered pair (both directions pooled), where there is enough."""
@@ -406,7 +386,7 @@ class Engine:
                 a, b = checks.get((i, j)), checks.get((j, i))
                 cand = (a.candidates if a else 0) + (b.candidates if b else 0)
                 inl = (a.inliers if a else 0) + (b.inliers if b else 0)
-                if cand >= 2 * self.opt.min_pair_points:
+                if cand >= 2 * self.opt.solve.association.min_pair_points:
                     out[(i, j)] = inl / cand
         return out
 
@@ -468,7 +448,7 @@ class Engine:
     def _resolve(self, batch: RigBatch, T: list[FloatArray], c: int) -> list[FloatArray]:
         """Re-solve camera ``c`` from the batches since it first looked moved, the others held."""
         frames = [*self._recent, batch] if self._suspect_streak[c] > 0 else [batch]
-        rb = _concat_batches(frames)
+        rb = concat_batches(frames)
         opt = replace(self.opt.solve, schedule="coarse")
         if c != self.reference:
             scale = [self.opt.held_prior_scale] * self.n
@@ -490,7 +470,7 @@ class Engine:
     def _confirm(
         self,
         batch: RigBatch,
-        sources: list[SourcePoints | None],
+        measured: Measured,
         T_old: list[FloatArray],
         T_new: list[FloatArray],
         c: int,
@@ -503,7 +483,7 @@ class Engine:
         )
         if not moved:
             return False
-        checks = self._associate(batch, sources, T_new, only=c)
+        checks = self._associate(batch, measured, T_new, only=c).depth
         stat, _delta = self.move_test(checks, T_new, c, {f for f in flagged if f != c})
         return stat <= self._threshold(c)
 
@@ -511,7 +491,7 @@ class Engine:
         self,
         batch: RigBatch,
         t: float | None,
-        checks: dict[tuple[int, int], PairCheck],
+        assoc: Association,
         epochs: list[int],
         new_values: list[tuple[int, int, FloatArray]],
         priors: list[tuple[str, int, int, FloatArray, float]],
@@ -519,21 +499,21 @@ class Engine:
         events: list[dict[str, Any]],
         stats: dict[str, Any],
     ) -> BatchRecord:
-        parts = []
-        scales = []
-        for (i, j), chk in sorted(checks.items()):
-            if chk.points is None or i in suspect or j in suspect:
-                continue
-            parts.append((i, j, chk.points))
-            scales.append(chk.scale)
-        constrained = {c for i, j, _ in parts for c in (i, j)}
-
-        def cat(get: Any, dtype: Any, width: int | None) -> Any:
-            if not parts:
-                return np.zeros((0,) if width is None else (0, width), dtype=dtype)
-            return np.concatenate([get(i, j, p) for i, j, p in parts]).astype(dtype)
-
+        checks = assoc.depth
+        rows = rows_of(assoc, "depth", exclude=set(suspect))
+        photo = rows_of(assoc, "photo", exclude=set(suspect))
+        scales = [
+            chk.scale
+            for (i, j), chk in checks.items()
+            if chk.points is not None and i not in suspect and j not in suspect
+        ]
+        constrained = {int(c) for c in np.concatenate([rows.source, rows.target])}
         ratios = self._pair_ratios(checks)
+        raw = [
+            chk.points.raw_m
+            for (i, j), chk in checks.items()
+            if chk.points is not None and i not in suspect and j not in suspect
+        ]
         stats.update(
             {
                 "pairs": {
@@ -544,17 +524,15 @@ class Engine:
                     for (i, j), r in ratios.items()
                     if i not in suspect and j not in suspect
                 },
-                "points": int(sum(len(p.X) for _, _, p in parts)),
+                "points": len(rows),
+                "photo_points": len(photo),
                 "unconstrained": [self.camera_ids[c] for c in range(self.n) if c not in constrained],
                 "suspect": [self.camera_ids[c] for c in suspect],
                 "events": events,
-                "median_depth_residual_m": float(
-                    np.median(np.abs(np.concatenate([p.raw_m for _, _, p in parts])))
-                )
-                if parts
-                else None,
+                "median_depth_residual_m": float(np.median(np.abs(np.concatenate(raw)))) if raw else None,
             }
         )
+        f32 = np.float32
         return BatchRecord(
             index=self.version,
             t=float(self.version if t is None else t),
@@ -562,39 +540,40 @@ class Engine:
             kernel_scale=float(np.median(scales)) if scales else 1.0,
             new_values=new_values,
             priors=priors,
-            source=cat(lambda i, j, p: np.full(len(p.X), i), np.int16, None),
-            target=cat(lambda i, j, p: np.full(len(p.X), j), np.int16, None),
-            X=cat(lambda i, j, p: p.X, np.float32, 3),
-            uv0=cat(lambda i, j, p: p.uv0, np.float32, 2),
-            z0=cat(lambda i, j, p: p.z0, np.float32, None),
-            grad=cat(lambda i, j, p: p.grad, np.float32, 2),
-            inv_sigma=cat(lambda i, j, p: p.inv_sigma, np.float32, None),
+            source=rows.source.astype(np.int16),
+            target=rows.target.astype(np.int16),
+            X=np.asarray(rows.X, dtype=f32).reshape(-1, 3),
+            uv0=np.asarray(rows.uv0, dtype=f32).reshape(-1, 2),
+            z0=np.asarray(rows.level, dtype=f32),
+            grad=np.asarray(rows.grad, dtype=f32).reshape(-1, 2),
+            inv_sigma=np.asarray(rows.inv_sigma, dtype=f32),
             stats=stats,
+            photo=Rows(
+                "photo",
+                photo.source,
+                photo.target,
+                np.asarray(photo.X, dtype=f32).reshape(-1, 3),
+                np.asarray(photo.uv0, dtype=f32).reshape(-1, 2),
+                np.asarray(photo.level, dtype=f32),
+                np.asarray(photo.grad, dtype=f32).reshape(-1, 2),
+                np.asarray(photo.inv_sigma, dtype=f32),
+            ),
         )
 
     # ----- shared by live and replay ---------------------------------------------------------
 
     def factors_of(self, rec: BatchRecord) -> gtsam.NonlinearFactorGraph:
-        """The batch's plane factors: one per target camera, bound to the record's epochs."""
-        g = gtsam.NonlinearFactorGraph()
-        k = self.opt.solve.noise.huber_k * rec.kernel_scale
-        for j in np.unique(rec.target):
-            sel = rec.target == j
-            src_cams = np.unique(rec.source[sel])
-            m = PlaneMeasurement(
-                X=rec.X[sel].astype(np.float64),
-                source=np.searchsorted(src_cams, rec.source[sel]).astype(np.int64),
-                uv0=rec.uv0[sel].astype(np.float64),
-                z0=rec.z0[sel].astype(np.float64),
-                grad=rec.grad[sel].astype(np.float64),
-                inv_sigma=rec.inv_sigma[sel].astype(np.float64),
-                K_j=self.K[int(j)],
-            )
-            keys = [camera_key(int(i), rec.epochs[int(i)]) for i in src_cams]
-            g.add(
-                plane_factor(
-                    camera_key(int(j), rec.epochs[int(j)]), keys, m, robust_unit(int(sel.sum()), "huber", k)
-                )
+        """The batch's data factors (plane and photometric, one of each per target camera), bound
+        to the record's epochs: the same rows and factors as the batch solve's."""
+        noise = self.opt.solve.noise
+
+        def key_of(c: int) -> int:
+            return camera_key(c, rec.epochs[c])
+
+        g = row_factors(rec.depth_rows(), key_of, self.K, "huber", noise.huber_k * rec.kernel_scale)
+        if rec.photo is not None and len(rec.photo) and self.opt.solve.use_photo:
+            g.push_back(
+                row_factors(rec.photo, key_of, self.K, "huber", noise.huber_k, self.opt.solve.photo_weight)
             )
         return g
 
@@ -700,30 +679,3 @@ class Engine:
         for rec in records:
             eng.apply(rec)
         return eng
-
-
-def _concat_batches(batches: list[RigBatch]) -> RigBatch:
-    """Frames of several batches as one (for a re-solve over the batches since a move)."""
-    if len(batches) == 1:
-        return batches[0]
-    first = batches[0]
-    n = len(first.camera_ids)
-    depths: list[DepthStack | None] = []
-    images: list[list[NDArray[np.uint8]] | None] = []
-    for c in range(n):
-        ds = [b.depths[c] for b in batches]
-        depths.append(
-            None
-            if any(d is None for d in ds)
-            else DepthStack(raw=np.concatenate([d.raw for d in ds if d is not None]))
-        )
-        ims = [b.images[c] for b in batches]
-        images.append(None if any(i is None for i in ims) else [im for i in ims if i is not None for im in i])
-    return RigBatch(
-        camera_ids=first.camera_ids,
-        K=first.K,
-        reference=first.reference,
-        depths=depths,
-        images=images,
-        n_frames=sum(b.n_frames for b in batches),
-    )

@@ -10,6 +10,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from gmac_graph.geometry import backproject
+from gmac_graph.options import NoiseOptions
+from gmac_graph.planes import clean_surface, fit_planes
+from gmac_graph.rig import RigBatch
+
 FloatArray = NDArray[np.float64]
 
 
@@ -63,3 +68,70 @@ def pnp_inliers(
     if ok and inl is not None:
         mask[inl.reshape(-1)] = True
     return mask
+
+
+@dataclass
+class KeypointPair:
+    """Matches of an ordered pair (i, j): keypoints of i lifted with i's depth, and where j saw them."""
+
+    X_i: FloatArray  # (N, 3)
+    uv_j: FloatArray  # (N, 2)
+
+
+def lift_keypoints(
+    depth: FloatArray, K: FloatArray, frame: int, uv: FloatArray, noise: NoiseOptions, radius: int = 3
+) -> tuple[NDArray[np.bool_], FloatArray]:
+    """Lift pixels ``uv`` (N, 2) of ``depth[frame]`` (F, H, W) with the local plane around each:
+    ``(good, X)``; a corner on a silhouette has no single depth, so only keypoints on clean
+    surfaces are good."""
+    centre = np.round(uv).astype(np.int64)
+    fit = fit_planes(depth, np.full(len(uv), frame, dtype=np.int64), centre, radius)
+    good = clean_surface(fit, float(K[0, 0]), noise)
+    z = fit.a + np.einsum("nk,nk->n", fit.slope, uv - centre)
+    return good & (z > 0), backproject(K, uv, np.where(z > 0, z, 1.0))
+
+
+def match_keypoints(
+    batch: RigBatch, max_keypoints: int, min_matches: int, noise: NoiseOptions
+) -> dict[tuple[int, int], KeypointPair]:
+    """Per ordered pair (i, j): keypoints of i lifted with i's depth and their matches in j, over
+    all frames, kept only where PnP-RANSAC agrees (at least ``min_matches``). Images are matched
+    once per unordered pair and frame; both directions share the geometric check."""
+    n = len(batch.camera_ids)
+    feats = [None if ims is None else [detect(im, max_keypoints) for im in ims] for ims in batch.images]
+    lifted: dict[tuple[int, int], tuple[list[FloatArray], list[FloatArray]]] = {}
+    for a in range(n):
+        for b in range(a + 1, n):
+            fa, fb = feats[a], feats[b]
+            if fa is None or fb is None:
+                continue
+            for f in range(batch.n_frames):
+                idx = match(fa[f], fb[f])
+                if len(idx) < 6:
+                    continue
+                uv = {a: fa[f].uv[idx[:, 0]], b: fb[f].uv[idx[:, 1]]}
+                lift: dict[int, tuple[NDArray[np.bool_], FloatArray]] = {}
+                for cam in (a, b):
+                    stack = batch.depths[cam]
+                    if stack is not None:
+                        lift[cam] = lift_keypoints(stack.raw, batch.K[cam], f, uv[cam], noise)
+                if not lift:
+                    continue
+                src = a if a in lift else b
+                dst = b if src == a else a
+                good_src, X_src = lift[src]
+                inl = np.zeros(len(idx), dtype=bool)
+                inl[good_src] = pnp_inliers(X_src[good_src], uv[dst][good_src], batch.K[dst])
+                for i, j in ((a, b), (b, a)):
+                    if i not in lift:
+                        continue
+                    good_i, X_i = lift[i]
+                    keep = inl & good_i
+                    Xs, uvs = lifted.setdefault((i, j), ([], []))
+                    Xs.append(X_i[keep])
+                    uvs.append(uv[j][keep])
+    out: dict[tuple[int, int], KeypointPair] = {}
+    for key, (Xs, uvs) in lifted.items():
+        if sum(len(x) for x in Xs) >= min_matches:
+            out[key] = KeypointPair(X_i=np.concatenate(Xs), uv_j=np.concatenate(uvs))
+    return out

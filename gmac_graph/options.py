@@ -41,97 +41,90 @@ class NoiseOptions:
 
 
 @dataclass(frozen=True)
-class Stage:
-    """One level of the coarse-to-fine schedule."""
+class AssociationOptions:
+    """How points are sampled and associated (shared by the batch solve and the engine)."""
 
-    smooth_px: float  # depth smoothing for residuals (0 = raw depth)
-    gate_m: float  # association gate on |depth residual|
-    gate_sigmas: float  # ... or this many sigmas, whichever is larger
+    source_points: int = 500  # clean points sampled per camera and frame
+    points_per_pair: int = 200  # at most this many per ordered pair and frame
+    radius_px: int = 3  # local planes over (2r+1)^2 windows
+    gate_m: float = 0.10  # loose association gate on |depth residual|
+    gate_sigmas: float = 4.0  # ... then this many sigmas (or 3x the pair's robust spread)
+    inlier_sigmas: float = 3.0  # what "agrees" means (move tests, overlap shares)
+    min_pair_points: int = 30
+    max_pairs_per_camera: int = 4  # covisibility bound: targets per source camera
+    min_overlap: float = 0.04  # share of a probe of i's points that must land on j's depth
+    photo: bool = True  # photometric rows where both cameras have images
+    photo_band: tuple[float, float] = (1.0, 4.0)  # fine band-pass (DoG sigmas, px)
+    photo_band_coarse: tuple[float, float] = (2.0, 8.0)
+    photo_sigma_floor: float = 0.05  # band-passed units (images are normalized to unit spread)
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One level of the schedule: a depth gate, a kernel and which photometric band."""
+
+    gate_m: float
     kernel: str  # "huber" or "cauchy"
-    keypoint_gate_px: float
+    photo: str  # "off" | "coarse" | "fine"
     outer_iterations: int
-    sigma_floor_m: float = 0.0  # coarse stages whiten by their own scale, not the sensor's
-    cycle_gate_px: float = 8.0
-    edge_margin_px: float = 12.0  # first association keeps this clear of the target's depth edges
-    use_depth: bool = True  # False: a keypoint-only pre-alignment (matches do not depend on the pose)
-    point_stride: int = 1  # coarse stages use every n-th sampled point: they only find the basin
-    use_cycle: bool = True  # the cycle term at this stage (when the solve uses it at all)
+    keypoint_gate_px: float = 30.0
+    use_cycle: bool = False  # the cycle term at this stage (when the solve uses it at all)
+    use_depth: bool = True  # False: a keypoint-only pre-alignment
+    lm_iterations: int = 0  # LM iterations per association (0: the solve's lm_max_iterations); wide
+    # gates take one or two, as ICP does: a wrong association is not worth converging on
 
 
 # From a rough start the matched keypoints (whose association does not depend on the pose) pull
 # every camera into the depth term's basin before any depth is used.
 KEYPOINT_ALIGN = Stage(
-    smooth_px=0.0,
-    gate_m=0.0,
-    gate_sigmas=0.0,
-    kernel="cauchy",
-    keypoint_gate_px=300.0,
-    outer_iterations=2,
-    use_depth=False,
+    gate_m=0.0, kernel="cauchy", photo="off", outer_iterations=2, keypoint_gate_px=300.0, use_depth=False
 )
 
 COARSE_TO_FINE: tuple[Stage, ...] = (
     Stage(
-        smooth_px=8.0,
-        gate_m=0.40,
-        gate_sigmas=0.0,
-        kernel="cauchy",
-        keypoint_gate_px=80.0,
-        outer_iterations=3,
-        sigma_floor_m=0.05,
-        cycle_gate_px=60.0,
-        edge_margin_px=24.0,
+        gate_m=0.30, kernel="cauchy", photo="off", outer_iterations=10, keypoint_gate_px=80.0, lm_iterations=1
     ),
     Stage(
-        smooth_px=4.0,
-        gate_m=0.30,
-        gate_sigmas=0.0,
-        kernel="cauchy",
-        keypoint_gate_px=40.0,
-        outer_iterations=3,
-        sigma_floor_m=0.02,
-        cycle_gate_px=25.0,
-        edge_margin_px=16.0,
-    ),
-    Stage(
-        smooth_px=2.0,
-        gate_m=0.30,
-        gate_sigmas=4.0,
-        kernel="cauchy",
-        keypoint_gate_px=30.0,
+        gate_m=0.10,
+        kernel="huber",
+        photo="coarse",
         outer_iterations=6,
-        cycle_gate_px=12.0,
-        edge_margin_px=12.0,
+        keypoint_gate_px=40.0,
+        lm_iterations=2,
     ),
+    Stage(gate_m=0.05, kernel="huber", photo="fine", outer_iterations=6, use_cycle=True),
 )
 
 
 @dataclass(frozen=True)
 class SolveOptions:
-    """The batch solve: which factors, how many points, the schedule and LM's limits."""
+    """The batch solve: which factors, how points are associated, the schedule and LM's limits."""
 
     noise: NoiseOptions = field(default_factory=NoiseOptions)
-    use_reprojection: bool = True
+    association: AssociationOptions = field(default_factory=AssociationOptions)
+    use_reprojection: bool = True  # the depth (plane-frozen reprojection-depth) factor
     use_cycle: bool = True
     use_keypoints: bool = True
-    points_per_frame: int = 400  # depth points per camera pair and frame (taken from the pool)
-    sample_pool_per_frame: int = 3000  # pixels drawn per camera and frame, in draw order
-    cycle_points_per_triplet: int = 250
-    max_triplets_per_camera: int = 3
-    min_overlap: float = 0.05  # share of a camera's samples that must land on valid depth in the other
-    structure_weight: float = 0.5  # share of the sampling mass given to depth structure
+    use_photo: bool = True
+    photo_weight: float = 0.5  # photometric rows count this much of a depth row
+    cycle_points_per_triplet: int = 200
+    max_triplets_per_camera: int = 2
     max_keypoints: int = 1000
-    lift_smooth_px: float = 2.0  # sampled pixels are lifted with depth smoothed this much (edge-aware)
     min_keypoint_matches: int = 12
     schedule: str = "auto"  # "auto" (coarse to fine, with a keypoint pre-alignment from a rough
     # start) | "fine" (the last stage only) | "coarse" (every stage, no pre-alignment)
     stages: tuple[Stage, ...] = COARSE_TO_FINE  # the schedule's levels, coarse to fine
-    rough_median_m: float = 0.05  # "auto": start coarse when the initial median |r| exceeds this
-    optimizer: str = "lm"  # "lm" (Levenberg-Marquardt) or "gn" (Gauss-Newton)
-    min_edge_margin_px: float = 6.0
-    lm_max_iterations: int = 8
-    lm_relative_tol: float = 1e-5
-    convergence_rot_deg: float = 0.004
-    convergence_trans_m: float = 0.0002
-    grad_sigma_px: float = 0.0  # Jacobians read depth smoothed at least this much (edge-aware)
+    rough_median_m: float = (
+        0.05  # "auto": start with the widest gate when the initial median |r| exceeds this
+    )
+    lm_max_iterations: int = 6
+    lm_relative_tol: float = 1e-4
+    convergence_rot_deg: float = 0.002
+    convergence_trans_m: float = 0.0001
+    weak_rot_deg: float = 0.5  # a camera whose data-only 1-sigma exceeds either bound is "weak"
+    weak_trans_m: float = 0.02
     seed: int = 0
+
+    @property
+    def points_per_frame(self) -> int:
+        return self.association.points_per_pair

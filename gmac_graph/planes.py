@@ -1,5 +1,9 @@
-"""Per-batch depth measurements for the stream engine: local plane fits, sampled source points and
-their association to every other camera at one estimate.
+"""The depth measurement model of the batch solve, the engine and the priors: local plane fits,
+sampled source points and their association to another camera at one estimate.
+
+Association decides which points count and freezes the target's depth around each landing pixel
+as a plane (:mod:`gmac_graph.factors.plane`); nothing downstream re-tests validity, so the cost LM
+sees does not change under it (design.md).
 
 Everything here works on the sampled points only (no whole-image filtering), so that one batch of
 six 640x480 depth maps costs a few milliseconds: a point's depth, its slope and whether it sits on
@@ -29,33 +33,45 @@ class PlaneFit:
 
     a: FloatArray  # (N,) depth at the centre (metres)
     slope: FloatArray  # (N, 2) metres per pixel along u and v
-    rms: FloatArray  # (N,) fit residual (metres)
-    valid: BoolArray  # (N,) the whole window inside the image with valid depth
+    rms: FloatArray  # (N,) fit residual over the window's valid pixels (metres)
+    valid: BoolArray  # (N,) inside the image with enough valid pixels in the window
 
 
-def fit_planes(depth: FloatArray, frame: IntArray, centre: IntArray, radius: int) -> PlaneFit:
+def fit_planes(
+    depth: FloatArray, frame: IntArray, centre: IntArray, radius: int, min_valid: float = 0.6
+) -> PlaneFit:
     """Fit a plane to ``depth[frame]`` over the (2r+1)^2 window around each integer ``centre``
-    (N, 2) as (u, v). ``depth`` is (F, H, W) metres, 0 where invalid."""
+    (N, 2) as (u, v), by least squares over the window's valid pixels. ``depth`` is (F, H, W)
+    metres, 0 where invalid; a window needs ``min_valid`` of its pixels valid (scattered invalid
+    pixels, as real sensors give, cost a few pixels of a window, not the window)."""
     _, H, W = depth.shape
     d = np.arange(-radius, radius + 1)
-    dv, du = (g.ravel() for g in np.meshgrid(d, d, indexing="ij"))
+    dv, du = (g.ravel().astype(np.float64) for g in np.meshgrid(d, d, indexing="ij"))
     inside = (centre[:, 0] >= radius) & (centre[:, 0] < W - radius)
     inside &= (centre[:, 1] >= radius) & (centre[:, 1] < H - radius)
     # one flat gather: the window's offsets added to each centre's linear index
     base = (frame * H + np.clip(centre[:, 1], radius, H - 1 - radius)) * W
     base += np.clip(centre[:, 0], radius, W - 1 - radius)
-    vals = depth.reshape(-1)[base[:, None] + (dv * W + du)[None, :]]
-    valid = inside & np.all(vals > 0, axis=1)
-    n = float(len(du))
-    s2 = float(np.sum(du.astype(np.float64) ** 2))
-    a = vals.mean(axis=1)
-    b = vals @ du / s2
-    c = vals @ dv / s2
-    # 1, du and dv are orthogonal over the window: the residual energy follows without the fit
-    centred = vals - a[:, None]
-    ms = np.einsum("nk,nk->n", centred, centred) / n - (b**2 + c**2) * s2 / n
-    rms = np.sqrt(np.maximum(ms, 0.0))
-    return PlaneFit(a=a, slope=np.stack([b, c], axis=1), rms=rms, valid=valid)
+    offs = (dv * W + du).astype(np.int64)
+    vals = depth.reshape(-1)[base[:, None] + offs[None, :]]
+    w = (vals > 0).astype(np.float64)
+    n = w.sum(axis=1)
+    valid = inside & (n >= min_valid * len(du))
+    # weighted normal equations of [1, du, dv] per window (3x3 each)
+    Su, Sv = w @ du, w @ dv
+    Suu, Svv, Suv = w @ (du * du), w @ (dv * dv), w @ (du * dv)
+    M = np.empty((len(vals), 3, 3))
+    M[:, 0, 0], M[:, 0, 1], M[:, 0, 2] = n, Su, Sv
+    M[:, 1, 0], M[:, 1, 1], M[:, 1, 2] = Su, Suu, Suv
+    M[:, 2, 0], M[:, 2, 1], M[:, 2, 2] = Sv, Suv, Svv
+    wz = w * vals
+    rhs = np.stack([wz.sum(axis=1), wz @ du, wz @ dv], axis=1)
+    M[~valid] = np.eye(3)
+    rhs[~valid] = 0.0
+    coef = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
+    res = (vals - coef[:, :1] - coef[:, 1:2] * du[None, :] - coef[:, 2:3] * dv[None, :]) * w
+    rms = np.sqrt(np.einsum("nk,nk->n", res, res) / np.maximum(n, 1.0))
+    return PlaneFit(a=coef[:, 0], slope=coef[:, 1:], rms=rms, valid=valid)
 
 
 def clean_surface(fit: PlaneFit, focal: float, noise: NoiseOptions, max_slope: float = 3.0) -> BoolArray:
@@ -85,8 +101,10 @@ def sample_sources(
     radius: int,
     noise: NoiseOptions,
     rng: np.random.Generator,
+    normal_space: bool = False,
 ) -> SourcePoints:
-    """Up to ``n_per_frame`` points per frame on clean surfaces, spread over a jittered grid."""
+    """Up to ``n_per_frame`` points per frame on clean surfaces, spread over a jittered grid
+    (``normal_space``: drawn evenly over the directions of their surface normals)."""
     F, H, W = depth.shape
     frames, uvs = [], []
     for f in range(F):
@@ -105,8 +123,13 @@ def sample_sources(
     centre = np.concatenate(uvs)
     fit = fit_planes(depth, frame, centre, radius)
     ok = np.flatnonzero(clean_surface(fit, float(K[0, 0]), noise))
-    # a random subset of the clean ones, at most n per frame
+    # normal-space sampling (as for ICP): the clean windows are binned by the direction of their
+    # surface normal and drawn round-robin over the bins, so that the few points on surfaces
+    # facing other ways (the sides of objects) are kept beside the many on the floor and walls,
+    # which alone leave the sliding directions free
     ok = rng.permutation(ok)
+    if normal_space:
+        ok = _normal_space_order(ok, fit, float(K[0, 0]), rng)
     per_frame = [ok[frame[ok] == f][:n_per_frame] for f in range(F)]
     # interleaved by rank, so that any prefix (a pair's cap) spans the image and every frame
     rank = np.concatenate([np.arange(len(k)) for k in per_frame])
@@ -114,6 +137,23 @@ def sample_sources(
     uv = centre[keep].astype(np.float64)
     z = fit.a[keep]
     return SourcePoints(frame=frame[keep], uv=uv, X=backproject(K, uv, z), sigma=noise.depth_sigma(z))
+
+
+def _normal_space_order(ok: IntArray, fit: PlaneFit, fx: float, rng: np.random.Generator) -> IntArray:
+    """``ok`` reordered round-robin over bins of surface-normal direction."""
+    z_ok = np.maximum(fit.a[ok], 1e-6)
+    nrm = np.stack([-fit.slope[ok, 0] * fx / z_ok, -fit.slope[ok, 1] * fx / z_ok, np.ones(len(ok))], axis=1)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    az = np.floor((np.arctan2(nrm[:, 1], nrm[:, 0]) + np.pi) / (2 * np.pi) * 8).astype(np.int64) % 8
+    tilt = np.minimum((np.arccos(np.clip(nrm[:, 2], -1, 1)) / (np.pi / 2) * 4).astype(np.int64), 3)
+    bins = np.where(tilt == 0, 0, tilt * 8 + az)
+    order = rng.permutation(len(ok))
+    rank_in_bin = np.empty(len(ok), dtype=np.int64)
+    for b in np.unique(bins):
+        members = order[bins[order] == b]
+        rank_in_bin[members] = np.arange(len(members))
+    out: IntArray = ok[np.lexsort((rng.random(len(ok)), rank_in_bin))]
+    return out
 
 
 @dataclass(frozen=True)
@@ -126,6 +166,7 @@ class PairPoints:
     grad: FloatArray  # (M, 2)
     inv_sigma: FloatArray  # (M,)
     raw_m: FloatArray  # (M,) depth residual at association (metres)
+    index: IntArray  # (M,) which of the source's points (rows of its SourcePoints)
 
 
 @dataclass(frozen=True)
@@ -186,6 +227,7 @@ def associate_pair(
         grad=fit.slope[ok],
         inv_sigma=1.0 / sigma[ok],
         raw_m=raw[ok],
+        index=sel,
     )
     return PairCheck(candidates=n_cand, inliers=n_in, points=pts, scale=scale)
 

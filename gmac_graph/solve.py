@@ -1,16 +1,21 @@
-"""The batch solve: sample, associate, solve, repeat; coarse-to-fine when the start is rough.
+"""The batch solve: the measurement model of :mod:`gmac_graph.association` iterated to convergence.
 
-Association (which points and matches take part, and their gates) is decided at the current
-estimate *outside* LM, as ICP does: a mask inside the cost rewards the optimizer for pushing
-points out of it and stalls LM (design.md). Each outer iteration builds a fresh factor graph at
-the current estimate, runs LM with that set fixed, and re-associates.
+Each outer iteration associates at the current estimate (which points count, frozen as local depth
+planes and linearized band-passed images), builds the factor graph on those rows, runs LM with
+them fixed, and re-associates, as ICP does. The schedule narrows the depth gate and moves from no
+photometric term to a coarse then a fine band. The stream engine uses the same association and
+the same factors on one batch at a time (:mod:`gmac_graph.engine`).
+
+After the solve, each camera's status comes from the information the data alone gives it (priors
+left out): ``unconstrained`` without data rows linking it to the reference, ``weak`` when its
+least-constrained direction has a 1-sigma above the bounds, else ``ok``. A solve that did not move
+while the data disagrees with its start is reported as a failure, never as a result.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -18,105 +23,31 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.depth import DepthLevel, DepthStack
+from gmac_graph.association import Association, Measured, associate, prepare, row_factors, rows_of
 from gmac_graph.factors.common import robust_unit
 from gmac_graph.factors.cycle import CycleMeasurement, cycle_factor, cycle_residual
 from gmac_graph.factors.keypoints import KeypointMeasurement, keypoint_factor, keypoint_residual
 from gmac_graph.factors.prior import gauge_prior_factor, pose_prior_factor
-from gmac_graph.factors.reprojection import (
-    DepthPairMeasurement,
-    DepthTargetMeasurement,
-    depth_residual,
-    depth_target_factor,
-)
-from gmac_graph.features import Features, detect, match, pnp_inliers
+from gmac_graph.features import KeypointPair, match_keypoints
 from gmac_graph.geometry import (
-    backproject,
+    invert,
     matrix_from_pose,
     pose_from_matrix,
+    project,
     rotation_error_deg,
     translation_error_mm,
 )
 from gmac_graph.options import KEYPOINT_ALIGN, SolveOptions, Stage
-from gmac_graph.sampling import interior_pixels, sample_pixels, select_triplets
-from gmac_graph.scene import Scene
+from gmac_graph.planes import clean_surface, fit_planes
+from gmac_graph.rig import (  # noqa: F401  (RigBatch and friends are re-exported for callers)
+    RigBatch,
+    batch_from_scene,
+    pose_key,
+    rig_batch,
+    sigmas_from_cov,
+)
 
 FloatArray = NDArray[np.float64]
-IntArray = NDArray[np.int64]
-
-
-def pose_key(index: int) -> int:
-    return int(gtsam.symbol("x", index))
-
-
-@dataclass
-class RigBatch:
-    """A batch of synchronized frames: per camera its intrinsics, depth stack (None without
-    depth) and BGR images per frame (None without images)."""
-
-    camera_ids: list[str]
-    K: list[FloatArray]
-    reference: int
-    depths: list[DepthStack | None]
-    images: list[list[NDArray[np.uint8]] | None]
-    n_frames: int
-
-
-def batch_from_scene(scene: Scene, options: SolveOptions, frames: list[int] | None = None) -> RigBatch:
-    """Stack a scene's frames (all, or the listed ones) per camera."""
-    idx = list(range(len(scene.frames))) if frames is None else frames
-    depths: list[DepthStack | None] = []
-    images: list[list[NDArray[np.uint8]] | None] = []
-    for cam in scene.cameras:
-        maps = [scene.frames[f].depths[cam.id] for f in idx if cam.id in scene.frames[f].depths]
-        if len(maps) == len(idx):
-            depths.append(DepthStack(raw=np.stack(maps), grad_sigma_px=options.grad_sigma_px))
-        else:
-            depths.append(None)
-        imgs = [scene.frames[f].images[cam.id] for f in idx if cam.id in scene.frames[f].images]
-        images.append(imgs if len(imgs) == len(idx) else None)
-    return RigBatch(
-        camera_ids=scene.camera_ids,
-        K=[c.K for c in scene.cameras],
-        reference=scene.camera_ids.index(scene.reference),
-        depths=depths,
-        images=images,
-        n_frames=len(idx),
-    )
-
-
-def rig_batch(
-    camera_ids: list[str],
-    K: list[FloatArray],
-    reference: int,
-    depths: list[FloatArray | None],
-    images: list[NDArray[np.uint8] | None] | None = None,
-) -> RigBatch:
-    """One synchronized capture as a batch: per camera a (H, W) depth map in metres (0 invalid;
-    None without depth) and optionally a BGR image."""
-    imgs = images if images is not None else [None] * len(camera_ids)
-    return RigBatch(
-        camera_ids=list(camera_ids),
-        K=list(K),
-        reference=reference,
-        depths=[None if d is None else DepthStack(raw=np.asarray(d, dtype=np.float64)[None]) for d in depths],
-        images=[None if im is None else [im] for im in imgs],
-        n_frames=1,
-    )
-
-
-@dataclass
-class CameraSamples:
-    frame: IntArray  # (N,)
-    uv: FloatArray  # (N, 2)
-    X: FloatArray  # (N, 3)
-    sigma: FloatArray  # (N,) depth noise of the sample
-
-
-@dataclass
-class KeypointPair:
-    X_i: FloatArray
-    uv_j: FloatArray
 
 
 @dataclass
@@ -126,368 +57,160 @@ class SolveResult:
     stats: dict[str, Any] = field(default_factory=dict)
 
 
-def draw_samples(batch: RigBatch, options: SolveOptions) -> list[CameraSamples | None]:
-    rng = np.random.default_rng(options.seed)
-    out: list[CameraSamples | None] = []
-    for c, stack in enumerate(batch.depths):
-        if stack is None:
-            out.append(None)
-            continue
-        frames, uvs, ranks = [], [], []
-        for f in range(stack.raw.shape[0]):
-            px = sample_pixels(
-                stack.raw[f],
-                options.sample_pool_per_frame,
-                rng,
-                options.structure_weight,
-                jump_rel=stack.jump_rel,
-                jump_abs=stack.jump_abs,
-                cells=stack.cells[f],
-            )
-            frames.append(np.full(len(px), f, dtype=np.int64))
-            uvs.append(px)
-            ranks.append(np.arange(len(px)))
-        # interleave the frames by draw rank, so that a prefix of the pool spans every frame
-        order = np.argsort(np.concatenate(ranks), kind="stable")
-        frame = np.concatenate(frames)[order]
-        px = np.concatenate(uvs)[order]
-        z = stack.level(options.lift_smooth_px).values[frame, px[:, 1], px[:, 0]]
-        uv = px.astype(np.float64)
-        out.append(
-            CameraSamples(
-                frame=frame, uv=uv, X=backproject(batch.K[c], uv, z), sigma=options.noise.depth_sigma(z)
-            )
-        )
-    return out
-
-
-ImageMatches = dict[tuple[int, int, int], tuple[Features, Features, NDArray[np.int64]]]
-
-
-def match_images(
-    batch: RigBatch, options: SolveOptions, pairs: list[tuple[int, int]] | None = None
-) -> ImageMatches:
-    """ORB features of every image and their matches, once per unordered camera pair (``pairs``,
-    default all) and frame: ``{(a, b, frame): (features a, features b, index pairs)}``. Images
-    only (OpenCV releases the GIL here), so it can run beside the depth work."""
-    n = len(batch.camera_ids)
-    feats: list[list[Features] | None] = []
-    for imgs in batch.images:
-        feats.append([detect(im, options.max_keypoints) for im in imgs] if imgs is not None else None)
-    todo = pairs if pairs is not None else [(i, j) for i in range(n) for j in range(i + 1, n)]
-    out: ImageMatches = {}
-    for a, b in todo:
-        fa, fb = feats[a], feats[b]
-        if fa is None or fb is None:
-            continue
-        for f in range(batch.n_frames):
-            idx = match(fa[f], fb[f])
-            if len(idx) >= 6:
-                out[(a, b, f)] = (fa[f], fb[f], idx)
-    return out
-
-
-def match_keypoints(
-    batch: RigBatch, options: SolveOptions, matches: ImageMatches | None = None
-) -> dict[tuple[int, int], KeypointPair]:
-    """Per ordered pair (i, j): keypoints of i lifted with i's depth and their matches in j, over
-    all frames, kept only when PnP-RANSAC agrees (at least ``min_keypoint_matches``). Images are
-    matched once per unordered pair and frame (:func:`match_images`); both directions reuse it."""
-    if matches is None:
-        matches = match_images(batch, options)
-    interior = [
-        None
-        if st is None
-        else [
-            interior_pixels(st.raw[f], st.jump_rel, st.jump_abs, margin=4, cells=st.cells[f])
-            for f in range(st.raw.shape[0])
-        ]
-        for st in batch.depths
-    ]
-    lifted: dict[tuple[int, int], tuple[list[FloatArray], list[FloatArray]]] = {}
-    for (a, b, f), (feat_a, feat_b, idx) in matches.items():
-        feat = {a: feat_a, b: feat_b}
-        col = {a: 0, b: 1}
-        # lift each side with its own depth where it has a clean surface there
-        lifted_f: dict[int, tuple[NDArray[np.bool_], FloatArray]] = {}
-        for cam in (a, b):
-            stack, interior_c = batch.depths[cam], interior[cam]
-            if stack is None or interior_c is None:
-                continue
-            uv_c = feat[cam].uv[idx[:, col[cam]]]
-            smp = stack.sample(np.full(len(uv_c), f, dtype=np.int64), uv_c, options.lift_smooth_px)
-            # a corner on a silhouette has no single depth: only keypoints on smooth surfaces
-            c = np.clip(np.round(uv_c).astype(np.int64), 0, [stack.shape[1] - 1, stack.shape[0] - 1])
-            good = smp.valid & interior_c[f][c[:, 1], c[:, 0]]
-            lifted_f[cam] = (good, backproject(batch.K[cam], uv_c, smp.value))
-        if not lifted_f:
-            continue
-        # one geometric check per image pair (PnP-RANSAC from whichever side has depth),
-        # shared by both directions
-        src = a if a in lifted_f else b
-        dst = b if src == a else a
-        good_src, X_src = lifted_f[src]
-        uv_dst = feat[dst].uv[idx[:, col[dst]]]
-        inl = np.zeros(len(idx), dtype=bool)
-        inl[good_src] = pnp_inliers(X_src[good_src], uv_dst[good_src], batch.K[dst])
-        for i, j in ((a, b), (b, a)):
-            if i not in lifted_f:
-                continue
-            good_i, X_i = lifted_f[i]
-            keep = inl & good_i
-            Xs, uvs = lifted.setdefault((i, j), ([], []))
-            Xs.append(X_i[keep])
-            uvs.append(feat[j].uv[idx[keep, col[j]]])
-    out: dict[tuple[int, int], KeypointPair] = {}
-    for key, (Xs, uvs) in lifted.items():
-        if sum(len(x) for x in Xs) >= options.min_keypoint_matches:
-            out[key] = KeypointPair(X_i=np.concatenate(Xs), uv_j=np.concatenate(uvs))
-    return out
-
-
-@dataclass
-class PairAssociation:
-    """Which sampled points take part in each ordered pair (i, j) at one estimate."""
-
-    pairs: dict[tuple[int, int], DepthPairMeasurement]  # the gated points and their 1/sigma
-    overlap: dict[tuple[int, int], float]  # share of i's samples that j sees consistently
-    residuals_m: list[FloatArray]  # the kept points' depth residuals (metres), per pair
-    scales: dict[tuple[int, int], float]  # robust residual spread per pair, in sensor sigmas
-
-
 def _parts(T: FloatArray) -> tuple[FloatArray, FloatArray]:
     return T[:3, :3], T[:3, 3]
 
 
 class _Problem:
-    """Everything bound to one batch: samples, matches, the depth levels, and the graph builder."""
+    """Everything bound to one batch: sampled points, band-passed images, keypoint matches."""
 
     def __init__(
         self,
         batch: RigBatch,
         options: SolveOptions,
         T_prior: list[FloatArray],
-        prior_scale: list[float] | None = None,
+        prior_scale: list[float] | None,
     ) -> None:
         self.batch = batch
         self.opt = options
         self.n = len(batch.camera_ids)
         self.T_prior = T_prior
         self.prior_scale = prior_scale or [1.0] * self.n
-        self.edge_margin_px = options.stages[-1].edge_margin_px
-        # ORB detection and matching (images only) run beside the depth sampling
-        with ThreadPoolExecutor(max_workers=1) as pool:
-            image_matches = pool.submit(match_images, batch, options) if options.use_keypoints else None
-            self.samples = (
-                draw_samples(batch, options)
-                if (options.use_reprojection or options.use_cycle)
-                else [None] * self.n
-            )
-            matches = image_matches.result() if image_matches is not None else None
-        self.focal = float(np.mean([K[0, 0] for K in batch.K]))
-        zs = [np.median(s.X[:, 2]) for s in self.samples if s is not None and len(s.X)]
-        self.depth_median = float(np.median(zs)) if zs else 2.0
+        assoc_opt = options.association
+        if not options.use_photo and assoc_opt.photo:
+            from dataclasses import replace
+
+            assoc_opt = replace(assoc_opt, photo=False)
+        self.assoc_opt = assoc_opt
+        self.measured: Measured = prepare(
+            batch, assoc_opt, options.noise, np.random.default_rng(options.seed)
+        )
         self.keypoints: dict[tuple[int, int], KeypointPair] = {}
         if options.use_keypoints:
-            # every pair is tried: a rough prior can hide an overlap, and PnP-RANSAC rejects the
-            # pairs that share nothing
-            self.keypoints = match_keypoints(batch, options, matches)
-
-    def level(self, c: int, stage: Stage) -> DepthLevel | None:
-        stack = self.batch.depths[c]
-        return None if stack is None else stack.level(stage.smooth_px)
-
-    def depth_pairs(self, T: list[FloatArray], stage: Stage) -> PairAssociation:
-        """Associate every ordered pair at estimate ``T``."""
-        meas: dict[tuple[int, int], DepthPairMeasurement] = {}
-        overlap: dict[tuple[int, int], float] = {}
-        kept: list[FloatArray] = []
-        scales: dict[tuple[int, int], float] = {}
-        noise = self.opt.noise
-        for i in range(self.n):
-            s_all = self.samples[i]
-            if s_all is None or len(s_all.X) == 0:
-                continue
-            st = stage.point_stride
-            s = (
-                s_all
-                if st <= 1
-                else CameraSamples(
-                    frame=s_all.frame[::st], uv=s_all.uv[::st], X=s_all.X[::st], sigma=s_all.sigma[::st]
-                )
+            self.keypoints = match_keypoints(
+                batch, options.max_keypoints, options.min_keypoint_matches, options.noise
             )
-            for j in range(self.n):
-                lvl = self.level(j, stage)
-                if i == j or lvl is None:
-                    continue
-                probe = DepthPairMeasurement(
-                    X_i=s.X, frame=s.frame, inv_sigma=np.ones(len(s.X)), K_j=self.batch.K[j], depth_j=lvl
-                )
-                res = depth_residual(*_parts(T[i]), *_parts(T[j]), probe, False)
-                z_j = s.X[:, 2] + res.raw_m  # approx. predicted depth in j (only for the noise model)
-                sigma = np.sqrt(s.sigma**2 + noise.depth_sigma(np.abs(z_j)) ** 2)
-                sigma = np.maximum(sigma, stage.sigma_floor_m)
-                r_w = np.abs(res.raw_m) / sigma
-                cand = res.valid & (np.abs(res.raw_m) < stage.gate_m)
-                if self.edge_margin_px > 0:
-                    stack_j = self.batch.depths[j]
-                    assert stack_j is not None
-                    cand &= stack_j.distance_to_edge(s.frame, res.uv_j) > self.edge_margin_px
-                if cand.sum() < 10:
-                    overlap[(i, j)] = float(cand.sum()) / len(s.X)
-                    continue
-                # adaptive scale (in sensor sigmas): wide while the pose is off, ~1 once it fits,
-                # so the gate and the kernel follow the residuals instead of a fixed threshold
-                scale = max(1.0, 1.4826 * float(np.median(r_w[cand])))
-                ok = cand & (r_w < max(stage.gate_sigmas, 3.0 * scale))
-                n_ok = int(ok.sum())
-                # every pair takes the same number of points from the front of the pool: a pair
-                # with little overlap digs deeper into it instead of getting fewer points
-                cap = self.opt.points_per_frame * self.batch.n_frames // max(st, 1)
-                ok[np.flatnonzero(ok)[cap:]] = False
-                overlap[(i, j)] = float(n_ok) / len(s.X)
-                if overlap[(i, j)] < self.opt.min_overlap or ok.sum() < 10:
-                    continue
-                meas[(i, j)] = DepthPairMeasurement(
-                    X_i=s.X[ok],
-                    frame=s.frame[ok],
-                    inv_sigma=1.0 / sigma[ok],
-                    K_j=self.batch.K[j],
-                    depth_j=lvl,
-                )
-                scales[(i, j)] = scale
-                kept.append(res.raw_m[ok])
-        return PairAssociation(pairs=meas, overlap=overlap, residuals_m=kept, scales=scales)
 
-    def cycles(
-        self,
-        T: list[FloatArray],
-        stage: Stage,
-        overlap: dict[tuple[int, int], float],
-        rng: np.random.Generator,
-    ) -> dict[tuple[int, int, int], CycleMeasurement]:
-        out: dict[tuple[int, int, int], CycleMeasurement] = {}
-        triplets = select_triplets(
-            overlap, self.n, max(self.opt.min_overlap, 0.05), self.opt.max_triplets_per_camera
-        )
-        gate_px = stage.cycle_gate_px
-        for i, j, k in triplets:
-            s = self.samples[i]
-            lj, lk = self.level(j, stage), self.level(k, stage)
-            if s is None or lj is None or lk is None:
-                continue
-            probe = CycleMeasurement(
-                uv_i=s.uv,
-                X_i=s.X,
-                frame=s.frame,
-                K_i=self.batch.K[i],
-                K_j=self.batch.K[j],
-                K_k=self.batch.K[k],
-                depth_j=lj,
-                depth_k=lk,
-                weight=1.0,
-            )
-            res = cycle_residual((_parts(T[i]), _parts(T[j]), _parts(T[k])), probe, False)
-            err = np.linalg.norm(res.raw_px, axis=1)
-            cand = res.valid & (err < gate_px)
-            # like the pair points, the chain must stay clear of j's and k's depth edges, where a
-            # small pose error switches it to another surface
-            sj, sk = self.batch.depths[j], self.batch.depths[k]
-            if self.edge_margin_px > 0 and sj is not None and sk is not None:
-                cand &= sj.distance_to_edge(s.frame, res.uv_j) > self.edge_margin_px
-                cand &= sk.distance_to_edge(s.frame, res.uv_k) > self.edge_margin_px
-            if cand.sum() < 10:
-                continue
-            # the cycle's pixel noise grows with depth noise and baseline: whiten by the larger of
-            # the nominal sigma and the robust spread seen at the current estimate
-            sigma_px = max(self.opt.noise.cycle_sigma_px, 1.4826 * float(np.median(err[cand])) / 1.1774)
-            ok = np.flatnonzero(cand & (err < 3.0 * sigma_px * 1.1774 + 1.0))
-            if len(ok) < 10:
-                continue
-            if len(ok) > self.opt.cycle_points_per_triplet:
-                ok = np.sort(rng.choice(ok, self.opt.cycle_points_per_triplet, replace=False))
-            out[(i, j, k)] = CycleMeasurement(
-                uv_i=s.uv[ok],
-                X_i=s.X[ok],
-                frame=s.frame[ok],
-                K_i=self.batch.K[i],
-                K_j=self.batch.K[j],
-                K_k=self.batch.K[k],
-                depth_j=lj,
-                depth_k=lk,
-                weight=np.sqrt(self.opt.noise.lambda_cycle) / sigma_px,
-            )
-        return out
+    def associate(self, T: list[FloatArray], stage: Stage) -> Association:
+        photo = stage.photo if self.assoc_opt.photo else "off"
+        return associate(self.batch, self.measured, T, self.assoc_opt, self.opt.noise, stage.gate_m, photo)
 
-    def keypoint_pairs(self, T: list[FloatArray], stage: Stage) -> dict[tuple[int, int], KeypointMeasurement]:
+    def keypoint_rows(
+        self, T: list[FloatArray], gate_px: float
+    ) -> dict[tuple[int, int], KeypointMeasurement]:
         out: dict[tuple[int, int], KeypointMeasurement] = {}
+        half = self.opt.min_keypoint_matches // 2
         for (i, j), kp in self.keypoints.items():
             probe = KeypointMeasurement(X_i=kp.X_i, uv_j=kp.uv_j, K_j=self.batch.K[j], inv_sigma_px=1.0)
-            res = keypoint_residual(*_parts(T[i]), *_parts(T[j]), probe, False)
-            err = np.linalg.norm(res.raw_px, axis=1)
-            cand = err < stage.keypoint_gate_px
-            if cand.sum() < self.opt.min_keypoint_matches // 2:
+            err = np.linalg.norm(keypoint_residual(*_parts(T[i]), *_parts(T[j]), probe, False).raw_px, axis=1)
+            cand = err < gate_px
+            if cand.sum() < half:
                 continue
-            # robust per-axis spread of the matches at this estimate (1.1774: median of a 2-D
-            # Gaussian's radius in sigmas)
+            # robust per-axis spread at this estimate (1.1774: median of a 2-D Gaussian's radius)
             sigma_px = max(self.opt.noise.keypoint_sigma_px, float(np.median(err[cand])) / 1.1774)
             ok = cand & (err < 3.0 * sigma_px * 1.1774 + 1.0)
-            if ok.sum() < self.opt.min_keypoint_matches // 2:
-                continue
-            out[(i, j)] = KeypointMeasurement(
-                X_i=kp.X_i[ok], uv_j=kp.uv_j[ok], K_j=self.batch.K[j], inv_sigma_px=1.0 / sigma_px
-            )
+            if ok.sum() >= half:
+                out[(i, j)] = KeypointMeasurement(
+                    X_i=kp.X_i[ok], uv_j=kp.uv_j[ok], K_j=self.batch.K[j], inv_sigma_px=1.0 / sigma_px
+                )
         return out
 
-    def graph(
-        self, T: list[FloatArray], stage: Stage, rng: np.random.Generator
+    def cycles(
+        self, T: list[FloatArray], assoc: Association, gate_px: float = 4.0
+    ) -> dict[tuple[int, int, int], CycleMeasurement]:
+        """Triplets (i, j, k) of associated pairs (i, j), (j, k), (k, i), at most
+        ``max_triplets_per_camera`` per first camera; rows whose loop closes within ``gate_px``."""
+        out: dict[tuple[int, int, int], CycleMeasurement] = {}
+        have = {p for p, c in assoc.depth.items() if c.points is not None}
+        per_cam: dict[int, int] = {}
+        for i, j in sorted(have):
+            for k in range(self.n):
+                if k in (i, j) or (j, k) not in have or (k, i) not in have:
+                    continue
+                if per_cam.get(i, 0) >= self.opt.max_triplets_per_camera:
+                    break
+                m = self._cycle(T, assoc, i, j, k, gate_px)
+                if m is not None:
+                    out[(i, j, k)] = m
+                    per_cam[i] = per_cam.get(i, 0) + 1
+        return out
+
+    def _cycle(
+        self, T: list[FloatArray], assoc: Association, i: int, j: int, k: int, gate_px: float
+    ) -> CycleMeasurement | None:
+        pts = assoc.depth[(i, j)].points
+        src = self.measured.sources[i]
+        stack_k = self.batch.depths[k]
+        if pts is None or src is None or stack_k is None:
+            return None
+        sel = np.arange(min(len(pts.X), self.opt.cycle_points_per_triplet))
+        K_j, K_k, K_i = self.batch.K[j], self.batch.K[k], self.batch.K[i]
+        ray_j = np.concatenate([pts.uv0[sel], np.ones((len(sel), 1))], axis=1) @ np.linalg.inv(K_j).T
+        Xh_j = ray_j * pts.z0[sel, None]
+        T_k_j = invert(T[k]) @ T[j]
+        p_k = Xh_j @ T_k_j[:3, :3].T + T_k_j[:3, 3]
+        front = p_k[:, 2] > 0.05
+        u_k = project(K_k, np.where(front[:, None], p_k, 1.0))
+        centre = np.round(u_k).astype(np.int64)
+        frame = src.frame[pts.index[sel]]
+        fit = fit_planes(stack_k.raw, frame, centre, self.assoc_opt.radius_px)
+        ok = front & clean_surface(fit, float(K_k[0, 0]), self.opt.noise)
+        z_k = fit.a + np.einsum("nk,nk->n", fit.slope, u_k - centre)
+        Xh_k = np.concatenate([u_k, np.ones((len(sel), 1))], axis=1) @ np.linalg.inv(K_k).T * z_k[:, None]
+        T_i_k = invert(T[i]) @ T[k]
+        p_i = Xh_k @ T_i_k[:3, :3].T + T_i_k[:3, 3]
+        u_i = project(K_i, np.where(p_i[:, 2:] > 0.05, p_i, 1.0))
+        uv_i = src.uv[pts.index[sel]]
+        ok &= (p_i[:, 2] > 0.05) & (np.linalg.norm(u_i - uv_i, axis=1) < gate_px)
+        if ok.sum() < 10:
+            return None
+        err = np.linalg.norm(u_i - uv_i, axis=1)[ok]
+        sigma_px = max(self.opt.noise.cycle_sigma_px, 1.4826 * float(np.median(err)) / 1.1774)
+        s = sel[ok]
+        return CycleMeasurement(
+            uv_i=uv_i[ok],
+            X_i=pts.X[s],
+            K_i=K_i,
+            K_j=K_j,
+            K_k=K_k,
+            plane_j=(pts.uv0[s], pts.z0[s], pts.grad[s]),
+            plane_k=(u_k[ok], z_k[ok], fit.slope[ok]),
+            weight=float(np.sqrt(self.opt.noise.lambda_cycle) / sigma_px),
+        )
+
+    def data_graph(
+        self, T: list[FloatArray], stage: Stage, assoc: Association, with_cycle: bool
     ) -> tuple[gtsam.NonlinearFactorGraph, dict[str, Any]]:
+        """The data factors (no priors) on the association ``assoc`` at ``T``."""
         g = gtsam.NonlinearFactorGraph()
         noise = self.opt.noise
-        info: dict[str, Any] = {"depth": 0, "cycle": 0, "keypoint": 0, "points": 0}
-        g.add(gauge_prior_factor(pose_key(self.batch.reference), noise))
-        for c in range(self.n):
-            if c != self.batch.reference:
-                g.add(
-                    pose_prior_factor(
-                        pose_key(c), pose_from_matrix(self.T_prior[c]), noise, self.prior_scale[c]
-                    )
-                )
-        constrained = np.zeros(self.n, dtype=bool)
-        assoc = self.depth_pairs(T, stage) if stage.use_depth else PairAssociation({}, {}, [], {})
-        pairs, overlap = assoc.pairs, assoc.overlap
-        info["overlap"] = overlap
-        depth_scale = float(np.median(list(assoc.scales.values()))) if assoc.scales else 1.0
-        if self.opt.use_reprojection:
-            # one factor per target camera carries all its pairs (same residuals, fewer lookups);
-            # each pair keeps its own adaptive kernel width via a per-point residual scaling
-            for j in range(self.n):
-                src = [i for i in range(self.n) if (i, j) in pairs]
-                if not src:
-                    continue
-                for i in src:
-                    info["depth"] += 1
-                    info["points"] += len(pairs[(i, j)].X_i)
-                    constrained[[i, j]] = True
-                tm = DepthTargetMeasurement.concat([pairs[(i, j)] for i in src])
-                # the kernel widens with the residual spread while the pose is off (one scale for
-                # all pairs: a per-pair one would trust most the pairs that agree with the estimate)
-                g.add(
-                    depth_target_factor(
-                        pose_key(j),
-                        [pose_key(i) for i in src],
-                        tm,
-                        robust_unit(len(tm.X), stage.kernel, noise.huber_k * depth_scale),
-                    )
-                )
-        if self.opt.use_cycle and stage.use_depth and stage.use_cycle:
-            for (i, j, k), cm in self.cycles(T, stage, overlap, rng).items():
-                keys = (pose_key(i), pose_key(j), pose_key(k))
-                g.add(cycle_factor(keys, cm, robust_unit(2 * len(cm.X_i), stage.kernel, noise.huber_k)))
-                info["cycle"] += 1
-                constrained[[i, j, k]] = True
+        info: dict[str, Any] = {
+            "depth": 0,
+            "photo": 0,
+            "cycle": 0,
+            "keypoint": 0,
+            "points": 0,
+            "photo_points": 0,
+        }
+        links: set[tuple[int, int]] = set()
+        if self.opt.use_reprojection and stage.use_depth:
+            rows = rows_of(assoc, "depth")
+            scales = [c.scale for c in assoc.depth.values() if c.points is not None]
+            k = noise.huber_k * (float(np.median(scales)) if scales else 1.0)
+            g.push_back(row_factors(rows, pose_key, self.batch.K, stage.kernel, k))
+            info["depth"] = len(np.unique(rows.target))
+            info["points"] = len(rows)
+            links |= {(int(a), int(b)) for a, b in zip(rows.source, rows.target, strict=True)}
+        if stage.use_depth and stage.photo != "off" and assoc.photo:
+            rows = rows_of(assoc, "photo")
+            g.push_back(
+                row_factors(rows, pose_key, self.batch.K, "huber", noise.huber_k, self.opt.photo_weight)
+            )
+            info["photo"] = len(np.unique(rows.target))
+            info["photo_points"] = len(rows)
+            links |= {(int(a), int(b)) for a, b in zip(rows.source, rows.target, strict=True)}
         if self.opt.use_keypoints:
-            for (i, j), km in self.keypoint_pairs(T, stage).items():
+            for (i, j), km in self.keypoint_rows(T, stage.keypoint_gate_px).items():
                 g.add(
                     keypoint_factor(
                         pose_key(i),
@@ -497,110 +220,237 @@ class _Problem:
                     )
                 )
                 info["keypoint"] += 1
-                constrained[[i, j]] = True
-        info["unconstrained"] = [
-            self.batch.camera_ids[c]
-            for c in range(self.n)
-            if not constrained[c] and c != self.batch.reference
-        ]
+                links.add((i, j))
+        if with_cycle and self.opt.use_cycle and stage.use_depth and stage.use_cycle:
+            for (i, j, k), cm in self.cycles(T, assoc).items():
+                keys = (pose_key(i), pose_key(j), pose_key(k))
+                g.add(cycle_factor(keys, cm, robust_unit(2 * len(cm.X_i), "huber", noise.huber_k)))
+                info["cycle"] += 1
+        info["links"] = sorted(links)
         return g, info
 
-    def term_medians(self, T: list[FloatArray]) -> dict[str, float | None]:
-        """Median |residual| of each term at ``T`` on raw depth with a loose gate (for stats)."""
-        loose = Stage(
-            smooth_px=0.0,
-            gate_m=0.10,
-            gate_sigmas=0.0,
-            kernel="huber",
-            keypoint_gate_px=50.0,
-            outer_iterations=1,
-        )
-        out: dict[str, float | None] = {"depth_m": None, "cycle_px": None, "keypoint_px": None}
-        if any(s is not None for s in self.samples):
-            assoc = self.depth_pairs(T, loose)
-            overlap = assoc.overlap
-            if assoc.residuals_m:
-                out["depth_m"] = float(np.median(np.abs(np.concatenate(assoc.residuals_m))))
-            cyc = self.cycles(T, loose, overlap, np.random.default_rng(0))
-            vals = [
-                np.linalg.norm(
-                    cycle_residual((_parts(T[i]), _parts(T[j]), _parts(T[k])), m, False).raw_px, axis=1
+    def prior_graph(self) -> gtsam.NonlinearFactorGraph:
+        g = gtsam.NonlinearFactorGraph()
+        noise = self.opt.noise
+        g.add(gauge_prior_factor(pose_key(self.batch.reference), noise))
+        for c in range(self.n):
+            if c != self.batch.reference:
+                g.add(
+                    pose_prior_factor(
+                        pose_key(c), pose_from_matrix(self.T_prior[c]), noise, self.prior_scale[c]
+                    )
                 )
-                for (i, j, k), m in cyc.items()
-            ]
-            if vals:
-                out["cycle_px"] = float(np.median(np.concatenate(vals)))
-        kvals = [
-            np.linalg.norm(keypoint_residual(*_parts(T[i]), *_parts(T[j]), m, False).raw_px, axis=1)
-            for (i, j), m in self.keypoint_pairs(T, loose).items()
-        ]
-        if kvals:
-            out["keypoint_px"] = float(np.median(np.concatenate(kvals)))
-        return out
+        return g
 
 
-def wide_stage(options: SolveOptions) -> Stage:
-    """A probe at the fine stage's smoothing (its depth level is needed anyway) with a 0.5 m gate."""
-    return Stage(
-        smooth_px=options.stages[-1].smooth_px,
-        gate_m=0.5,
-        gate_sigmas=0.0,
-        kernel="huber",
-        keypoint_gate_px=0,
-        outer_iterations=1,
-    )
+def _values_of(T: list[FloatArray]) -> gtsam.Values:
+    values = gtsam.Values()
+    for c, T_ref_cam in enumerate(T):
+        values.insert(pose_key(c), pose_from_matrix(T_ref_cam))
+    return values
+
+
+def _lm(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, options: SolveOptions, iterations: int = 0
+) -> Any:
+    p = gtsam.LevenbergMarquardtParams()
+    p.setMaxIterations(iterations or options.lm_max_iterations)
+    p.setDiagonalDamping(True)
+    p.setlambdaUpperBound(1e12)
+    # each inner solve is on a fixed association: once LM stops gaining, re-associating does more
+    p.setRelativeErrorTol(options.lm_relative_tol)
+    p.setAbsoluteErrorTol(1e-9)
+    return gtsam.LevenbergMarquardtOptimizer(graph, values, p)
 
 
 def choose_stages(
     problem: _Problem, T: list[FloatArray], options: SolveOptions
 ) -> tuple[list[Stage], float | None]:
-    """``auto``: coarse to fine from the second level; when the initial median depth disagreement
-    (measured with a wide 0.5 m gate) says the start is rough, every level, preceded by a
-    keypoint-only pre-alignment."""
-    levels = options.stages
+    """``auto``: from a good start the last two levels; from a rough one (median depth residual at a
+    wide gate above ``rough_median_m``) every level, after a keypoint pre-alignment when every
+    camera has matches."""
+    levels = list(options.stages)
     if options.schedule == "fine":
         return [levels[-1]], None
     if options.schedule == "coarse":
-        return list(levels), None
-    kept = problem.depth_pairs(T, wide_stage(options)).residuals_m
-    if not kept:
-        return list(levels), None
-    med = float(np.median(np.abs(np.concatenate(kept))))
-    # coarse to fine always (a smoothed stage finds the basin along directions the fine one
-    # barely sees); from a rough start the matched keypoints pre-align first and the coarsest
-    # level runs too
+        return levels, None
+    wide = Stage(gate_m=0.5, kernel="huber", photo="off", outer_iterations=1)
+    rows = rows_of(problem.associate(T, wide), "depth")
+    if len(rows) == 0:
+        return levels, None
+    med = float(np.median(np.abs(_depth_raw(rows, T))))
+    # matched keypoints, whose association does not depend on the pose, go first: depth alone lets
+    # a camera with little overlap slide along the planes it shares before texture can hold it
+    enough = options.use_keypoints and len(problem.keypoints) >= problem.n - 1
+    align = [KEYPOINT_ALIGN] if enough else []
     if med <= options.rough_median_m:
-        return list(levels[1:]), med
-    enough_matches = options.use_keypoints and len(problem.keypoints) >= problem.n - 1
-    return ([KEYPOINT_ALIGN] if enough_matches else []) + list(levels), med
+        return align + levels[1:], med
+    return align + levels, med
 
 
-def _step_pixels(T_a: FloatArray, T_b: FloatArray, focal: float, depth: float) -> float:
-    """How far (px) a change of a camera's pose moves the image of a point ``depth`` away."""
-    return focal * (
-        np.radians(rotation_error_deg(T_a, T_b)) + translation_error_mm(T_a, T_b) / 1000.0 / depth
-    )
+def _depth_raw(rows: Any, T: list[FloatArray]) -> FloatArray:
+    """Depth residuals (metres) of plane rows at ``T`` (unwhitened)."""
+    out = np.zeros(len(rows))
+    for n_src in np.unique(rows.source):
+        for n_tgt in np.unique(rows.target[rows.source == n_src]):
+            sel = (rows.source == n_src) & (rows.target == n_tgt)
+            T_j_i = invert(T[int(n_tgt)]) @ T[int(n_src)]
+            p = np.asarray(rows.X[sel], dtype=np.float64) @ T_j_i[:3, :3].T + T_j_i[:3, 3]
+            out[sel] = p[:, 2] - np.asarray(rows.level[sel])
+    return out
 
 
-def _lm_params(options: SolveOptions) -> gtsam.LevenbergMarquardtParams:
-    p = gtsam.LevenbergMarquardtParams()
-    p.setMaxIterations(options.lm_max_iterations)
-    p.setDiagonalDamping(True)
-    p.setlambdaUpperBound(1e12)
-    # each inner solve is on a fixed association: once LM stops gaining 0.1%, re-associating
-    # does more good than more iterations
-    p.setRelativeErrorTol(options.lm_relative_tol)
-    p.setAbsoluteErrorTol(1e-9)
-    return p
+def term_medians(problem: _Problem, T: list[FloatArray], assoc: Association) -> dict[str, float | None]:
+    """Median |residual| of each term at ``T`` on the association ``assoc`` (for stats)."""
+    out: dict[str, float | None] = {"depth_m": None, "photo": None, "cycle_px": None, "keypoint_px": None}
+    rows = rows_of(assoc, "depth")
+    if len(rows):
+        out["depth_m"] = float(np.median(np.abs(_depth_raw(rows, T))))
+    if assoc.photo:
+        out["photo"] = float(np.median(np.abs(np.concatenate([p.d0 for p in assoc.photo.values()]))))
+    cyc = problem.cycles(T, assoc, gate_px=20.0)
+    vals = [
+        np.linalg.norm(cycle_residual((_parts(T[i]), _parts(T[j]), _parts(T[k])), m, False).raw_px, axis=1)
+        for (i, j, k), m in cyc.items()
+    ]
+    if vals:
+        out["cycle_px"] = float(np.median(np.concatenate(vals)))
+    kvals = [
+        np.linalg.norm(keypoint_residual(*_parts(T[i]), *_parts(T[j]), m, False).raw_px, axis=1)
+        for (i, j), m in problem.keypoint_rows(T, 50.0).items()
+    ]
+    if kvals:
+        out["keypoint_px"] = float(np.median(np.concatenate(kvals)))
+    return out
 
 
-def _optimizer(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, options: SolveOptions) -> Any:
-    if options.optimizer == "gn":
-        p = gtsam.GaussNewtonParams()
-        p.setMaxIterations(options.lm_max_iterations)
-        p.setRelativeErrorTol(1e-4)
-        return gtsam.GaussNewtonOptimizer(graph, values, p)
-    return gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params(options))
+def data_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int) -> FloatArray:
+    """The (6n, 6n) information of the data factors at ``values`` (cameras in index order; a
+    camera no factor touches has zero rows)."""
+    H = np.zeros((6 * n, 6 * n))
+    if graph.size() == 0:
+        return H
+    lin = graph.linearize(values)
+    present = sorted({int(k) for f in range(graph.size()) for k in graph.at(f).keys()})  # noqa: SIM118
+    ordering = gtsam.Ordering()
+    for key in present:
+        ordering.push_back(key)
+    Hp, _eta = lin.hessian(ordering)
+    index = {pose_key(c): c for c in range(n)}
+    cams = [index[k] for k in present]
+    for a, ca in enumerate(cams):
+        for b, cb in enumerate(cams):
+            H[6 * ca : 6 * ca + 6, 6 * cb : 6 * cb + 6] = Hp[6 * a : 6 * a + 6, 6 * b : 6 * b + 6]
+    return H
+
+
+def _reachable(links: list[tuple[int, int]], reference: int, n: int) -> set[int]:
+    adj: dict[int, set[int]] = {c: set() for c in range(n)}
+    for a, b in links:
+        adj[a].add(b)
+        adj[b].add(a)
+    seen = {reference}
+    todo = [reference]
+    while todo:
+        c = todo.pop()
+        for d in adj[c] - seen:
+            seen.add(d)
+            todo.append(d)
+    return seen
+
+
+def camera_status(
+    H: FloatArray,
+    T: list[FloatArray],
+    links: list[tuple[int, int]],
+    reference: int,
+    ids: list[str],
+    options: SolveOptions,
+    points: dict[int, int],
+) -> dict[str, dict[str, Any]]:
+    """Per camera what the data alone says (see the module docstring): its status, its weakest
+    rotation axis and translation direction in the rig frame with their 1-sigma and information
+    eigenvalue, the points and the cameras that constrain it."""
+    n = len(ids)
+    reach = _reachable(links, reference, n)
+    free = [c for c in range(n) if c != reference and c in reach]
+    cov = np.full((6 * n, 6 * n), np.nan)
+    if free:
+        idx = np.concatenate([np.arange(6 * c, 6 * c + 6) for c in free])
+        Hf = H[np.ix_(idx, idx)]
+        scale = max(float(np.max(np.abs(np.diag(Hf)))), 1e-300)
+        try:
+            Cf = np.linalg.inv(Hf + 1e-12 * scale * np.eye(len(idx)))
+            cov[np.ix_(idx, idx)] = Cf
+        except np.linalg.LinAlgError:
+            pass
+    out: dict[str, dict[str, Any]] = {}
+    for c, cid in enumerate(ids):
+        partners = sorted({ids[b] for a, b in links if a == c} | {ids[a] for a, b in links if b == c})
+        entry: dict[str, Any] = {"points": int(points.get(c, 0)), "pairs": partners}
+        if c == reference:
+            entry["status"] = "reference"
+            out[cid] = entry
+            continue
+        C = cov[6 * c : 6 * c + 6, 6 * c : 6 * c + 6]
+        if c not in reach or not np.all(np.isfinite(C)):
+            entry["status"] = "unconstrained"
+            entry["reason"] = (
+                "no data links it to the reference" if c not in reach else "singular information"
+            )
+            out[cid] = entry
+            continue
+        R = T[c][:3, :3]
+        w_r, v_r = np.linalg.eigh(0.5 * (C[:3, :3] + C[:3, :3].T))
+        w_t, v_t = np.linalg.eigh(0.5 * (C[3:, 3:] + C[3:, 3:].T))
+        rot = {
+            "axis": (R @ v_r[:, -1]).tolist(),
+            "sigma_deg": float(np.degrees(np.sqrt(max(w_r[-1], 0.0)))),
+            "eigenvalue": float(1.0 / max(w_r[-1], 1e-300)),
+        }
+        tra = {
+            "direction": (R @ v_t[:, -1]).tolist(),
+            "sigma_m": float(np.sqrt(max(w_t[-1], 0.0))),
+            "eigenvalue": float(1.0 / max(w_t[-1], 1e-300)),
+        }
+        ratio_r = rot["sigma_deg"] / options.weak_rot_deg
+        ratio_t = tra["sigma_m"] / options.weak_trans_m
+        if ratio_r >= ratio_t:
+            weakest = {
+                "kind": "rotation",
+                "axis": rot["axis"],
+                "sigma": rot["sigma_deg"],
+                "eigenvalue": rot["eigenvalue"],
+            }
+        else:
+            weakest = {
+                "kind": "translation",
+                "axis": tra["direction"],
+                "sigma": tra["sigma_m"],
+                "eigenvalue": tra["eigenvalue"],
+            }
+        entry.update(
+            {
+                "status": "weak" if max(ratio_r, ratio_t) > 1.0 else "ok",
+                "weakest": weakest,
+                "rotation": rot,
+                "translation": tra,
+            }
+        )
+        out[cid] = entry
+    return out
+
+
+def marginal_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int) -> list[FloatArray]:
+    try:
+        marg = gtsam.Marginals(graph, values)
+        return [np.asarray(marg.marginalCovariance(pose_key(c))) for c in range(n)]
+    except RuntimeError:
+        return [np.full((6, 6), np.nan) for _ in range(n)]
+
+
+def _step_px(T_a: FloatArray, T_b: FloatArray) -> tuple[float, float]:
+    return rotation_error_deg(T_a, T_b), translation_error_mm(T_a, T_b) / 1000.0
 
 
 def solve_batch(
@@ -616,113 +466,112 @@ def solve_batch(
     ``T_prior`` (default ``T_init``) anchors the weak prior factors; the reference camera is held
     at the identity; ``prior_scale`` (per camera, default 1) scales their sigmas: the stream engine
     re-solves a moved camera with the others held. ``on_iteration(outer, stage, T)`` is called
-    after every outer iteration.
-    Returns poses, 6x6 marginal covariances ([rot, trans]) and stats.
+    after every outer iteration. Returns poses, 6x6 marginal covariances ([rot, trans]) and stats,
+    among them ``camera_status`` per camera and ``failures`` (empty when the solve succeeded).
     """
     opt = options or SolveOptions()
     t0 = time.perf_counter()
     n = len(batch.camera_ids)
     if len(T_init) != n:
         raise ValueError(f"T_init: expected {n} poses, got {len(T_init)}")
-    T_ref = np.linalg.inv(T_init[batch.reference])
-    T = [T_ref @ Ti for Ti in T_init]  # express in the reference camera's frame
-    prior = [T_ref @ Tp for Tp in (T_prior or T_init)]
-    timing = {"setup": 0.0, "associate": 0.0, "optimize": 0.0, "marginals": 0.0}
     if prior_scale is not None and len(prior_scale) != n:
         raise ValueError(f"prior_scale: expected {n} values, got {len(prior_scale)}")
+    T_ref = invert(T_init[batch.reference])
+    T = [T_ref @ Ti for Ti in T_init]  # in the reference camera's frame
+    T_start = list(T)
+    prior = [T_ref @ Tp for Tp in (T_prior or T_init)]
+    timing = {"setup": 0.0, "associate": 0.0, "optimize": 0.0, "marginals": 0.0}
     problem = _Problem(batch, opt, prior, prior_scale)
-    rng = np.random.default_rng(opt.seed + 1)
-    before = problem.term_medians(T)
     stages, start_median = choose_stages(problem, T, opt)
+    last = stages[-1]
+    assoc0 = problem.associate(T, last)
+    before = term_medians(problem, T, assoc0)
     timing["setup"] = time.perf_counter() - t0
-    iterations = 0
-    outer = 0
-    final_error = float("nan")
+    iterations = outer = 0
     failures: list[str] = []
+    cycles_used = 0
+    priors = problem.prior_graph()
     for stage in stages:
-        # a stage's first association stays well clear of depth edges: the pose may be off by
-        # several pixels; later ones follow the size of the last step
-        problem.edge_margin_px = stage.edge_margin_px
         for _ in range(stage.outer_iterations):
             outer += 1
             t_a = time.perf_counter()
-            graph, info = problem.graph(T, stage, rng)
+            assoc = problem.associate(T, stage)
+            graph, loop_info = problem.data_graph(T, stage, assoc, with_cycle=True)
+            cycles_used = loop_info["cycle"]
+            graph.push_back(priors)
             timing["associate"] += time.perf_counter() - t_a
-            optimizer = _optimizer(graph, _values_of(T), opt)
             t_o = time.perf_counter()
+            optimizer = _lm(graph, _values_of(T), opt, stage.lm_iterations)
             try:
                 result = optimizer.optimize()
             except RuntimeError as exc:  # an indeterminate system: keep the estimate we had
-                failures.append(str(exc).splitlines()[0])
+                failures.append(f"stage gate {stage.gate_m} m: {str(exc).splitlines()[0]}")
                 break
             timing["optimize"] += time.perf_counter() - t_o
             iterations += optimizer.iterations()
-            final_error = float(graph.error(result))
             T_new = [matrix_from_pose(result.atPose3(pose_key(c))) for c in range(n)]
-            d_rot = max(rotation_error_deg(a, b) for a, b in zip(T, T_new, strict=True))
-            d_trans = max(translation_error_mm(a, b) for a, b in zip(T, T_new, strict=True)) / 1000.0
-            # the next association keeps points clear of j's edges by about the last step
-            step_px = max(
-                _step_pixels(a, b, problem.focal, problem.depth_median) for a, b in zip(T, T_new, strict=True)
-            )
-            problem.edge_margin_px = float(
-                np.clip(2.0 * step_px, opt.min_edge_margin_px, stage.edge_margin_px)
-            )
+            steps = [_step_px(a, b) for a, b in zip(T, T_new, strict=True)]
             T = T_new
             if on_iteration is not None:
                 on_iteration(outer, stage, T)
-            if d_rot < opt.convergence_rot_deg and d_trans < opt.convergence_trans_m:
+            if (
+                max(s[0] for s in steps) < opt.convergence_rot_deg
+                and max(s[1] for s in steps) < opt.convergence_trans_m
+            ):
                 break
-    # marginals on the last stage's graph, re-associated at the final estimate
-    graph, info = problem.graph(T, stages[-1], rng)
     t_m = time.perf_counter()
-    covs = marginal_covariances(graph, _values_of(T), n)
-    after = problem.term_medians(T)
+    assoc = problem.associate(T, last)
+    data, info = problem.data_graph(T, last, assoc, with_cycle=False)
+    info["cycle"] = cycles_used  # in the last solve; left out of the covariance and the status
+    values = _values_of(T)
+    H = data_information(data, values, n)
+    points: dict[int, int] = {}
+    for (i, j), chk in assoc.depth.items():
+        if chk.points is not None:
+            points[i] = points.get(i, 0) + len(chk.points.X)
+            points[j] = points.get(j, 0) + len(chk.points.X)
+    status = camera_status(H, T, info["links"], batch.reference, batch.camera_ids, opt, points)
+    # the covariance leaves out the cycle rows (they re-read the depth residuals); an a-posteriori
+    # variance factor from the whitened depth rows scales it when the data spread exceeds the model's
+    full = gtsam.NonlinearFactorGraph()
+    full.push_back(data)
+    full.push_back(priors)
+    covs = marginal_covariances(full, values, n)
+    rows = rows_of(assoc, "depth")
+    variance_factor = 1.0
+    if len(rows):
+        r_w = _depth_raw(rows, T) * np.asarray(rows.inv_sigma)
+        variance_factor = max(1.0, (1.4826 * float(np.median(np.abs(r_w)))) ** 2)
+        covs = [c * variance_factor for c in covs]
+    after = term_medians(problem, T, assoc)
     timing["marginals"] = time.perf_counter() - t_m
+    moved = max(max(_step_px(a, b)) for a, b in zip(T_start, T, strict=True))
+    d0 = before.get("depth_m")
+    if moved == 0.0 and d0 is not None and d0 > 3.0 * float(opt.noise.depth_sigma(np.array(1.5))):
+        failures.append("the solve did not move from its start although the depth disagrees there")
+    if not len(rows) and opt.use_reprojection:
+        failures.append("no depth point was associated between any two cameras")
+    unconstrained = [cid for cid, s in status.items() if s["status"] == "unconstrained"]
     stats: dict[str, Any] = {
         "batches": 1,
         "frames": batch.n_frames,
         "factors": {
-            "depth": info.get("depth", 0),
-            "cycle": info.get("cycle", 0),
-            "keypoint": info.get("keypoint", 0),
-            "points": info.get("points", 0),
+            k: info.get(k, 0) for k in ("depth", "photo", "cycle", "keypoint", "points", "photo_points")
         },
+        "pairs": [f"{batch.camera_ids[i]}-{batch.camera_ids[j]}" for i, j in assoc.pairs],
         "iterations": iterations,
         "outer_iterations": outer,
-        "stages": [s.smooth_px for s in stages],
+        "stages": [f"{s.gate_m:g} m/{s.photo}" for s in stages],
         "start_median_depth_m": start_median,
-        "final_error": final_error,
+        "final_error": float(data.error(values)),
+        "variance_factor": variance_factor,
         "seconds": time.perf_counter() - t0,
         "seconds_by_phase": timing,
         "residual_medians_before": before,
         "residual_medians_after": after,
-        "unconstrained": info.get("unconstrained", []),
+        "camera_status": status,
+        "unconstrained": unconstrained,
+        "weak": [cid for cid, s in status.items() if s["status"] == "weak"],
         "failures": failures,
     }
     return SolveResult(T_ref_cam=T, cov=covs, stats=stats)
-
-
-def _values_of(T: list[FloatArray]) -> gtsam.Values:
-    values = gtsam.Values()
-    for c, T_ref_cam in enumerate(T):
-        values.insert(pose_key(c), pose_from_matrix(T_ref_cam))
-    return values
-
-
-def marginal_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int) -> list[FloatArray]:
-    try:
-        marg = gtsam.Marginals(graph, values)
-        return [np.asarray(marg.marginalCovariance(pose_key(c))) for c in range(n)]
-    except RuntimeError:
-        return [np.full((6, 6), np.nan) for _ in range(n)]
-
-
-def sigmas_from_cov(cov: FloatArray) -> tuple[float, float]:
-    """1-sigma (largest axis) rotation in degrees and translation in metres of a 6x6 [rot, trans]
-    covariance."""
-    if not np.all(np.isfinite(cov)):
-        return float("nan"), float("nan")
-    rot = float(np.degrees(np.sqrt(max(np.linalg.eigvalsh(cov[:3, :3]).max(), 0.0))))
-    trans = float(np.sqrt(max(np.linalg.eigvalsh(cov[3:, 3:]).max(), 0.0)))
-    return rot, trans

@@ -164,7 +164,7 @@ def test_bad_batches_and_records_are_refused(still):
         eng.add_batch(wrong)
     with pytest.raises(EngineError, match=r"record\.index: expected 0, got 3"):
         eng.apply(still.records[3])
-    with pytest.raises(EngineError, match="not a gmac-batch/1 file"):
+    with pytest.raises(EngineError, match="not a gmac-batch/2 file"):
         BatchRecord.from_bytes(b"not a zip", "x.npz")
     with pytest.raises(EngineError, match="cameras: expected at least 2"):
         Engine(still.ids[:1], still.K[:1], 0, still.T_prior[:1])

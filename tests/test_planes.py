@@ -7,10 +7,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from gmac_graph.depth import DepthStack
 from gmac_graph.factors.common import robust_unit
 from gmac_graph.factors.plane import PlaneMeasurement, plane_factor, plane_residual
-from gmac_graph.factors.reprojection import DepthPairMeasurement, depth_residual
 from gmac_graph.geometry import backproject, matrix_from_pose, project
 from gmac_graph.options import NoiseOptions
 from gmac_graph.planes import associate_pair, clean_surface, fit_planes, sample_sources
@@ -28,8 +26,9 @@ def tilted_plane(a: float = 2.0, b: float = 0.004, c: float = -0.003) -> np.ndar
 def test_fit_planes_recovers_a_plane_and_marks_edges_and_holes():
     D = tilted_plane()
     D[:, 100:] += 0.3  # a depth step at u = 100
-    D[10:14, 20:24] = 0.0  # a hole
-    centre = np.array([[50, 60], [98, 60], [22, 12], [1, 60], [130, 60]])
+    D[9:16, 19:26] = 0.0  # a hole that covers a whole window
+    D[70:76:2, 130:136:3] = 0.0  # scattered invalid pixels in the last window: it stays usable
+    centre = np.array([[50, 60], [98, 60], [22, 12], [1, 60], [132, 72]])
     fit = fit_planes(D[None], np.zeros(len(centre), dtype=np.int64), centre, radius=3)
     np.testing.assert_allclose(fit.a[0], D[60, 50], atol=1e-12)
     np.testing.assert_allclose(fit.slope[0], [0.004, -0.003], atol=1e-12)
@@ -55,7 +54,7 @@ def test_sample_sources_lie_on_the_surface_and_spread():
     assert 150 <= len(s.X) <= 200
     u = s.uv[:, 0].astype(int)
     v = s.uv[:, 1].astype(int)
-    assert np.all(u >= 43)  # windows never touch the hole
+    assert np.all(u >= 40)  # no point inside the hole (windows may reach into it)
     np.testing.assert_allclose(s.X[:, 2], D[v, u], atol=1e-9)
     # a prefix of the points already spans the image (they come in random order)
     assert np.ptp(s.uv[:40, 1]) > 0.6 * H and np.ptp(s.uv[:40, 0]) > 0.5 * (W - 40)
@@ -134,8 +133,6 @@ def test_plane_factor_rejects_a_repeated_key():
 def test_plane_residual_matches_the_depth_lookup_on_a_plane():
     """On a planar target depth the frozen plane is exact: the plane factor and the bilinear
     depth-lookup factor give the same residuals, at and away from the association pose."""
-    D = tilted_plane()
-    stack = DepthStack(raw=D[None].copy(), grad_sigma_px=0.0)
     rng = np.random.default_rng(4)
     uv_i = np.stack([rng.uniform(30, W - 30, 60), rng.uniform(30, H - 30, 60)], axis=1)
     X = backproject(K, uv_i, rng.uniform(1.8, 2.2, 60))
@@ -154,18 +151,12 @@ def test_plane_residual_matches_the_depth_lookup_on_a_plane():
         inv_sigma=np.full(60, 100.0),
         K_j=K,
     )
-    dm = DepthPairMeasurement(
-        X_i=X,
-        frame=np.zeros(60, dtype=np.int64),
-        inv_sigma=np.full(60, 100.0),
-        K_j=K,
-        depth_j=stack.level(0.0),
-    )
     for dt in (0.0, 0.01):
         ti2 = ti + dt
         r_plane, _, _ = plane_residual([(Ri, ti2)], (Rj, tj), pm, False)
-        r_depth = depth_residual(Ri, ti2, Rj, tj, dm, False)
-        assert r_depth.valid.all()
-        # (the lookup reads a float32 corner table: about 1e-7 relative)
-        np.testing.assert_allclose(r_plane, r_depth.r, atol=1e-4)
+        # the depth-lookup residual on this planar map, computed directly
+        q = (X @ (Rj.T @ Ri).T) + Rj.T @ (ti2 - tj)
+        uq = project(K, q)
+        lookup = 2.0 + 0.004 * (uq[:, 0] - 80) - 0.003 * (uq[:, 1] - 60)
+        np.testing.assert_allclose(r_plane, (q[:, 2] - lookup) * 100.0, atol=1e-9)
     assert np.abs(r_plane).max() > 0.1  # the shifted pose does change the residual

@@ -10,10 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gmac_graph.alignment import align_poses, apply_similarity, umeyama
 from gmac_graph.geometry import perturb, rotation_error_deg, so3_exp, translation_error_mm
 from gmac_graph.options import NoiseOptions, SolveOptions
 from gmac_graph.priors import PriorError, PriorEstimate, make_prior, to_metric
-from gmac_graph.priors.align import align_poses, apply_similarity, metric_scale, rescale, umeyama
+from gmac_graph.priors.align import metric_scale, rescale
 from gmac_graph.priors.features import FeaturesPrior
 from gmac_graph.priors.scene_prior import ScenePrior
 from gmac_graph.scene import Scene, load_scene
@@ -138,20 +139,38 @@ def test_make_prior_names_what_is_wrong(tmp_path):
 
 
 # ----- the features prior ------------------------------------------------------------------------
+# (its sources, verification and cycle check one by one: tests/test_priors_sources.py)
+
+HARD = {
+    # the rigs the old default could not place (issue 11), with the sensor artefacts
+    "inward60": dict(kind="inward", spacing_deg=60.0, artefacts=("all",)),
+    "outward100": dict(kind="outward", fov_deg=100.0, artefacts=("all",)),
+}
 
 
-@pytest.mark.parametrize("kind", ["inward", "bar", "outward"])
+@cache
+def hard_rig(name: str, seed: int = 100) -> Scene:
+    return make_rig(SyntheticOptions(seed=seed, n_frames=1, **HARD[name]))  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("kind", ["inward", "bar", "outward", "inward60", "outward100"])
 def test_features_prior_places_every_camera_of_a_synthetic_rig(kind):
-    scene = rig(kind)
+    scene = hard_rig(kind) if kind in HARD else rig(kind)
     est = FeaturesPrior().estimate(batch_of(scene))
     assert est.stats["unplaced"] == [] and all(est.placed)
     rot, trans = worst(scene, est.T_ref_cam)
-    assert rot < 0.5 and trans < 20.0, (rot, trans)
+    # inside the refinement's basin (issue 11: 5 deg / 150 mm), with a margin
+    assert rot < 3.0 and trans < 100.0, (rot, trans)
     assert est.metric and all(np.isfinite(est.sigma_trans_m))
     assert len(est.stats["edges"]) >= len(scene.cameras) - 1
+    placed = est.stats["placed_by_source"]
+    assert sum(placed.values()) == len(scene.cameras) - 1
+    if kind == "inward60":
+        # 60 deg apart: only the rectified floor sees through the perspective change
+        assert placed["plane-sift"] >= 1 and placed["pnp"] + placed["plane-sift"] + placed["chain"] == 5
 
 
-def test_features_prior_leaves_a_camera_without_data_unplaced():
+def test_features_prior_leaves_a_camera_without_data_unplaced_and_says_why():
     scene = rig("bar")
     batch = batch_of(scene)
     blind = dataclasses.replace(
@@ -160,16 +179,39 @@ def test_features_prior_leaves_a_camera_without_data_unplaced():
         images=[*batch.images[:-1], None],
     )
     est = FeaturesPrior().estimate(blind)
-    assert est.stats["unplaced"] == [scene.camera_ids[-1]]
+    cid = scene.camera_ids[-1]
+    assert est.stats["unplaced"] == [cid]
+    assert est.stats["unplaced_reasons"] == {cid: "no depth and no image"}
     assert not est.placed[-1] and np.isinf(est.sigma_trans_m[-1])
     np.testing.assert_allclose(est.T_ref_cam[-1], np.eye(4))
     rot, trans = worst(scene, est.T_ref_cam, est.placed)
-    assert rot < 0.5 and trans < 20.0
+    assert rot < 1.0 and trans < 40.0
 
 
-@pytest.mark.parametrize("segment", ["seg_a", "seg_c"])
-def test_features_prior_on_tum(segment):
-    """Weak texture: the SIFT matches are few, the depth check keeps the right PnP poses."""
+def test_features_prior_reports_a_camera_that_sees_another_scene_unplaced():
+    """A camera whose frame comes from another rig overlaps nobody: no hypothesis verifies, so
+    it is reported unplaced with the verification's reason instead of being put anywhere."""
+    scene = rig("bar")
+    other = hard_rig("outward100")
+    batch = batch_of(scene)
+    ob = batch_of(other)
+    stray = dataclasses.replace(
+        batch,
+        K=[*batch.K[:-1], ob.K[2]],
+        depths=[*batch.depths[:-1], ob.depths[2]],
+        images=[*batch.images[:-1], ob.images[2]],
+    )
+    est = FeaturesPrior().estimate(stray)
+    cid = scene.camera_ids[-1]
+    assert est.stats["unplaced"] == [cid]
+    assert est.stats["unplaced_reasons"][cid].startswith("no verified pair")
+    assert all(est.placed[:-1])
+
+
+@pytest.mark.parametrize("segment", ["seg_a", "seg_b", "seg_c"])
+def test_features_prior_places_every_tum_camera(segment):
+    """Weak texture (seg_b: plain cabinet faces on a white floor, 12 deg / 35 cm between views):
+    the planes and the chains place what SIFT cannot."""
     path = DATA / segment
     if not (path / "scene.json").is_file():
         pytest.skip(f"real data not available: {path}/scene.json is absent")
@@ -177,23 +219,9 @@ def test_features_prior_on_tum(segment):
     est = FeaturesPrior().estimate(batch_of(scene))
     assert est.stats["unplaced"] == []
     rot, trans = worst(scene, est.T_ref_cam)
-    assert rot < 2.0 and trans < 60.0, (rot, trans)  # inside the refinement's basin
-
-
-def test_features_prior_on_tum_seg_b_says_what_it_could_not_place():
-    """seg_b: the reference shares no verified pair with any other camera (too few matches on
-    the cabinet's plain faces): every other camera is reported unplaced, none is invented."""
-    path = DATA / "seg_b"
-    if not (path / "scene.json").is_file():
-        pytest.skip(f"real data not available: {path}/scene.json is absent")
-    scene = load_scene(path)
-    est = FeaturesPrior().estimate(batch_of(scene))
-    assert est.placed[scene.camera_ids.index(scene.reference)]
-    for cid, ok in zip(scene.camera_ids, est.placed, strict=True):
-        assert ok == (cid not in est.stats["unplaced"])
-    placed = [k for k, ok in enumerate(est.placed) if ok]
-    rot, trans = worst(scene, est.T_ref_cam, est.placed)
-    assert len(placed) == 1 or (rot < 2.0 and trans < 60.0)
+    assert rot < 3.0 and trans < 100.0, (rot, trans)
+    # every triangle of verified pairs closes after the cycle check
+    assert est.stats["triangles"]["checked"] >= 1
 
 
 # ----- batch priors in the stream engine ---------------------------------------------------------

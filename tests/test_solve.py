@@ -102,6 +102,6 @@ def test_converges_from_rough_priors(kind: str):
     scene = make_rig(SyntheticOptions(kind=kind, seed=11, prior_rot_deg=3.0, prior_trans_m=0.15))
     assert scene.priors is not None
     res = solve_batch(batch_from_scene(scene, SolveOptions()), [scene.priors[c] for c in scene.camera_ids])
-    assert res.stats["stages"][0] == 0.0  # started with the keypoint pre-alignment
+    assert res.stats["stages"][0] == "0 m/off"  # started with the keypoint pre-alignment
     e = errors(scene, res.T_ref_cam)
     assert e.mean_rot_deg <= 0.1 and e.mean_trans_mm <= 5.0, e

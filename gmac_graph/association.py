@@ -1,0 +1,281 @@
+"""The association step shared by the batch solve and the stream engine.
+
+At one estimate, for every camera i, the cameras it sees most of (covisibility, bounded per camera
+so that the cost grows with the cameras and not with their pairs) are chosen; i's sampled points
+are associated with each chosen target's depth (:func:`gmac_graph.planes.associate_pair`) and,
+where both have images, with its band-passed image (:mod:`gmac_graph.photometric`). The result is
+a set of frozen measurement rows (:class:`Rows`): which rows count is decided here and nowhere
+else, until the next association. :func:`row_factors` turns rows into GTSAM factors, for both the
+batch solve and the engine (which stores the rows per batch and replays them).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+from gmac_graph.factors.common import robust_unit
+from gmac_graph.factors.photo import PhotoMeasurement, photo_factor
+from gmac_graph.factors.plane import PlaneMeasurement, plane_factor
+from gmac_graph.geometry import invert, project
+from gmac_graph.options import AssociationOptions, NoiseOptions
+from gmac_graph.photometric import BandImages, PhotoPoints, associate_photo, band_pass
+from gmac_graph.planes import PairCheck, SourcePoints, associate_pair, sample_sources
+from gmac_graph.rig import RigBatch
+
+FloatArray = NDArray[np.float64]
+Pair = tuple[int, int]
+
+
+@dataclass
+class Measured:
+    """A batch prepared once: sampled source points and band-passed images per camera."""
+
+    sources: list[SourcePoints | None]
+    bands: list[BandImages | None]
+    coarse_bands: list[BandImages | None]
+
+
+def prepare(
+    batch: RigBatch, opts: AssociationOptions, noise: NoiseOptions, rng: np.random.Generator
+) -> Measured:
+    """Sample every camera's source points (local planes) and band-pass its images."""
+    sources: list[SourcePoints | None] = []
+    for c, stack in enumerate(batch.depths):
+        if stack is None:
+            sources.append(None)
+            continue
+        s = sample_sources(
+            stack.raw, batch.K[c], opts.source_points, opts.radius_px, noise, rng, normal_space=True
+        )
+        sources.append(s if len(s.X) >= opts.min_pair_points else None)
+    bands: list[BandImages | None] = []
+    coarse: list[BandImages | None] = []
+    for imgs in batch.images:
+        use = opts.photo and imgs is not None
+        bands.append(band_pass(imgs, opts.photo_band) if use and imgs is not None else None)
+        coarse.append(band_pass(imgs, opts.photo_band_coarse) if use and imgs is not None else None)
+    return Measured(sources=sources, bands=bands, coarse_bands=coarse)
+
+
+def covisibility(
+    batch: RigBatch, m: Measured, T: list[FloatArray], opts: AssociationOptions, probe: int = 96
+) -> dict[Pair, float]:
+    """Share of a probe of i's points that land in front of j, inside its image, on valid depth
+    within the gate: a cheap overlap estimate for every ordered pair."""
+    out: dict[Pair, float] = {}
+    n = len(batch.camera_ids)
+    for i in range(n):
+        s = m.sources[i]
+        if s is None:
+            continue
+        X = s.X[:probe]
+        f = s.frame[:probe]
+        for j in range(n):
+            stack = batch.depths[j]
+            if i == j or stack is None:
+                continue
+            T_j_i = invert(T[j]) @ T[i]
+            p = X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
+            front = p[:, 2] > 0.05
+            uv = np.rint(project(batch.K[j], np.where(front[:, None], p, 1.0))).astype(np.int64)
+            _, H, W = stack.raw.shape
+            inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+            z = np.zeros(len(X))
+            z[inside] = stack.raw[f[inside], uv[inside, 1], uv[inside, 0]]
+            ok = inside & (z > 0) & (np.abs(z - p[:, 2]) < max(opts.gate_m, 0.05) + 0.02 * z)
+            out[(i, j)] = float(ok.sum()) / max(len(X), 1)
+    return out
+
+
+def select_pairs(cov: dict[Pair, float], n: int, opts: AssociationOptions) -> list[Pair]:
+    """Per source camera its best-overlapping targets (at most ``max_pairs_per_camera``), plus the
+    reverse of every chosen pair, so that both cameras of a pair measure each other."""
+    chosen: set[Pair] = set()
+    for i in range(n):
+        ranked = sorted((c, j) for (a, j), c in cov.items() if a == i and c >= opts.min_overlap)
+        for _c, j in ranked[::-1][: opts.max_pairs_per_camera]:
+            chosen.add((i, j))
+    for i, j in list(chosen):
+        if cov.get((j, i), 0.0) >= opts.min_overlap:
+            chosen.add((j, i))
+    return sorted(chosen)
+
+
+@dataclass
+class Association:
+    """One association: per ordered pair its depth check, and its photometric rows."""
+
+    depth: dict[Pair, PairCheck]
+    photo: dict[Pair, PhotoPoints]
+    pairs: list[Pair]
+    overlap: dict[Pair, float] = field(default_factory=dict)
+
+
+def associate(
+    batch: RigBatch,
+    m: Measured,
+    T: list[FloatArray],
+    opts: AssociationOptions,
+    noise: NoiseOptions,
+    gate_m: float | None = None,
+    photo: str = "fine",
+    only: int | None = None,
+    pairs: list[Pair] | None = None,
+) -> Association:
+    """Associate at estimate ``T`` (``T_ref_cam`` per camera): the covisible pairs (or ``pairs``;
+    only those with camera ``only`` when given), the depth gate ``gate_m`` (default the options'),
+    photometric rows from the ``"fine"`` or ``"coarse"`` band, or none (``"off"``)."""
+    n = len(batch.camera_ids)
+    gate = opts.gate_m if gate_m is None else gate_m
+    cov = covisibility(batch, m, T, opts)
+    todo = pairs if pairs is not None else select_pairs(cov, n, opts)
+    if only is not None:
+        todo = [p for p in todo if only in p]
+    depth: dict[Pair, PairCheck] = {}
+    phot: dict[Pair, PhotoPoints] = {}
+    bands = m.bands if photo == "fine" else m.coarse_bands
+    for i, j in todo:
+        src, stack = m.sources[i], batch.depths[j]
+        if src is None or stack is None:
+            continue
+        T_j_i = invert(T[j]) @ T[i]
+        chk = _associate_depth(src, T_j_i, stack.raw, batch.K[j], opts, noise, gate, batch.n_frames)
+        depth[(i, j)] = chk
+        bi, bj = bands[i], bands[j]
+        if photo != "off" and chk.points is not None and bi is not None and bj is not None:
+            pp = associate_photo(
+                src, chk.points, bi, bj, T_j_i, batch.K[j], opts.photo_sigma_floor, opts.min_pair_points
+            )
+            if pp is not None:
+                phot[(i, j)] = pp
+    return Association(depth=depth, photo=phot, pairs=list(todo), overlap=cov)
+
+
+def _associate_depth(
+    src: SourcePoints,
+    T_j_i: FloatArray,
+    depth_j: FloatArray,
+    K_j: FloatArray,
+    opts: AssociationOptions,
+    noise: NoiseOptions,
+    gate_m: float,
+    n_frames: int,
+) -> PairCheck:
+    return associate_pair(
+        src,
+        T_j_i,
+        depth_j,
+        K_j,
+        opts.radius_px,
+        noise,
+        gate_m,
+        opts.gate_sigmas,
+        opts.inlier_sigmas,
+        opts.points_per_pair * n_frames,
+        opts.min_pair_points,
+    )
+
+
+@dataclass
+class Rows:
+    """Frozen measurement rows of one kind (``"depth"``: ``level`` is j's plane depth z0;
+    ``"photo"``: the intensity difference d0), for point n: camera ``source[n]``'s point ``X[n]``
+    lands in camera ``target[n]`` at ``uv0[n]``."""
+
+    kind: str
+    source: NDArray[np.int16]
+    target: NDArray[np.int16]
+    X: NDArray[np.float32] | FloatArray
+    uv0: NDArray[np.float32] | FloatArray
+    level: NDArray[np.float32] | FloatArray
+    grad: NDArray[np.float32] | FloatArray
+    inv_sigma: NDArray[np.float32] | FloatArray
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    @staticmethod
+    def empty(kind: str) -> Rows:
+        z = np.zeros(0)
+        return Rows(
+            kind,
+            np.zeros(0, np.int16),
+            np.zeros(0, np.int16),
+            np.zeros((0, 3)),
+            np.zeros((0, 2)),
+            z,
+            np.zeros((0, 2)),
+            z,
+        )
+
+    def select(self, keep: NDArray[np.bool_]) -> Rows:
+        return Rows(
+            self.kind,
+            self.source[keep],
+            self.target[keep],
+            self.X[keep],
+            self.uv0[keep],
+            self.level[keep],
+            self.grad[keep],
+            self.inv_sigma[keep],
+        )
+
+
+def rows_of(assoc: Association, kind: str, exclude: set[int] | frozenset[int] = frozenset()) -> Rows:
+    """The association's rows of one kind, leaving out pairs with a camera in ``exclude``."""
+    parts: list[tuple[int, int, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]] = []
+    if kind == "depth":
+        for (i, j), chk in sorted(assoc.depth.items()):
+            p = chk.points
+            if p is not None and i not in exclude and j not in exclude:
+                parts.append((i, j, p.X, p.uv0, p.z0, p.grad, p.inv_sigma))
+    else:
+        for (i, j), q in sorted(assoc.photo.items()):
+            if i not in exclude and j not in exclude:
+                parts.append((i, j, q.X, q.uv0, q.d0, q.grad, q.inv_sigma))
+    if not parts:
+        return Rows.empty(kind)
+    return Rows(
+        kind=kind,
+        source=np.concatenate([np.full(len(x[2]), x[0]) for x in parts]).astype(np.int16),
+        target=np.concatenate([np.full(len(x[2]), x[1]) for x in parts]).astype(np.int16),
+        X=np.concatenate([x[2] for x in parts]),
+        uv0=np.concatenate([x[3] for x in parts]),
+        level=np.concatenate([x[4] for x in parts]),
+        grad=np.concatenate([x[5] for x in parts]),
+        inv_sigma=np.concatenate([x[6] for x in parts]),
+    )
+
+
+def row_factors(
+    rows: Rows, key_of: Callable[[int], int], K: list[FloatArray], kernel: str, k: float, weight: float = 1.0
+) -> gtsam.NonlinearFactorGraph:
+    """One grouped factor per target camera over ``rows`` (plane factors for depth rows,
+    photometric factors for photo rows), rows whitened by ``inv_sigma * weight`` under a per-row
+    robust kernel of threshold ``k`` (in sigmas)."""
+    g = gtsam.NonlinearFactorGraph()
+    for j in np.unique(rows.target):
+        sel = rows.target == j
+        src_cams = np.unique(rows.source[sel])
+        source = np.searchsorted(src_cams, rows.source[sel]).astype(np.int64)
+        args = dict(
+            X=np.asarray(rows.X[sel], dtype=np.float64),
+            source=source,
+            uv0=np.asarray(rows.uv0[sel], dtype=np.float64),
+            grad=np.asarray(rows.grad[sel], dtype=np.float64),
+            inv_sigma=np.asarray(rows.inv_sigma[sel], dtype=np.float64) * weight,
+            K_j=K[int(j)],
+        )
+        level = np.asarray(rows.level[sel], dtype=np.float64)
+        keys = [key_of(int(i)) for i in src_cams]
+        noise = robust_unit(int(sel.sum()), kernel, k)
+        if rows.kind == "depth":
+            g.add(plane_factor(key_of(int(j)), keys, PlaneMeasurement(z0=level, **args), noise))
+        else:
+            g.add(photo_factor(key_of(int(j)), keys, PhotoMeasurement(d0=level, **args), noise))
+    return g

@@ -1,0 +1,136 @@
+"""Band-passed intensity: the photometric channel of the measurement model (beyond the paper).
+
+Depth alone leaves directions free that planar, low-texture geometry does not pin (sliding along a
+wall, a floor); the texture on those surfaces does. What coloured ICP and direct methods add, here
+in the same frozen form as the depth planes: at association, camera j's band-passed image around
+the pixel where a point of camera i lands is linearized, ``I_j(uv) ~ I0 + g . (uv - uv0)``, and the
+residual compares it with camera i's band-passed intensity at the point, mapped through a per-pair
+gain and offset (so exposure and white balance differences between cameras do not matter).
+
+Band-passing (a difference of Gaussians, normalized by its robust spread) removes shading and the
+sensor's DC level, and keeps the scale of texture at which the linearization holds over a few
+pixels. A coarse band serves early (the pose still several pixels off), a fine one at the end.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from gmac_graph.geometry import project
+from gmac_graph.planes import PairPoints, SourcePoints
+
+FloatArray = NDArray[np.float64]
+F32Array = NDArray[np.float32]
+IntArray = NDArray[np.int64]
+
+BAND_FINE: tuple[float, float] = (1.0, 4.0)
+BAND_COARSE: tuple[float, float] = (2.0, 8.0)
+
+
+@dataclass(frozen=True)
+class BandImages:
+    """One camera's band-passed frames and their gradients, each (F, H, W) float32."""
+
+    value: F32Array
+    grad_u: F32Array
+    grad_v: F32Array
+
+
+def band_pass(images: list[NDArray[np.uint8]], band: tuple[float, float] = BAND_FINE) -> BandImages:
+    """Difference of Gaussians (sigmas ``band`` in pixels) of each BGR (or grey) image, divided by
+    its robust spread (1.4826 MAD), with central-difference gradients."""
+    vals, gus, gvs = [], [], []
+    for im in images:
+        grey = cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) if im.ndim == 3 else im
+        g = grey.astype(np.float32) / 255.0
+        dog = cv2.GaussianBlur(g, (0, 0), band[0]) - cv2.GaussianBlur(g, (0, 0), band[1])
+        spread = 1.4826 * float(np.median(np.abs(dog - np.median(dog))))
+        dog /= max(spread, 1e-4)
+        gu = np.zeros_like(dog)
+        gv = np.zeros_like(dog)
+        gu[:, 1:-1] = 0.5 * (dog[:, 2:] - dog[:, :-2])
+        gv[1:-1, :] = 0.5 * (dog[2:, :] - dog[:-2, :])
+        vals.append(dog)
+        gus.append(gu)
+        gvs.append(gv)
+    return BandImages(value=np.stack(vals), grad_u=np.stack(gus), grad_v=np.stack(gvs))
+
+
+def bilinear(img: F32Array, frame: IntArray, uv: FloatArray) -> FloatArray:
+    """``img[frame]`` (F, H, W) sampled bilinearly at ``uv`` (N, 2), clamped to the image."""
+    _, H, W = img.shape
+    u = np.clip(uv[:, 0], 0.0, W - 1.001)
+    v = np.clip(uv[:, 1], 0.0, H - 1.001)
+    u0 = np.floor(u).astype(np.int64)
+    v0 = np.floor(v).astype(np.int64)
+    du, dv = u - u0, v - v0
+    flat = img.reshape(-1).astype(np.float64)
+    base = (frame * H + v0) * W + u0
+    a, b, c, d = flat[base], flat[base + 1], flat[base + W], flat[base + W + 1]
+    out: FloatArray = (a * (1 - du) + b * du) * (1 - dv) + (c * (1 - du) + d * du) * dv
+    return out
+
+
+@dataclass(frozen=True)
+class PhotoPoints:
+    """A pair's photometric rows at one estimate: the residual is
+    ``(d0 + grad . (pi_j(p_j) - uv0)) * inv_sigma`` with ``d0 = I0 - c`` (j's band-passed intensity
+    at ``uv0`` minus i's, mapped by the pair's gain and offset)."""
+
+    X: FloatArray  # (M, 3) in i's axes
+    uv0: FloatArray  # (M, 2)
+    d0: FloatArray  # (M,)
+    grad: FloatArray  # (M, 2) of j's band-passed image at uv0, per pixel
+    inv_sigma: FloatArray  # (M,)
+    gain: float
+    offset: float
+
+
+def associate_photo(
+    src: SourcePoints,
+    pts: PairPoints,
+    band_i: BandImages,
+    band_j: BandImages,
+    T_j_i: FloatArray,
+    K_j: FloatArray,
+    sigma_floor: float,
+    min_points: int,
+) -> PhotoPoints | None:
+    """Photometric rows for the depth-consistent points ``pts`` of pair (i, j) at ``T_j_i``."""
+    if len(pts.X) < min_points:
+        return None
+    frame = src.frame[pts.index]
+    uv_i = src.uv[pts.index]
+    c_i = bilinear(band_i.value, frame, uv_i)
+    p = pts.X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
+    uv0 = project(K_j, p)
+    i0 = bilinear(band_j.value, frame, uv0)
+    grad = np.stack([bilinear(band_j.grad_u, frame, uv0), bilinear(band_j.grad_v, frame, uv0)], axis=1)
+    # the pair's gain and offset (i ~ gain * j + offset), from the central 80 % of the points
+    gain, offset = 1.0, 0.0
+    for _ in range(2):
+        e = c_i - (gain * i0 + offset)
+        keep = np.abs(e - np.median(e)) <= np.quantile(np.abs(e - np.median(e)), 0.8)
+        if keep.sum() < min_points:
+            return None
+        A = np.stack([i0[keep], np.ones(int(keep.sum()))], axis=1)
+        sol, *_ = np.linalg.lstsq(A, c_i[keep], rcond=None)
+        gain = float(np.clip(sol[0], 0.3, 3.0))
+        offset = float(sol[1])
+    c = (c_i - offset) / gain
+    d0 = i0 - c
+    spread = 1.4826 * float(np.median(np.abs(d0 - np.median(d0))))
+    sigma = max(spread, sigma_floor)
+    return PhotoPoints(
+        X=pts.X,
+        uv0=uv0,
+        d0=d0,
+        grad=grad,
+        inv_sigma=np.full(len(d0), 1.0 / sigma),
+        gain=gain,
+        offset=offset,
+    )
