@@ -301,8 +301,8 @@ class FeaturesPrior:
         """A pair where one side has no depth: nothing to verify with, so a PnP pose only,
         trusted by its inlier count."""
         out = PairOutcome()
-        if cams[i].des is None or cams[j].des is None:
-            out.reason = "no depth and no image on one side"
+        if cams[i].des is None or cams[j].des is None or not len(cams[i].des) or not len(cams[j].des):
+            out.reason = "no depth and no image features on one side"
             return out
         hyps = self._pnp_hypotheses(cams[i], cams[j])
         out.tried["pnp"] = len(hyps)
@@ -502,8 +502,10 @@ def _unplaced_reason(
     unplaced: list[int],
 ) -> str:
     """One line on why camera ``c`` has no verified path to the reference."""
-    if not cams[c].view.has_depth and cams[c].des is None:
-        return "no depth and no image"
+    if not cams[c].view.has_depth:
+        if cams[c].des is None or len(cams[c].des) == 0:
+            return "no depth and no image" if cams[c].view.gray is None else "no depth and no image features"
+        return "no depth, and too few feature matches with any camera for a pose without it"
     mine = [(o, k) for (a, b), o in outcomes.items() if c in (a, b) for k in (b if a == c else a,)]
     linked = [k for o, k in mine if o.edge is not None]
     if linked:

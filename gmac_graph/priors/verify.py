@@ -222,36 +222,6 @@ def refine(
     return T, H6 / max(s, 1e-3) ** 2 if used else H6, used
 
 
-def photo_scores(src: View, dst: View, T_j_i: FloatArray, opt: VerifyOptions) -> FloatArray:
-    """Band-passed image NCC at ``src``'s most textured points for many poses ``T_j_i``
-    (M, 4, 4), over the points whose depth ``dst`` confirms: (M,), -1 where fewer than 20 are."""
-    if src.band is None or dst.band is None or len(src.tex_X) < 20:
-        return np.full(len(T_j_i), -1.0)
-    Rt = np.ascontiguousarray(T_j_i[:, :3, :3].transpose(0, 2, 1))
-    p = np.matmul(src.tex_X[None], Rt) + T_j_i[:, None, :3, 3]
-    H, W = dst.shape
-    K = dst.K
-    z = p[..., 2]
-    front = z > 0.05
-    zs = np.where(front, z, 1.0)
-    u = np.rint(K[0, 0] * p[..., 0] / zs + K[0, 1] * p[..., 1] / zs + K[0, 2]).astype(np.int64)
-    v = np.rint(K[1, 1] * p[..., 1] / zs + K[1, 2]).astype(np.int64)
-    inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    r = np.where(inside, v, 0)
-    c = np.where(inside, u, 0)
-    w = (inside & (np.abs(dst.depth[r, c] - z) < 2.0 * _tol(z, opt))).astype(np.float64)
-    a = src.band[src.tex_uv[:, 1], src.tex_uv[:, 0]][None, :]
-    b = dst.band[r, c]
-    cnt = w.sum(1)
-    ma = (w * a).sum(1) / np.maximum(cnt, 1)
-    mb = (w * b).sum(1) / np.maximum(cnt, 1)
-    da = (a - ma[:, None]) * w
-    db = (b - mb[:, None]) * w
-    den = np.sqrt((da * da).sum(1) * (db * db).sum(1))
-    out = np.where((cnt >= 20) & (den > 1e-9), (da * db).sum(1) / np.maximum(den, 1e-9), -1.0)
-    return np.asarray(out, dtype=np.float64)
-
-
 def verify_pair(
     vi: View,
     vj: View,

@@ -40,9 +40,6 @@ class View:
     X: FloatArray
     n: FloatArray
     uv: NDArray[np.int64]
-    # the most textured clean points (band-pass magnitude): where image agreement is decided
-    tex_X: FloatArray
-    tex_uv: NDArray[np.int64]
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -111,7 +108,6 @@ def make_view(
     K: FloatArray,
     n_points: int,
     rng: np.random.Generator,
-    n_tex: int = 400,
 ) -> View:
     """A :class:`View` of one frame (``depth`` in metres, 0 = invalid; either may be missing).
     Normals and the clean mask are computed on every second pixel (``N``, ``clean`` are
@@ -134,17 +130,10 @@ def make_view(
     uv = np.stack([2 * (idx % w), 2 * (idx // w)], axis=1).astype(np.int64)
     gray = None
     band = None
-    tex = np.zeros(0, dtype=np.int64)
     if image is not None:
         g = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         gray = np.asarray(g, dtype=np.uint8)
         band = band_pass(gray, 2.0, 6.0)
-        all_clean = np.flatnonzero(clean.ravel())
-        if len(all_clean):
-            mag = np.abs(band[::2, ::2]).ravel()[all_clean]
-            k = min(n_tex, len(all_clean))
-            tex = all_clean[np.argpartition(-mag, k - 1)[:k]]
-    tex_uv = np.stack([2 * (tex % w), 2 * (tex // w)], axis=1).astype(np.int64)
     return View(
         K=np.asarray(K, dtype=np.float64),
         depth=dep,
@@ -156,6 +145,4 @@ def make_view(
         X=P[uv[:, 1], uv[:, 0]],
         n=N.reshape(-1, 3)[idx],
         uv=uv,
-        tex_X=P[tex_uv[:, 1], tex_uv[:, 0]],
-        tex_uv=tex_uv,
     )
