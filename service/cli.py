@@ -58,6 +58,9 @@ def _add_serve(sub: Any) -> None:
     d.add_argument("--batches", type=int, default=8, help="batches of the synthetic rig")
     d.add_argument("--kind", choices=("inward", "bar", "outward"), default="inward", help="the synthetic rig")
     d.add_argument("--seed", type=int, default=100)
+    d.add_argument(
+        "--keep-serving", action="store_true", help="keep the demo's service and live pages up until Ctrl-C"
+    )
     d.set_defaults(func=cmd_demo)
 
 
@@ -67,7 +70,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.batches < 1:
         raise library_cli.UsageError(f"--batches: expected at least 1, got {args.batches}")
     try:
-        return run_demo(Path(args.out), synthetic_batches=args.batches, kind=args.kind, seed=args.seed)
+        return run_demo(
+            Path(args.out),
+            synthetic_batches=args.batches,
+            kind=args.kind,
+            seed=args.seed,
+            keep_serving=args.keep_serving,
+        )
     except DemoError as exc:
         raise library_cli.UsageError(str(exc)) from exc
 

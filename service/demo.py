@@ -4,7 +4,9 @@ Starts the real service (``gmac serve``) on a free loopback port with a fresh da
 creates two rigs through the SDK, streams a real RGB-D scene (the TUM segment shipped in
 ``data/``) and a rendered synthetic rig batch by batch with a progress bar, waits until every
 batch is folded in, prints per camera the prior's and GMAC's error against the ground truth with
-GMAC's uncertainty, and writes a report (HTML and PNG plots) per rig into ``--out``.
+GMAC's uncertainty, and writes a report (HTML and matplotlib plots) per rig into ``--out``. While
+its service runs, each rig's live page (``/rigs/{id}/view``) is printed; ``--keep-serving`` keeps
+the service and the pages up after the reports until Ctrl-C.
 """
 
 from __future__ import annotations
@@ -164,11 +166,12 @@ def _table(name: str, doc: dict[str, Any], truth: dict[str, np.ndarray], referen
     return lines
 
 
-def run_demo(out: Path, synthetic_batches: int = 8, kind: str = "inward", seed: int = 100) -> int:
-    """Run the demo into ``out`` (replaced if it holds a previous demo). Returns 0."""
+def run_demo(
+    out: Path, synthetic_batches: int = 8, kind: str = "inward", seed: int = 100, keep_serving: bool = False
+) -> int:
+    """Run the demo into ``out`` (replaced if it holds a previous demo); with ``keep_serving`` the
+    service stays up after the reports until interrupted. Returns 0."""
     from gmac_client import Client
-
-    from gmac_graph.report import write_report
 
     t0 = time.perf_counter()
     tum = next((p for p in TUM_SCENES if (p / "scene.json").is_file()), None)
@@ -180,6 +183,7 @@ def run_demo(out: Path, synthetic_batches: int = 8, kind: str = "inward", seed: 
     print(f"GMAC demo: the service on a free loopback port, data in {out / 'data'}")
     server = LocalServer(out / "data")
     print(f"  serving at {server.url} (prior: 'features', the embedded default; no network weights)")
+    print(f"  live pages: {server.url}/ (every rig, refreshing as batches are applied)")
     results = []
     try:
         with Client(server.url, timeout=60.0, retries=20) as client:
@@ -188,6 +192,7 @@ def run_demo(out: Path, synthetic_batches: int = 8, kind: str = "inward", seed: 
             rig = client.create_rig(
                 cameras=_cameras(scene), reference=scene.reference, prior="features", name="TUM fr3/cabinet"
             )
+            print(f"  live page of TUM fr3/cabinet: {server.url}/rigs/{rig.id}/view")
             for k, frame in enumerate(scene.frames):
                 client.submit_frames(
                     rig.id,
@@ -197,7 +202,9 @@ def run_demo(out: Path, synthetic_batches: int = 8, kind: str = "inward", seed: 
                 )
                 _progress("TUM fr3/cabinet: upload", k + 1, len(scene.frames))
             cal = _wait(client, rig.id, "TUM fr3/cabinet: solve", len(scene.frames))
-            results.append(("TUM fr3/cabinet seg_a", rig.id, cal.model_dump(), scene, client.history(rig.id)))
+            results.append(
+                ("TUM fr3/cabinet seg_a", rig.id, cal.model_dump(), scene, *_stream_of(client, rig.id))
+            )
             # 2. a rendered synthetic rig, streamed batch by batch
             stream = SyntheticStream(SyntheticOptions(kind=kind, seed=seed, n_frames=1))  # type: ignore[arg-type]
             try:
@@ -205,6 +212,7 @@ def run_demo(out: Path, synthetic_batches: int = 8, kind: str = "inward", seed: 
                 srig = client.create_rig(
                     cameras=_cameras(syn), reference=syn.reference, prior="features", name=f"synthetic {kind}"
                 )
+                print(f"  live page of synthetic {kind}: {server.url}/rigs/{srig.id}/view")
                 gt = syn.ground_truth
                 last = None
                 for k in range(synthetic_batches):
@@ -223,13 +231,34 @@ def run_demo(out: Path, synthetic_batches: int = 8, kind: str = "inward", seed: 
             assert gt is not None and last is not None
             syn = dataclasses.replace(syn, frames=[last], ground_truth=gt)
             results.append(
-                (f"synthetic {kind} rig", srig.id, scal.model_dump(), syn, client.history(srig.id))
+                (f"synthetic {kind} rig", srig.id, scal.model_dump(), syn, *_stream_of(client, srig.id))
             )
+    except BaseException:
+        server.stop()
+        raise
+    if not keep_serving:
+        server.stop()
+    try:
+        _write_reports(out, results, t0)
+        if keep_serving:
+            print(f"live pages at {server.url}/ (the service is still running; Ctrl-C stops it)", flush=True)
+            server.proc.wait()
+    except KeyboardInterrupt:
+        if not keep_serving:
+            raise
+        print()
     finally:
         server.stop()
+    return 0
+
+
+def _write_reports(out: Path, results: list[tuple[Any, ...]], t0: float) -> None:
+    """Per rig its table, calibration.json, history.json and report; the demo's index.html."""
+    from gmac_graph.report import write_report
+
     print()
     links = []
-    for name, _rig_id, doc, sc, history in results:
+    for name, _rig_id, doc, sc, history, events in results:
         assert sc.ground_truth is not None
         print("\n".join(_table(name, doc, sc.ground_truth, sc.reference)))
         print(_depth_line(doc, sc))
@@ -239,7 +268,7 @@ def run_demo(out: Path, synthetic_batches: int = 8, kind: str = "inward", seed: 
         (folder / "calibration.json").write_text(json.dumps(doc, indent=1) + "\n")
         hist = [h.model_dump() for h in history]
         (folder / "history.json").write_text(json.dumps(hist, indent=1) + "\n")
-        page = write_report(doc, folder, scene=sc, history=hist)
+        page = write_report(doc, folder, scene=sc, history=hist, events=events)
         links.append((name, page.relative_to(out)))
     index = out / "index.html"
     index.write_text(
@@ -249,4 +278,8 @@ def run_demo(out: Path, synthetic_batches: int = 8, kind: str = "inward", seed: 
         + "</ul></body></html>\n"
     )
     print(f"report: {index}  ({time.perf_counter() - t0:.0f} s in all)")
-    return 0
+
+
+def _stream_of(client: Any, rig_id: str) -> tuple[list[Any], list[dict[str, Any]]]:
+    """A rig's calibration versions and events, as the service has them."""
+    return client.history(rig_id), [e.model_dump() for e in client.events(rig_id)]

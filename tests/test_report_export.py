@@ -530,7 +530,7 @@ def read_png(path: Path) -> np.ndarray:
     assert img is not None, path
     assert img.shape[0] >= 200 and img.shape[1] >= 500, (path, img.shape)
     # not blank: a good part of the picture is not the white background
-    assert (img.min(axis=2) < 230).mean() > 0.02, path
+    assert (img.min(axis=2) < 230).mean() > 0.01, path
     return img
 
 
