@@ -23,6 +23,23 @@ What it does:
   file, missing image, not multipart, truncated multipart, NaN depth, ...) whose answer must be
   the expected 4xx (one arriving while the server is down is sent again once it is up).
 
+After the stream is verified, on rigs of their own (``--races``, ``--no-faults``):
+
+* DELETE of a rig 0-120 ms after a POST to it starts, ``--races`` times (default 100): the POST must
+  answer 202 or 404 and the DELETE 204, never a 5xx, and no batch row may outlive its rig (nor a
+  worker keep being started for it);
+* a second ``gmac serve`` on the live data directory must refuse to start;
+* a failed write: the rig's records folder is replaced by a file, so the worker cannot write the
+  batch's record; the batch must stay queued with the error shown, then be applied once the folder
+  is back;
+* a crashing batch: the rig's record is truncated after its idle worker exited, so every worker
+  that rebuilds the engine fails; the next batch must be ``failed`` with the error within 3 attempts
+  (API, a ``batch_failed`` event, ``gmac_worker_crashes_total``) and the SDK's ``wait`` must say so;
+* a full disk: a second server whose files may not exceed 512 KiB (``RLIMIT_FSIZE``) must answer a
+  bigger upload 507 with a JSON detail and store nothing (the one documented 5xx).
+
+The p99 of the acknowledgements (202) and of the reads (GET 200) the clients saw is reported.
+
 Every acknowledged batch (202) is counted by ``batch_id`` on the client side and every status code
 of every response is recorded (a refused connection while the server is down is not a response).
 At the end, for every rig: ``GET /rigs/{id}`` ``batches``/``applied`` and the calibration's
@@ -82,6 +99,9 @@ class SoakConfig:
     retries: int = 200
     max_request_bytes: int = 32 * 1024 * 1024
     wait_timeout_s: float = 900.0
+    races: int = 100  # DELETE racing POST, on rigs of their own
+    faults: bool = True  # a failed write, a crashing batch, a second server, a full disk
+    worker_idle_s: float = 3.0  # idle workers exit (and come back) during the run
 
     @property
     def fx(self) -> float:
@@ -106,6 +126,7 @@ QUICK = SoakConfig(
     width=320,
     height=240,
     max_request_bytes=8 * 1024 * 1024,
+    races=6,
 )
 
 
@@ -146,6 +167,14 @@ class SoakResult:
     rigs: list[RigResult] = field(default_factory=list)
     rig_acks: dict[str, set[str]] = field(default_factory=dict)  # rig name -> acknowledged batch ids
     wall_s: float = 0.0
+    latencies: dict[str, list[float]] = field(default_factory=lambda: {"ack": [], "read": []})
+    races: collections.Counter[tuple[int, int]] = field(default_factory=collections.Counter)
+    faults: list[tuple[str, bool, str]] = field(default_factory=list)  # (fault, as documented, what)
+    documented_5xx: collections.Counter[int] = field(default_factory=collections.Counter)
+
+    def p99_ms(self, kind: str) -> float:
+        values = self.latencies[kind]
+        return float(np.percentile(values, 99) * 1000) if values else math.nan
 
     @property
     def acknowledged(self) -> int:
@@ -190,6 +219,14 @@ class SoakResult:
         for kind, expected, got in self.malformed:
             if got != expected:
                 out.append(f"malformed {kind}: answered {got}, expected {expected}")
+        for (post, delete), n in sorted(self.races.items()):
+            if post not in (202, 404) or delete != 204:
+                out.append(f"DELETE racing POST: {n} time(s) POST {post}, DELETE {delete}")
+        if sum(self.races.values()) != cfg.races:
+            out.append(f"DELETE racing POST: {sum(self.races.values())} done of {cfg.races}")
+        for name, ok, what in self.faults:
+            if not ok:
+                out.append(f"fault {name}: {what}")
         if len(self.rigs) != cfg.rigs:
             out.append(f"rigs: {len(self.rigs)} verified of {cfg.rigs}")
         for r in self.rigs:
@@ -239,8 +276,12 @@ class Hub:
             self.port = server.port
         self.up.set()
 
-    def record(self, request: httpx.Request, status: int) -> None:
+    def record(self, request: httpx.Request, status: int, seconds: float = 0.0) -> None:
         with self._lock:
+            if request.method == "POST" and request.url.path.endswith("/batches") and status == 202:
+                self.result.latencies["ack"].append(seconds)
+            elif request.method == "GET" and status == 200:
+                self.result.latencies["read"].append(seconds)
             self.result.statuses[status] += 1
             if status >= 500:
                 self.result.server_errors.append(f"{status} {request.method} {request.url.path}")
@@ -296,12 +337,14 @@ class FollowServer(httpx.BaseTransport):
         if request.url.port != port:
             request.url = request.url.copy_with(port=port)
             request.headers["Host"] = f"{request.url.host}:{port}"
+        t0 = time.perf_counter()
         try:
             response = self.inner.handle_request(request)
+            response.read()
         except httpx.TransportError:
             self.hub.connection_failed()
             raise
-        self.hub.record(request, response.status_code)
+        self.hub.record(request, response.status_code, time.perf_counter() - t0)
         if request.method == "POST" and request.url.path.endswith("/batches") and response.status_code == 202:
             response.read()
             if self.hub.saw_ack(json.loads(response.content)["batch_id"]):
@@ -671,6 +714,198 @@ def _verify(client: Client, feed: RigFeed, cfg: SoakConfig) -> RigResult:
     )
 
 
+# ----- faults (after the stream, on rigs of their own) ------------------------------------------
+
+
+def _metric(http: httpx.Client, url: str, name: str) -> float:
+    for line in http.get(url + "/metrics").text.splitlines():
+        sample, _, value = line.rpartition(" ")
+        if sample == name:
+            return float(value)
+    return math.nan
+
+
+def _poll(what: Callable[[], Any], timeout: float) -> Any:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        got = what()
+        if got:
+            return got
+        time.sleep(0.1)
+    return None
+
+
+def _plain_cameras(w: int, h: int) -> list[dict[str, Any]]:
+    K = [[250.0, 0.0, (w - 1) / 2], [0.0, 250.0, (h - 1) / 2], [0.0, 0.0, 1.0]]
+    return [{"id": f"c{k}", "width": w, "height": h, "K": K} for k in range(3)]
+
+
+def _noise_png(rng: np.random.Generator, w: int, h: int) -> bytes:
+    return bytes(cv2.imencode(".png", rng.integers(0, 255, (h, w, 3), dtype=np.uint8))[1].tobytes())
+
+
+def _races(
+    http: httpx.Client, srv: Server, cfg: SoakConfig, result: SoakResult, rng: np.random.Generator
+) -> None:
+    """DELETE of a rig 0-120 ms after a POST of a batch to it starts, ``cfg.races`` times: the POST
+    answers 202 or 404, the DELETE 204, never a 5xx, and no queued row outlives its rig."""
+    w, h = 320, 240
+    cams = _plain_cameras(w, h)
+    files = [(f"image.c{k}", (f"c{k}.png", _noise_png(rng, w, h), "image/png")) for k in range(3)]
+    for _ in range(cfg.races):
+        rig_id = http.post(srv.url + "/rigs", json={"cameras": cams, "reference": "c0"}).json()["id"]
+        got: dict[str, int] = {}
+        delay = float(rng.uniform(0.0, 0.12))
+
+        def upload(rig_id: str = rig_id, got: dict[str, int] = got) -> None:
+            r = httpx.post(
+                f"{srv.url}/rigs/{rig_id}/batches", data={"meta": '{"t": 0}'}, files=files, timeout=60
+            )
+            got["post"] = r.status_code
+
+        def delete(rig_id: str = rig_id, got: dict[str, int] = got, delay: float = delay) -> None:
+            time.sleep(delay)
+            got["delete"] = httpx.delete(f"{srv.url}/rigs/{rig_id}", timeout=60).status_code
+
+        threads = [threading.Thread(target=upload), threading.Thread(target=delete)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        result.races[(got.get("post", 0), got.get("delete", 0))] += 1
+    import sqlite3
+
+    with sqlite3.connect(srv.data_dir / "gmac.sqlite3") as db:
+        dangling = db.execute(
+            "SELECT COUNT(*) FROM batches WHERE rig_id NOT IN (SELECT id FROM rigs)"
+        ).fetchone()[0]
+    result.faults.append(("race rows", dangling == 0, f"{dangling} batch row(s) outlive their rig"))
+    starts = _metric(http, srv.url, "gmac_worker_starts_total")
+    time.sleep(2.5)
+    later = _metric(http, srv.url, "gmac_worker_starts_total")
+    result.faults.append(("race workers", later == starts, f"{later - starts:g} worker starts while idle"))
+
+
+def _second_server(data: Path, env: dict[str, str], result: SoakResult) -> None:
+    """A second ``gmac serve`` on the live data directory must refuse to start (and sweep nothing)."""
+    second = Server(data, env={**env, "GMAC_ORPHAN_AGE_S": "0"})
+    try:
+        second.start(timeout=60)
+    except RuntimeError as exc:
+        ok = "in use by another gmac server" in str(exc)
+        result.faults.append(
+            ("second server", ok, "refused" if ok else f"failed otherwise: {str(exc)[-300:]}")
+        )
+        return
+    second.stop()
+    result.faults.append(("second server", False, "a second server started on the same data directory"))
+
+
+def _write_then_crash(http: httpx.Client, srv: Server, cfg: SoakConfig, result: SoakResult) -> None:
+    """A rig of its own: its first record cannot be written (the records folder is a file), so the
+    batch stays queued with the error shown, then is applied once the folder is back; then its
+    record is truncated, so the next batch crashes every worker that rebuilds the engine: it must
+    be failed with the error (API, events, metrics) within the attempt cap, and ``wait`` says so."""
+    from gmac_client import BatchFailedError
+
+    stream = SyntheticStream(
+        SyntheticOptions(kind="bar", seed=4242, n_frames=1, width=cfg.width, height=cfg.height, fx=cfg.fx)
+    )
+    try:
+        scene = stream.scene()
+        cams = [{"id": c.id, "width": c.width, "height": c.height, "K": c.K.tolist()} for c in scene.cameras]
+        frames = [stream.batch(k)[0] for k in range(2)]
+    finally:
+        stream.close()
+    ids = [c["id"] for c in cams]
+    with Client(srv.url, retries=20) as client:
+        rig = client.create_rig(cameras=cams, reference=scene.reference, name="soak-faults")
+        records = srv.data_dir / "rigs" / rig.id / "records"
+        records.rmdir()
+        records.write_bytes(b"")
+        ack = client.submit_frames(
+            rig.id, images={c: frames[0].images[c] for c in ids}, t=0.0, color_order="bgr"
+        )
+        noted = _poll(lambda: client.batch(rig.id, ack.batch_id).error, 120)
+        records.unlink()
+        records.mkdir()
+        status = _poll(lambda: (b := client.batch(rig.id, ack.batch_id)).status != "queued" and b, 120)
+        ok = bool(noted) and status is not None and status.status == "applied"
+        result.faults.append(
+            ("write failure", ok, f"noted {noted!r}, then {getattr(status, 'status', None)}")
+        )
+        # the idle worker exits (GMAC_WORKER_IDLE_S), then the record it would rebuild from is cut
+        _poll(lambda: _metric(http, srv.url, "gmac_workers") == 0, 60)
+        record = records / "record-000000.npz"
+        record.write_bytes(record.read_bytes()[:64])
+        crashes = _metric(http, srv.url, "gmac_worker_crashes_total")
+        bad = client.submit_frames(
+            rig.id, images={c: frames[1].images[c] for c in ids}, t=1.0, color_order="bgr"
+        )
+        try:
+            client.wait(rig.id, timeout=120)
+            raised = ""
+        except BatchFailedError as exc:
+            raised = exc.message
+        final = client.batch(rig.id, bad.batch_id)
+        events = [e.type for e in client.events(rig.id)]
+    ok = (
+        final.status == "failed"
+        and "engine rebuild failed" in (final.error or "")
+        and final.attempts <= 3
+        and "engine rebuild failed" in raised
+        and events == ["batch_failed"]
+        and _metric(http, srv.url, "gmac_worker_crashes_total") > crashes
+    )
+    result.faults.append(
+        (
+            "crashing batch",
+            ok,
+            f"{final.status} after {final.attempts} attempts: {final.error}; wait: {raised!r}",
+        )
+    )
+
+
+def _full_disk(root: Path, cfg: SoakConfig, result: SoakResult, rng: np.random.Generator) -> None:
+    """A server whose files may not exceed 512 KiB (RLIMIT_FSIZE: EFBIG, as ENOSPC on a full disk):
+    a bigger upload is answered 507 with a JSON detail and nothing stored."""
+    import resource
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (512 * 1024, 512 * 1024))
+
+    srv = Server(root / "full-disk", preexec=limit).start(timeout=120)
+    try:
+        w, h = 320, 240
+        cams = _plain_cameras(w, h)
+        rig_id = httpx.post(srv.url + "/rigs", json={"cameras": cams, "reference": "c0"}).json()["id"]
+        files = [(f"image.c{k}", (f"c{k}.png", _noise_png(rng, w, h), "image/png")) for k in range(3)]
+        r = httpx.post(f"{srv.url}/rigs/{rig_id}/batches", data={"meta": '{"t": 0}'}, files=files, timeout=60)
+        result.documented_5xx[r.status_code] += r.status_code >= 500
+        stored = httpx.get(f"{srv.url}/rigs/{rig_id}").json()["batches"]
+        ok = r.status_code == 507 and "disk is full" in r.json().get("detail", "") and stored == 0
+        result.faults.append(("full disk", ok, f"{r.status_code} {r.text[:120]}; {stored} stored"))
+    finally:
+        srv.stop()
+
+
+def run_faults(
+    data: Path,
+    env: dict[str, str],
+    srv: Server,
+    cfg: SoakConfig,
+    result: SoakResult,
+    rng: np.random.Generator,
+) -> None:
+    """The races and faults of :class:`SoakConfig` against the live server."""
+    with httpx.Client(timeout=60) as http:
+        _races(http, srv, cfg, result, rng)
+        if cfg.faults:
+            _second_server(data, env, result)
+            _write_then_crash(http, srv, cfg, result)
+            _full_disk(data.parent, cfg, result, rng)
+
+
 def run_soak(
     cfg: SoakConfig, workdir: Path | None = None, log: Callable[[str], None] | None = None
 ) -> SoakResult:
@@ -683,7 +918,10 @@ def run_soak(
     with tempfile.TemporaryDirectory(prefix="gmac-soak-") as tmp:
         root = workdir or Path(tmp)
         data = root / "data"
-        env = {"GMAC_MAX_REQUEST_BYTES": str(cfg.max_request_bytes)}
+        env = {
+            "GMAC_MAX_REQUEST_BYTES": str(cfg.max_request_bytes),
+            "GMAC_WORKER_IDLE_S": str(cfg.worker_idle_s),
+        }
         box = [Server(data, env=env).start(timeout=120)]
         hub.set_server(box[0])
         feeds: list[RigFeed] = []
@@ -732,6 +970,8 @@ def run_soak(
                 for feed in feeds:
                     result.rig_acks[feed.name] = set(feed.acked)
                     result.rigs.append(_verify(admin, feed, cfg))
+                say(f"verified; {cfg.races} DELETE/POST races" + (" and the faults" if cfg.faults else ""))
+                run_faults(data, env, box[0], cfg, result, rng)
         finally:
             box[0].stop()
             for feed in feeds:
@@ -786,6 +1026,24 @@ def table(result: SoakResult) -> str:
             "all",
         ),
     ]
+    races = ", ".join(f"POST {p} / DELETE {d}: {n}" for (p, d), n in sorted(result.races.items()))
+    rows += [
+        ("ack latency p99 (202s)", f"{result.p99_ms('ack'):.1f} ms of {len(result.latencies['ack'])}",
+         "< 100 ms"),
+        ("read latency p99 (GET 200s)", f"{result.p99_ms('read'):.1f} ms of {len(result.latencies['read'])}",
+         "< 20 ms"),
+        ("DELETE racing POST", races or "none", "202|404 / 204"),
+    ]  # fmt: skip
+    for name, ok, what in result.faults:
+        rows.append((f"fault: {name}", what[:150], "as documented" if ok else "FAILED"))
+    if result.documented_5xx:
+        rows.append(
+            (
+                "documented 5xx (full disk)",
+                ", ".join(f"{c}: {n}" for c, n in result.documented_5xx.items()),
+                "",
+            )
+        )
     for r in result.rigs:
         rows.append(
             (
@@ -820,6 +1078,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--width", type=int, default=SoakConfig.width)
     p.add_argument("--height", type=int, default=SoakConfig.height)
     p.add_argument("--seed", type=int, default=SoakConfig.seed)
+    p.add_argument("--races", type=int, default=SoakConfig.races, help="DELETE-racing-POST tries")
+    p.add_argument(
+        "--no-faults", action="store_true", help="skip the write failure, crash, 2nd server, full disk"
+    )
     p.add_argument("--workdir", type=Path, default=None, help="keep the data and server logs here")
     p.add_argument(
         "--quick",
@@ -839,6 +1101,8 @@ def main(argv: list[str] | None = None) -> int:
             width=args.width,
             height=args.height,
             seed=args.seed,
+            races=args.races,
+            faults=not args.no_faults,
         )
     if args.workdir is not None:
         args.workdir.mkdir(parents=True, exist_ok=True)

@@ -178,7 +178,7 @@ def test_d2_delete_racing_post_never_500_and_leaves_no_queued_row(server: Server
     rng = random.Random(2)
     outcomes: list[tuple[int, int]] = []
     with httpx.Client(timeout=60) as http:
-        for _ in range(24):
+        for _ in range(12):
             rig_id = http.post(server.url + "/rigs", json={"cameras": cams, "reference": "c0"}).json()["id"]
             got: dict[str, int] = {}
             delay = rng.uniform(0.0, 0.12)

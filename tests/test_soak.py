@@ -4,7 +4,9 @@ that the client never receives) and restarted on the same data directory, a malf
 after every batch (the kinds in turn). Same invariants as the full run: nothing acknowledged lost
 or stored twice, every batch applied, no 5xx, every malformed request answered its 4xx,
 calibrations finite and within the core's accuracy of the truth. The images are 320x240 (for
-speed), so the bound is the core's 640x480 bound scaled by 2: 0.2 deg, 10 mm."""
+speed), so the bound is the core's 640x480 bound scaled by 2: 0.2 deg, 10 mm. Then 6 DELETE/POST
+races, a second server start, a failed write, a crashing batch and a full disk, each answered as
+documented."""
 
 from __future__ import annotations
 
@@ -47,6 +49,19 @@ def test_soak_short_form(tmp_path: Path) -> None:
     assert len(result.dropped_acks) == 1 and result.ack_replays >= 1, report
     assert result.five_xx == 0 and not any(code >= 500 for code in result.statuses), report
     assert result.malformed and result.malformed_4xx == len(result.malformed), report
+    # the races and faults after the stream
+    assert sum(result.races.values()) == cfg.races == 6, report
+    assert set(result.races) <= {(202, 204), (404, 204)}, report
+    assert [name for name, _, _ in result.faults] == [
+        "race rows",
+        "race workers",
+        "second server",
+        "write failure",
+        "crashing batch",
+        "full disk",
+    ], report
+    assert all(ok for _, ok, _ in result.faults), report
+    assert dict(result.documented_5xx) == {507: 1}, report
     assert all(expected == got for _, expected, got in result.malformed), report
     for rig in result.rigs:
         assert rig.applied == rig.acknowledged == 8 and rig.not_applied == 0 and rig.failed == 0, report
