@@ -11,6 +11,7 @@ import os
 import random
 import resource
 import shutil
+import signal
 import sqlite3
 import threading
 import time
@@ -263,6 +264,53 @@ def test_d3_a_corrupt_record_fails_the_batch_within_3_attempts_with_the_error(tm
         starts = metric(srv.url, "gmac_worker_starts_total")
         time.sleep(2.5)
         assert metric(srv.url, "gmac_worker_starts_total") == starts
+    finally:
+        srv.stop()
+
+
+def children(pid: int) -> list[int]:
+    """The live worker processes the server ``pid`` spawned."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        if int(fields[1]) != pid or fields[0] == "Z":
+            continue
+        try:
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if b"spawn_main" in cmdline:  # a worker, not multiprocessing's resource tracker
+            out.append(int(stat.parent.name))
+    return out
+
+
+def test_d3_a_batch_whose_worker_dies_every_time_is_given_up_at_the_cap(tmp_path: Path) -> None:
+    """SIGKILL of the worker while it applies the batch, at each of its attempts: the attempts are
+    counted before they start, so the batch is given up with the reason instead of retried forever
+    (a cap of 2 here, to keep the test short; the corrupt-record test above runs the default 3)."""
+    cams, batches = synthetic(seed=5, n=1)
+    srv = Server(tmp_path / "data", env={"GMAC_MAX_ATTEMPTS": "2"}).start()
+    try:
+        assert srv.proc is not None
+        rig_id = httpx.post(srv.url + "/rigs", json={"cameras": cams, "reference": "c0"}).json()["id"]
+        bid = post(srv.url, rig_id, {"t": 0.0}, batches[0]).json()["batch_id"]
+        for attempt in (1, 2):
+            until(lambda n=attempt: batch_of(srv.url, rig_id, bid)["attempts"] == n, 60, f"attempt {attempt}")
+            pids = until(lambda: children(srv.proc.pid), 30, "the worker process")  # type: ignore[union-attr]
+            assert len(pids) == 1
+            os.kill(pids[0], signal.SIGKILL)
+        final = until(
+            lambda: (b := batch_of(srv.url, rig_id, bid))["status"] != "queued" and b,
+            60,
+            "the batch given up",
+        )
+        assert final["status"] == "failed" and final["attempts"] == 2, final
+        assert final["error"].startswith("gave up after 2 attempts: the worker died (signal 9)"), final
+        assert metric(srv.url, "gmac_worker_crashes_total") == 2
+        assert httpx.get(f"{srv.url}/rigs/{rig_id}/calibration").status_code == 404
     finally:
         srv.stop()
 
