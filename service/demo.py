@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -242,6 +243,7 @@ def run_demo(
         _write_reports(out, results, t0)
         if keep_serving:
             print(f"live pages at {server.url}/ (the service is still running; Ctrl-C stops it)", flush=True)
+            signal.signal(signal.SIGTERM, _interrupt)  # a plain kill stops the service too
             server.proc.wait()
     except KeyboardInterrupt:
         if not keep_serving:
@@ -250,6 +252,10 @@ def run_demo(
     finally:
         server.stop()
     return 0
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
 
 
 def _write_reports(out: Path, results: list[tuple[Any, ...]], t0: float) -> None:

@@ -39,8 +39,8 @@ function draw() {
   const proj = pts.map(project);
   const lo = [0, 1].map((k) => Math.min(...proj.map((q) => q[k])));
   const hi = [0, 1].map((k) => Math.max(...proj.map((q) => q[k])));
-  const span = Math.max(hi[0] - lo[0], hi[1] - lo[1], 1e-3);
-  const scale = view.zoom * 0.8 * Math.min(canvas.width, canvas.height) / span;
+  const scale = view.zoom * 0.85 * Math.min(canvas.width / Math.max(hi[0] - lo[0], 1e-3),
+                                             canvas.height / Math.max(hi[1] - lo[1], 1e-3));
   const mid = [(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2];
   const px = (p) => { const q = project(p); return [canvas.width / 2 + (q[0] - mid[0]) * scale, canvas.height / 2 - (q[1] - mid[1]) * scale]; };
   const line = (a, b, color, width, dash) => {
@@ -100,7 +100,8 @@ function render() {
     tr.dataset.camera = c.id;
     return tr;
   }));
-  document.querySelector("#events tbody").replaceChildren(...state.events.map((e) => row([e.batch, e.type, e.camera])));
+  const events = state.events.map((e) => row([e.batch, e.type, e.camera]));
+  document.querySelector("#events tbody").replaceChildren(...(events.length ? events : [row(["-", "no events yet", "-"])]));
   text(document.getElementById("rig-note"), state.exaggeration
     ? `2-sigma position ellipsoids${state.exaggeration !== 1 ? ` drawn x${state.exaggeration}` : ""}; dashed: weakest direction; thick edge: image top. Drag to turn, wheel to zoom.`
     : "Drag to turn, wheel to zoom.");
