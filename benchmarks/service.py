@@ -10,7 +10,12 @@
    every acknowledged batch folded in, no error;
 4. restart: a data directory holding ``--restart-batches`` stored batches, the server killed
    (SIGKILL) and started again; time until /healthz answers, until a calibration read answers,
-   and until the rig's worker has rebuilt its engine and folds in a new batch.
+   and until the rig's worker has rebuilt its engine and folds in a new batch;
+5. idle memory: ``--idle-rigs`` rigs (3 cameras, 320x240) that have each taken a batch, then left
+   alone: the resident memory of the server and every process it started, once the idle workers
+   have exited (``GMAC_WORKER_IDLE_S=5`` here) -- and that a new batch brings a worker back.
+
+``--only idle`` runs section 5 alone.
 """
 
 from __future__ import annotations
@@ -74,6 +79,68 @@ def post_encoded(http: httpx.Client, url: str, rig_id: str, batch: dict[str, Any
     return dt
 
 
+def tree_rss_mb(pid: int) -> float:
+    """Resident memory of ``pid`` and all its descendants (MB)."""
+    parents: dict[int, int] = {}
+    rss: dict[int, int] = {}
+    for status in Path("/proc").glob("[0-9]*/status"):
+        try:
+            fields = dict(line.split(":", 1) for line in status.read_text().splitlines() if ":" in line)
+        except OSError:
+            continue
+        p = int(status.parent.name)
+        parents[p] = int(fields["PPid"])
+        rss[p] = int(fields.get("VmRSS", "0 kB").split()[0])
+    tree, grew = {pid}, True
+    while grew:
+        more = {p for p, pp in parents.items() if pp in tree} - tree
+        grew = bool(more)
+        tree |= more
+    return sum(rss.get(p, 0) for p in tree) / 1024
+
+
+def idle_memory(root: Path, n_rigs: int) -> list[tuple[str, str, str]]:
+    """Section 5 (see the module docstring)."""
+    scene = make_rig(SyntheticOptions(kind="bar", seed=7, n_frames=2, width=320, height=240, fx=262.5))
+    cams = [{"id": c.id, "width": c.width, "height": c.height, "K": c.K.tolist()} for c in scene.cameras]
+    batches = [
+        {"images": {c: f.images[c] for c in scene.camera_ids}, "t": float(k), "color_order": "bgr"}
+        for k, f in enumerate(scene.frames)
+    ]
+    srv = Server(root / "data", env={"GMAC_WORKER_IDLE_S": "5"}).start()
+    rows = []
+    try:
+        assert srv.proc is not None
+        with Client(srv.url, retries=100) as client, httpx.Client(timeout=30) as http:
+
+            def workers() -> float:
+                for line in http.get(srv.url + "/metrics").text.splitlines():
+                    if line.startswith("gmac_workers "):
+                        return float(line.split()[1])
+                return float("nan")
+
+            rigs = []
+            busy = 0.0
+            for _ in range(n_rigs):
+                rig = client.create_rig(cameras=cams, reference=scene.reference)
+                client.submit_frames(rig.id, **batches[0])
+                client.wait(rig.id, timeout=600)
+                busy = max(busy, tree_rss_mb(srv.proc.pid))
+                rigs.append(rig.id)
+            while workers() > 0:
+                time.sleep(0.5)
+            idle = tree_rss_mb(srv.proc.pid)
+            client.submit_frames(rigs[0], **batches[1])
+            cal = client.wait(rigs[0], timeout=600)
+        what = f"{n_rigs} rigs, one batch each, then idle: memory of the server tree (MB)"
+        rows.append((what, f"{idle:.0f}", "< 400"))
+        rows.append(("... highest while they took their batches (MB)", f"{busy:.0f}", ""))
+        rows.append(("... a new batch after the idle exit: folded in, version", str(cal.version), "2"))
+    finally:
+        srv.stop()
+    return rows
+
+
 def table(rows: list[tuple[str, str, str]], markdown: bool) -> str:
     head = ("quantity", "value", "target")
     if markdown:
@@ -90,6 +157,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--rigs", type=int, default=4)
     p.add_argument("--batches", type=int, default=50)
     p.add_argument("--restart-batches", type=int, default=200)
+    p.add_argument("--idle-rigs", type=int, default=20)
+    p.add_argument("--only", choices=("idle",), default=None)
     p.add_argument("--markdown", action="store_true")
     args = p.parse_args(argv)
     print(
@@ -97,6 +166,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{os.cpu_count()} CPUs -- command: {shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]])}\n"
     )
     rows: list[tuple[str, str, str]] = []
+    if args.only == "idle":
+        with tempfile.TemporaryDirectory(prefix="gmac-bench-") as tmp:
+            rows += idle_memory(Path(tmp), args.idle_rigs)
+        print(table(rows, args.markdown))
+        return 0
     pool, cams, ref = frames("inward", 8, 100)
     with tempfile.TemporaryDirectory(prefix="gmac-bench-") as tmp:
         # 1 + 2: acknowledgements on an idle server, then reads while solving
@@ -223,6 +297,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 str(args.restart_batches + 1),
             )
         )
+        rows += idle_memory(Path(tmp) / "d", args.idle_rigs)
     print(table(rows, args.markdown))
     return 0
 
