@@ -121,6 +121,12 @@ RIG_CASES: list[tuple[str, Any, int, str]] = [
     ("duplicate id", {"cameras": [CAMS[0], CAMS[0]], "reference": "c0"}, 422, "duplicate camera id"),
     ("bad id", {"cameras": [{**CAMS[0], "id": "a b"}, CAMS[1]], "reference": "c1"}, 422, "cameras[0].id"),
     (
+        "id with a trailing newline",
+        {"cameras": [{**CAMS[0], "id": "c0\n"}, CAMS[1]], "reference": "c1"},
+        422,
+        "cameras[0].id",
+    ),
+    (
         "K not 3x3",
         {"cameras": [{**CAMS[0], "K": [[1, 0], [0, 1]]}, CAMS[1]], "reference": "c0"},
         422,
@@ -167,6 +173,18 @@ def test_bad_rig_definitions(
     assert state(server) == before
 
 
+def test_a_second_meta_part_is_refused(server: Server, rig: dict[str, Any]) -> None:
+    before = state(server)
+    parts = valid_parts()
+    files = [
+        (k, (v[0], v[1], "application/octet-stream")) for k, v in parts.items() if not isinstance(v, str)
+    ]
+    data = {"meta": [meta(), json.dumps({"t": 5.0})]}
+    r = httpx.post(f"{server.url}/rigs/{rig['id']}/batches", data=data, files=files, timeout=30)
+    assert r.status_code == 422 and "meta: sent twice" in r.json()["detail"], r.text
+    assert state(server) == before
+
+
 def test_malformed_json_rig(server: Server, rig: dict[str, Any]) -> None:
     before = state(server)
     r = httpx.post(
@@ -182,6 +200,12 @@ BATCH_CASES: list[tuple[str, Callable[[], dict[str, Any]], int, str]] = [
     ("meta t missing", edit_parts(meta=json.dumps({})), 422, "meta.t"),
     ("meta t not a number", edit_parts(meta=json.dumps({"t": "noon"})), 422, "meta.t"),
     ("meta unknown field", edit_parts(meta=meta(colour=1)), 422, "meta.colour"),
+    (
+        "depth scale denormal",
+        edit_parts(meta=meta(depth_scale={"c1": 1e-320})),
+        422,
+        "meta.depth_scale.c1: expected a positive number of 0.001 to 1e+09",
+    ),
     ("unknown camera", edit_parts(image__c9=("c9.png", image())), 422, "image.c9: unknown camera"),
     ("missing camera image", edit_parts(image__c2=None), 422, "image.c2: missing"),
     ("unexpected field", edit_parts(extra=("x.bin", b"123")), 422, "extra: unexpected field"),
