@@ -244,11 +244,9 @@ class Metrics:
         with self._lock:
             self.requests[(method, route, status)] += 1
             self.seconds[(method, route)] += seconds
-            if method == "POST" and route == BATCH_ROUTE:
-                if status == 202:
-                    pass  # counted by the route (a replay is not a new batch)
-                elif 400 <= status < 500:
-                    self.rejected += 1
+            # acknowledgements are counted by the route (a replay is not a new batch)
+            if method == "POST" and route == BATCH_ROUTE and 400 <= status < 500:
+                self.rejected += 1
 
     def render(self, store: Store, pool: WorkerPool) -> str:
         lines = [

@@ -225,16 +225,14 @@ def worker_main(
             return
         except Exception as exc:  # a corrupt record: the batch that needs the engine shows why
             log.exception("rig %s: cannot rebuild the engine", rig_id)
-            if first is not None:
+            now = store.batch(rig_id, first.id) if first is not None else None
+            if now is not None:
                 error = f"engine rebuild failed: {type(exc).__name__}: {exc}"
-                if store.batch(rig_id, first.id) is not None:
-                    attempts = (store.batch(rig_id, first.id) or first).attempts
-                    if attempts >= max_attempts:
-                        store.finish_batch(
-                            first, "failed", f"after {attempts} attempts: {error}", None, None, None, []
-                        )
-                    else:
-                        store.note_error(first, error)
+                if now.attempts >= max_attempts:
+                    why = f"after {now.attempts} attempts: {error}"
+                    store.finish_batch(now, "failed", why, None, None, None, [])
+                else:
+                    store.note_error(now, error)
             raise SystemExit(1) from exc
         claimed = first
         last_work = time.monotonic()
