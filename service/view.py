@@ -27,7 +27,6 @@ from fastapi import APIRouter, FastAPI, Request, Response
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from gmac_graph.geometry import backproject, transform
 from gmac_graph.report.history import (
     convergence_series,
     draw_convergence,
@@ -36,7 +35,14 @@ from gmac_graph.report.history import (
     parse_history,
 )
 from gmac_graph.report.plotting import save
-from gmac_graph.report.rig import ELLIPSE_SIGMA, exaggeration, position_covariance, rig_poses
+from gmac_graph.report.rig import (
+    ELLIPSE_SIGMA,
+    exaggeration,
+    frustum,
+    position_covariance,
+    rig_poses,
+    rig_size,
+)
 from gmac_graph.report.status import camera_status
 from gmac_graph.scene import SceneError, calibration_from_json
 from service.settings import Settings
@@ -176,12 +182,10 @@ def rig_state(
         return out
     calib = calibration_from_json(doc)
     poses = rig_poses(calib)
-    P = np.array([T[:3, 3] for T in poses.values()])
-    extent = float(np.ptp(P, axis=0).max()) if len(P) > 1 else 0.0
-    size = 0.125 * extent if extent > 1e-3 else 0.1
+    size = rig_size(np.array([T[:3, 3] for T in poses.values()]))
     covs = {c: position_covariance(calib.cameras[c].cov, T) for c, T in poses.items()}
     majors = [
-        ELLIPSE_SIGMA * math.sqrt(max(float(np.linalg.eigvalsh(S).max()), 0.0))
+        ELLIPSE_SIGMA * math.sqrt(max(np.linalg.eigvalsh(S).max(), 0.0))
         for S in covs.values()
         if S is not None
     ]
@@ -189,15 +193,8 @@ def rig_state(
     status = camera_status(calib) or {}
     cams = []
     for cid, T in poses.items():
-        cam, est, S = config.get(cid), calib.cameras[cid], covs[cid]
-        if cam is not None:
-            w, h = cam["width"] - 1.0, cam["height"] - 1.0
-            uv = np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
-            corners = backproject(np.asarray(cam["K"], dtype=np.float64), uv, np.ones(4))
-        else:
-            corners = np.array(
-                [[-0.58, -0.41, 1.0], [0.58, -0.41, 1.0], [0.58, 0.41, 1.0], [-0.58, 0.41, 1.0]]
-            )
+        cam, est, S = config.get(cid, {}), calib.cameras[cid], covs[cid]
+        F = frustum(T, cam.get("K"), cam.get("width", 2), cam.get("height", 2), size)
         ellipsoid = None
         if S is not None:
             ev, V = np.linalg.eigh(S)
@@ -207,7 +204,7 @@ def rig_state(
             {
                 "id": cid,
                 "centre": T[:3, 3].tolist(),
-                "frustum": transform(T, np.vstack([np.zeros(3), corners * size])).tolist(),
+                "frustum": F.tolist(),
                 "ellipsoid": ellipsoid,
                 "sigma_rot_deg": est.sigma_rot_deg if math.isfinite(est.sigma_rot_deg) else None,
                 "sigma_trans_mm": sigma_trans if math.isfinite(sigma_trans) else None,

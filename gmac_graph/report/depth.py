@@ -1,7 +1,6 @@
-"""Agreement between camera pairs under a set of poses: each camera's depth moved into every other
-one and compared with its depth there (histograms before vs after; a matrix per pair) and, with
-images, the grey levels both see at those points (a matrix of their correlation); and one pair's
-depth re-projected under each set of poses."""
+"""Agreement between camera pairs: each camera's depth moved into every other one and compared with
+its depth there, and the grey levels both see at those points (histograms before vs after, a
+matrix per pair, one pair's points re-projected under each set of poses)."""
 
 from __future__ import annotations
 
@@ -130,13 +129,9 @@ def draw_residual_histogram(series: dict[str, list[PairResiduals]]) -> Figure:
     for label, pairs in series.items():
         r, color = pooled(pairs) * 1000, "tab:orange" if label == "before" else "tab:blue"
         med, w = float(np.median(r)) if len(r) else math.nan, np.full(len(r), 100 / max(len(r), 1))
-        kw: dict[str, Any] = {
-            "bins": np.linspace(0.0, MAX_RESIDUAL_M * 1000, 51),
-            "weights": w,
-            "color": color,
-        }
-        ax.hist(r, histtype="stepfilled", alpha=0.2, **kw)
-        ax.hist(r, histtype="step", lw=2, label=f"{label}: median {med:.1f} mm", **kw)
+        bins = list(np.linspace(0.0, MAX_RESIDUAL_M * 1000, 51))
+        ax.hist(r, bins, weights=w, histtype="stepfilled", alpha=0.2, color=color)
+        ax.hist(r, bins, weights=w, histtype="step", lw=2, color=color, label=f"{label}: median {med:.1f} mm")
         ax.axvline(med, color=color, ls="--")
     ax.set(xlabel="|p_z - D_j| (mm)", ylabel="points (%)", title="depth disagreement between camera pairs")
     ax.legend()
@@ -144,9 +139,7 @@ def draw_residual_histogram(series: dict[str, list[PairResiduals]]) -> Figure:
     return fig
 
 
-def draw_reprojection(
-    rig: RigDepth, source: str, target: str, series: dict[str, dict[str, FloatArray]]
-) -> Figure:
+def draw_reprojection(rig: RigDepth, source: str, target: str, series: dict[str, Any]) -> Figure:
     """Per set of poses, ``source``'s depth points re-projected onto ``target``'s depth image,
     coloured by their disagreement with it (0-50 mm)."""
     D_t = rig.stacks[target].raw[0]
@@ -169,9 +162,7 @@ def draw_pair_matrix(pairs: Sequence[PairResiduals], camera_ids: Sequence[str]) 
     M = np.full((2, len(ids), len(ids)), np.nan)
     for p in pairs:
         M[:, ids.index(p.source), ids.index(p.target)] = p.median_m * 1000, p.image_zncc
-    panels: list[tuple[str, str, float | None, str]] = [
-        ("median depth disagreement (mm)", "viridis_r", None, "{:.1f}")
-    ]
+    panels = [("median depth disagreement (mm)", "viridis_r", 0.0, "{:.1f}")]
     if np.isfinite(M[1]).any():
         panels.append(("image agreement (grey-level correlation)", "viridis", 1.0, "{:.2f}"))
     fig = figure(4.6 * len(panels), 4.4)

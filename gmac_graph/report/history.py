@@ -97,24 +97,18 @@ def draw_convergence(series: dict[str, dict[str, FloatArray]], camera_ids: list[
 
 def normalize_events(events: Any) -> list[dict[str, Any]]:
     """``{"type", "camera", "batch"}`` per event (the engine's ``batch`` or a ``batch_index``)."""
-    out = []
-    for e in events if isinstance(events, list) else []:
-        e = e if isinstance(e, dict) else {"type": str(e)}
-        out.append(
-            {
-                "type": str(e.get("type")),
-                "camera": e.get("camera"),
-                "batch": e.get("batch", e.get("batch_index")),
-            }
-        )
-    return out
+    evs = [
+        e if isinstance(e, dict) else {"type": str(e)} for e in (events if isinstance(events, list) else [])
+    ]
+    return [
+        {"type": str(e.get("type")), "camera": e.get("camera"), "batch": e.get("batch", e.get("batch_index"))}
+        for e in evs
+    ]
 
 
-def draw_timeline(
-    history: list[dict[str, Any]], events: list[dict[str, Any]], camera_ids: list[str]
-) -> Figure:
+def draw_timeline(history: list[dict[str, Any]], events: list[dict[str, Any]], ids: list[str]) -> Figure:
     """A lane of versions (a mark at the batch that made each), a lane per camera with its events."""
-    lanes = ["versions", *camera_ids]
+    lanes = ["versions", *ids]
     ax: Any = (fig := figure(8, 1.0 + 0.35 * len(lanes))).add_subplot()
     for e in history:
         x = e["batch_index"] if isinstance(e["batch_index"], int) else e["version"] - 1

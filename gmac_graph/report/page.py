@@ -40,13 +40,12 @@ th, td {{ border: 1px solid #ccc; padding: 3px 8px; }} img {{ max-width: 100%; }
 <h2>Plots</h2>{figures}<h2>Events</h2>{events}<h2>Statistics</h2>{stats}<h2>Notes</h2><ul>{notes}</ul>
 </body></html>
 """
-NO_STATUS: dict[str, Any] = {
-    "status": None,
-    "kind": None,
-    "axis": None,
-    "sigma": None,
-    "points": None,
-    "pairs": [],
+FIGURE = '<figure><img src="{name}" alt="{name}"><figcaption>{caption}</figcaption></figure>'
+NOTES = {
+    "status": "The calibration's stats have no camera_status: no per-camera status or weakest direction.",
+    "scene": "No scene given: no depth residuals, re-projection or pair agreement.",
+    "overlap": "The scene's cameras share no depth overlap under the calibration: no residual plots.",
+    "versions": "The history holds no versions: no convergence plot.",
 }
 
 
@@ -67,19 +66,21 @@ def _cameras(calib: Calibration, poses: dict[str, Any], gt: dict[str, Any] | Non
     status = camera_status(calib)
     header = ["camera", "x (mm)", "y (mm)", "z (mm)", "sigma_rot (deg)", "sigma_trans (mm)"]
     header += ["rot error (deg)", "trans error (mm)"] * bool(errs)
-    header += ["status", "weakest", "axis (rig)", "1-sigma there", "points", "pairs"] * bool(status)
+    header += ["status", "weakest (axis in the rig)", "1-sigma there", "points", "pairs"] * bool(status)
     rows = []
     for cid, T in poses.items():
-        est, st = calib.cameras[cid], (status or {}).get(cid, NO_STATUS)
-        row = [html.escape(cid) + " (reference)" * (cid == calib.reference)]
-        row += [f"{v:.1f}" for v in T[:3, 3] * 1e3] + [_fmt(est.sigma_rot_deg, 4)]
-        row += [_fmt(est.sigma_trans_m * 1000)]
+        est, st = calib.cameras[cid], (status or {}).get(cid, {})
+        row = [
+            html.escape(cid) + " (reference)" * (cid == calib.reference),
+            *(f"{v:.1f}" for v in T[:3, 3] * 1e3),
+        ]
+        row += [_fmt(est.sigma_rot_deg, 4), _fmt(est.sigma_trans_m * 1000)]
         row += [_fmt(errs.rot_deg.get(cid)), _fmt(errs.trans_mm.get(cid), 2)] if errs else []
         if status:
-            axis = "-" if st["axis"] is None else "[" + ", ".join(f"{x:+.2f}" for x in st["axis"]) + "]"
-            unit = {"rotation": " deg", "translation": " mm"}.get(st["kind"] or "", "")
-            row += [_fmt(st["status"]), _fmt(st["kind"]), axis, _fmt(st["sigma"]) + unit]
-            row += [_fmt(st["points"]), html.escape(", ".join(st["pairs"]))]
+            axis = ", ".join(f"{x:+.2f}" for x in st.get("axis") or [])
+            unit = {"rotation": " deg", "translation": " mm"}.get(st.get("kind") or "", "")
+            row += [_fmt(st.get("status")), f"{_fmt(st.get('kind'))} [{axis}]", _fmt(st.get("sigma")) + unit]
+            row += [_fmt(st.get("points")), html.escape(", ".join(st.get("pairs", [])))]
         rows.append(row)
     return _table(header, rows)
 
@@ -111,24 +112,19 @@ def write_report(
     def add(name: str, fig: Figure) -> None:
         save(fig, out / name)
         summary["images"].append(name)
-        figures.append(
-            f'<figure><img src="{name}" alt="{name}"><figcaption>{CAPTIONS[name]}</figcaption></figure>'
-        )
+        figures.append(FIGURE.format(name=name, caption=CAPTIONS[name]))
 
-    fig, summary["ellipsoid_exaggeration_3d"] = rig.draw_rig_3d(calib, scene)
-    add("rig_3d.png", fig)
+    add("rig_3d.png", rig.draw_rig_3d(calib, scene)[0])
     fig, top = rig.draw_rig_top(calib, gt)
     add("rig_top.png", fig)
     summary |= {"ellipses": top["ellipses"], "ellipse_exaggeration": top["exaggeration"]}
     if status := camera_status(calib):
         add("status.png", draw_status(status, ids))
     else:
-        notes.append(
-            "The calibration's stats have no camera_status: no per-camera status or weakest direction."
-        )
+        notes.append(NOTES["status"])
     summary["camera_status"] = status
     if scene is None:
-        notes.append("No scene given: no depth residuals, re-projection or pair agreement.")
+        notes.append(NOTES["scene"])
     else:
         rd = depth.RigDepth(scene, cameras=ids)
         before, source = depth.before_poses(calib, scene)
@@ -146,22 +142,19 @@ def write_report(
             summary["reprojection_pair"] = [best.source, best.target]
             add("reprojection.png", depth.draw_reprojection(rd, best.source, best.target, sets))
             add("pairs.png", depth.draw_pair_matrix(after, ids))
+            keys = ("source", "target", "compared", "image_zncc")
             summary["pairs"] = [
-                {"source": p.source, "target": p.target, "compared": p.compared}
-                | {"median_mm": p.median_m * 1e3, "image_zncc": p.image_zncc}
-                for p in after
+                {k: getattr(p, k) for k in keys} | {"median_mm": 1e3 * p.median_m} for p in after
             ]
         else:
-            notes.append(
-                "The scene's cameras share no depth overlap under the calibration: no residual plots."
-            )
+            notes.append(NOTES["overlap"])
     if hist:
         conv = history_plots.convergence_series(hist, calib.reference, gt)
         add("convergence.png", history_plots.draw_convergence(conv, ids))
         add("timeline.png", history_plots.draw_timeline(hist, evs, ids))
         summary["convergence"] = {c: {k: v.tolist() for k, v in s.items()} for c, s in conv.items()}
     elif hist is not None:
-        notes.append("The history holds no versions: no convergence plot.")
+        notes.append(NOTES["versions"])
     stats = [[html.escape(k), _fmt(v, 4)] for k, v in calib.stats.items() if type(v) in (int, float, str)]
     page = PAGE.format(
         reference=html.escape(calib.reference),
@@ -171,9 +164,7 @@ def write_report(
         vs_gt=", errors against the scene's ground truth" * bool(gt),
         camera_table=_cameras(calib, poses, gt),
         figures="\n".join(figures),
-        events=_table(
-            ["event", "camera", "batch"], [[_fmt(e[k]) for k in ("type", "camera", "batch")] for e in evs]
-        ),
+        events=_table(["event", "camera", "batch"], [[_fmt(e[k]) for k in e] for e in evs]),
         stats=_table(["stat", "value"], stats),
         notes="".join(f"<li>{html.escape(n)}</li>" for n in notes),
     )

@@ -1,5 +1,5 @@
-"""What every picture shares: a matplotlib Figure on the Agg canvas (no pyplot: no global state,
-no display, safe in the service's threads), the camera and status colours, PNG output."""
+"""What every picture shares: a Figure on the Agg canvas (no pyplot: no global state, no display,
+safe in the service's threads), the cameras' colours (tab10) and PNG output."""
 
 from __future__ import annotations
 
@@ -17,10 +17,8 @@ def figure(width_in: float, height_in: float) -> Figure:
 
 
 def camera_color(n: int) -> tuple[float, ...]:
-    """The n-th camera's colour (tab10, cycling)."""
     return tuple(colormaps["tab10"](n % 10))
 
 
 def save(fig: Figure, path: Path | io.BytesIO) -> None:
-    """PNG at 100 dpi on white (a path or a buffer)."""
     fig.savefig(path, format="png", dpi=100, facecolor="white")

@@ -1,7 +1,6 @@
-"""The rig in 3-D (frustums, position ellipsoids, weakest directions from the stats'
-``camera_status``) and along its axis of least spread with position ellipses. Poses are
-``T_ref_cam`` (OpenCV axes, metres); ``cov`` is GTSAM's Pose3 tangent covariance [rotation,
-translation], its translation block in the camera's own axes."""
+"""The rig in 3-D (frustums, position ellipsoids, weakest directions) and along its axis of least
+spread (position ellipses). Poses are ``T_ref_cam`` (OpenCV axes, metres); ``cov`` is GTSAM's
+Pose3 tangent covariance [rotation, translation], its translation block in the camera's axes."""
 
 from __future__ import annotations
 
@@ -21,6 +20,7 @@ from gmac_graph.scene import Calibration, Scene, SceneError
 FloatArray = NDArray[np.float64]
 ELLIPSE_SIGMA = 2.0
 AXIS_NAMES = "xyz"
+GENERIC = np.array([[-0.58, -0.41, 1.0], [0.58, -0.41, 1.0], [0.58, 0.41, 1.0], [-0.58, 0.41, 1.0]])
 
 
 def rig_poses(calib: Calibration) -> dict[str, FloatArray]:
@@ -42,7 +42,7 @@ def position_covariance(cov: FloatArray, T_ref_cam: FloatArray) -> FloatArray | 
 
 
 def ellipse_axes(cov: FloatArray, T: FloatArray | None = None, plane: tuple[int, int] = (0, 2)) -> Any:
-    """The 2-sigma ellipse of a camera's position in the plane of reference axes ``plane``:
+    """The 2-sigma ellipse of the camera's position in the plane of reference axes ``plane``:
     ``{"major_m", "minor_m", "angle_deg"}`` (from the plane's first axis to its second), or None."""
     S = position_covariance(cov, np.eye(4) if T is None else T)
     if S is None:
@@ -54,8 +54,7 @@ def ellipse_axes(cov: FloatArray, T: FloatArray | None = None, plane: tuple[int,
 
 def plot_plane(positions: FloatArray) -> tuple[int, int]:
     """The two reference axes with the largest spread of camera centres, x, z, y on ties."""
-    P = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-    spread = np.ptp(P, axis=0) if len(P) else np.zeros(3)
+    spread = np.ptp(np.asarray(positions, dtype=np.float64).reshape(-1, 3), axis=0)
     a, b = sorted(sorted((0, 2, 1), key=lambda k: -round(float(spread[k]), 6))[:2])
     return a, b
 
@@ -67,22 +66,20 @@ def exaggeration(max_major_m: float, span_m: float) -> float:
     return 1.0 if want <= 1.0 else max(m * mag for m in (1.0, 2.0, 5.0) if m * mag <= want)
 
 
-def _rig(calib: Calibration) -> tuple[dict[str, FloatArray], list[str], dict[str, Any], FloatArray, float]:
-    """Poses, ids, status, centres (N, 3) and a length for frustums and arrows: an eighth of the
-    rig's extent (10 cm for a point rig)."""
-    poses = rig_poses(calib)
-    P = np.array([T[:3, 3] for T in poses.values()])
+def rig_size(P: FloatArray) -> float:
+    """An eighth of the rig's extent (10 cm for a point rig): frustum depth and arrow length."""
     extent = float(np.ptp(P, axis=0).max()) if len(P) > 1 else 0.0
-    return poses, list(poses), camera_status(calib) or {}, P, 0.125 * extent if extent > 1e-3 else 0.1
+    return 0.125 * extent if extent > 1e-3 else 0.1
 
 
-def frustum(T_ref_cam: FloatArray, scene: Scene | None, cid: str, size: float) -> FloatArray:
-    """Apex and image corners (5, 3) in reference axes at depth ``size`` (60 x 45 deg unknown)."""
-    corners = np.array([[-0.58, -0.41, 1.0], [0.58, -0.41, 1.0], [0.58, 0.41, 1.0], [-0.58, 0.41, 1.0]])
-    if scene is not None and cid in scene.camera_ids:
-        cam = scene.camera(cid)
-        w, h = cam.width - 1.0, cam.height - 1.0
-        corners = backproject(cam.K, np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]]), np.ones(4))
+def frustum(T_ref_cam: FloatArray, K: Any, width: int, height: int, size: float) -> FloatArray:
+    """Apex and image corners (5, 3) in reference axes at depth ``size`` (K None: 60 x 45 deg)."""
+    w, h = width - 1.0, height - 1.0
+    corners = (
+        GENERIC
+        if K is None
+        else backproject(np.asarray(K), np.array([[0, 0], [w, 0], [w, h], [0, h]]), np.ones(4))
+    )
     out: FloatArray = transform(T_ref_cam, np.vstack([np.zeros(3), corners * size]))
     return out
 
@@ -94,27 +91,23 @@ def _up(P: Any) -> FloatArray:
 
 def draw_rig_3d(calib: Calibration, scene: Scene | None = None) -> tuple[Figure, float]:
     """Frustums (thick edge: the image's top), 2-sigma position ellipsoids as their principal rings
-    (scaled by the returned factor when too small to see), weakest directions as arrows."""
-    poses, ids, status, P, s = _rig(calib)
-    covs = {c: position_covariance(calib.cameras[c].cov, poses[c]) for c in ids}
+    (scaled by the returned factor when too small), weakest directions dashed."""
+    poses, status = rig_poses(calib), camera_status(calib) or {}
+    P = np.array([T[:3, 3] for T in poses.values()])
+    s = rig_size(P)
+    covs = {c: position_covariance(calib.cameras[c].cov, T) for c, T in poses.items()}
     majors = [2 * math.sqrt(max(np.linalg.eigvalsh(S).max(), 0)) for S in covs.values() if S is not None]
-    gain = exaggeration(max(majors, default=0.0), 8 * s)
-    fig = figure(8, 6.4)
-    ax: Any = fig.add_subplot(projection="3d")
-    t = np.linspace(0, 2 * math.pi, 61)
-    for n, cid in enumerate(ids):
-        color, F, S, st = camera_color(n), _up(frustum(poses[cid], scene, cid, s)), covs[cid], status.get(cid)
+    gain, t = exaggeration(max(majors, default=0.0), 8 * s), np.linspace(0, 2 * math.pi, 61)
+    ax: Any = (fig := figure(8, 6.4)).add_subplot(projection="3d")
+    for n, (cid, T) in enumerate(poses.items()):
+        cam = scene.camera(cid) if scene is not None and cid in scene.camera_ids else None
+        F = _up(frustum(T, cam and cam.K, cam.width if cam else 2, cam.height if cam else 2, s))
+        color, S, st = camera_color(n), covs[cid], status.get(cid)
         for k in range(1, 5):
             ax.plot(*F[[0, k]].T, color=color, lw=1)
         ax.plot(*F[[1, 2, 3, 4, 1]].T, color=color, lw=1.5)
         ax.plot(*F[[1, 2]].T, color=color, lw=4)
-        ax.text(
-            *F[0],
-            f" {cid}" + (f" ({status[cid]['status']})" if cid in status else ""),
-            color=color,
-            fontsize=10,
-            fontweight="bold",
-        )
+        ax.text(*F[0], f" {cid}" + (f" ({st['status']})" if st else ""), color=color, fontweight="bold")
         if S is not None:
             w, V = np.linalg.eigh(S)
             r = V * ELLIPSE_SIGMA * gain * np.sqrt(np.clip(w, 0, None))
@@ -122,14 +115,14 @@ def draw_rig_3d(calib: Calibration, scene: Scene | None = None) -> tuple[Figure,
                 ring = P[n] + np.outer(np.cos(t), r[:, i]) + np.outer(np.sin(t), r[:, j])
                 ax.plot(*_up(ring).T, color=color, lw=0.8, alpha=0.7)
         if st is not None and st["axis"] is not None:
-            ax.quiver(*_up(P[n]), *_up(st["axis"]) * s * 1.2, color="0.15", lw=1.5, ls="--")
-    lo, hi = _up(P - 1.5 * s), _up(P + 1.5 * s)
-    lo, hi = np.minimum(lo, hi).min(axis=0), np.maximum(lo, hi).max(axis=0)
-    ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), zlim=(lo[2], hi[2]), xlabel="x (m)", ylabel="z (m)")
-    ax.set(zlabel="-y (m, up)", aspect="equal")
+            ax.plot(*_up(P[n] + np.outer([-1.2, 1.2], st["axis"]) * s).T, color="0.15", lw=1.5, ls="--")
+    lo, hi = np.sort(np.stack([_up(P - 1.5 * s), _up(P + 1.5 * s)]), axis=0)
+    lo, hi = lo.min(axis=0), hi.max(axis=0)
+    ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), zlim=(lo[2], hi[2]), aspect="equal")
+    ax.set(xlabel="x (m)", ylabel="z (m)", zlabel="-y (m, up)")
     ax.view_init(elev=25, azim=-60)
     title = f"the rig in 3-D: {ELLIPSE_SIGMA:g}-sigma ellipsoids" + (f" x{gain:g}" if gain != 1 else "")
-    ax.set_title(title + ("; dashed: weakest direction" if status else ""), fontsize=10)
+    ax.set_title(title + "; dashed: weakest direction" * bool(status), fontsize=10)
     return fig, gain
 
 
@@ -137,35 +130,28 @@ def draw_rig_top(
     calib: Calibration, gt: dict[str, FloatArray] | None = None
 ) -> tuple[Figure, dict[str, Any]]:
     """Centres with viewing directions, 2-sigma ellipses (none where unknown, scaled by a stated
-    factor when too small), weakest translation directions, a ground truth's centres as +.
+    factor when too small), weakest translation directions dashed, a ground truth's centres as +.
     Returns the figure and ``{"plane", "exaggeration", "ellipses"}``."""
-    poses, ids, status, P, s = _rig(calib)
-    a, b = plot_plane(P)
+    poses, status = rig_poses(calib), camera_status(calib) or {}
+    P = np.array([T[:3, 3] for T in poses.values()])
+    (a, b), s = plot_plane(P), rig_size(P)
     if gt and calib.reference in gt:
         gt = {c: invert(gt[calib.reference]) @ T for c, T in gt.items() if c in poses}
-    ell = {c: ellipse_axes(calib.cameras[c].cov, poses[c], (a, b)) for c in ids}
+    ell = {c: ellipse_axes(calib.cameras[c].cov, T, (a, b)) for c, T in poses.items()}
     span = float(np.ptp(P[:, [a, b]], axis=0).min()) if len(P) > 1 else 0.0
     gain = exaggeration(max((e["major_m"] for e in ell.values() if e), default=0.0), span or 8 * s)
-    fig = figure(8, 6.2)
-    ax: Any = fig.add_subplot()
-    for n, cid in enumerate(ids):
+    ax: Any = (fig := figure(8, 6.2)).add_subplot()
+    for n, (cid, T) in enumerate(poses.items()):
         color, c, e, st = camera_color(n), P[n, [a, b]], ell[cid], status.get(cid)
         if e is not None and e["major_m"] > 0:
             w, h = 2 * gain * e["major_m"], 2 * gain * e["minor_m"]
             ax.add_patch(Ellipse((c[0], c[1]), w, h, angle=e["angle_deg"], fill=False, color=color, lw=1.5))
-        ax.annotate("", c + poses[cid][:3, 2][[a, b]] * s, c, arrowprops={"arrowstyle": "->", "color": color})
+        ax.annotate("", c + T[:3, 2][[a, b]] * s, c, arrowprops={"arrowstyle": "->", "color": color})
         ax.plot(*c, "o", color=color, ms=7)
-        ax.annotate(
-            cid + (f" ({st['status']})" if st else ""),
-            c,
-            xytext=(6, -14),
-            textcoords="offset points",
-            color=color,
-            fontweight="bold",
-        )
+        label = cid + (f" ({st['status']})" if st else "")
+        ax.annotate(label, c, xytext=(6, -14), textcoords="offset points", color=color, fontweight="bold")
         if st is not None and st["kind"] == "translation" and st["axis"] is not None:
-            u = np.asarray(st["axis"])[[a, b]] * s * 0.8
-            ax.plot(*np.stack([c - u, c + u]).T, color="0.15", lw=1.5, ls="--")
+            ax.plot(*(c + np.outer([-0.8, 0.8], np.asarray(st["axis"])[[a, b]]) * s).T, color="0.15", ls="--")
         if gt and cid in gt:
             ax.plot(*gt[cid][:3, 3][[a, b]], "+", color="0.2", ms=12)
     ax.set(aspect="equal", xlabel=f"{AXIS_NAMES[a]} (m)", ylabel=f"{AXIS_NAMES[b]} (m)")
