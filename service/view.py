@@ -12,6 +12,7 @@ with a small form asking for it. :func:`install` adds both to the app.
 
 from __future__ import annotations
 
+import hmac
 import html
 import io
 import json
@@ -20,7 +21,7 @@ import re
 from http.cookies import SimpleCookie
 from pathlib import Path
 from typing import Any
-from urllib.parse import parse_qs, quote
+from urllib.parse import parse_qs, quote, unquote
 
 import numpy as np
 from fastapi import APIRouter, FastAPI, Request, Response
@@ -92,7 +93,7 @@ def _key_from(scope: Scope) -> tuple[str | None, bool]:
         if name == b"cookie":
             morsel = SimpleCookie(value.decode("latin-1")).get(COOKIE)
             if morsel is not None and morsel.value:
-                return morsel.value, False
+                return unquote(morsel.value), False
     return None, False
 
 
@@ -141,7 +142,8 @@ def _tenant(request: Request, settings: Settings) -> str | None:
     if principal is not None:
         scope = getattr(principal, "scope", None)
         return scope if isinstance(scope, str) else None
-    if settings.api_key and request.headers.get("x-api-key") != settings.api_key:
+    given = request.headers.get("x-api-key", "").encode()
+    if settings.api_key and not hmac.compare_digest(given, settings.api_key.encode()):
         raise PermissionError("X-API-Key: missing or wrong (this service needs an API key)")
     return None
 

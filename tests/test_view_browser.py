@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 import numpy as np
 import pytest
@@ -28,7 +29,7 @@ FLAGS = [
     "--disable-component-update",
     "--disable-sync",
 ]
-KEY = "view-test-key"
+KEY = "view-test/key+1="  # characters that need quoting in a URL and a cookie
 COLORS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728"]  # tab10, as view.js draws the cameras
 
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright not installed (the test extra)")
@@ -89,7 +90,7 @@ def page(browser: Any, tmp_path: Path) -> Iterator[Any]:
 
 
 def open_view(page: Any, rig: dict[str, Any], version: int) -> Any:
-    response = page.goto(f"{rig['server'].url}/rigs/{rig['id']}/view?key={KEY}")
+    response = page.goto(f"{rig['server'].url}/rigs/{rig['id']}/view?key={quote(KEY, safe='')}")
     assert response.status == 200
     page.wait_for_function(f"document.body.dataset.version === '{version}'", timeout=30_000)
     return response
@@ -172,7 +173,7 @@ def test_page_refuses_without_the_key(page: Any, rig: dict[str, Any]) -> None:
 
 def test_index_lists_the_rig_and_links_its_page(page: Any, rig: dict[str, Any]) -> None:
     assert page.goto(f"{rig['server'].url}/").status == 401
-    assert page.goto(f"{rig['server'].url}/?key={KEY}").status == 200
+    assert page.goto(f"{rig['server'].url}/?key={quote(KEY, safe='')}").status == 200
     link = page.locator(f"a[href='/rigs/{rig['id']}/view']")
     assert link.inner_text() == "bar rig"
     link.click()  # the cookie set by the index carries the key on
