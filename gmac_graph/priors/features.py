@@ -69,11 +69,11 @@ SOURCES = ("pnp", "plane-sift", "planes", "fpfh", "chain")
 
 @dataclass(frozen=True)
 class FeaturesOptions:
-    max_features: int = 2000
+    max_features: int = 1500
     contrast_threshold: float = 0.02  # SIFT: low, for weakly textured scenes
     ratio: float = 0.85
     pnp_reprojection_px: float = 6.0
-    ransac_iterations: int = 500
+    ransac_iterations: int = 300
     min_inliers: int = 8
     view_points: int = 800  # sampled points per camera for verification and refinement
     rectified_planes: int = 2  # largest planes per camera resampled for plane-sift
@@ -128,7 +128,7 @@ class FeaturesPrior:
         self.opt = options or FeaturesOptions()
         sift = cv2.SIFT_create  # type: ignore[attr-defined]
         self._sift = sift(nfeatures=self.opt.max_features, contrastThreshold=self.opt.contrast_threshold)
-        self._sift_planes = sift(nfeatures=1000, contrastThreshold=self.opt.contrast_threshold)
+        self._sift_planes = sift(nfeatures=800, contrastThreshold=self.opt.contrast_threshold)
 
     # ----- per camera ---------------------------------------------------------------------------
 
@@ -206,9 +206,11 @@ class FeaturesPrior:
         fwd = self._pnp(ci, cj, uv_i, uv_j)
         if fwd is not None:
             out.append(fwd)
-        bwd = self._pnp(cj, ci, uv_j, uv_i)
-        if bwd is not None:
-            out.append((invert(bwd[0]), bwd[1]))
+        # the other direction only where the first is missing or weak (it is the same pose)
+        if fwd is None or fwd[1] < 40:
+            bwd = self._pnp(cj, ci, uv_j, uv_i)
+            if bwd is not None:
+                out.append((invert(bwd[0]), bwd[1]))
         return out
 
     def _hypotheses(

@@ -224,7 +224,7 @@ def _plane_basis(n: FloatArray) -> tuple[FloatArray, FloatArray]:
 
 
 def rectify_plane(
-    view: View, plane: Plane, sift: Any, max_side: int = 480, min_res_m: float = 0.004
+    view: View, plane: Plane, sift: Any, max_side: int = 400, min_res_m: float = 0.004
 ) -> RectifiedPlane | None:
     """``plane`` of ``view`` as an orthographic metric image with SIFT keypoints, or None when it
     is too small or the view has no image."""
