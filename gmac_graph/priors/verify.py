@@ -82,7 +82,13 @@ class Verdict:
 
     @property
     def score(self) -> float:
-        return self.share + self.ncc - 2.0 * max(self.ij.violation, self.ji.violation)
+        return _score(self.ij, self.ji)
+
+
+def _score(ij: Agreement, ji: Agreement) -> float:
+    """Depth agreement plus image correlation (the weaker direction of each), less twice the
+    free-space violations."""
+    return min(ij.share, ji.share) + min(ij.ncc, ji.ncc) - 2.0 * max(ij.violation, ji.violation)
 
 
 def _tol(z: FloatArray, opt: VerifyOptions) -> FloatArray:
@@ -233,6 +239,12 @@ def verify_pair(
     T, H6, _used = refine(vi, vj, T_j_i, schedule)
     ij = agreement(vi, vj, T, opt)
     ji = agreement(vj, vi, invert(T), opt)
+    # an accurate hypothesis (features on texture) can be better than depth's optimum, which
+    # biased or plane-dominated depth pulls aside: keep whichever agrees better
+    ij0 = agreement(vi, vj, T_j_i, opt)
+    ji0 = agreement(vj, vi, invert(T_j_i), opt)
+    if _score(ij0, ji0) > _score(ij, ji):
+        T, ij, ji = np.array(T_j_i, dtype=np.float64), ij0, ji0
     if min(ij.seen, ji.seen) < opt.min_seen:
         ok, reason = False, f"too little overlap ({min(ij.seen, ji.seen)} points seen < {opt.min_seen})"
     elif min(ij.share, ji.share) < opt.min_share:
