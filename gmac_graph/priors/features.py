@@ -303,7 +303,7 @@ class FeaturesPrior:
         """A pair where one side has no depth: nothing to verify with, so a PnP pose only,
         trusted by its inlier count."""
         out = PairOutcome()
-        if cams[i].des is None or cams[j].des is None or not len(cams[i].des) or not len(cams[j].des):
+        if not (_has_features(cams[i]) and _has_features(cams[j])):
             out.reason = "no depth and no image features on one side"
             return out
         hyps = self._pnp_hypotheses(cams[i], cams[j])
@@ -467,6 +467,10 @@ class FeaturesPrior:
                 break
 
 
+def _has_features(c: _Camera) -> bool:
+    return c.des is not None and len(c.des) > 0
+
+
 def _components(n: int, edges: list[Edge]) -> list[int]:
     """Connected-component label of every camera under ``edges``."""
     label = list(range(n))
@@ -505,7 +509,7 @@ def _unplaced_reason(
 ) -> str:
     """One line on why camera ``c`` has no verified path to the reference."""
     if not cams[c].view.has_depth:
-        if cams[c].des is None or len(cams[c].des) == 0:
+        if not _has_features(cams[c]):
             return "no depth and no image" if cams[c].view.gray is None else "no depth and no image features"
         return "no depth, and too few feature matches with any camera for a pose without it"
     mine = [(o, k) for (a, b), o in outcomes.items() if c in (a, b) for k in (b if a == c else a,)]
