@@ -1,22 +1,46 @@
-"""Accuracy benchmark in the shape of Table III of the GMAC paper.
+"""Accuracy benchmark in the shape of Table III of the GMAC paper, with the worst camera and a scaling table.
 
-For every scene it scores the initial poses (``prior``), three ablations (``No RC``:
-``use_reprojection=False``, ``No MC``: ``use_cycle=False``, ``No KP``: ``use_keypoints=False``) and
-the full method (the default ``SolveOptions``) against the ground truth: rotation error (deg) and
-translation error (mm), mean over the non-reference cameras (then over seeds), the solve's seconds,
-and the median |depth disagreement| between the cameras' depth maps under the ground-truth poses
-and under the row's poses (mm). Synthetic rigs add the gain over the prior,
-``1 - err / prior_err`` (%), computed from the seed means.
+For every scene it scores the initial poses (``prior``), four ablations (``No RC``:
+``use_reprojection=False``, ``No MC``: ``use_cycle=False``, ``No KP``: ``use_keypoints=False``,
+``No photo``: ``use_photo=False``) and the full method (the default ``SolveOptions``) against the
+ground truth:
 
-Scenes: the synthetic rigs ``inward``, ``bar`` and ``outward`` (6 cameras x 2 frames at 640x480,
-structured-light depth noise, priors exactly 1.1 deg / 50 mm off, seeds 100, 101, ...) and the
-three TUM RGB-D fr3/cabinet segments (``seg_a``, ``seg_b``, ``seg_c``) with their own priors.
+* rotation error (deg) and translation error (mm): the mean over the non-reference cameras (then
+  the mean over seeds) and the worst camera (the worst over the non-reference cameras and seeds);
+* the solve's seconds (mean over seeds);
+* the median |depth disagreement| between the cameras' depth maps (mm) and the band-passed image
+  NCC between cameras carried by depth (:func:`gmac_graph.metrics.image_agreement`; 1 is perfect),
+  each under the ground-truth poses (``GT``) and under the row's poses (``est``);
+* the cameras the solve flagged in ``stats["camera_status"]`` (weak, unconstrained, summed over
+  seeds) and its failed stages (``stats["failures"]``);
+* on synthetic rigs, the gain over the prior, ``1 - err / prior_err`` (%), from the seed means.
+
+Scenes (``--only`` takes these names):
+
+* synthetic rigs, 6 cameras x 2 frames at 640x480, structured-light depth noise, priors exactly
+  1.1 deg / 50 mm off, seeds 100, 101, ...: ``inward``, ``inward60`` (an inward rig with 60 deg
+  between neighbouring cameras: 300 deg around, little overlap), ``bar``, ``outward``, each clean
+  and with every sensor artefact of :mod:`gmac_graph.artefacts` (``inward+art``, ``inward60+art``,
+  ``bar+art``, ``outward100+art``: the outward rig with a 100 deg field of view);
+* the three TUM RGB-D fr3/cabinet segments (``seg_a``, ``seg_b``, ``seg_c``) from their own
+  scene priors (``calibrate_scene(scene, options, prior="scene")``).
+
+The scaling table (``--scaling``, and part of the default full run) times one full batch solve of
+an inward rig of 4 / 8 / 12 / 24 cameras x 2 frames at 640x480 (first seed), with the pairs the
+association kept beside the n(n-1) ordered pairs, and the mean / worst errors.
 
 Usage::
 
-    .venv/bin/python benchmarks/accuracy.py [--seeds N] [--rough] [--quick] [--markdown] [--only NAMES]
+    .venv/bin/python benchmarks/accuracy.py [--seeds N] [--rough] [--quick] [--scaling] [--markdown]
+                                            [--only NAMES]
 
-Progress goes to stderr; the tables and the summary go to stdout (``--markdown`` for the README).
+Without ``--quick``, ``--only`` or ``--scaling`` every scene and the scaling table run.
+``--quick``: one seed, the prior and full rows, the clean ``inward``, ``bar`` and ``outward`` rigs and
+``inward+art`` (a smoke test; with ``--scaling`` the scaling table has 4 and 8 cameras only).
+``--scaling`` alone runs the scaling table only; with ``--only`` it runs those scenes as well.
+
+Progress goes to stderr; the tables and the summary go to stdout (``--markdown`` for the README). The
+header names the machine and its load average: timings on a shared machine are noisy.
 """
 
 from __future__ import annotations
@@ -32,24 +56,62 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from gmac_graph.geometry import FloatArray
-from gmac_graph.metrics import depth_disagreement, pose_errors
+from gmac_graph.metrics import depth_disagreement, image_agreement, pose_errors
 from gmac_graph.options import SolveOptions
 from gmac_graph.pipeline import calibrate_scene, initial_poses
-from gmac_graph.scene import Scene, SceneError, load_scene
-from gmac_graph.solve import batch_from_scene
+from gmac_graph.rig import RigBatch, batch_from_scene
+from gmac_graph.scene import Calibration, Scene, SceneError, load_scene
 from gmac_graph.synthetic import RigKind, SyntheticOptions, make_rig
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DATA_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data"
 TUM_DIR = "tum_fr3_cabinet"
 
-SYNTHETIC_KINDS: tuple[RigKind, ...] = ("inward", "bar", "outward")
 TUM_SEGMENTS: tuple[str, ...] = ("seg_a", "seg_b", "seg_c")
 FIRST_SEED = 100
+
+
+@dataclass(frozen=True)
+class RigVariant:
+    """A synthetic scene kind: a rig kind with its generator options on top of the defaults."""
+
+    name: str
+    kind: RigKind
+    description: str
+    artefacts: tuple[str, ...] = ()
+    fov_deg: float | None = None
+    spacing_deg: float | None = None
+
+
+SYNTHETIC: tuple[RigVariant, ...] = (
+    RigVariant("inward", "inward", "inward rig, clean"),
+    RigVariant("inward60", "inward", "inward rig, 60 deg between cameras, clean", spacing_deg=60.0),
+    RigVariant("bar", "bar", "forward bar, clean"),
+    RigVariant("outward", "outward", "outward ring, clean"),
+    RigVariant("inward+art", "inward", "inward rig, all artefacts", artefacts=("all",)),
+    RigVariant(
+        "inward60+art",
+        "inward",
+        "inward rig, 60 deg between cameras, all artefacts",
+        artefacts=("all",),
+        spacing_deg=60.0,
+    ),
+    RigVariant("bar+art", "bar", "forward bar, all artefacts", artefacts=("all",)),
+    RigVariant(
+        "outward100+art",
+        "outward",
+        "outward ring, 100 deg FOV, all artefacts",
+        artefacts=("all",),
+        fov_deg=100.0,
+    ),
+)
+SYNTHETIC_BY_NAME = {v.name: v for v in SYNTHETIC}
+QUICK_SCENES = ("inward", "bar", "outward", "inward+art")
 
 # (row name, the row's options from the defaults; None: the prior itself, no solve)
 VARIANTS: tuple[tuple[str, Callable[[SolveOptions], SolveOptions] | None], ...] = (
@@ -57,6 +119,7 @@ VARIANTS: tuple[tuple[str, Callable[[SolveOptions], SolveOptions] | None], ...] 
     ("No RC", lambda o: replace(o, use_reprojection=False)),
     ("No MC", lambda o: replace(o, use_cycle=False)),
     ("No KP", lambda o: replace(o, use_keypoints=False)),
+    ("No photo", lambda o: replace(o, use_photo=False)),
     ("full", lambda o: o),
 )
 QUICK_ROWS = ("prior", "full")
@@ -66,10 +129,18 @@ PRIOR_TRANS_M = 0.05
 ROUGH_ROT_DEG = 3.0
 ROUGH_TRANS_M = 0.15
 
-# the summary's targets
-SYN_ROT_DEG = 0.1
-SYN_TRANS_MM = 5.0
-TUM_TRANS_MM = 20.0
+SCALING_CAMERAS = (4, 8, 12, 24)
+QUICK_SCALING_CAMERAS = (4, 8)
+SCALING_FRAMES = 2
+
+# the summary's targets (issue 10)
+SYN_MEAN_ROT_DEG = 0.05
+SYN_MEAN_TRANS_MM = 2.0
+SYN_WORST_ROT_DEG = 0.1
+SYN_WORST_TRANS_MM = 4.0
+TUM_TRANS_MM = 15.0
+SOLVE_SECONDS_6X2 = 1.0  # median full solve of the 6-camera x 2-frame synthetic rigs
+SCALING_SECONDS = {12: 3.0, 24: 6.0}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -80,51 +151,59 @@ TUM_TRANS_MM = 20.0
 class Measurement:
     """One row on one scene instance (one seed)."""
 
-    rot_deg: float
+    rot_deg: float  # mean over the non-reference cameras
     trans_mm: float
+    worst_rot_deg: float  # worst non-reference camera
+    worst_trans_mm: float
     seconds: float
     depth_gt_mm: float
     depth_est_mm: float
+    ncc_gt: float
+    ncc_est: float
+    weak: int = 0
+    unconstrained: int = 0
+    failed_stages: int = 0
+
+
+def _finite(vals: Sequence[float]) -> list[float]:
+    return [v for v in vals if math.isfinite(v)]
 
 
 @dataclass
 class RowResult:
-    """One row aggregated over seeds."""
+    """One row aggregated over seeds: means of the means, worst of the worsts, sums of the flags."""
 
     name: str
     runs: list[Measurement] = field(default_factory=list)
-    failures: int = 0
+    failures: int = 0  # solves that raised
 
     def mean(self, attr: str) -> float:
-        vals = [getattr(m, attr) for m in self.runs]
-        vals = [v for v in vals if math.isfinite(v)]
+        vals = _finite([getattr(m, attr) for m in self.runs])
         return float(np.mean(vals)) if vals else float("nan")
 
-    @property
-    def rot_deg(self) -> float:
-        return self.mean("rot_deg")
+    def worst(self, attr: str) -> float:
+        vals = _finite([getattr(m, attr) for m in self.runs])
+        return float(np.max(vals)) if vals else float("nan")
 
-    @property
-    def trans_mm(self) -> float:
-        return self.mean("trans_mm")
+    def total(self, attr: str) -> int:
+        return int(sum(getattr(m, attr) for m in self.runs))
 
-    @property
-    def seconds(self) -> float:
-        return self.mean("seconds")
-
-    @property
-    def depth_gt_mm(self) -> float:
-        return self.mean("depth_gt_mm")
-
-    @property
-    def depth_est_mm(self) -> float:
-        return self.mean("depth_est_mm")
+    def flags(self) -> str:
+        """The cameras flagged and the stages failed over all seeds, '-' when none."""
+        parts = []
+        for attr, label in (("weak", "weak"), ("unconstrained", "unc."), ("failed_stages", "failed stage")):
+            n = self.total(attr)
+            if n:
+                parts.append(f"{n} {label}")
+        return ", ".join(parts) or "-"
 
 
 @dataclass
 class SceneResult:
     name: str
     synthetic: bool
+    description: str
+    n_cameras: int
     instances: int
     rows: dict[str, RowResult]
 
@@ -135,6 +214,7 @@ class SceneSpec:
 
     name: str
     synthetic: bool
+    description: str
     seeds: tuple[int, ...]
     build: Callable[[int], Scene]
 
@@ -147,47 +227,110 @@ def _pose_list(scene: Scene, poses: dict[str, FloatArray]) -> list[FloatArray]:
     return [poses.get(cid, np.eye(4)) for cid in scene.camera_ids]
 
 
-def measure_scene(scene: Scene, rows: Sequence[str], seed: int, label: str) -> dict[str, Measurement | None]:
-    """Score the prior and every solve variant in ``rows`` on one scene (None: the solve failed)."""
+def _status_counts(stats: dict[str, Any]) -> tuple[int, int, int]:
+    """(weak, unconstrained, failed stages) from a solve's stats."""
+    status = stats.get("camera_status") or {}
+    states = [s.get("status") for s in status.values() if isinstance(s, dict)]
+    return states.count("weak"), states.count("unconstrained"), len(stats.get("failures") or [])
+
+
+@dataclass(frozen=True)
+class _Truth:
+    """What every row of one scene instance is scored against."""
+
+    gt: dict[str, FloatArray]
+    batch: RigBatch
+    depth_gt_mm: float
+    ncc_gt: float
+
+
+def _truth(scene: Scene, label: str) -> _Truth:
     if scene.ground_truth is None:
         raise SceneError(f"{label}: the scene has no ground truth to score against")
     gt = scene.ground_truth
+    batch = batch_from_scene(scene)
+    T_gt = _pose_list(scene, gt)
+    depth_gt_mm = 1000.0 * depth_disagreement(batch.K, batch.depths, T_gt)
+    ncc_gt = image_agreement(batch.K, batch.depths, batch.images, T_gt)
+    return _Truth(gt, batch, depth_gt_mm, ncc_gt)
+
+
+def score(
+    scene: Scene, truth: _Truth, poses: dict[str, FloatArray], seconds: float, stats: dict[str, Any]
+) -> Measurement:
+    """One set of poses against the truth (``stats``: the solve's, empty for the prior)."""
+    err = pose_errors(truth.gt, poses, scene.reference)
+    rot = list(err.rot_deg.values())
+    trans = list(err.trans_mm.values())
+    T = _pose_list(scene, poses)
+    b = truth.batch
+    weak, unconstrained, failed_stages = _status_counts(stats)
+    return Measurement(
+        rot_deg=err.mean_rot_deg,
+        trans_mm=err.mean_trans_mm,
+        worst_rot_deg=max(rot) if rot else float("nan"),
+        worst_trans_mm=max(trans) if trans else float("nan"),
+        seconds=seconds,
+        depth_gt_mm=truth.depth_gt_mm,
+        depth_est_mm=1000.0 * depth_disagreement(b.K, b.depths, T),
+        ncc_gt=truth.ncc_gt,
+        ncc_est=image_agreement(b.K, b.depths, b.images, T),
+        weak=weak,
+        unconstrained=unconstrained,
+        failed_stages=failed_stages,
+    )
+
+
+def _solve(scene: Scene, options: SolveOptions, label: str) -> Calibration | None:
+    try:
+        return calibrate_scene(scene, options, prior="scene")
+    except Exception as exc:  # a failed solve is a result, not the end of the benchmark
+        _log(f"  {label}: solve failed: {type(exc).__name__}: {exc}")
+        return None
+
+
+def _log_measurement(label: str, name: str, m: Measurement) -> None:
+    _log(
+        f"  {label} {name:8s} rot {m.rot_deg:7.3f} (worst {m.worst_rot_deg:6.3f}) deg  "
+        f"trans {m.trans_mm:7.2f} (worst {m.worst_trans_mm:7.2f}) mm  {m.seconds:6.1f} s  "
+        f"depth gt {m.depth_gt_mm:5.2f} / est {m.depth_est_mm:5.2f} mm  "
+        f"NCC gt {m.ncc_gt:5.3f} / est {m.ncc_est:5.3f}  weak {m.weak} unc {m.unconstrained} "
+        f"failed stages {m.failed_stages}"
+    )
+
+
+def measure_scene(scene: Scene, rows: Sequence[str], seed: int, label: str) -> dict[str, Measurement | None]:
+    """Score the prior and every solve variant in ``rows`` on one scene (None: the solve failed)."""
+    truth = _truth(scene, label)
     base = SolveOptions(seed=seed)
-    batch = batch_from_scene(scene, base)
-    depth_gt_mm = 1000.0 * depth_disagreement(batch.K, batch.depths, _pose_list(scene, gt))
     out: dict[str, Measurement | None] = {}
     for name, change in VARIANTS:
         if name not in rows:
             continue
-        seconds = 0.0
         if change is None:
             poses = dict(zip(scene.camera_ids, initial_poses(scene, "scene"), strict=True))
+            m = score(scene, truth, poses, 0.0, {})
         else:
-            try:
-                calib = calibrate_scene(scene, change(base), prior="scene")
-            except Exception as exc:  # a failed solve is a result, not the end of the benchmark
-                _log(f"  {label} {name}: solve failed: {type(exc).__name__}: {exc}")
+            calib = _solve(scene, change(base), f"{label} {name}")
+            if calib is None:
                 out[name] = None
                 continue
-            poses = calib.poses()
             seconds = float(calib.stats.get("seconds", float("nan")))
-        err = pose_errors(gt, poses, scene.reference)
-        depth_est_mm = 1000.0 * depth_disagreement(batch.K, batch.depths, _pose_list(scene, poses))
-        m = Measurement(err.mean_rot_deg, err.mean_trans_mm, seconds, depth_gt_mm, depth_est_mm)
+            m = score(scene, truth, calib.poses(), seconds, calib.stats)
         out[name] = m
-        _log(
-            f"  {label} {name:6s} rot {m.rot_deg:7.3f} deg  trans {m.trans_mm:7.2f} mm  "
-            f"{m.seconds:6.1f} s  depth gt {depth_gt_mm:5.2f} / est {depth_est_mm:5.2f} mm"
-        )
+        _log_measurement(label, name, m)
     return out
 
 
 def run_scene(spec: SceneSpec, rows: Sequence[str]) -> SceneResult:
-    result = SceneResult(spec.name, spec.synthetic, 0, {n: RowResult(n) for n, _ in VARIANTS if n in rows})
+    result = SceneResult(
+        spec.name, spec.synthetic, spec.description, 0, 0, {n: RowResult(n) for n, _ in VARIANTS if n in rows}
+    )
     for seed in spec.seeds:
         label = f"{spec.name}[seed {seed}]" if spec.synthetic else spec.name
         t0 = time.perf_counter()
         scene = spec.build(seed)
+        result.n_cameras = len(scene.cameras)
         _log(
             f"{label}: {len(scene.cameras)} cameras x {len(scene.frames)} frames "
             f"(built in {time.perf_counter() - t0:.1f} s)"
@@ -201,22 +344,72 @@ def run_scene(spec: SceneSpec, rows: Sequence[str]) -> SceneResult:
     return result
 
 
-def synthetic_spec(kind: RigKind, seeds: tuple[int, ...], rot_deg: float, trans_m: float) -> SceneSpec:
-    def build(seed: int) -> Scene:
-        return make_rig(
-            SyntheticOptions(
-                kind=kind, seed=seed, prior_rot_deg=rot_deg, prior_trans_m=trans_m, depth_noise=True
-            )
-        )
+def _rig_options(
+    variant: RigVariant, seed: int, rot_deg: float, trans_m: float, **extra: Any
+) -> SyntheticOptions:
+    return SyntheticOptions(
+        kind=variant.kind,
+        seed=seed,
+        prior_rot_deg=rot_deg,
+        prior_trans_m=trans_m,
+        depth_noise=True,
+        artefacts=variant.artefacts,
+        fov_deg=variant.fov_deg,
+        spacing_deg=variant.spacing_deg,
+        **extra,
+    )
 
-    return SceneSpec(kind, True, seeds, build)
+
+def synthetic_spec(variant: RigVariant, seeds: tuple[int, ...], rot_deg: float, trans_m: float) -> SceneSpec:
+    def build(seed: int) -> Scene:
+        return make_rig(_rig_options(variant, seed, rot_deg, trans_m))
+
+    return SceneSpec(variant.name, True, variant.description, seeds, build)
 
 
 def tum_spec(segment: str, path: Path) -> SceneSpec:
     def build(_seed: int) -> Scene:
         return load_scene(path)
 
-    return SceneSpec(segment, False, (0,), build)
+    return SceneSpec(segment, False, "TUM RGB-D fr3/cabinet, scene priors", (0,), build)
+
+
+# ------------------------------------------------------------------------------------------------
+# scaling
+
+
+@dataclass(frozen=True)
+class ScalingResult:
+    n_cameras: int
+    pairs: int  # ordered pairs the association kept
+    points: int
+    measurement: Measurement | None  # None: the solve failed
+    phases: dict[str, float]
+
+
+def run_scaling(sizes: Sequence[int], seed: int) -> list[ScalingResult]:
+    """One full batch solve per rig size: an inward rig of ``n`` cameras x 2 frames."""
+    inward = SYNTHETIC_BY_NAME["inward"]
+    out = []
+    for n in sizes:
+        label = f"scaling {n} cameras"
+        t0 = time.perf_counter()
+        scene = make_rig(
+            _rig_options(inward, seed, PRIOR_ROT_DEG, PRIOR_TRANS_M, n_cameras=n, n_frames=SCALING_FRAMES)
+        )
+        _log(f"{label}: {n} cameras x {len(scene.frames)} frames (built in {time.perf_counter() - t0:.1f} s)")
+        truth = _truth(scene, label)
+        calib = _solve(scene, SolveOptions(seed=seed), label)
+        if calib is None:
+            out.append(ScalingResult(n, 0, 0, None, {}))
+            continue
+        st = calib.stats
+        m = score(scene, truth, calib.poses(), float(st.get("seconds", float("nan"))), st)
+        _log_measurement(label, "full", m)
+        phases = {k: float(v) for k, v in (st.get("seconds_by_phase") or {}).items()}
+        points = int((st.get("factors") or {}).get("points", 0))
+        out.append(ScalingResult(n, len(st.get("pairs") or []), points, m, phases))
+    return out
 
 
 # ------------------------------------------------------------------------------------------------
@@ -251,30 +444,57 @@ def format_table(headers: Sequence[str], body: Sequence[Sequence[str]], markdown
     return "\n".join([line(headers), "  ".join("-" * w for w in widths), *(line(r) for r in body)])
 
 
+ERROR_HEADERS = ["rot (deg)", "worst rot (deg)", "trans (mm)", "worst trans (mm)"]
+AGREEMENT_HEADERS = ["depth GT (mm)", "depth est (mm)", "NCC GT", "NCC est"]
+
+
+def _error_cells(row: RowResult) -> list[str]:
+    return [
+        _num(row.mean("rot_deg"), 3),
+        _num(row.worst("worst_rot_deg"), 3),
+        _num(row.mean("trans_mm"), 2),
+        _num(row.worst("worst_trans_mm"), 2),
+    ]
+
+
+def _agreement_cells(row: RowResult) -> list[str]:
+    return [
+        _num(row.mean("depth_gt_mm"), 2),
+        _num(row.mean("depth_est_mm"), 2),
+        _num(row.mean("ncc_gt"), 3),
+        _num(row.mean("ncc_est"), 3),
+    ]
+
+
+def _gain_cells(row: RowResult, prior: RowResult | None) -> list[str]:
+    if prior is None or row.name == "prior":
+        return ["", ""]
+    return [
+        _num(_gain(row.mean("rot_deg"), prior.mean("rot_deg")), 1),
+        _num(_gain(row.mean("trans_mm"), prior.mean("trans_mm")), 1),
+    ]
+
+
+def _row_name(row: RowResult) -> str:
+    return row.name if not row.failures else f"{row.name} ({row.failures} failed)"
+
+
 def scene_table(res: SceneResult, markdown: bool) -> str:
-    headers = ["method", "rot (deg)", "trans (mm)", "time (s)", "depth GT (mm)", "depth est (mm)"]
+    headers = ["method", *ERROR_HEADERS, "time (s)", *AGREEMENT_HEADERS, "flagged"]
     if res.synthetic:
         headers += ["rot gain (%)", "trans gain (%)"]
     prior = res.rows.get("prior")
     body = []
     for row in res.rows.values():
-        name = row.name if not row.failures else f"{row.name} ({row.failures} failed)"
         cells = [
-            name,
-            _num(row.rot_deg, 3),
-            _num(row.trans_mm, 2),
-            _num(row.seconds, 1),
-            _num(row.depth_gt_mm, 2),
-            _num(row.depth_est_mm, 2),
+            _row_name(row),
+            *_error_cells(row),
+            _num(row.mean("seconds"), 1),
+            *_agreement_cells(row),
+            row.flags() if row.name != "prior" else "",
         ]
         if res.synthetic:
-            if prior is None or row.name == "prior":
-                cells += ["", ""]
-            else:
-                cells += [
-                    _num(_gain(row.rot_deg, prior.rot_deg), 1),
-                    _num(_gain(row.trans_mm, prior.trans_mm), 1),
-                ]
+            cells += _gain_cells(row, prior)
         body.append(cells)
     return format_table(headers, body, markdown)
 
@@ -284,11 +504,10 @@ def rough_table(results: Sequence[SceneResult], markdown: bool) -> str:
         "rig",
         "prior rot (deg)",
         "prior trans (mm)",
-        "rot (deg)",
-        "trans (mm)",
+        *ERROR_HEADERS,
         "time (s)",
-        "depth GT (mm)",
-        "depth est (mm)",
+        *AGREEMENT_HEADERS,
+        "flagged",
         "rot gain (%)",
         "trans gain (%)",
     ]
@@ -296,10 +515,63 @@ def rough_table(results: Sequence[SceneResult], markdown: bool) -> str:
     for res in results:
         p, f = res.rows["prior"], res.rows["full"]
         name = res.name if not f.failures else f"{res.name} ({f.failures} failed)"
-        errors = [_num(p.rot_deg, 3), _num(p.trans_mm, 2), _num(f.rot_deg, 3), _num(f.trans_mm, 2)]
-        depth = [_num(f.seconds, 1), _num(f.depth_gt_mm, 2), _num(f.depth_est_mm, 2)]
-        gains = [_num(_gain(f.rot_deg, p.rot_deg), 1), _num(_gain(f.trans_mm, p.trans_mm), 1)]
-        body.append([name, *errors, *depth, *gains])
+        prior_cells = [_num(p.mean("rot_deg"), 3), _num(p.mean("trans_mm"), 2)]
+        body.append(
+            [
+                name,
+                *prior_cells,
+                *_error_cells(f),
+                _num(f.mean("seconds"), 1),
+                *_agreement_cells(f),
+                f.flags(),
+                *_gain_cells(f, p),
+            ]
+        )
+    return format_table(headers, body, markdown)
+
+
+def scaling_table(results: Sequence[ScalingResult], markdown: bool) -> str:
+    headers = [
+        "cameras",
+        "ordered pairs",
+        "pairs kept",
+        "points",
+        "time (s)",
+        "s / camera",
+        "setup / assoc / optimize / marginals (s)",
+        *ERROR_HEADERS,
+        "NCC GT",
+        "NCC est",
+        "flagged",
+    ]
+    body = []
+    for r in results:
+        m = r.measurement
+        if m is None:
+            n_na = len(headers) - 3
+            body.append(
+                [str(r.n_cameras), str(r.n_cameras * (r.n_cameras - 1)), *["n/a"] * n_na, "solve failed"]
+            )
+            continue
+        row = RowResult("full", [m])
+        phases = " / ".join(
+            _num(r.phases.get(k, float("nan")), 1) for k in ("setup", "associate", "optimize", "marginals")
+        )
+        body.append(
+            [
+                str(r.n_cameras),
+                str(r.n_cameras * (r.n_cameras - 1)),
+                str(r.pairs),
+                str(r.points),
+                _num(m.seconds, 1),
+                _num(m.seconds / r.n_cameras, 2),
+                phases,
+                *_error_cells(row),
+                _num(m.ncc_gt, 3),
+                _num(m.ncc_est, 3),
+                row.flags(),
+            ]
+        )
     return format_table(headers, body, markdown)
 
 
@@ -321,37 +593,104 @@ def _git_revision() -> str:
     return out.stdout.strip() or "unknown"
 
 
-def header_line() -> str:
-    cpu = platform.processor() or platform.machine()
+def _load_average() -> str:
+    try:
+        return " ".join(f"{x:.2f}" for x in os.getloadavg())
+    except OSError:
+        return "n/a"
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def header_line(argv: Sequence[str]) -> str:
+    cpu = _cpu_model()
     now = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
     return (
-        f"GMAC accuracy benchmark -- {now} -- {cpu} ({platform.machine()}), {os.cpu_count()} CPUs, "
-        f"Python {platform.python_version()}, git {_git_revision()}"
+        f"GMAC accuracy benchmark -- {now} -- {platform.node()}: {cpu} ({platform.machine()}), "
+        f"{os.cpu_count()} CPUs, load average {_load_average()} (1/5/15 min), "
+        f"Python {platform.python_version()}, git {_git_revision()} -- command: "
+        f"{' '.join(['accuracy.py', *argv])}"
     )
 
 
-def summary(results: Sequence[SceneResult]) -> list[str]:
+def _verdict(ok: bool) -> str:
+    return "PASS" if ok else "FAIL"
+
+
+def summary(results: Sequence[SceneResult], scaling: Sequence[ScalingResult]) -> list[str]:
     lines = []
+    six_by_two: list[float] = []
     for res in results:
         full = res.rows.get("full")
         if full is None or not full.runs:
             lines.append(f"- {res.name}: no full solve to judge")
             continue
+        flagged = f", flagged: {full.flags()}" if full.flags() != "-" else ""
+        failed = f", {full.failures} failed solve(s)" if full.failures else ""
         if res.synthetic:
-            ok = full.rot_deg <= SYN_ROT_DEG and full.trans_mm <= SYN_TRANS_MM
+            if res.n_cameras == 6:
+                six_by_two += _finite([m.seconds for m in full.runs])
+            mean_ok = full.mean("rot_deg") <= SYN_MEAN_ROT_DEG and full.mean("trans_mm") <= SYN_MEAN_TRANS_MM
+            worst_ok = (
+                full.worst("worst_rot_deg") <= SYN_WORST_ROT_DEG
+                and full.worst("worst_trans_mm") <= SYN_WORST_TRANS_MM
+            )
             lines.append(
-                f"- {res.name}: {'PASS' if ok else 'FAIL'} -- full {_num(full.rot_deg, 3)} deg "
-                f"(<= {SYN_ROT_DEG}), {_num(full.trans_mm, 2)} mm (<= {SYN_TRANS_MM:g})"
-                + (f", {full.failures} failed solve(s)" if full.failures else "")
+                f"- {res.name}: {_verdict(mean_ok and worst_ok and not full.failures)} -- mean "
+                f"{_num(full.mean('rot_deg'), 3)} deg / {_num(full.mean('trans_mm'), 2)} mm "
+                f"(<= {SYN_MEAN_ROT_DEG:g} / {SYN_MEAN_TRANS_MM:g}), worst camera "
+                f"{_num(full.worst('worst_rot_deg'), 3)} deg / {_num(full.worst('worst_trans_mm'), 2)} mm "
+                f"(<= {SYN_WORST_ROT_DEG:g} / {SYN_WORST_TRANS_MM:g}){failed}{flagged}"
             )
         else:
-            depth_ok = full.depth_est_mm < full.depth_gt_mm
-            trans_ok = full.trans_mm <= TUM_TRANS_MM
+            d_est, d_gt = full.mean("depth_est_mm"), full.mean("depth_gt_mm")
+            c_est, c_gt = full.mean("ncc_est"), full.mean("ncc_gt")
+            trans = full.mean("trans_mm")
+            depth_ok, ncc_ok, trans_ok = d_est < d_gt, c_est > c_gt, trans <= TUM_TRANS_MM
             lines.append(
-                f"- {res.name}: {'PASS' if depth_ok and trans_ok else 'FAIL'} -- depth disagreement "
-                f"{_num(full.depth_est_mm, 2)} mm vs ground truth {_num(full.depth_gt_mm, 2)} mm "
-                f"({'below' if depth_ok else 'not below'}), translation {_num(full.trans_mm, 2)} mm "
-                f"(<= {TUM_TRANS_MM:g}: {'yes' if trans_ok else 'no'})"
+                f"- {res.name}: {_verdict(depth_ok and ncc_ok and trans_ok)} -- depth disagreement "
+                f"{_num(d_est, 2)} mm vs ground truth {_num(d_gt, 2)} mm "
+                f"({'below' if depth_ok else 'not below'}), image NCC {_num(c_est, 3)} vs ground truth "
+                f"{_num(c_gt, 3)} ({'above' if ncc_ok else 'not above'}), translation {_num(trans, 2)} mm "
+                f"(<= {TUM_TRANS_MM:g}: {'yes' if trans_ok else 'no'}), worst camera "
+                f"{_num(full.worst('worst_rot_deg'), 3)} deg / {_num(full.worst('worst_trans_mm'), 2)} mm"
+                f"{failed}{flagged}"
+            )
+    if six_by_two:
+        med = float(np.median(six_by_two))
+        lines.append(
+            f"- one batch solve, 6 cameras x 2 frames at 640x480: {_verdict(med <= SOLVE_SECONDS_6X2)} -- "
+            f"median {med:.2f} s over {len(six_by_two)} full solves (<= {SOLVE_SECONDS_6X2:g} s; "
+            f"range {min(six_by_two):.2f}-{max(six_by_two):.2f} s)"
+        )
+    by_n = {r.n_cameras: r for r in scaling if r.measurement is not None}
+    for n, limit in SCALING_SECONDS.items():
+        r = by_n.get(n)
+        if r is None or r.measurement is None:
+            continue
+        m = r.measurement
+        lines.append(
+            f"- scaling, {n} cameras x {SCALING_FRAMES} frames: {_verdict(m.seconds <= limit)} -- "
+            f"{m.seconds:.1f} s (<= {limit:g} s), {r.pairs} of {n * (n - 1)} ordered pairs kept, "
+            f"worst camera {_num(m.worst_rot_deg, 3)} deg / {_num(m.worst_trans_mm, 2)} mm"
+        )
+    if len(by_n) >= 2:
+        lo, hi = min(by_n), max(by_n)
+        t_lo, t_hi = by_n[lo].measurement, by_n[hi].measurement
+        assert t_lo is not None and t_hi is not None
+        if t_lo.seconds > 0:
+            lines.append(
+                f"- scaling {lo} -> {hi} cameras: time x{t_hi.seconds / t_lo.seconds:.1f}, cameras "
+                f"x{hi / lo:g}, ordered pairs x{hi * (hi - 1) / (lo * (lo - 1)):.1f}, pairs kept "
+                f"x{by_n[hi].pairs / max(by_n[lo].pairs, 1):.1f}"
             )
     return lines
 
@@ -362,30 +701,55 @@ def summary(results: Sequence[SceneResult]) -> list[str]:
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
-    parser.add_argument("--seeds", type=int, default=3, help="synthetic seeds per rig kind (default 3)")
+    parser.add_argument("--seeds", type=int, default=3, help="synthetic seeds per scene kind (default 3)")
     parser.add_argument("--rough", action="store_true", help="also run the synthetic rigs from rough priors")
-    parser.add_argument("--quick", action="store_true", help="one seed, synthetic only, prior and full rows")
-    parser.add_argument("--markdown", action="store_true", help="print GitHub-markdown tables")
     parser.add_argument(
-        "--only",
-        default="",
-        help="comma-separated scene names to run (inward, bar, outward, seg_a, seg_b, seg_c)",
+        "--quick",
+        action="store_true",
+        help=f"one seed, prior and full rows, synthetic {', '.join(QUICK_SCENES)} only",
     )
+    parser.add_argument(
+        "--scaling",
+        action="store_true",
+        help="the scaling table (alone, or with the scenes --only names); the full run includes it",
+    )
+    parser.add_argument("--markdown", action="store_true", help="print GitHub-markdown tables")
+    known = [v.name for v in SYNTHETIC] + list(TUM_SEGMENTS)
+    parser.add_argument("--only", default="", help=f"comma-separated scene names to run ({', '.join(known)})")
     parser.add_argument(
         "--data", type=Path, default=DATA_ROOT, help=f"the shared data folder (default {DATA_ROOT})"
     )
     args = parser.parse_args(argv)
     if args.seeds < 1:
         parser.error("--seeds: expected at least 1")
-    known = set(SYNTHETIC_KINDS) | set(TUM_SEGMENTS)
     only = [s.strip() for s in args.only.split(",") if s.strip()]
     unknown = [s for s in only if s not in known]
     if unknown:
-        parser.error(
-            f"--only: unknown scene(s) {', '.join(unknown)} (expected some of {', '.join(sorted(known))})"
-        )
+        parser.error(f"--only: unknown scene(s) {', '.join(unknown)} (expected some of {', '.join(known)})")
     args.only = only
     return args
+
+
+def _wanted_scenes(args: argparse.Namespace) -> set[str]:
+    if args.only:
+        return set(args.only)
+    if args.scaling:
+        return set()
+    if args.quick:
+        return set(QUICK_SCENES)
+    return {v.name for v in SYNTHETIC} | set(TUM_SEGMENTS)
+
+
+def _print_scene(res: SceneResult, markdown: bool) -> None:
+    what = (
+        f"synthetic, {res.n_cameras} cameras, {res.instances} seed(s)"
+        if res.synthetic
+        else f"{res.n_cameras} cameras"
+    )
+    print()
+    print(_heading(f"{res.name}: {res.description} ({what})", markdown))
+    print()
+    print(scene_table(res, markdown))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -393,14 +757,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     n_seeds = 1 if args.quick else args.seeds
     seeds = tuple(range(FIRST_SEED, FIRST_SEED + n_seeds))
     rows = QUICK_ROWS if args.quick else tuple(name for name, _ in VARIANTS)
-    # --quick runs the synthetic rigs only, unless --only names scenes explicitly
-    wanted = (
-        set(args.only) if args.only else set(SYNTHETIC_KINDS) | (set() if args.quick else set(TUM_SEGMENTS))
-    )
+    wanted = _wanted_scenes(args)
+    run_scaling_table = args.scaling or not (args.quick or args.only)
+    sizes = QUICK_SCALING_CAMERAS if args.quick else SCALING_CAMERAS
 
-    print(header_line())
+    print(header_line(sys.argv[1:] if argv is None else argv))
     notes: list[str] = []
-    specs = [synthetic_spec(k, seeds, PRIOR_ROT_DEG, PRIOR_TRANS_M) for k in SYNTHETIC_KINDS if k in wanted]
+    specs = [synthetic_spec(v, seeds, PRIOR_ROT_DEG, PRIOR_TRANS_M) for v in SYNTHETIC if v.name in wanted]
     tum_root = args.data / TUM_DIR
     for seg in TUM_SEGMENTS:
         if seg not in wanted:
@@ -410,14 +773,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             specs.append(tum_spec(seg, path))
         else:
             notes.append(f"note: {seg} skipped: {path / 'scene.json'} not found")
-    if any(s.synthetic for s in specs):
+    if specs or run_scaling_table:
         print(
             f"Synthetic: 6 cameras x 2 frames, 640x480, structured-light depth noise, priors "
-            f"{PRIOR_ROT_DEG} deg / {PRIOR_TRANS_M * 1000:g} mm, seeds {seeds[0]}..{seeds[-1]}."
+            f"{PRIOR_ROT_DEG} deg / {PRIOR_TRANS_M * 1000:g} mm, seeds {seeds[0]}..{seeds[-1]}; "
+            "'+art': every artefact of gmac_graph.artefacts. TUM: the scenes' own priors."
         )
     print(
-        "Errors: mean over non-reference cameras, then over seeds; "
-        "depth: median |depth disagreement| between cameras."
+        "Errors: mean over non-reference cameras, then over seeds; worst: the worst non-reference camera "
+        "over all seeds. Depth: median |depth disagreement| between cameras; NCC: median band-passed "
+        "image NCC between cameras carried by depth (image_agreement); GT: under the ground truth, est: "
+        "under the row's poses (means over seeds). Flagged: weak / unconstrained cameras and failed "
+        "stages in the solves' stats, summed over seeds. Time: the batch solve's own seconds."
     )
     for note in notes:
         print(note)
@@ -427,17 +794,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     for spec in specs:
         res = run_scene(spec, rows)
         results.append(res)
-        kind = f"synthetic, {res.instances} seed(s)" if res.synthetic else "TUM RGB-D fr3/cabinet"
-        print()
-        print(_heading(f"{spec.name} ({kind})", args.markdown))
-        print()
-        print(scene_table(res, args.markdown))
+        _print_scene(res, args.markdown)
 
-    rough: list[SceneResult] = []
     if args.rough:
-        for kind in SYNTHETIC_KINDS:
-            if kind in wanted:
-                rough.append(run_scene(synthetic_spec(kind, seeds, ROUGH_ROT_DEG, ROUGH_TRANS_M), QUICK_ROWS))
+        rough = [
+            run_scene(synthetic_spec(v, seeds, ROUGH_ROT_DEG, ROUGH_TRANS_M), QUICK_ROWS)
+            for v in SYNTHETIC
+            if v.name in wanted
+        ]
         if rough:
             print()
             print(
@@ -450,12 +814,26 @@ def main(argv: Sequence[str] | None = None) -> int:
             print()
             print(rough_table(rough, args.markdown))
 
+    scaling: list[ScalingResult] = []
+    if run_scaling_table:
+        scaling = run_scaling(sizes, FIRST_SEED)
+        print()
+        print(
+            _heading(
+                f"scaling: inward rig, n cameras x {SCALING_FRAMES} frames at 640x480, full method, "
+                f"seed {FIRST_SEED}, load average {_load_average()}",
+                args.markdown,
+            )
+        )
+        print()
+        print(scaling_table(scaling, args.markdown))
+
     print()
     print(_heading("summary", args.markdown))
     print()
-    for line in summary(results) or ["- nothing was run"]:
+    for line in summary(results, scaling) or ["- nothing was run"]:
         print(line)
-    print(f"\ntotal {time.perf_counter() - t_start:.0f} s")
+    print(f"\ntotal {time.perf_counter() - t_start:.0f} s, load average at the end {_load_average()}")
     return 0
 
 
