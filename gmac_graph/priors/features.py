@@ -31,6 +31,7 @@ Convention: ``T_j_i`` maps points of camera i into camera j; poses are ``T_ref_c
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -81,6 +82,7 @@ class FeaturesOptions:
     ambiguity_margin: float = 0.08  # a second, different pose within this score: ambiguous
     use_fpfh: bool = True
     use_chain: bool = True
+    workers: int = 2  # threads for the per-camera work and the PnP pass
     verify: VerifyOptions = field(default_factory=VerifyOptions)
     cycles: CycleOptions = field(default_factory=CycleOptions)
     seed: int = 0
@@ -126,9 +128,12 @@ class FeaturesPrior:
 
     def __init__(self, options: FeaturesOptions | None = None) -> None:
         self.opt = options or FeaturesOptions()
+        self._sift_planes = self._new_sift(800)
+
+    def _new_sift(self, n: int) -> Any:
+        """A SIFT detector (one per thread: OpenCV's detectors are not documented thread-safe)."""
         sift = cv2.SIFT_create  # type: ignore[attr-defined]
-        self._sift = sift(nfeatures=self.opt.max_features, contrastThreshold=self.opt.contrast_threshold)
-        self._sift_planes = sift(nfeatures=800, contrastThreshold=self.opt.contrast_threshold)
+        return sift(nfeatures=n, contrastThreshold=self.opt.contrast_threshold)
 
     # ----- per camera ---------------------------------------------------------------------------
 
@@ -144,7 +149,7 @@ class FeaturesPrior:
             gray = view.gray
             assert gray is not None
             eq = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(gray)
-            k, des = self._sift.detectAndCompute(eq, None)
+            k, des = self._new_sift(self.opt.max_features).detectAndCompute(eq, None)
             kp = np.array([p.pt for p in k], dtype=np.float64).reshape(-1, 2)
         planes = extract_planes(view, rng, min_share=0.01) if view.has_depth else []
         return _Camera(view=view, kp=kp, des=des, planes=planes)
@@ -334,6 +339,14 @@ class FeaturesPrior:
         if not verdicts and before != PairOutcome().reason:
             out.reason = before
 
+    def _first_pass(self, cams: list[_Camera], i: int, j: int) -> PairOutcome:
+        if not (cams[i].view.has_depth and cams[j].view.has_depth):
+            return self._pair_without_depth(cams, i, j)
+        out = PairOutcome()
+        # PnP draws no random numbers of ours (OpenCV's RANSAC seeds itself)
+        self._try_source(cams, i, j, "pnp", out, np.random.default_rng(0))
+        return out
+
     def _rectify(self, c: _Camera) -> None:
         if c.rect is None:
             c.rect = []
@@ -349,16 +362,17 @@ class FeaturesPrior:
         rng = np.random.default_rng(self.opt.seed)
         n = len(batch.camera_ids)
         ids = batch.camera_ids
-        cams = [self._camera(batch, c, rng) for c in range(n)]
-        t_cams = time.perf_counter() - t0
-        outcomes: dict[tuple[int, int], PairOutcome] = {}
-        pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
-        for i, j in pairs:
-            if cams[i].view.has_depth and cams[j].view.has_depth:
-                outcomes[(i, j)] = PairOutcome()
-                self._try_source(cams, i, j, "pnp", outcomes[(i, j)], rng)
-            else:
-                outcomes[(i, j)] = self._pair_without_depth(cams, i, j)
+        # OpenCV and most of numpy release the GIL: cameras, then the PnP pass over all pairs,
+        # in a few threads (each camera with its own random stream, so results do not depend
+        # on the scheduling)
+        cam_rngs = rng.spawn(n)
+        with ThreadPoolExecutor(max_workers=self.opt.workers) as pool:
+            cams = list(pool.map(lambda c: self._camera(batch, c, cam_rngs[c]), range(n)))
+            t_cams = time.perf_counter() - t0
+            pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+            outcomes = dict(
+                zip(pairs, pool.map(lambda e: self._first_pass(cams, e[0], e[1]), pairs), strict=True)
+            )
         # the costlier sources only where a pair would join two groups not yet connected: within
         # a group, the pose through the group (``chain``) is verified instead
         costly = ["plane-sift", "planes"] + (["fpfh"] if self.opt.use_fpfh else [])

@@ -88,10 +88,13 @@ def extract_planes(
         inl = (dist < tol) & ((n32[idx] @ n_s.T) > 0.93)
         best = int(np.argmax(inl.sum(axis=0)))
         mask = inl[:, best]
-        if mask.sum() < min_share * total:
+        need = max(min_share * total, 10)
+        if mask.sum() < need:
             break
         # least-squares refit, then the inliers once more
         for _ in range(2):
+            if mask.sum() < need:
+                break
             P = Xa[mask]
             c = P.mean(axis=0)
             _, _, Vt = np.linalg.svd(P - c, full_matrices=False)
@@ -100,7 +103,7 @@ def extract_planes(
                 n = -n
             d = -float(n @ c)
             mask = (np.abs(Xa @ n + d) < 0.01 + tol_rel * Xa[:, 2]) & ((na @ n) > 0.9)
-        if mask.sum() < min_share * total:
+        if mask.sum() < need:
             alive[idx[inl[:, best]]] = False
             continue
         P = Xa[mask]
