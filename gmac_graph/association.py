@@ -33,17 +33,28 @@ Pair = tuple[int, int]
 
 @dataclass
 class Measured:
-    """A batch prepared once: sampled source points and band-passed images per camera."""
+    """A batch prepared once: sampled source points per camera, and its images, band-passed on
+    first use (the stream needs only the fine band)."""
 
     sources: list[SourcePoints | None]
-    bands: list[BandImages | None]
-    coarse_bands: list[BandImages | None]
+    images: list[list[NDArray[np.uint8]] | None]
+    opts: AssociationOptions
+    _bands: dict[tuple[str, int], BandImages | None] = field(default_factory=dict)
+
+    def band(self, which: str, c: int) -> BandImages | None:
+        """Camera ``c``'s ``"fine"`` or ``"coarse"`` band-passed frames (None without images)."""
+        key = (which, c)
+        if key not in self._bands:
+            imgs = self.images[c]
+            sigmas = self.opts.photo_band if which == "fine" else self.opts.photo_band_coarse
+            self._bands[key] = band_pass(imgs, sigmas) if imgs is not None and self.opts.photo else None
+        return self._bands[key]
 
 
 def prepare(
     batch: RigBatch, opts: AssociationOptions, noise: NoiseOptions, rng: np.random.Generator
 ) -> Measured:
-    """Sample every camera's source points (local planes) and band-pass its images."""
+    """Sample every camera's source points (local planes); its images are band-passed when first used."""
     sources: list[SourcePoints | None] = []
     for c, stack in enumerate(batch.depths):
         if stack is None:
@@ -53,13 +64,7 @@ def prepare(
             stack.raw, batch.K[c], opts.source_points, opts.radius_px, noise, rng, normal_space=True
         )
         sources.append(s if len(s.X) >= opts.min_pair_points else None)
-    bands: list[BandImages | None] = []
-    coarse: list[BandImages | None] = []
-    for imgs in batch.images:
-        use = opts.photo and imgs is not None
-        bands.append(band_pass(imgs, opts.photo_band) if use and imgs is not None else None)
-        coarse.append(band_pass(imgs, opts.photo_band_coarse) if use and imgs is not None else None)
-    return Measured(sources=sources, bands=bands, coarse_bands=coarse)
+    return Measured(sources=sources, images=list(batch.images), opts=opts)
 
 
 def covisibility(
@@ -138,7 +143,6 @@ def associate(
         todo = [p for p in todo if only in p]
     depth: dict[Pair, PairCheck] = {}
     phot: dict[Pair, PhotoPoints] = {}
-    bands = m.bands if photo == "fine" else m.coarse_bands
     for i, j in todo:
         src, stack = m.sources[i], batch.depths[j]
         if src is None or stack is None:
@@ -146,8 +150,10 @@ def associate(
         T_j_i = invert(T[j]) @ T[i]
         chk = _associate_depth(src, T_j_i, stack.raw, batch.K[j], opts, noise, gate, batch.n_frames)
         depth[(i, j)] = chk
-        bi, bj = bands[i], bands[j]
-        if photo != "off" and chk.points is not None and bi is not None and bj is not None:
+        if photo == "off" or chk.points is None:
+            continue
+        bi, bj = m.band(photo, i), m.band(photo, j)
+        if bi is not None and bj is not None:
             pp = associate_photo(
                 src, chk.points, bi, bj, T_j_i, batch.K[j], opts.photo_sigma_floor, opts.min_pair_points
             )

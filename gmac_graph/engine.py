@@ -50,7 +50,7 @@ from gmac_graph.geometry import (
     rotation_error_deg,
     translation_error_mm,
 )
-from gmac_graph.options import SolveOptions
+from gmac_graph.options import AssociationOptions, SolveOptions
 from gmac_graph.planes import NormalEquations, PairCheck, StepTerm, pair_normal_equations, solve_step
 from gmac_graph.rig import PriorEstimate, RigBatch, concat_batches, sigmas_from_cov
 from gmac_graph.solve import solve_batch
@@ -74,7 +74,12 @@ def camera_key(camera: int, epoch: int) -> int:
 class EngineOptions:
     """The stream engine's sampling, iSAM2, summarization and change-detection settings."""
 
-    solve: SolveOptions = field(default_factory=SolveOptions)  # the bootstrap, re-solves, association
+    solve: SolveOptions = field(default_factory=SolveOptions)  # the bootstrap and re-solves
+    # per batch: the batch solve's association, lighter (the stream sums batches, a batch need
+    # not pin a rig alone): fewer source points, fewer points and targets per camera
+    stream_source_points: int = 400
+    stream_points_per_pair: int = 150
+    stream_pairs_per_camera: int = 3
     window: int = 2  # batches kept as nonlinear factors; older ones are summarized
     summarize: bool = True  # False: every batch stays nonlinear (a baseline for benchmarks)
     relinearize_threshold: float = 1e-3
@@ -366,11 +371,14 @@ class Engine:
                 raise EngineError(f"batch.K[{self.camera_ids[c]}]: differs from the rig's intrinsics")
 
     @property
-    def _assoc_opt(self) -> Any:
-        from dataclasses import replace as _replace
-
-        a = self.opt.solve.association
-        return a if self.opt.solve.use_photo or not a.photo else _replace(a, photo=False)
+    def _assoc_opt(self) -> AssociationOptions:
+        a = replace(
+            self.opt.solve.association,
+            source_points=self.opt.stream_source_points,
+            points_per_pair=self.opt.stream_points_per_pair,
+            max_pairs_per_camera=self.opt.stream_pairs_per_camera,
+        )
+        return a if self.opt.solve.use_photo or not a.photo else replace(a, photo=False)
 
     def _associate(
         self, batch: RigBatch, measured: Measured, T: list[FloatArray], only: int | None = None

@@ -54,8 +54,8 @@ class AssociationOptions:
     max_pairs_per_camera: int = 4  # covisibility bound: targets per source camera
     min_overlap: float = 0.04  # share of a probe of i's points that must land on j's depth
     photo: bool = True  # photometric rows where both cameras have images
-    photo_band: tuple[float, float] = (1.0, 4.0)  # fine band-pass (DoG sigmas, px)
-    photo_band_coarse: tuple[float, float] = (2.0, 8.0)
+    photo_band: tuple[float, float] = (1.5, 6.0)  # fine band-pass (DoG sigmas, px)
+    photo_band_coarse: tuple[float, float] = (3.0, 12.0)
     photo_sigma_floor: float = 0.05  # band-passed units (images are normalized to unit spread)
 
 
@@ -106,7 +106,7 @@ class SolveOptions:
     use_cycle: bool = True
     use_keypoints: bool = True
     use_photo: bool = True
-    photo_weight: float = 0.5  # photometric rows count this much of a depth row
+    photo_weight: float = 2.0  # photometric rows count this much of a depth row
     cycle_points_per_triplet: int = 200
     max_triplets_per_camera: int = 2
     max_keypoints: int = 1000

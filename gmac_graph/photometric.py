@@ -47,8 +47,9 @@ def band_pass(images: list[NDArray[np.uint8]], band: tuple[float, float] = BAND_
     for im in images:
         grey = cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) if im.ndim == 3 else im
         g = grey.astype(np.float32) / 255.0
-        dog = cv2.GaussianBlur(g, (0, 0), band[0]) - cv2.GaussianBlur(g, (0, 0), band[1])
-        spread = 1.4826 * float(np.median(np.abs(dog - np.median(dog))))
+        dog = _blur(g, band[0]) - _blur(g, band[1])
+        sub = dog[::4, ::4]  # the spread from a subsample: a full-image median costs more than the blur
+        spread = 1.4826 * float(np.median(np.abs(sub - np.median(sub))))
         dog /= max(spread, 1e-4)
         gu = np.zeros_like(dog)
         gv = np.zeros_like(dog)
@@ -60,6 +61,18 @@ def band_pass(images: list[NDArray[np.uint8]], band: tuple[float, float] = BAND_
     return BandImages(value=np.stack(vals), grad_u=np.stack(gus), grad_v=np.stack(gvs))
 
 
+def _blur(g: F32Array, sigma: float) -> F32Array:
+    """Gaussian blur; wide kernels run at half resolution (pyrDown carries a sigma of about 1 px)
+    and are upsampled bilinearly, a quarter of the cost for the same low-pass."""
+    if sigma <= 6.0:
+        return np.asarray(cv2.GaussianBlur(g, (0, 0), sigma), dtype=np.float32)
+    half = cv2.pyrDown(g)
+    blurred = cv2.GaussianBlur(half, (0, 0), float(np.sqrt(sigma**2 - 1.0) / 2.0))
+    return np.asarray(
+        cv2.resize(blurred, (g.shape[1], g.shape[0]), interpolation=cv2.INTER_LINEAR), dtype=np.float32
+    )
+
+
 def bilinear(img: F32Array, frame: IntArray, uv: FloatArray) -> FloatArray:
     """``img[frame]`` (F, H, W) sampled bilinearly at ``uv`` (N, 2), clamped to the image."""
     _, H, W = img.shape
@@ -68,9 +81,9 @@ def bilinear(img: F32Array, frame: IntArray, uv: FloatArray) -> FloatArray:
     u0 = np.floor(u).astype(np.int64)
     v0 = np.floor(v).astype(np.int64)
     du, dv = u - u0, v - v0
-    flat = img.reshape(-1).astype(np.float64)
+    flat = img.reshape(-1)  # a view: gather first, then widen only the gathered values
     base = (frame * H + v0) * W + u0
-    a, b, c, d = flat[base], flat[base + 1], flat[base + W], flat[base + W + 1]
+    a, b, c, d = (flat[base + k].astype(np.float64) for k in (0, 1, W, W + 1))
     out: FloatArray = (a * (1 - du) + b * du) * (1 - dv) + (c * (1 - du) + d * du) * dv
     return out
 

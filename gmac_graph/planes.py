@@ -57,18 +57,25 @@ def fit_planes(
     w = (vals > 0).astype(np.float64)
     n = w.sum(axis=1)
     valid = inside & (n >= min_valid * len(du))
-    # weighted normal equations of [1, du, dv] per window (3x3 each)
-    Su, Sv = w @ du, w @ dv
-    Suu, Svv, Suv = w @ (du * du), w @ (dv * dv), w @ (du * dv)
-    M = np.empty((len(vals), 3, 3))
-    M[:, 0, 0], M[:, 0, 1], M[:, 0, 2] = n, Su, Sv
-    M[:, 1, 0], M[:, 1, 1], M[:, 1, 2] = Su, Suu, Suv
-    M[:, 2, 0], M[:, 2, 1], M[:, 2, 2] = Sv, Suv, Svv
-    wz = w * vals
-    rhs = np.stack([wz.sum(axis=1), wz @ du, wz @ dv], axis=1)
-    M[~valid] = np.eye(3)
-    rhs[~valid] = 0.0
-    coef = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
+    # full windows (the common case): 1, du and dv are orthogonal over the window, so the fit is
+    # three dot products; windows with invalid pixels solve their weighted normal equations
+    k = len(du)
+    coef = np.empty((len(vals), 3))
+    coef[:, 0] = vals.mean(axis=1)
+    s2 = float(du @ du)
+    coef[:, 1] = vals @ du / s2
+    coef[:, 2] = vals @ dv / s2
+    part = np.flatnonzero(valid & (n < k))
+    if len(part):
+        wp, zp = w[part], vals[part] * w[part]
+        Su, Sv = wp @ du, wp @ dv
+        Suu, Svv, Suv = wp @ (du * du), wp @ (dv * dv), wp @ (du * dv)
+        M = np.empty((len(part), 3, 3))
+        M[:, 0, 0], M[:, 0, 1], M[:, 0, 2] = n[part], Su, Sv
+        M[:, 1, 0], M[:, 1, 1], M[:, 1, 2] = Su, Suu, Suv
+        M[:, 2, 0], M[:, 2, 1], M[:, 2, 2] = Sv, Suv, Svv
+        rhs = np.stack([zp.sum(axis=1), zp @ du, zp @ dv], axis=1)
+        coef[part] = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
     res = (vals - coef[:, :1] - coef[:, 1:2] * du[None, :] - coef[:, 2:3] * dv[None, :]) * w
     rms = np.sqrt(np.einsum("nk,nk->n", res, res) / np.maximum(n, 1.0))
     return PlaneFit(a=coef[:, 0], slope=coef[:, 1:], rms=rms, valid=valid)

@@ -108,8 +108,9 @@ def test_photo_residual_vanishes_where_the_images_agree():
     frame = np.zeros(len(uv), dtype=np.int64)
     p = X @ invert(T_ref_j)[:3, :3].T + invert(T_ref_j)[:3, 3]
     uv_j = project(K, p)
-    c_i = bilinear(band.value, frame, uv)
     i0 = bilinear(band_j.value, frame, uv_j)
+    c_i = bilinear(band.value, frame, uv)
+    c_i *= float(c_i @ i0) / float(c_i @ c_i)  # each image is normalized by its own spread: the pair's gain
     grad = np.stack([bilinear(band_j.grad_u, frame, uv_j), bilinear(band_j.grad_v, frame, uv_j)], 1)
     m = PhotoMeasurement(
         X=X,
