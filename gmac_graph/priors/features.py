@@ -159,12 +159,12 @@ class FeaturesPrior:
     def _match(self, da: NDArray[Any] | None, db: NDArray[Any] | None) -> NDArray[np.int64]:
         if da is None or db is None or len(da) < 2 or len(db) < 2:
             return np.zeros((0, 2), dtype=np.int64)
-        # a kd-tree forest: ~4x faster than brute force at 2000 descriptors, the same matches
-        # after the ratio test to within a few percent
-        flann = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 48})
+        # brute force, not a kd-tree forest: FLANN's random trees make the prior differ from run
+        # to run
+        bf = cv2.BFMatcher(cv2.NORM_L2)
         fwd = [
             (m[0].queryIdx, m[0].trainIdx)
-            for m in flann.knnMatch(da, db, k=2)
+            for m in bf.knnMatch(da, db, k=2)
             if len(m) == 2 and m[0].distance < self.opt.ratio * m[1].distance
         ]
         return np.array(fwd, dtype=np.int64).reshape(-1, 2)
