@@ -24,7 +24,7 @@ from gmac_graph.factors.plane import PlaneMeasurement, plane_factor
 from gmac_graph.geometry import invert, project
 from gmac_graph.options import AssociationOptions, NoiseOptions
 from gmac_graph.photometric import BandImages, PhotoPoints, associate_photo, band_pass
-from gmac_graph.planes import PairCheck, SourcePoints, associate_pair, sample_sources
+from gmac_graph.planes import PairCheck, PlaneCache, SourcePoints, associate_pair, sample_sources
 from gmac_graph.rig import RigBatch
 
 FloatArray = NDArray[np.float64]
@@ -39,6 +39,7 @@ class Measured:
     sources: list[SourcePoints | None]
     images: list[list[NDArray[np.uint8]] | None]
     opts: AssociationOptions
+    planes: list[PlaneCache | None]  # each camera's plane fits, kept between associations
     _bands: dict[tuple[str, int], BandImages | None] = field(default_factory=dict)
 
     def band(self, which: str, c: int) -> BandImages | None:
@@ -64,7 +65,8 @@ def prepare(
             stack.raw, batch.K[c], opts.source_points, opts.radius_px, noise, rng, normal_space=True
         )
         sources.append(s if len(s.X) >= opts.min_pair_points else None)
-    return Measured(sources=sources, images=list(batch.images), opts=opts)
+    planes = [None if st is None else PlaneCache(st.raw, opts.radius_px) for st in batch.depths]
+    return Measured(sources=sources, images=list(batch.images), opts=opts, planes=planes)
 
 
 def covisibility(
@@ -148,7 +150,9 @@ def associate(
         if src is None or stack is None:
             continue
         T_j_i = invert(T[j]) @ T[i]
-        chk = _associate_depth(src, T_j_i, stack.raw, batch.K[j], opts, noise, gate, batch.n_frames)
+        chk = _associate_depth(
+            src, T_j_i, stack.raw, batch.K[j], opts, noise, gate, batch.n_frames, m.planes[j]
+        )
         depth[(i, j)] = chk
         if photo == "off" or chk.points is None:
             continue
@@ -171,6 +175,7 @@ def _associate_depth(
     noise: NoiseOptions,
     gate_m: float,
     n_frames: int,
+    cache: PlaneCache | None,
 ) -> PairCheck:
     return associate_pair(
         src,
@@ -184,6 +189,8 @@ def _associate_depth(
         opts.inlier_sigmas,
         opts.points_per_pair * n_frames,
         opts.min_pair_points,
+        cache,
+        max_candidates=3 * opts.points_per_pair * n_frames,
     )
 
 

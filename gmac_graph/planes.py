@@ -81,6 +81,47 @@ def fit_planes(
     return PlaneFit(a=coef[:, 0], slope=coef[:, 1:], rms=rms, valid=valid)
 
 
+class PlaneCache:
+    """Plane fits of one camera's depth (F, H, W), computed at a pixel the first time it is asked
+    for and kept: the solve re-associates every outer iteration, and its points land on nearly
+    the same pixels each time."""
+
+    def __init__(self, depth: FloatArray, radius: int) -> None:
+        self.depth = depth
+        self.radius = radius
+        shape = depth.shape
+        self._done = np.zeros(shape, dtype=bool)
+        self._a = np.zeros(shape)
+        self._slope = np.zeros((*shape, 2))
+        self._rms = np.zeros(shape)
+        self._valid = np.zeros(shape, dtype=bool)
+
+    def fit(self, frame: IntArray, centre: IntArray) -> PlaneFit:
+        """The fits at integer ``centre`` (N, 2) of ``frame`` (N,), as :func:`fit_planes` gives."""
+        _, H, W = self.depth.shape
+        u = np.clip(centre[:, 0], 0, W - 1)
+        v = np.clip(centre[:, 1], 0, H - 1)
+        todo = ~self._done[frame, v, u]
+        if todo.any():
+            # unique pixels only: several points may land on one
+            lin = np.unique((frame[todo] * H + v[todo]) * W + u[todo])
+            f_t, rem = np.divmod(lin, H * W)
+            v_t, u_t = np.divmod(rem, W)
+            fit = fit_planes(self.depth, f_t, np.stack([u_t, v_t], axis=1), self.radius)
+            self._a[f_t, v_t, u_t] = fit.a
+            self._slope[f_t, v_t, u_t] = fit.slope
+            self._rms[f_t, v_t, u_t] = fit.rms
+            self._valid[f_t, v_t, u_t] = fit.valid
+            self._done[f_t, v_t, u_t] = True
+        inside = (centre[:, 0] == u) & (centre[:, 1] == v)
+        return PlaneFit(
+            a=self._a[frame, v, u],
+            slope=self._slope[frame, v, u],
+            rms=self._rms[frame, v, u],
+            valid=self._valid[frame, v, u] & inside,
+        )
+
+
 def clean_surface(fit: PlaneFit, focal: float, noise: NoiseOptions, max_slope: float = 3.0) -> BoolArray:
     """Windows on one smooth, not grazing surface: the plane explains the window to about the
     sensor's noise, and its slope stays under ``max_slope`` (depth change per lateral metre)."""
@@ -199,8 +240,12 @@ def associate_pair(
     inlier_sigmas: float,
     max_points: int,
     min_points: int,
+    cache: PlaneCache | None = None,
+    max_candidates: int | None = None,
 ) -> PairCheck:
-    """Project i's points into j at ``T_j_i`` and keep those on j's clean surfaces."""
+    """Project i's points into j at ``T_j_i`` and keep those on j's clean surfaces (``cache``:
+    j's plane fits kept between calls; ``max_candidates``: look at no more than this many of
+    the points that land inside j, in the sources' order, which spans the image and the frames)."""
     _, H, W = depth_j.shape
     p = src.X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
     front = p[:, 2] > 0.05
@@ -208,10 +253,16 @@ def associate_pair(
     inside = front & (uv[:, 0] > radius) & (uv[:, 0] < W - 1 - radius)
     inside &= (uv[:, 1] > radius) & (uv[:, 1] < H - 1 - radius)
     idx = np.flatnonzero(inside)
+    if max_candidates is not None:
+        idx = idx[:max_candidates]
     if len(idx) < min_points:
         return PairCheck(candidates=0, inliers=0, points=None, scale=float("nan"))
     centre = np.round(uv[idx]).astype(np.int64)
-    fit = fit_planes(depth_j, src.frame[idx], centre, radius)
+    fit = (
+        cache.fit(src.frame[idx], centre)
+        if cache is not None
+        else fit_planes(depth_j, src.frame[idx], centre, radius)
+    )
     clean = clean_surface(fit, float(K_j[0, 0]), noise)
     z0 = fit.a + np.einsum("nk,nk->n", fit.slope, uv[idx] - centre)
     raw = p[idx, 2] - z0
