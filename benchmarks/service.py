@@ -15,7 +15,7 @@
    alone: the resident memory of the server and every process it started, once the idle workers
    have exited (``GMAC_WORKER_IDLE_S=5`` here) -- and that a new batch brings a worker back.
 
-``--only idle`` runs section 5 alone.
+``--only idle`` runs section 5 alone, ``--only latency`` sections 1 and 2.
 """
 
 from __future__ import annotations
@@ -158,7 +158,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--batches", type=int, default=50)
     p.add_argument("--restart-batches", type=int, default=200)
     p.add_argument("--idle-rigs", type=int, default=20)
-    p.add_argument("--only", choices=("idle",), default=None)
+    p.add_argument("--only", choices=("idle", "latency"), default=None)
     p.add_argument("--markdown", action="store_true")
     args = p.parse_args(argv)
     print(
@@ -219,6 +219,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 )
         finally:
             srv.stop()
+        if args.only == "latency":
+            print(table(rows, args.markdown))
+            return 0
         # 3: concurrent rigs
         srv = Server(Path(tmp) / "b" / "data").start()
         errors: list[str] = []

@@ -74,6 +74,7 @@ OPEN_PATHS = {"/healthz", "/readyz"}
 ADMIN_PATHS = {"/metrics", "/audit"}
 BATCH_ROUTE = "/rigs/{rig_id}/batches"
 PAGE_MAX = 1000
+OPEN_RECHECK_S = 1.0
 CURSOR_MAX = 2**62  # SQLite integers are 64-bit
 
 
@@ -189,6 +190,7 @@ class Auth:
         self.router = router
         self.bootstrap_hash = hash_key(bootstrap_key) if bootstrap_key else None
         self.timeout_s = timeout_s
+        self._open_until = 0.0  # monotonic time until which "no keys anywhere" is taken as known
 
     def resolve(self, given: str | None) -> Principal | None:
         if given:
@@ -197,8 +199,14 @@ class Auth:
             row = self.runtime.store.key_by_secret(given)
             return Principal(row.id, row.tenant, row.role) if row is not None else None
         if self.bootstrap_hash is None and self.runtime.store.active_keys() == 0:
+            self._open_until = time.monotonic() + OPEN_RECHECK_S
             return OPEN
         return None
+
+    def open_known(self) -> bool:
+        """No key anywhere, as checked less than OPEN_RECHECK_S ago (a laptop's requests then skip
+        the database and the thread hop; a first key made with `gmac keys` applies within it)."""
+        return self.bootstrap_hash is None and time.monotonic() < self._open_until
 
     def _routed(self, scope: Scope) -> bool:
         """Whether a route takes this method on this path (else the app answers 404 or 405)."""
@@ -210,7 +218,9 @@ class Auth:
             return
         headers = dict(scope["headers"])
         given = headers.get(b"x-api-key", b"").decode("latin-1") or None
-        principal = await run_in_threadpool(self.resolve, given)
+        principal = (
+            OPEN if given is None and self.open_known() else await run_in_threadpool(self.resolve, given)
+        )
         denied: tuple[int, str] | None = None
         if principal is None:
             denied = (401, "X-API-Key: missing or wrong (this service needs an API key)")

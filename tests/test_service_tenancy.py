@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import sqlite3
 import subprocess
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -156,7 +157,11 @@ def test_no_keys_is_open_until_the_first_key_is_made(tmp_path: Path) -> None:
     try:
         assert httpx.post(srv.url + "/rigs", json=RIG).status_code == 201
         key, _ = new_key(srv.data_dir, "--role", "admin")
-        assert httpx.get(srv.url + "/rigs").status_code == 401
+        # the open state is re-checked every second: the first key applies within it
+        deadline = time.monotonic() + 10
+        while httpx.get(srv.url + "/rigs").status_code != 401:
+            assert time.monotonic() < deadline, "still open 10 s after the first key was made"
+            time.sleep(0.1)
         assert len(httpx.get(srv.url + "/rigs", headers={"X-API-Key": key}).json()["rigs"]) == 1
     finally:
         srv.stop()
