@@ -2,18 +2,21 @@
 sources, one verification for all of them, cycle consistency, a robust pose graph.
 
 1. Per camera (first frame of the batch): depth as points with normals and a band-passed image
-   (:mod:`gmac_graph.priors.views`), its largest planes, those planes as rectified metric images,
-   SIFT keypoints on the contrast-equalized image, and FPFH descriptors of its depth.
-2. Per pair, hypotheses ``T_j_i`` from
-   * ``pnp``: SIFT matches lifted with one side's depth, EPnP in RANSAC (both directions);
+   (:mod:`gmac_graph.priors.views`), its largest planes and SIFT keypoints on the
+   contrast-equalized image (rectified planes and FPFH descriptors are built when a pair first
+   needs them).
+2. Per pair, hypotheses ``T_j_i`` from, cheapest first:
+   * ``pnp``: SIFT matches lifted with one side's depth, EPnP in RANSAC (the other direction
+     when the first is missing or weak) -- on every pair;
    * ``plane-sift``: SIFT between rectified planes with a 2-D rigid RANSAC
      (:func:`gmac_graph.priors.planes_reg.rectified_plane_hypotheses`): wide baselines over a
      textured floor or wall;
    * ``planes``: three non-parallel plane pairs, or two with a search along their common line
      (textureless rooms and furniture);
-   * ``fpfh``: FPFH descriptors of the depth with RANSAC (:mod:`gmac_graph.priors.fpfh`), when
-     the sources above found nothing that verifies;
+   * ``fpfh``: FPFH descriptors of the depth with RANSAC (:mod:`gmac_graph.priors.fpfh`);
    * ``chain``: through a third camera, ``T_j_k T_k_i``, for pairs still without a pose.
+   The three costly sources run, in that order, only for pairs whose cameras are not yet
+   connected by verified pairs; inside a connected group the chained pose is tried instead.
    Every hypothesis is verified the same way (:func:`gmac_graph.priors.verify.verify_pair`: a
    short point-to-plane refinement, then depth agreement, free-space violations and band-passed
    image NCC in both directions). When two clearly different poses of a pair both verify with
@@ -23,7 +26,8 @@ sources, one verification for all of them, cycle consistency, a robust pose grap
 4. A robust pose graph in GTSAM (Huber between-factors), started along a maximum spanning tree
    from the reference. A camera without a verified path to the reference is left at the
    reference's pose with an infinite sigma, listed in ``stats["unplaced"]`` and given a reason
-   in ``stats["unplaced_reasons"]``.
+   in ``stats["unplaced_reasons"]``; ``stats["placed_by"]`` names the source of the edge that
+   placed each camera.
 
 Convention: ``T_j_i`` maps points of camera i into camera j; poses are ``T_ref_cam``.
 """
