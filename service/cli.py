@@ -108,10 +108,10 @@ def cmd_keys(args: argparse.Namespace) -> int:
                 if not like:
                     raise library_cli.UsageError(f"--like: no active key {args.like!r}")
                 tenant, role = like[0].tenant, like[0].role
-            key, row = store.create_key(tenant or "pending", role, args.name)
-            if tenant is None:  # a tenant of its own, named after the key
-                store.query("UPDATE keys SET tenant = ? WHERE id = ?", (f"key-{row.id}", row.id))
-                row = next(k for k in store.list_keys() if k.id == row.id)
+            try:
+                key, row = store.create_key(tenant, role, args.name)
+            except ValueError as exc:
+                raise library_cli.UsageError(f"--{exc}") from exc
             store.audit("cli", row.tenant, "key.create", detail=f"key {row.id} role {row.role}")
             print(key)
             print(

@@ -349,13 +349,15 @@ class Store:
 
     # ----- keys and audit ---------------------------------------------------------------------------
 
-    def create_key(self, tenant: str, role: str, name: str | None = None) -> tuple[str, KeyRow]:
-        """A new key for ``tenant`` with ``role``; returns the key (shown once, stored hashed)."""
+    def create_key(self, tenant: str | None, role: str, name: str | None = None) -> tuple[str, KeyRow]:
+        """A new key for ``tenant`` (None: a tenant of its own, ``key-<id>``) with ``role``; returns
+        the key (shown once, stored hashed) and its row."""
         if role not in ROLES:
             raise ValueError(f"role: expected one of {', '.join(ROLES)}, got {role!r}")
+        key_id = secrets.token_hex(4)
+        tenant = f"key-{key_id}" if tenant is None else tenant
         if not tenant or len(tenant) > 64:
             raise ValueError("tenant: expected 1-64 characters")
-        key_id = secrets.token_hex(4)
         key = f"{KEY_PREFIX}{key_id}_{secrets.token_urlsafe(32)}"
         now = time.time()
         with self.transaction() as db:
