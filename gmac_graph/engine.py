@@ -87,11 +87,37 @@ class EngineOptions:
     detect: bool = True
     move_chi2: float = 40.0  # flag a camera whose move test (chi-square, 6 dof) exceeds this ...
     move_factor: float = 8.0  # ... and this many times its median over recent batches
-    moved_min_rot_deg: float = 0.3  # ... and have moved at least this much (or the next)
-    moved_min_trans_m: float = 0.01
+    # a re-solve that shifts a flagged camera by less than both of these is no move (noise)
+    moved_min_rot_deg: float = 0.05
+    moved_min_trans_m: float = 0.0015
+    # ... nor one whose shift is within the uncertainty of the estimate and of the re-solve
+    # (chi-square of the 6-dof shift against the sum of both covariances)
+    moved_chi2: float = 12.6  # (the 95 % point of chi-square with 6 dof)
+    # a flagged camera whose move-test step is below both is re-solved with the last level only
+    fine_resolve_rot_deg: float = 1.0
+    fine_resolve_trans_m: float = 0.03
     baseline_batches: int = 10  # a camera's usual move test: the median over this many batches
     held_prior_scale: float = 0.01  # prior sigma scale of the cameras held during a re-solve
-    max_suspect_batches: int = 2  # recent batches kept for a re-solve "from the batches since"
+    # a camera suspect this many batches in a row is decided from all of them: a new epoch, or
+    # cleared (its usual move test and pair shares reset to what those batches gave)
+    max_suspect_batches: int = 3
+    # a pair's association has collapsed when its inlier share falls below this fraction of its
+    # usual (median) share, where that was at least collapse_min_usual: evidence for a move that
+    # the move test cannot see (a camera knocked so far that few of its points still associate)
+    collapse_share: float = 0.5
+    collapse_min_usual: float = 0.3
+    # between batches each camera may drift by this much (1 sigma of a random walk, per batch):
+    # the summary's information is down-weighted accordingly at each merge, so it forgets, a
+    # slow drift is followed, and the marginals stop shrinking where the data stop adding
+    random_walk_rot_deg: float = 0.01
+    random_walk_trans_m: float = 0.0005
+    # the batch's a-posteriori variance factor (the squared robust spread of its whitened depth
+    # residuals, >= 1) scales its information
+    variance_factor: bool = True
+    # a systematic floor (1 sigma) added to each non-reference camera's published covariance:
+    # what no number of batches averages away (local-plane and sensor bias)
+    floor_rot_deg: float = 0.0
+    floor_trans_m: float = 0.0
     seed: int = 0
 
 
@@ -266,6 +292,9 @@ class Engine:
         self._baselines: dict[int, deque[float]] = {}
         self._recent: deque[RigBatch] = deque(maxlen=self.opt.max_suspect_batches)
         self._suspect_streak = [0] * self.n
+        self._steps: dict[int, FloatArray] = {}  # a flagged camera's move-test step
+        self._shares: dict[tuple[int, int], deque[float]] = {}  # usual inlier share per pair
+        self._overlaps: dict[tuple[int, int], deque[float]] = {}  # ... and covisibility
         self._batch_prior_count = 0
         self._theta: list[FloatArray] = list(self.T_prior)
         self.estimate: Estimate | None = None
@@ -312,29 +341,36 @@ class Engine:
         checks = assoc.depth
         events: list[dict[str, Any]] = []
         suspect: list[int] = []
+        cleared: list[int] = []
         if self.version > 0 and self.opt.detect:
-            flagged, tests = self._flag(checks, T)
+            flagged, tests, collapsed = self._flag(checks, T, assoc.overlap)
             stats["move_test"] = {self.camera_ids[c]: tests[c] for c in range(self.n) if c not in flagged}
-            for c in flagged:
-                T_moved = self._resolve(batch, T, c)
-                if self._confirm(batch, measured, T, T_moved, c, flagged):
-                    T = T_moved
-                    epochs[c] += 1
-                    new_values.append((c, epochs[c], T[c]))
-                    priors.append(("prior", c, epochs[c], T[c], 1.0))
-                    events.append(
-                        {"type": "camera_moved", "camera": self.camera_ids[c], "batch": self.version}
-                    )
-                    self._suspect_streak[c] = 0
-                else:
-                    suspect.append(c)
-                    self._suspect_streak[c] += 1
-            if events:
-                assoc = self._associate(batch, measured, T)
+            if flagged:
+                stats["flagged"] = {
+                    self.camera_ids[c]: {"test": tests[c], "collapsed": c in collapsed} for c in flagged
+                }
+                T, assoc, decided = self._decide(batch, measured, T, assoc, flagged, collapsed, stats)
                 checks = assoc.depth
-        for c in range(self.n):
-            if c not in suspect:
-                self._suspect_streak[c] = 0
+                for c, verdict in decided.items():
+                    if verdict == "moved":
+                        epochs[c] += 1
+                        new_values.append((c, epochs[c], T[c]))
+                        priors.append(("prior", c, epochs[c], T[c], 1.0))
+                        events.append(
+                            {
+                                "type": "camera_moved",
+                                "camera": self.camera_ids[c],
+                                "batch": self.version,
+                                "after_batches": self._suspect_streak[c] + 1,
+                                "collapsed": c in collapsed,
+                            }
+                        )
+                    elif verdict == "suspect":
+                        suspect.append(c)
+                    else:
+                        cleared.append(c)
+        if cleared:
+            stats["cleared"] = [self.camera_ids[c] for c in cleared]
         if suspect:
             self._recent.append(batch)
         else:
@@ -361,7 +397,7 @@ class Engine:
         s, S = align_poses([prior.T_ref_cam[c] for c in placed], [T[c] for c in placed], not prior.metric)
         aligned = apply_similarity(s, S, prior.T_ref_cam)
         scale = float(np.sqrt(2.0 + self._batch_prior_count))
-        return [("prior", c, epochs[c], aligned[c], scale) for c in placed if c != self.reference]
+        return [("batch", c, epochs[c], aligned[c], scale) for c in placed if c != self.reference]
 
     def _check_batch(self, batch: RigBatch) -> None:
         if batch.camera_ids != self.camera_ids:
@@ -397,6 +433,14 @@ class Engine:
                 if cand >= 2 * self.opt.solve.association.min_pair_points:
                     out[(i, j)] = inl / cand
         return out
+
+    def _pair_overlaps(self, overlap: dict[tuple[int, int], float]) -> dict[tuple[int, int], float]:
+        """Covisibility per unordered pair (the mean of both directions)."""
+        return {
+            (i, j): 0.5 * (overlap.get((i, j), 0.0) + overlap.get((j, i), 0.0))
+            for i in range(self.n)
+            for j in range(i + 1, self.n)
+        }
 
     def _normal_equations(
         self, checks: dict[tuple[int, int], PairCheck], T: list[FloatArray]
@@ -437,63 +481,183 @@ class Engine:
         usual = float(np.median(hist)) if hist else 0.0
         return max(self.opt.move_chi2, self.opt.move_factor * usual)
 
+    def _pair_usual(self, p: tuple[int, int]) -> tuple[float, float] | None:
+        """A pair's usual inlier share and overlap (medians over recent batches), where it has one."""
+        shares, overlaps = self._shares.get(p), self._overlaps.get(p)
+        if not shares or len(shares) < 2 or not overlaps:
+            return None
+        usual = float(np.median(shares))
+        if usual < self.opt.collapse_min_usual:
+            return None
+        return usual, float(np.median(overlaps))
+
+    def _collapsed(
+        self, checks: dict[tuple[int, int], PairCheck], overlap: dict[tuple[int, int], float]
+    ) -> tuple[set[tuple[int, int]], set[tuple[int, int]]]:
+        """Pairs with a usual share (judged), and those whose association collapsed in this batch:
+        their inlier share (0 where the pair was not associated at all) or their overlap fell below
+        ``collapse_share`` of the usual."""
+        ratios = self._pair_ratios(checks)
+        overlaps = self._pair_overlaps(overlap)
+        judged: set[tuple[int, int]] = set()
+        out: set[tuple[int, int]] = set()
+        f = self.opt.collapse_share
+        for p in list(self._shares):
+            usual = self._pair_usual(p)
+            if usual is None:
+                continue
+            judged.add(p)
+            share, ov = ratios.get(p), overlaps.get(p, 0.0)
+            if (share is None and ov < f * usual[1]) or (share is not None and share < f * usual[0]):
+                out.add(p)
+        return judged, out
+
     def _flag(
-        self, checks: dict[tuple[int, int], PairCheck], T: list[FloatArray]
-    ) -> tuple[list[int], list[float]]:
-        """Cameras this batch wants elsewhere, and every camera's move test. A moved camera spoils
-        all its pairs, a neighbour only the one it shares with it: the worst camera (relative to
-        its limit) is taken first and its pairs set aside before the rest are judged again."""
+        self,
+        checks: dict[tuple[int, int], PairCheck],
+        T: list[FloatArray],
+        overlap: dict[tuple[int, int], float],
+    ) -> tuple[list[int], list[float], set[int]]:
+        """Cameras this batch wants elsewhere, every camera's move test, and the cameras flagged by
+        collapsed associations. A moved camera spoils all its pairs, a neighbour only the one it
+        shares with it: the worst camera is taken first (a camera most of whose pairs collapsed,
+        else the largest move test relative to its limit) and its pairs are set aside before the
+        rest are judged again."""
         flagged: list[int] = []
+        by_collapse: set[int] = set()
         normal = self._normal_equations(checks, T)
+        judged, collapsed = self._collapsed(checks, overlap)
         while True:
-            tests = [self._step_of(normal, c, set(flagged))[0] for c in range(self.n)]
+            out = set(flagged)
+            tests = [self._step_of(normal, c, out)[0] for c in range(self.n)]
             free = [c for c in range(self.n) if c not in flagged]
+            if len(free) <= 1:
+                break
+            share: dict[int, tuple[float, int]] = {}
+            for c in free:
+                mine = [p for p in judged if c in p and not (set(p) & out)]
+                bad = [p for p in mine if p in collapsed]
+                if bad and len(bad) >= 0.5 * len(mine):
+                    share[c] = (len(bad) / len(mine), len(bad))
+            if share:
+                worst = max(share, key=lambda c: (share[c], tests[c] / self._threshold(c)))
+                flagged.append(worst)
+                by_collapse.add(worst)
+                continue
             worst = max(free, key=lambda c: tests[c] / self._threshold(c))
             if tests[worst] <= self._threshold(worst):
-                return flagged, tests
+                break
             flagged.append(worst)
+        # a flagged camera's own test: its pairs with the other flagged cameras set aside
+        for c in flagged:
+            tests[c], self._steps[c] = self._step_of(normal, c, {f for f in flagged if f != c})
+        return flagged, tests, by_collapse
 
-    def _resolve(self, batch: RigBatch, T: list[FloatArray], c: int) -> list[FloatArray]:
-        """Re-solve camera ``c`` from the batches since it first looked moved, the others held."""
-        frames = [*self._recent, batch] if self._suspect_streak[c] > 0 else [batch]
-        rb = concat_batches(frames)
-        opt = replace(self.opt.solve, schedule="coarse")
-        if c != self.reference:
-            scale = [self.opt.held_prior_scale] * self.n
-            scale[c] = 1.0
-            res = solve_batch(rb, T, opt, T_prior=T, prior_scale=scale)
-            T_new = list(T)
-            T_new[c] = T[self.reference] @ res.T_ref_cam[c]
-            return T_new
-        # the reference moved: the others kept their poses, so the new reference pose follows
-        # from where they now sit relative to it
-        res = solve_batch(rb, T, opt)
-        others = [d for d in range(self.n) if d != c]
-        T_new = list(T)
-        # their chordal mean: the rigid alignment of identities onto those estimates
-        estimates = [T[d] @ invert(res.T_ref_cam[d]) for d in others]
-        _scale, T_new[c] = align_poses([np.eye(4)] * len(others), estimates, with_scale=False)
-        return T_new
-
-    def _confirm(
+    def _decide(
         self,
         batch: RigBatch,
         measured: Measured,
-        T_old: list[FloatArray],
-        T_new: list[FloatArray],
-        c: int,
+        T: list[FloatArray],
+        assoc: Association,
         flagged: list[int],
-    ) -> bool:
-        """A move is real when the re-solve shifted the camera and the batch agrees with it there."""
-        moved = (
-            rotation_error_deg(T_old[c], T_new[c]) >= self.opt.moved_min_rot_deg
-            or translation_error_mm(T_old[c], T_new[c]) / 1000.0 >= self.opt.moved_min_trans_m
+        collapsed: set[int],
+        stats: dict[str, Any],
+    ) -> tuple[list[FloatArray], Association, dict[int, str]]:
+        """Re-solve the flagged cameras together (the others held), from the batches since the
+        first of them looked moved, and judge each: ``"moved"`` where the re-solve shifted it by
+        more than the size floor and more than the estimate's and the re-solve's uncertainty, and
+        this batch agrees with it there; otherwise ``"suspect"``, or, once it has been suspect for
+        ``max_suspect_batches`` batches, a forced verdict from all of them: ``"moved"`` where
+        shifted beyond the floor and agreed with, else ``"cleared"``. Returns the poses (moved
+        cameras at their new pose), the association at those poses and the verdicts."""
+        streak = max(self._suspect_streak[c] for c in flagged)
+        frames = [*self._recent, batch] if streak > 0 else [batch]
+        T_res, cov_res = self._resolve(concat_batches(frames), T, flagged, collapsed)
+        new_assoc = self._associate(batch, measured, T_res)
+        normal = self._normal_equations(new_assoc.depth, T_res)
+        est = self.estimate
+        held = [d for d in range(self.n) if d not in flagged]
+        decided: dict[int, str] = {}
+        detail: dict[str, Any] = {}
+        for c in flagged:
+            rot = rotation_error_deg(T[c], T_res[c])
+            trans = translation_error_mm(T[c], T_res[c]) / 1000.0
+            big = rot >= self.opt.moved_min_rot_deg or trans >= self.opt.moved_min_trans_m
+            d = np.asarray(gtsam.Pose3.Logmap(pose_from_matrix(invert(T[c]) @ T_res[c])))
+            if c == self.reference:  # the gauge holds it: its uncertainty is the others'
+                S = np.mean([cov_res[k] for k in held], axis=0)
+                if est is not None:
+                    S = S + np.mean([est.cov[k] for k in held], axis=0)
+            else:
+                S = cov_res[c] + (est.cov[c] if est is not None else 0.0)
+            S = np.where(np.isfinite(S), S, 0.0) + 1e-14 * np.eye(6)
+            chi2_shift = float(d @ np.linalg.solve(S, d))
+            agree = self._step_of(normal, c, set())[0]
+            agrees = agree <= self._threshold(c)
+            last = self._suspect_streak[c] + 1 >= self.opt.max_suspect_batches
+            if big and agrees and (chi2_shift >= self.opt.moved_chi2 or last):
+                decided[c] = "moved"
+            elif last:
+                decided[c] = "cleared"
+            else:
+                decided[c] = "suspect"
+            detail[self.camera_ids[c]] = {
+                "rot_deg": rot,
+                "trans_mm": trans * 1000.0,
+                "shift_chi2": chi2_shift,
+                "test_after": agree,
+                "verdict": decided[c],
+                "batches": len(frames),
+            }
+        stats["resolve"] = detail
+        T_out = [T_res[c] if decided.get(c) == "moved" else T[c] for c in range(self.n)]
+        if all(v == "moved" for v in decided.values()):
+            return T_out, new_assoc, decided
+        if any(v == "moved" for v in decided.values()):
+            return T_out, self._associate(batch, measured, T_out), decided
+        return T_out, assoc, decided
+
+    def _resolve(
+        self, rb: RigBatch, T: list[FloatArray], flagged: list[int], collapsed: set[int]
+    ) -> tuple[list[FloatArray], list[FloatArray]]:
+        """Re-solve the flagged cameras from ``rb`` with the others held (the reference, when
+        flagged, from where the others now sit relative to it). Returns the poses and the
+        re-solve's covariances."""
+        # a small step (and no collapse) needs only the last level; a large or unseen one all of them
+        small = all(
+            c in self._steps
+            and np.degrees(np.linalg.norm(self._steps[c][:3])) < self.opt.fine_resolve_rot_deg
+            and np.linalg.norm(self._steps[c][3:]) < self.opt.fine_resolve_trans_m
+            for c in flagged
         )
-        if not moved:
-            return False
-        checks = self._associate(batch, measured, T_new, only=c).depth
-        stat, _delta = self.move_test(checks, T_new, c, {f for f in flagged if f != c})
-        return stat <= self._threshold(c)
+        opt = replace(self.opt.solve, schedule="fine" if small and not collapsed else "coarse")
+        T_new = list(T)
+        if self.reference not in flagged:
+            scale = [self.opt.held_prior_scale] * self.n
+            for c in flagged:
+                scale[c] = 1.0
+            res = solve_batch(rb, T, opt, T_prior=T, prior_scale=scale)
+            for c in flagged:
+                T_new[c] = T[self.reference] @ res.T_ref_cam[c]
+            return T_new, [np.asarray(x) for x in res.cov]
+        # the reference moved: the held cameras kept their poses, so the new reference pose is
+        # their chordal mean (the rigid alignment of identities onto where each puts it)
+        res = solve_batch(rb, T, opt)
+        held = [d for d in range(self.n) if d not in flagged]
+        estimates = [T[d] @ invert(res.T_ref_cam[d]) for d in held]
+        _scale, T_new[self.reference] = align_poses([np.eye(4)] * len(held), estimates, with_scale=False)
+        for c in flagged:
+            if c != self.reference:
+                T_new[c] = T_new[self.reference] @ res.T_ref_cam[c]
+        return T_new, [np.asarray(x) for x in res.cov]
+
+    def _clear(self, c: int, test: float, ratios: dict[str, float]) -> None:
+        """A camera suspect for too long that did not move: what its batches gave is its usual now."""
+        self._baselines[c] = deque([test] * 3, maxlen=self.opt.baseline_batches)
+        for p in list(self._shares):
+            if c in p:
+                share = ratios.get(_pair_name(*p), 0.0)
+                self._shares[p] = deque([share] * 3, maxlen=self.opt.baseline_batches)
 
     def _record(
         self,
@@ -532,6 +696,7 @@ class Engine:
                     for (i, j), r in ratios.items()
                     if i not in suspect and j not in suspect
                 },
+                "overlap": {_pair_name(i, j): v for (i, j), v in self._pair_overlaps(assoc.overlap).items()},
                 "points": len(rows),
                 "photo_points": len(photo),
                 "unconstrained": [self.camera_ids[c] for c in range(self.n) if c not in constrained],
@@ -578,18 +743,29 @@ class Engine:
         def key_of(c: int) -> int:
             return camera_key(c, rec.epochs[c])
 
-        g = row_factors(rec.depth_rows(), key_of, self.K, "huber", noise.huber_k * rec.kernel_scale)
+        # the depth rows' robust spread is the batch's variance factor: rows whitened by it (the
+        # Huber threshold in the same units), or only the threshold widened (variance_factor off)
+        if self.opt.variance_factor:
+            spread = max(1.0, rec.kernel_scale)
+            g = row_factors(rec.depth_rows(), key_of, self.K, "huber", noise.huber_k, 1.0 / spread)
+        else:
+            g = row_factors(rec.depth_rows(), key_of, self.K, "huber", noise.huber_k * rec.kernel_scale)
         if rec.photo is not None and len(rec.photo) and self.opt.solve.use_photo:
             g.push_back(
                 row_factors(rec.photo, key_of, self.K, "huber", noise.huber_k, self.opt.solve.photo_weight)
             )
         return g
 
-    def priors_of(self, rec: BatchRecord) -> gtsam.NonlinearFactorGraph:
-        """The record's prior factors (the gauge, and a weak prior on each new variable)."""
+    def priors_of(
+        self, rec: BatchRecord, kinds: tuple[str, ...] = ("gauge", "prior", "batch")
+    ) -> gtsam.NonlinearFactorGraph:
+        """The record's prior factors of ``kinds``: the gauge, a weak prior on each new variable
+        (``"prior"``), and the batch's own priors (``"batch"``)."""
         noise = self.opt.solve.noise
         g = gtsam.NonlinearFactorGraph()
         for kind, c, e, T, scale in rec.priors:
+            if kind not in kinds:
+                continue
             key = camera_key(c, e)
             g.add(
                 gauge_prior_factor(key, noise)
@@ -605,8 +781,11 @@ class Engine:
         if len(rec.epochs) != self.n:
             raise EngineError(f"record.epochs: expected {self.n} entries, got {len(rec.epochs)}")
         t0 = time.perf_counter()
-        new = self.priors_of(rec)
+        # the gauge and each new variable's weak prior stay (one per variable); a batch's own
+        # priors are data of that batch: summarized with it, so the graph stays bounded
+        new = self.priors_of(rec, kinds=("gauge", "prior"))
         batch_graph = self.factors_of(rec)
+        batch_graph.push_back(self.priors_of(rec, kinds=("batch",)))
         values = gtsam.Values()
         for c, e, T in rec.new_values:
             values.insert(camera_key(c, e), pose_from_matrix(T))
@@ -631,20 +810,58 @@ class Engine:
         for cid, stat in rec.stats.get("move_test", {}).items():
             c = self.camera_ids.index(cid)
             self._baselines.setdefault(c, deque(maxlen=self.opt.baseline_batches)).append(float(stat))
+        self._remember_pairs(rec.stats)
+        suspect = set(rec.stats.get("suspect", []))
+        self._suspect_streak = [
+            self._suspect_streak[c] + 1 if cid in suspect else 0 for c, cid in enumerate(self.camera_ids)
+        ]
+        for cid in rec.stats.get("cleared", []):
+            test = float(rec.stats.get("flagged", {}).get(cid, {}).get("test", 0.0))
+            self._clear(self.camera_ids.index(cid), test, rec.stats.get("ratios", {}))
         self.events.extend(rec.stats.get("events", []))
         if rec.stats.get("batch_prior"):
             self._batch_prior_count += 1
         self._publish()
         self.batch_seconds.append(float(rec.stats.get("seconds", time.perf_counter() - t0)))
 
+    def _remember_pairs(self, stats: dict[str, Any]) -> None:
+        """Each pair's inlier share and covisibility in this batch, for the collapse test."""
+        index = {cid: c for c, cid in enumerate(self.camera_ids)}
+
+        def pair(name: str) -> tuple[int, int] | None:
+            # camera ids may hold "-": split where both halves are known ids
+            for k in range(1, len(name)):
+                if name[k] == "-" and name[:k] in index and name[k + 1 :] in index:
+                    return index[name[:k]], index[name[k + 1 :]]
+            return None
+
+        m = self.opt.baseline_batches
+        for name, share in stats.get("ratios", {}).items():
+            p = pair(name)
+            if p is not None:
+                self._shares.setdefault(p, deque(maxlen=m)).append(float(share))
+        suspect = set(stats.get("suspect", []))
+        for name, ov in stats.get("overlap", {}).items():
+            p = pair(name)
+            if p is not None and not {self.camera_ids[p[0]], self.camera_ids[p[1]]} & suspect:
+                self._overlaps.setdefault(p, deque(maxlen=m)).append(float(ov))
+
     def _summarize(self) -> tuple[gtsam.LinearContainerFactor, list[int]]:
-        """Merge the oldest windowed batch into the running summary at the current estimate."""
+        """Merge the oldest windowed batch into the running summary at the current estimate.
+
+        Before the merge the old summary forgets: each camera may have drifted by the random walk
+        of one batch (``random_walk_*``), so its information ``H`` becomes ``(H^-1 + Q)^-1 =
+        H - H (H + Q^-1)^-1 H`` (Woodbury; no inverse of the gauge-free, singular ``H``) and its
+        linear term ``g - H (H + Q^-1)^-1 g`` (the same mean). The summary's information is thereby
+        bounded (its steady state holds about ``sigma_batch / q`` batches), a slow drift is
+        followed, and the marginals stop shrinking where the data stop adding."""
         graph, idx = self._window.popleft()
         theta = self.isam.calculateEstimate()
         lin = graph.linearize(theta)
         remove = list(idx)
         if self._summary is not None:
-            lin.push_back(self._summary.linearize(theta))
+            old = gtsam.HessianFactor(self._summary.linearize(theta))
+            lin.push_back(self._forget(old))
             assert self._summary_index is not None
             remove.append(self._summary_index)
         hessian = gtsam.HessianFactor(lin)
@@ -652,6 +869,33 @@ class Engine:
         for key in list(hessian.keys()):
             point.insert(key, theta.atPose3(key))
         return gtsam.LinearContainerFactor(hessian, point), remove
+
+    def _forget(self, h: gtsam.HessianFactor) -> gtsam.GaussianFactor:
+        """``h`` after one batch of the random walk (see :meth:`_summarize`)."""
+        q = np.array([np.radians(self.opt.random_walk_rot_deg)] * 3 + [self.opt.random_walk_trans_m] * 3)
+        if not np.all(q > 0):
+            return h
+        keys = list(h.keys())
+        H = np.asarray(h.information())
+        g = np.asarray(h.linearTerm()).reshape(-1)
+        f = float(h.constantTerm())
+        Q_inv = np.diag(np.tile(1.0 / q**2, len(keys)))
+        M = np.linalg.solve(H + Q_inv, np.column_stack([H, g]))
+        H_new = H - H @ M[:, :-1]
+        H_new = 0.5 * (H_new + H_new.T)
+        g_new = g - H @ M[:, -1]
+        parts = gtsam.GaussianFactorGraph()
+        zero6, zero_v = np.zeros((6, 6)), np.zeros(6)
+        for a, ka in enumerate(keys):
+            sa = slice(6 * a, 6 * a + 6)
+            parts.add(gtsam.HessianFactor(ka, H_new[sa, sa], g_new[sa], f if a == 0 else 0.0))
+            for b in range(a + 1, len(keys)):
+                sb = slice(6 * b, 6 * b + 6)
+                if np.any(H_new[sa, sb]):
+                    parts.add(
+                        gtsam.HessianFactor(ka, keys[b], zero6, H_new[sa, sb], zero_v, zero6, zero_v, 0.0)
+                    )
+        return gtsam.HessianFactor(parts)
 
     def _publish(self) -> None:
         theta = self.isam.calculateEstimate()
@@ -664,6 +908,8 @@ class Engine:
                 covs.append(np.asarray(self.isam.marginalCovariance(camera_key(c, self.epochs[c]))))
             except RuntimeError:
                 covs.append(np.full((6, 6), np.nan))
+        floor = np.diag([np.radians(self.opt.floor_rot_deg) ** 2] * 3 + [self.opt.floor_trans_m**2] * 3)
+        covs = [cv if c == self.reference else cv + floor for c, cv in enumerate(covs)]
         self.estimate = Estimate(
             version=self.version, T_ref_cam=[T_ref @ Tc for Tc in T], cov=covs, epochs=list(self.epochs)
         )
