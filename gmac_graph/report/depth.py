@@ -143,15 +143,19 @@ def draw_reprojection(rig: RigDepth, source: str, target: str, series: dict[str,
     """Per set of poses, ``source``'s depth points re-projected onto ``target``'s depth image,
     coloured by their disagreement with it (0-50 mm)."""
     D_t = rig.stacks[target].raw[0]
-    fig = figure(4.2 * len(series), 3.9)
-    axes = fig.subplots(1, len(series), squeeze=False)[0]
+    (H, W), cell = D_t.shape, max(2, round(math.sqrt(D_t.size / rig.grid_points)))
+    axes = (fig := figure(4.2 * len(series), 3.9)).subplots(1, len(series), squeeze=False)[0]
     for ax, (label, T) in zip(axes, series.items(), strict=True):
         _, _, q, d, ok = rig.project_pair(source, target, T)
+        M = np.full((H // cell + 1, W // cell + 1), np.nan)  # a cell per grid point: a mosaic, not a scatter
+        u, v = (np.round(q[ok]) // cell).astype(np.int64).T
+        inside = (u >= 0) & (u < M.shape[1]) & (v >= 0) & (v < M.shape[0])
+        M[v[inside], u[inside]] = np.minimum(d[ok][inside], 0.05) * 1000
         ax.imshow(np.ma.masked_equal(D_t, 0), cmap="gray")
-        sc = ax.scatter(*q[ok].T, c=np.minimum(d[ok], 0.05) * 1000, s=2, cmap="inferno", vmin=0, vmax=50)
-        ax.set(xlim=(0, D_t.shape[1]), ylim=(D_t.shape[0], 0), title=f"{source} -> {target}, {label}")
+        im = ax.imshow(np.ma.masked_invalid(M), cmap="inferno", vmin=0, vmax=50, extent=(0, W, H, 0))
+        ax.set(xlim=(0, W), ylim=(H, 0), title=f"{source} -> {target}, {label}")
         ax.set_axis_off()
-    fig.colorbar(sc, ax=axes, label="|p_z - D_j| (mm)", shrink=0.8)
+    fig.colorbar(im, ax=axes, label="|p_z - D_j| (mm)", shrink=0.8)
     return fig
 
 
