@@ -457,10 +457,21 @@ def test_pair_agreement_is_better_under_the_ground_truth() -> None:
     assert len(pooled(gt)) > 1000 and len(pooled(off)) > 100
     assert np.all(pooled(gt) < 0.10) and np.all(pooled(off) < 0.10)
     assert np.median(pooled(gt)) < 0.5 * np.median(pooled(off))
-    # the images agree too: the grey levels both cameras see at the shared points correlate
-    assert [(g.source, g.target) for g in gt] == [(o.source, o.target) for o in off]
-    assert all(g.image_zncc > 0.8 and g.image_zncc > o.image_zncc for g, o in zip(gt, off, strict=True))
-    assert np.mean([g.image_zncc for g in gt]) > np.mean([o.image_zncc for o in off]) + 0.1
+
+
+def test_pair_matrices_score_each_pair_better_under_the_ground_truth() -> None:
+    scene = small_rig()
+    assert scene.ground_truth is not None
+    rig = RigDepth(scene)
+    ids, D_gt, I_gt = rig.pair_matrices(scene.ground_truth)
+    _, D_off, I_off = rig.pair_matrices(perturbed(scene, 0.5))
+    assert ids == scene.camera_ids
+    off_diagonal = ~np.eye(3, dtype=bool)
+    for M in (D_gt, I_gt, D_off, I_off):
+        assert np.isnan(np.diag(M)).all() and np.allclose(M[off_diagonal], M.T[off_diagonal])  # per pair
+    # depth: every pair disagrees less under the truth; images: every pair agrees better
+    assert np.all(D_gt[off_diagonal] < 0.5 * D_off[off_diagonal]), (D_gt, D_off)
+    assert np.all(I_gt[off_diagonal] > 0.55) and np.all(I_gt[off_diagonal] > I_off[off_diagonal] + 0.05)
 
 
 def test_pair_projection_lands_on_the_target_depth_under_the_truth() -> None:
@@ -567,7 +578,9 @@ def test_report_writes_every_plot_and_the_page(tmp_path: Path) -> None:
     assert ell["c1"]["major_m"] == pytest.approx(2 * 0.002)
     assert ell["c2"]["major_m"] == pytest.approx(2 * ell["c1"]["major_m"])
     pairs = {(p["source"], p["target"]): p for p in summary["pairs"]}
-    assert len(pairs) == 6 and all(p["image_zncc"] > 0.8 and p["median_mm"] < 20 for p in pairs.values())
+    assert len(pairs) == 6 and all(p["median_mm"] < 20 and p["compared"] > 1000 for p in pairs.values())
+    matrix = summary["pair_matrix"]
+    assert matrix["cameras"] == scene.camera_ids and matrix["image_agreement"][0][1] > 0.55
     assert summary["camera_status"]["c1"]["status"] == "weak"
 
 
@@ -610,7 +623,10 @@ def test_report_cli(files: dict[str, Path], tmp_path: Path, capsys: pytest.Captu
     assert stdout.strip() == str(out / "index.html")
     assert all((out / name).is_file() for name in PNGS if name != "status.png")
     # the CLI loads the scene's images: the image agreement is there
-    assert all(p["image_zncc"] > 0.8 for p in json.loads((out / "summary.json").read_text())["pairs"])
+    image = np.array(
+        json.loads((out / "summary.json").read_text())["pair_matrix"]["image_agreement"], dtype=float
+    )
+    assert np.all(image[~np.eye(3, dtype=bool)] > 0.55)
 
 
 def test_report_cli_errors_exit_2_with_one_line(

@@ -1,21 +1,22 @@
 """Agreement between camera pairs: each camera's depth moved into every other one and compared with
-its depth there, and the grey levels both see at those points (histograms before vs after, a
-matrix per pair, one pair's points re-projected under each set of poses)."""
+its depth there (histograms before vs after, one pair's points re-projected under each set of
+poses), and per pair :mod:`gmac_graph.metrics`' depth disagreement and image agreement (matrices)."""
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numpy as np
 from matplotlib.figure import Figure
 from numpy.typing import NDArray
 
 from gmac_graph.depth import DepthStack, sample_level
 from gmac_graph.geometry import backproject, check_pose_matrix, project, relative, transform
+from gmac_graph.metrics import depth_disagreement, image_agreement
 from gmac_graph.options import SolveOptions
 from gmac_graph.report.plotting import figure
 from gmac_graph.scene import Calibration, Scene, SceneError
@@ -27,14 +28,13 @@ MAX_RESIDUAL_M = 0.10  # disagreements beyond this are other surfaces (occlusion
 
 @dataclass(frozen=True)
 class PairResiduals:
-    """``source``'s depth in ``target``: |p_z - D_target| under the cut, the points that landed on
-    a clean surface, and the grey-level correlation there (NaN without images, under 50 points)."""
+    """``source``'s depth in ``target``: |p_z - D_target| under the cut and the points that landed
+    on a clean surface of the target."""
 
     source: str
     target: str
     residuals_m: FloatArray
     compared: int
-    image_zncc: float = math.nan
 
     @property
     def median_m(self) -> float:
@@ -46,25 +46,20 @@ def pooled(pairs: Sequence[PairResiduals]) -> FloatArray:
     return np.concatenate([p.residuals_m for p in pairs]) if pairs else np.zeros(0)
 
 
-def _zncc(a: FloatArray, b: FloatArray) -> float:
-    ok = len(a) >= 50 and a.std() > 0 and b.std() > 0
-    return float(np.mean((a - a.mean()) * (b - b.mean())) / (a.std() * b.std())) if ok else math.nan
-
-
 class RigDepth:
-    """A scene's depth maps (and grey images, where it has them) of the cameras with depth."""
+    """A scene's depth maps (and images, where it has them) of the cameras with depth."""
 
     def __init__(self, scene: Scene, cameras: Sequence[str] | None = None, grid_points: int = 20000) -> None:
         batch = batch_from_scene(scene, SolveOptions())
         keep = set(scene.camera_ids if cameras is None else cameras)
         self.stacks: dict[str, DepthStack] = {}
         self.K: dict[str, FloatArray] = {}
-        self.grey: dict[str, list[NDArray[np.float32]]] = {}
+        self.images: dict[str, list[NDArray[np.uint8]]] = {}
         for n, (c, d) in enumerate(zip(batch.camera_ids, batch.depths, strict=True)):
             if d is not None and c in keep:
                 self.stacks[c], self.K[c], imgs = d, batch.K[n], batch.images[n]
                 if imgs is not None:
-                    self.grey[c] = [cv2.cvtColor(im, cv2.COLOR_BGR2GRAY).astype(np.float32) for im in imgs]
+                    self.images[c] = imgs
         self.ids, self.n_frames, self.grid_points = list(self.stacks), batch.n_frames, grid_points
 
     def project_pair(self, i: str, j: str, T_ref_cam: dict[str, FloatArray], f: int = 0) -> tuple[Any, ...]:
@@ -89,18 +84,29 @@ class RigDepth:
         """Every ordered pair (i, j) of cameras with a pose: i's depth in j (:meth:`project_pair`)."""
         ids, out = [c for c in self.ids if c in T_ref_cam], []
         for i, j in ((i, j) for i in ids for j in ids if i != j):
-            res, gi, gj, compared = [], [], [], 0
+            res, compared = [], 0
             for f in range(self.n_frames):
-                r, c, q, d, ok = self.project_pair(i, j, T_ref_cam, f)
-                compared, near = compared + int(ok.sum()), ok & (d < max_m)
-                res.append(d[near])
-                if i in self.grey and j in self.grey:
-                    gi.append(self.grey[i][f][r[near], c[near]])
-                    m = q[near].astype(np.float32).reshape(1, -1, 2)
-                    gj.append(cv2.remap(self.grey[j][f], m, None, cv2.INTER_LINEAR).reshape(-1))
-            zncc = _zncc(*(np.concatenate(g).astype(np.float64) for g in (gi, gj))) if gi else math.nan
-            out.append(PairResiduals(i, j, np.concatenate(res), compared, zncc))
+                _, _, _, d, ok = self.project_pair(i, j, T_ref_cam, f)
+                compared += int(ok.sum())
+                res.append(d[ok & (d < max_m)])
+            out.append(PairResiduals(i, j, np.concatenate(res), compared))
         return out
+
+    def pair_matrices(self, T_ref_cam: dict[str, FloatArray]) -> tuple[list[str], FloatArray, FloatArray]:
+        """Per pair of cameras (symmetric matrices): the median depth disagreement (mm) and the image
+        agreement (band-passed NCC where depth carries one image into the other; NaN without
+        images), both as :mod:`gmac_graph.metrics` scores the whole rig."""
+        ids = [c for c in self.ids if c in T_ref_cam]
+        D, I = np.full((len(ids), len(ids)), np.nan), np.full((len(ids), len(ids)), np.nan)
+        for a, b in itertools.combinations(range(len(ids)), 2):
+            K = [self.K[ids[a]], self.K[ids[b]]]
+            depths: list[DepthStack | None] = [self.stacks[ids[a]], self.stacks[ids[b]]]
+            T = [T_ref_cam[ids[a]], T_ref_cam[ids[b]]]
+            D[a, b] = D[b, a] = 1000 * depth_disagreement(K, depths, T)
+            if ids[a] in self.images and ids[b] in self.images:
+                images: list[list[NDArray[np.uint8]] | None] = [self.images[ids[a]], self.images[ids[b]]]
+                I[a, b] = I[b, a] = image_agreement(K, depths, images, T)
+        return ids, D, I
 
 
 def before_poses(calib: Calibration, scene: Scene | None) -> tuple[dict[str, FloatArray] | None, str]:
@@ -159,24 +165,21 @@ def draw_reprojection(rig: RigDepth, source: str, target: str, series: dict[str,
     return fig
 
 
-def draw_pair_matrix(pairs: Sequence[PairResiduals], camera_ids: Sequence[str]) -> Figure:
-    """Row i, column j: camera i's depth in camera j, its median disagreement (mm) and, with images,
-    the grey-level correlation at the shared points (1: the same picture)."""
-    ids = [c for c in camera_ids if any(p.source == c for p in pairs)]
-    M = np.full((2, len(ids), len(ids)), np.nan)
-    for p in pairs:
-        M[:, ids.index(p.source), ids.index(p.target)] = p.median_m * 1000, p.image_zncc
-    panels = [("median depth disagreement (mm)", "viridis_r", 0.0, "{:.1f}")]
-    if np.isfinite(M[1]).any():
-        panels.append(("image agreement (grey-level correlation)", "viridis", 1.0, "{:.2f}"))
+def draw_pair_matrix(ids: list[str], depth_mm: FloatArray, image: FloatArray) -> Figure:
+    """The pair matrices of :meth:`RigDepth.pair_matrices` as heat maps with their values."""
+    panels: list[tuple[FloatArray, str, str, Any, str]] = [
+        (depth_mm, "median depth disagreement (mm)", "viridis_r", None, "{:.1f}")
+    ]
+    if np.isfinite(image).any():
+        panels.append((image, "image agreement (band-passed NCC)", "viridis", (-1.0, 1.0), "{:.2f}"))
     fig = figure(4.6 * len(panels), 4.4)
-    for k, (title, cmap, top, fmt) in enumerate(panels):
+    for k, (M, title, cmap, lim, fmt) in enumerate(panels):
         ax = fig.add_subplot(1, len(panels), k + 1)
-        im = ax.imshow(np.ma.masked_invalid(M[k]), cmap=cmap, vmin=-top if top else None, vmax=top)
-        for (r, c), v in np.ndenumerate(M[k]):
+        im = ax.imshow(np.ma.masked_invalid(M), cmap=cmap, vmin=lim and lim[0], vmax=lim and lim[1])
+        for (r, c), v in np.ndenumerate(M):
             ax.text(c, r, fmt.format(v) if math.isfinite(v) else "", ha="center", va="center", color="w")
         ax.set_xticks(range(len(ids)), ids)
         ax.set_yticks(range(len(ids)), ids)
-        ax.set(xlabel="into camera", ylabel="depth of camera", title=title)
+        ax.set_title(title, fontsize=10)
         fig.colorbar(im, ax=ax, shrink=0.8)
     return fig

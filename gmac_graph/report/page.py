@@ -25,7 +25,7 @@ CAPTIONS = {
     "status.png": "Per camera, the 1-sigma along its least constrained direction.",
     "residuals.png": "Depth disagreement of every camera pair (camera i's depth in camera j, up to 100 mm).",
     "reprojection.png": "One pair's depth points re-projected, coloured by disagreement (most overlap).",
-    "pairs.png": "Depth and image agreement of every camera pair under the calibration.",
+    "pairs.png": "Depth and image agreement of each camera pair under the calibration (gmac_graph.metrics).",
     "convergence.png": "The estimate over the calibration versions.",
     "timeline.png": "The calibration versions and events over the batches.",
 }
@@ -141,11 +141,13 @@ def write_report(
             best = max(after, key=lambda p: p.compared)
             summary["reprojection_pair"] = [best.source, best.target]
             add("reprojection.png", depth.draw_reprojection(rd, best.source, best.target, sets))
-            add("pairs.png", depth.draw_pair_matrix(after, ids))
-            keys = ("source", "target", "compared", "image_zncc")
+            pair_ids, depth_mm, image = rd.pair_matrices(poses)
+            add("pairs.png", depth.draw_pair_matrix(pair_ids, depth_mm, image))
+            keys = ("source", "target", "compared")
             summary["pairs"] = [
                 {k: getattr(p, k) for k in keys} | {"median_mm": 1e3 * p.median_m} for p in after
             ]
+            summary["pair_matrix"] = {"cameras": pair_ids, "depth_mm": depth_mm, "image_agreement": image}
         else:
             notes.append(NOTES["overlap"])
     if hist:
