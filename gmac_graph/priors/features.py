@@ -236,7 +236,7 @@ class FeaturesPrior:
         if source == "planes":
             hyps = plane_triplet_hypotheses(ci.planes, cj.planes)
             hyps += plane_pair_hypotheses(
-                vi, vj, ci.planes, cj.planes, lambda T: coarse_scores(vi, vj, T, vo)
+                vi, vj, ci.planes[:4], cj.planes[:4], lambda T: coarse_scores(vi, vj, T, vo, n_max=120)
             )
             return hyps
         if source == "fpfh":

@@ -31,8 +31,12 @@ class FpfhFeatures:
 
 
 def _voxel_indices(X: FloatArray, voxel: float) -> NDArray[np.int64]:
-    key = np.floor(X / voxel).astype(np.int64)
-    _, first = np.unique(key, axis=0, return_index=True)
+    """The first point in every occupied voxel (a 1-D key: far cheaper than unique rows)."""
+    cell = np.floor(X / voxel).astype(np.int64)
+    cell -= cell.min(axis=0)
+    dims = cell.max(axis=0) + 1
+    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    _, first = np.unique(key, return_index=True)
     return np.sort(first)
 
 
@@ -83,7 +87,8 @@ def fpfh_features(
         i2 = np.clip(((f[:, 1] + 1.0) * 0.5 * _BINS).astype(np.int64), 0, _BINS - 1)
         i3 = np.clip(((f[:, 2] + 1.0) * 0.5 * _BINS).astype(np.int64), 0, _BINS - 1)
         for k, idx in enumerate((i1, i2, i3)):
-            np.add.at(spfh, (a, k * _BINS + idx), 1.0)
+            flat = np.bincount(a * (3 * _BINS) + k * _BINS + idx, minlength=N * 3 * _BINS)
+            spfh += flat.reshape(N, 3 * _BINS)
         cnt = np.bincount(a, minlength=N).astype(np.float64)
         spfh *= (100.0 / np.maximum(cnt, 1.0))[:, None]
         # FPFH: own histogram plus the neighbours', weighted by inverse distance
