@@ -773,7 +773,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             specs.append(tum_spec(seg, path))
         else:
             notes.append(f"note: {seg} skipped: {path / 'scene.json'} not found")
-    if specs or run_scaling_table:
+    if any(s.synthetic for s in specs):
         print(
             f"Synthetic: 6 cameras x 2 frames, 640x480, structured-light depth noise, priors "
             f"{PRIOR_ROT_DEG} deg / {PRIOR_TRANS_M * 1000:g} mm, seeds {seeds[0]}..{seeds[-1]}; "
