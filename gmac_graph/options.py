@@ -32,6 +32,7 @@ class NoiseOptions:
     prior_rot_sigma_deg: float = 5.0
     prior_trans_sigma_m: float = 0.25
     gauge_sigma: float = 1e-6
+    systematic_relative: float = 0.001  # covariance floor: unmodelled depth error, share of the range
 
     def depth_sigma(self, z: FloatArray) -> FloatArray:
         """Per-pixel depth noise (metres) at depth ``z`` (metres)."""
@@ -70,6 +71,8 @@ class Stage:
     keypoint_gate_px: float = 30.0
     use_cycle: bool = False  # the cycle term at this stage (when the solve uses it at all)
     use_depth: bool = True  # False: a keypoint-only pre-alignment
+    max_step_deg: float = 0.0  # > 0: each camera's step per association is held within this ...
+    max_step_m: float = 0.0  # ... and this (a trust region over re-associations)
     lm_iterations: int = 0  # LM iterations per association (0: the solve's lm_max_iterations); wide
     # gates take one or two, as ICP does: a wrong association is not worth converging on
 
@@ -81,19 +84,12 @@ KEYPOINT_ALIGN = Stage(
 )
 
 COARSE_TO_FINE: tuple[Stage, ...] = (
-    Stage(
-        gate_m=0.30, kernel="cauchy", photo="off", outer_iterations=10, keypoint_gate_px=80.0, lm_iterations=1
-    ),
-    Stage(
-        gate_m=0.10,
-        kernel="huber",
-        photo="coarse",
-        outer_iterations=6,
-        keypoint_gate_px=40.0,
-        lm_iterations=2,
-    ),
+    Stage(gate_m=0.30, kernel="cauchy", photo="off", outer_iterations=10, keypoint_gate_px=80.0,
+          lm_iterations=1, max_step_deg=0.5, max_step_m=0.025),
+    Stage(gate_m=0.10, kernel="huber", photo="coarse", outer_iterations=6, keypoint_gate_px=40.0,
+          lm_iterations=2, max_step_deg=0.3, max_step_m=0.015),
     Stage(gate_m=0.05, kernel="huber", photo="fine", outer_iterations=6, use_cycle=True),
-)
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -114,9 +110,7 @@ class SolveOptions:
     schedule: str = "auto"  # "auto" (coarse to fine, with a keypoint pre-alignment from a rough
     # start) | "fine" (the last stage only) | "coarse" (every stage, no pre-alignment)
     stages: tuple[Stage, ...] = COARSE_TO_FINE  # the schedule's levels, coarse to fine
-    rough_median_m: float = (
-        0.05  # "auto": start with the widest gate when the initial median |r| exceeds this
-    )
+    rough_median_m: float = 0.05  # "auto": start with the widest gate above this initial median |r|
     lm_max_iterations: int = 6
     lm_relative_tol: float = 1e-4
     convergence_rot_deg: float = 0.002

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import gtsam
@@ -46,6 +46,7 @@ from gmac_graph.rig import (  # noqa: F401  (RigBatch and friends are re-exporte
     rig_batch,
     sigmas_from_cov,
 )
+from gmac_graph.uncertainty import design_effect, systematic_floor, variance_factor
 
 FloatArray = NDArray[np.float64]
 
@@ -78,8 +79,6 @@ class _Problem:
         self.prior_scale = prior_scale or [1.0] * self.n
         assoc_opt = options.association
         if not options.use_photo and assoc_opt.photo:
-            from dataclasses import replace
-
             assoc_opt = replace(assoc_opt, photo=False)
         self.assoc_opt = assoc_opt
         self.measured: Measured = prepare(
@@ -90,6 +89,11 @@ class _Problem:
             self.keypoints = match_keypoints(
                 batch, options.max_keypoints, options.min_keypoint_matches, options.noise
             )
+
+    def median_depth(self, c: int) -> float:
+        """The median depth of camera ``c``'s sampled points (2 m without any)."""
+        s = self.measured.sources[c]
+        return float(np.median(s.X[:, 2])) if s is not None and len(s.X) else 2.0
 
     def associate(self, T: list[FloatArray], stage: Stage) -> Association:
         photo = stage.photo if self.assoc_opt.photo else "off"
@@ -243,6 +247,48 @@ class _Problem:
         return g
 
 
+def calibrated_association(problem: _Problem, assoc: Association) -> tuple[Association, dict[str, Any]]:
+    """``assoc`` with every pair's rows whitened for the covariance: divided by the square root of
+    their kind's variance factor times the pair's design effect (see :mod:`gmac_graph.uncertainty`)."""
+    srcs = problem.measured.sources
+    deff_depth: dict[tuple[int, int], float] = {}
+    deff_photo: dict[tuple[int, int], float] = {}
+    r_depth, r_photo = [], []
+    for (i, j), chk in assoc.depth.items():
+        pts, src = chk.points, srcs[i]
+        if pts is None or src is None:
+            continue
+        r = pts.raw_m * pts.inv_sigma
+        r_depth.append(r)
+        uv, frame = src.uv[pts.index], src.frame[pts.index]
+        deff_depth[(i, j)] = design_effect(r, uv, frame)
+        q = assoc.photo.get((i, j))
+        if q is not None:
+            rp = q.d0 * q.inv_sigma
+            r_photo.append(rp)
+            deff_photo[(i, j)] = design_effect(rp, uv, frame)
+    vf_d = variance_factor(np.concatenate(r_depth)) if r_depth else 1.0
+    vf_p = variance_factor(np.concatenate(r_photo)) if r_photo else 1.0
+    depth = {}
+    for p, chk in assoc.depth.items():
+        if chk.points is not None and p in deff_depth:
+            w = 1.0 / np.sqrt(vf_d * deff_depth[p])
+            depth[p] = replace(chk, points=replace(chk.points, inv_sigma=chk.points.inv_sigma * w))
+        else:
+            depth[p] = chk
+    photo = {
+        p: replace(q, inv_sigma=q.inv_sigma / np.sqrt(vf_p * deff_photo.get(p, 1.0)))
+        for p, q in assoc.photo.items()
+    }
+    stats = {
+        "variance_factor_depth": vf_d,
+        "variance_factor_photo": vf_p,
+        "design_effect_depth": float(np.median(list(deff_depth.values()))) if deff_depth else 1.0,
+        "design_effect_photo": float(np.median(list(deff_photo.values()))) if deff_photo else 1.0,
+    }
+    return Association(depth=depth, photo=photo, pairs=assoc.pairs, overlap=assoc.overlap), stats
+
+
 def _values_of(T: list[FloatArray]) -> gtsam.Values:
     values = gtsam.Values()
     for c, T_ref_cam in enumerate(T):
@@ -286,6 +332,29 @@ def choose_stages(
     if med <= options.rough_median_m:
         return align + levels[1:], med
     return align + levels, med
+
+
+def _limit_step(T_old: FloatArray, T_new: FloatArray, max_deg: float, max_m: float) -> FloatArray:
+    """``T_new`` pulled back along the geodesic from ``T_old`` so that the step stays within
+    ``max_deg`` and ``max_m``: on a wide gate one association's step can carry a camera with
+    little overlap into another basin before re-association could correct it."""
+    xi = np.asarray(gtsam.Pose3.Logmap(pose_from_matrix(T_old).inverse().compose(pose_from_matrix(T_new))))
+    scale = min(
+        1.0,
+        np.radians(max_deg) / max(np.linalg.norm(xi[:3]), 1e-12),
+        max_m / max(np.linalg.norm(xi[3:]), 1e-12),
+    )
+    if scale >= 1.0:
+        return T_new
+    return matrix_from_pose(pose_from_matrix(T_old).compose(gtsam.Pose3.Expmap(xi * scale)))
+
+
+def _agreeing_points(problem: _Problem, T: list[FloatArray], tol_m: float = 0.02) -> int:
+    """How many sampled points land on another camera's depth within ``tol_m`` at ``T`` (at a wide
+    gate, so a pose that is off is not hidden by its own association)."""
+    wide = Stage(gate_m=0.5, kernel="huber", photo="off", outer_iterations=1)
+    rows = rows_of(problem.associate(T, wide), "depth")
+    return int(np.sum(np.abs(_depth_raw(rows, T)) < tol_m)) if len(rows) else 0
 
 
 def _depth_raw(rows: Any, T: list[FloatArray]) -> FloatArray:
@@ -489,9 +558,11 @@ def solve_batch(
     timing["setup"] = time.perf_counter() - t0
     iterations = outer = 0
     failures: list[str] = []
+    notes: list[str] = []
     cycles_used = 0
     priors = problem.prior_graph()
     for stage in stages:
+        T_before = list(T)
         for _ in range(stage.outer_iterations):
             outer += 1
             t_a = time.perf_counter()
@@ -510,6 +581,11 @@ def solve_batch(
             timing["optimize"] += time.perf_counter() - t_o
             iterations += optimizer.iterations()
             T_new = [matrix_from_pose(result.atPose3(pose_key(c))) for c in range(n)]
+            if stage.max_step_deg > 0:
+                T_new = [
+                    _limit_step(a, b, stage.max_step_deg, stage.max_step_m)
+                    for a, b in zip(T, T_new, strict=True)
+                ]
             steps = [_step_px(a, b) for a, b in zip(T, T_new, strict=True)]
             T = T_new
             if on_iteration is not None:
@@ -519,6 +595,11 @@ def solve_batch(
                 and max(s[1] for s in steps) < opt.convergence_trans_m
             ):
                 break
+        if not stage.use_depth and _agreeing_points(problem, T) < _agreeing_points(problem, T_before):
+            # the keypoint pre-alignment trusts matches alone: where the depth agrees less after it
+            # (wrong matches on repetitive texture, little overlap), the start is kept
+            T = T_before
+            notes.append("keypoint pre-alignment reverted: the depth agreed less after it")
     t_m = time.perf_counter()
     assoc = problem.associate(T, last)
     data, info = problem.data_graph(T, last, assoc, with_cycle=False)
@@ -531,18 +612,18 @@ def solve_batch(
             points[i] = points.get(i, 0) + len(chk.points.X)
             points[j] = points.get(j, 0) + len(chk.points.X)
     status = camera_status(H, T, info["links"], batch.reference, batch.camera_ids, opt, points)
-    # the covariance leaves out the cycle rows (they re-read the depth residuals); an a-posteriori
-    # variance factor from the whitened depth rows scales it when the data spread exceeds the model's
-    full = gtsam.NonlinearFactorGraph()
-    full.push_back(data)
-    full.push_back(priors)
-    covs = marginal_covariances(full, values, n)
+    # the covariance (gmac_graph.uncertainty): rows re-weighted by their kind's variance factor
+    # and their pair's design effect, the cycle rows left out, a systematic floor added
+    cov_assoc, cov_stats = calibrated_association(problem, assoc)
+    cov_graph, _ = problem.data_graph(T, last, cov_assoc, with_cycle=False)
+    cov_graph.push_back(priors)
+    covs = marginal_covariances(cov_graph, values, n)
+    floor_rel = opt.noise.systematic_relative
+    for c in range(n):
+        if c != batch.reference and np.all(np.isfinite(covs[c])):
+            covs[c] = covs[c] + systematic_floor(problem.median_depth(c), floor_rel)
+    vf_depth = cov_stats["variance_factor_depth"]
     rows = rows_of(assoc, "depth")
-    variance_factor = 1.0
-    if len(rows):
-        r_w = _depth_raw(rows, T) * np.asarray(rows.inv_sigma)
-        variance_factor = max(1.0, (1.4826 * float(np.median(np.abs(r_w)))) ** 2)
-        covs = [c * variance_factor for c in covs]
     after = term_medians(problem, T, assoc)
     timing["marginals"] = time.perf_counter() - t_m
     moved = max(max(_step_px(a, b)) for a, b in zip(T_start, T, strict=True))
@@ -564,7 +645,8 @@ def solve_batch(
         "stages": [f"{s.gate_m:g} m/{s.photo}" for s in stages],
         "start_median_depth_m": start_median,
         "final_error": float(data.error(values)),
-        "variance_factor": variance_factor,
+        "variance_factor": vf_depth,
+        "uncertainty": cov_stats,
         "seconds": time.perf_counter() - t0,
         "seconds_by_phase": timing,
         "residual_medians_before": before,
@@ -573,5 +655,6 @@ def solve_batch(
         "unconstrained": unconstrained,
         "weak": [cid for cid, s in status.items() if s["status"] == "weak"],
         "failures": failures,
+        "notes": notes,
     }
     return SolveResult(T_ref_cam=T, cov=covs, stats=stats)

@@ -1,0 +1,72 @@
+"""Covariances that match the errors.
+
+Whitening by the sensor's per-pixel noise alone treats every sampled pixel as independent, and the
+marginals then shrink with the number of points while the real error does not (on TUM the 1-sigma
+was 0.03 deg against errors of ~0.9 deg). Three corrections, each measurable without ground truth:
+
+- an a-posteriori **variance factor** per kind of row (depth, photometric): the robust spread of
+  the whitened residuals at the solution, squared (>= 1);
+- a **design effect** per camera pair for spatially correlated error: residuals are grouped in
+  image cells; with independent residuals the cell means scatter like ``sigma^2 / n``, with
+  correlated ones more. ``deff = n var(cell means) / sigma^2`` (1 for independent samples, up to
+  the points per cell when a cell moves as one), and the pair's information is divided by it, i.e.
+  it counts ``N / deff`` effective samples;
+- a **systematic floor** per camera for what no residual shows (a depth scale error of the sensor,
+  a lens model error): a fraction of the camera's median depth in translation and its angle in
+  rotation, added to the marginal covariance.
+
+The cycle rows re-read the depth residuals (design.md) and stay out of the covariance.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+def robust_sigma(r: FloatArray) -> float:
+    """1.4826 x the median absolute deviation from the median."""
+    if len(r) == 0:
+        return float("nan")
+    return float(1.4826 * np.median(np.abs(r - np.median(r))))
+
+
+def variance_factor(r_whitened: FloatArray) -> float:
+    """The squared robust spread of whitened residuals, at least 1."""
+    s = robust_sigma(r_whitened)
+    return max(1.0, s * s) if np.isfinite(s) else 1.0
+
+
+def design_effect(
+    r: FloatArray, uv: FloatArray, frame: IntArray, cell_px: float = 32.0, min_per_cell: int = 3
+) -> float:
+    """How many times fewer independent samples residuals ``r`` (N,) at pixels ``uv`` (N, 2) of
+    frames ``frame`` (N,) carry than their count, from the scatter of their means over image cells
+    of ``cell_px``. Residuals are clipped at 3 robust sigmas first (outliers are the kernel's job)."""
+    s = robust_sigma(r)
+    if not np.isfinite(s) or s <= 0 or len(r) < 4 * min_per_cell:
+        return 1.0
+    rc = np.clip(r - np.median(r), -3.0 * s, 3.0 * s)
+    cells = (frame.astype(np.int64) * 100000 + (uv[:, 1] // cell_px).astype(np.int64) * 1000
+             + (uv[:, 0] // cell_px).astype(np.int64))  # fmt: skip
+    _, inv, counts = np.unique(cells, return_inverse=True, return_counts=True)
+    ok = counts >= min_per_cell
+    if ok.sum() < 4:
+        return 1.0
+    means = np.bincount(inv, weights=rc)[ok] / counts[ok]
+    var_r = float(np.var(rc))
+    if var_r <= 0:
+        return 1.0
+    deff = float(np.sum(counts[ok] * (means - rc.mean()) ** 2) / (ok.sum() - 1) / var_r)
+    return float(np.clip(deff, 1.0, float(np.mean(counts[ok]))))
+
+
+def systematic_floor(median_depth_m: float, relative: float) -> FloatArray:
+    """A 6x6 [rot, trans] covariance floor for a camera whose scene sits ``median_depth_m`` away,
+    for an unmodelled relative depth error ``relative``: ``relative * depth`` in translation along
+    every axis and ``relative`` radians in rotation."""
+    t = relative * median_depth_m
+    return np.diag([relative**2] * 3 + [t * t] * 3)

@@ -1,0 +1,68 @@
+"""Sigmas that match the errors: the batch solve's covariance on rigs with spatially correlated
+depth error (a fixed pattern per camera and per-frame noise correlated over pixels), checked by
+the NEES against the ground truth; and the pieces of gmac_graph.uncertainty on known inputs."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from gmac_graph.geometry import pose_from_matrix
+from gmac_graph.rig import batch_from_scene
+from gmac_graph.solve import solve_batch
+from gmac_graph.synthetic import SyntheticOptions, make_rig
+from gmac_graph.uncertainty import design_effect, systematic_floor, variance_factor
+
+CHI2_6_95 = 12.59
+
+
+def nees_of(kind: str, seed: int) -> list[float]:
+    scene = make_rig(SyntheticOptions(kind=kind, seed=seed, n_frames=1, artefacts=("correlated",)))
+    res = solve_batch(batch_from_scene(scene), [scene.priors[c] for c in scene.camera_ids])
+    out = []
+    for c, cid in enumerate(scene.camera_ids):
+        if cid == scene.reference:
+            continue
+        est = pose_from_matrix(res.T_ref_cam[c])
+        d = np.asarray(gtsam.Pose3.Logmap(est.inverse().compose(pose_from_matrix(scene.ground_truth[cid]))))
+        out.append(float(d @ np.linalg.solve(res.cov[c], d)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def nees() -> np.ndarray:
+    return np.array(
+        [x for kind, seed in (("inward", 0), ("inward", 1), ("bar", 2)) for x in nees_of(kind, seed)]
+    )
+
+
+def test_nees_within_the_chi_square_bound(nees):
+    """80 % or more of the cameras' 6-dof NEES lie under the 95 % chi-square bound ..."""
+    assert np.mean(nees <= CHI2_6_95) >= 0.8, nees
+
+
+def test_sigmas_three_times_too_small_would_fail(nees):
+    """... and with every sigma 3x smaller (covariance / 9) they would not: the check has teeth."""
+    assert np.mean(9.0 * nees <= CHI2_6_95) < 0.8, nees
+
+
+def test_design_effect_sees_correlated_residuals():
+    rng = np.random.default_rng(0)
+    uv = np.stack([rng.uniform(0, 640, 4000), rng.uniform(0, 480, 4000)], axis=1)
+    frame = np.zeros(4000, dtype=np.int64)
+    independent = rng.standard_normal(4000)
+    assert design_effect(independent, uv, frame) < 1.5
+    # one offset shared by every point of a 32 px cell: the cell moves as one
+    cell = (uv[:, 1] // 32).astype(int) * 100 + (uv[:, 0] // 32).astype(int)
+    shared = rng.standard_normal(cell.max() + 1)[cell] + 0.3 * rng.standard_normal(4000)
+    assert design_effect(shared, uv, frame) > 5.0
+
+
+def test_variance_factor_and_floor():
+    rng = np.random.default_rng(1)
+    assert variance_factor(rng.standard_normal(5000)) == pytest.approx(1.0, abs=0.1)
+    assert variance_factor(3.0 * rng.standard_normal(5000)) == pytest.approx(9.0, rel=0.1)
+    assert variance_factor(0.2 * rng.standard_normal(5000)) == 1.0  # never below the sensor model
+    F = systematic_floor(2.0, 0.001)
+    np.testing.assert_allclose(np.sqrt(np.diag(F)), [0.001] * 3 + [0.002] * 3)
