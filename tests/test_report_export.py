@@ -52,7 +52,12 @@ STATUS = {
         "points": 300,
         "pairs": ["c0"],
     },
-    "c2": {"status": "unconstrained", "weakest": {"kind": "translation", "axis": None, "sigma": None}},
+    "c2": {
+        "status": "unconstrained",
+        "reason": "no data links it to the reference",
+        "points": 0,
+        "pairs": [],
+    },
 }
 
 
@@ -516,6 +521,7 @@ def test_camera_status_reads_what_is_there() -> None:
     assert st is not None
     assert st["c0"] == {
         "status": "ok",
+        "reason": None,
         "kind": "rotation",
         "axis": [0.0, 1.0, 0.0],
         "sigma": 0.01,
@@ -523,7 +529,8 @@ def test_camera_status_reads_what_is_there() -> None:
         "pairs": [],
     }
     assert st["c1"]["sigma"] == pytest.approx(4.0) and st["c1"]["pairs"] == ["c0"]  # m -> mm
-    assert st["c2"]["axis"] is None and st["c2"]["sigma"] is None
+    assert st["c2"]["axis"] is None and st["c2"]["sigma"] is None and st["c2"]["kind"] is None
+    assert st["c2"]["reason"] == "no data links it to the reference"
 
 
 # --------------------------------------------------------------------------------------------
@@ -567,7 +574,8 @@ def test_report_writes_every_plot_and_the_page(tmp_path: Path) -> None:
     assert color_pixels(status, (0.84, 0.15, 0.16)) < 5
     for cid in scene.camera_ids:
         assert cid in page
-    assert "scene" in page and "camera_moved" in page and "unconstrained" in page
+    assert "scene" in page and "camera_moved" in page
+    assert "unconstrained (no data links it to the reference)" in page
     summary = json.loads((index.parent / "summary.json").read_text())
     med = summary["residual_median_mm"]
     assert med["calibration"] < 0.5 * med["before"]

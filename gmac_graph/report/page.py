@@ -79,7 +79,12 @@ def _cameras(calib: Calibration, poses: dict[str, Any], gt: dict[str, Any] | Non
         if status:
             axis = ", ".join(f"{x:+.2f}" for x in st.get("axis") or [])
             unit = {"rotation": " deg", "translation": " mm"}.get(st.get("kind") or "", "")
-            row += [_fmt(st.get("status")), f"{_fmt(st.get('kind'))} [{axis}]", _fmt(st.get("sigma")) + unit]
+            why = f" ({html.escape(st['reason'])})" if st.get("reason") else ""
+            row += [
+                _fmt(st.get("status")) + why,
+                f"{_fmt(st.get('kind'))} [{axis}]",
+                _fmt(st.get("sigma")) + unit,
+            ]
             row += [_fmt(st.get("points")), html.escape(", ".join(st.get("pairs", [])))]
         rows.append(row)
     return _table(header, rows)

@@ -19,8 +19,9 @@ def _num(x: Any) -> float | None:
 
 
 def camera_status(calib: Calibration | dict[str, Any]) -> dict[str, dict[str, Any]] | None:
-    """Per camera ``status``, ``kind``, unit ``axis``, ``sigma`` (deg or mm), ``points`` and
-    ``pairs``, None where unknown or of the wrong type; None without ``stats.camera_status``."""
+    """Per camera ``status`` (and its ``reason``), ``kind``, unit ``axis``, ``sigma`` (deg or mm),
+    ``points`` and ``pairs``, None where unknown or of the wrong type; None without
+    ``stats.camera_status``."""
     stats = calib.stats if isinstance(calib, Calibration) else calib.get("stats") or {}
     doc = stats.get("camera_status") if isinstance(stats, dict) else None
     if not isinstance(doc, dict):
@@ -36,6 +37,7 @@ def camera_status(calib: Calibration | dict[str, Any]) -> dict[str, dict[str, An
         norm = math.hypot(*axis) if ok else 0.0
         out[str(cid)] = {
             "status": str(st.get("status", "unknown")),
+            "reason": st["reason"] if isinstance(st.get("reason"), str) else None,
             "kind": kind,
             "axis": [x / norm for x in axis] if norm > 0 else None,
             "sigma": sigma * 1000.0 if sigma is not None and kind == "translation" else sigma,

@@ -93,7 +93,8 @@ function render() {
   const body = document.querySelector("#cameras tbody");
   body.replaceChildren(...state.cameras.map((c) => {
     const st = c.status || {};
-    const tr = row([c.id + (c.id === r.reference ? " (reference)" : ""), st.status || (c.frustum ? "n/a" : "waiting"),
+    const tr = row([c.id + (c.id === r.reference ? " (reference)" : ""),
+                    st.status ? st.status + (st.reason ? ` (${st.reason})` : "") : (c.frustum ? "n/a" : "waiting"),
                     st.kind ? `${st.kind} [${(st.axis || []).map((v) => v.toFixed(2)).join(", ")}]` : "-",
                     st.sigma === undefined || st.sigma === null ? "-" : fmt(st.sigma, 3) + (st.kind === "rotation" ? " deg" : " mm"),
                     fmt(c.sigma_rot_deg, 4), fmt(c.sigma_trans_mm, 2), st.points], st.status);
