@@ -114,10 +114,13 @@ class EngineOptions:
     # the batch's a-posteriori variance factor (the squared robust spread of its whitened depth
     # residuals, >= 1) scales its information
     variance_factor: bool = True
-    # a systematic floor (1 sigma) added to each non-reference camera's published covariance:
-    # what no number of batches averages away (local-plane and sensor bias)
-    floor_rot_deg: float = 0.0
-    floor_trans_m: float = 0.0
+    # a systematic floor added to each non-reference camera's published covariance, for what no
+    # number of batches averages away (sub-pixel bias of the local planes and of the images, a
+    # lens model error): this many pixels of the camera's angular resolution in rotation
+    # (systematic_px / fx rad) and that angle times its median scene depth in translation. At
+    # fx = 525 it is the batch solve's floor (0.001 of the depth); on coarser images, whose
+    # errors are measured to grow with the pixel, it grows with it
+    systematic_px: float = 0.5
     seed: int = 0
 
 
@@ -247,6 +250,12 @@ class Estimate:
         return sigmas_from_cov(self.cov[c])
 
 
+def _floor(median_depth_m: float, relative: float) -> FloatArray:
+    """A [rot, trans] covariance floor: ``relative`` rad in rotation, ``relative * depth`` in translation."""
+    t = relative * median_depth_m
+    return np.diag([relative**2] * 3 + [t * t] * 3)
+
+
 def _pair_name(i: int, j: int) -> str:
     return f"{i}-{j}"
 
@@ -292,6 +301,8 @@ class Engine:
         self._baselines: dict[int, deque[float]] = {}
         self._recent: deque[RigBatch] = deque(maxlen=self.opt.max_suspect_batches)
         self._suspect_streak = [0] * self.n
+        self._depth: dict[int, float] = {}  # each camera's median scene depth (latest batch)
+        self._marginals: list[FloatArray] = []  # the published marginals before the floor
         self._steps: dict[int, FloatArray] = {}  # a flagged camera's move-test step
         self._shares: dict[tuple[int, int], deque[float]] = {}  # usual inlier share per pair
         self._overlaps: dict[tuple[int, int], deque[float]] = {}  # ... and covisibility
@@ -337,6 +348,11 @@ class Engine:
             T = list(self._theta)
         rng = np.random.default_rng([self.opt.seed, self.version])
         measured = prepare(batch, self._assoc_opt, self.opt.solve.noise, rng)
+        stats["median_depth_m"] = {
+            self.camera_ids[c]: float(np.median(src.X[:, 2]))
+            for c, src in enumerate(measured.sources)
+            if src is not None and len(src.X)
+        }
         assoc = self._associate(batch, measured, T)
         checks = assoc.depth
         events: list[dict[str, Any]] = []
@@ -452,10 +468,13 @@ class Engine:
             if chk.points is not None
         }
 
-    @staticmethod
     def _step_of(
-        normal: dict[tuple[int, int], NormalEquations], c: int, exclude: set[int]
+        self, normal: dict[tuple[int, int], NormalEquations], c: int, exclude: set[int]
     ) -> tuple[float, FloatArray]:
+        """Camera ``c``'s step over its pairs (those with a camera in ``exclude`` set aside) and its
+        chi-square against the batch's and the estimate's uncertainty together, ``delta^T
+        (H^-1 + Sigma_c)^-1 delta``: a camera whose estimate is still loose (a fresh epoch) is not
+        flagged for what its next batch adds."""
         H = np.zeros((6, 6))
         g = np.zeros(6)
         for (i, j), (H_s, g_s, H_t, g_t) in normal.items():
@@ -464,6 +483,9 @@ class Engine:
             H += H_s if i == c else H_t
             g += g_s if i == c else g_t
         delta, chi2 = solve_step(H, g)
+        sigma = self._marginals[c] if c < len(self._marginals) else None
+        if chi2 > 0 and sigma is not None and np.all(np.isfinite(sigma)):
+            chi2 = float(delta @ H @ np.linalg.solve(np.eye(6) + sigma @ H, delta))
         return chi2, delta
 
     def move_test(
@@ -811,6 +833,8 @@ class Engine:
             c = self.camera_ids.index(cid)
             self._baselines.setdefault(c, deque(maxlen=self.opt.baseline_batches)).append(float(stat))
         self._remember_pairs(rec.stats)
+        for cid, z in rec.stats.get("median_depth_m", {}).items():
+            self._depth[self.camera_ids.index(cid)] = float(z)
         suspect = set(rec.stats.get("suspect", []))
         self._suspect_streak = [
             self._suspect_streak[c] + 1 if cid in suspect else 0 for c, cid in enumerate(self.camera_ids)
@@ -908,8 +932,14 @@ class Engine:
                 covs.append(np.asarray(self.isam.marginalCovariance(camera_key(c, self.epochs[c]))))
             except RuntimeError:
                 covs.append(np.full((6, 6), np.nan))
-        floor = np.diag([np.radians(self.opt.floor_rot_deg) ** 2] * 3 + [self.opt.floor_trans_m**2] * 3)
-        covs = [cv if c == self.reference else cv + floor for c, cv in enumerate(covs)]
+        self._marginals = covs
+        px = self.opt.systematic_px
+        covs = [
+            cv
+            if c == self.reference or c not in self._depth
+            else cv + _floor(self._depth[c], px / self.K[c][0, 0])
+            for c, cv in enumerate(covs)
+        ]
         self.estimate = Estimate(
             version=self.version, T_ref_cam=[T_ref @ Tc for Tc in T], cov=covs, epochs=list(self.epochs)
         )

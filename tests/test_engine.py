@@ -6,15 +6,17 @@ from __future__ import annotations
 
 import itertools
 
+import gtsam
 import numpy as np
 import pytest
 
 from gmac_graph.engine import BatchRecord, Engine, EngineError, EngineOptions
-from gmac_graph.geometry import rotation_error_deg, translation_error_mm
+from gmac_graph.geometry import invert, rotation_error_deg, translation_error_mm
 from gmac_graph.solve import rig_batch
 from gmac_graph.synthetic import Knock, SyntheticOptions, SyntheticStream
 
 KNOCK_BATCH = 4
+CHI2_95_6DOF = 12.592
 
 
 def worst_error(gt: dict, T: list[np.ndarray], ids: list[str]) -> tuple[float, float]:
@@ -39,9 +41,11 @@ class Run:
         self.sigmas: list[float] = []
         self.factor_counts: list[int] = []
         self.frames = []
+        self.gt: dict = {}
         try:
             for k in range(n_batches):
                 frame, gt = stream.batch(k)
+                self.gt = gt
                 self.frames.append(frame)
                 rec = self.engine.add_batch(self.batch(frame.depths))
                 self.records.append(rec)
@@ -76,10 +80,13 @@ def test_still_stream_is_accurate_and_raises_no_event(still):
     assert still.engine.estimate.epochs == [0] * 6
 
 
-def test_marginals_shrink_as_batches_add_information(still):
+def test_marginals_shrink_as_batches_add_information_then_level_off(still):
+    """Sigmas shrink while batches add information, down to the systematic floor plus what the
+    summary keeps (it forgets a random walk's worth per batch): they do not shrink for ever."""
     s = still.sigmas
-    assert all(b < a for a, b in itertools.pairwise(s)), s
-    assert s[-1] < 0.6 * s[0]
+    assert s[-1] < s[0] and s[2] < s[0], s
+    assert all(b <= 1.05 * a for a, b in itertools.pairwise(s)), s
+    assert s[-1] > 0.85 * s[-3], s
 
 
 def test_history_is_summarized_so_the_graph_stays_bounded(still):
@@ -150,12 +157,13 @@ def test_degenerate_batches_add_nothing_and_are_flagged(still):
         # (it still moves by the summary relinearizing as the other cameras settle: well under 1 sigma)
         assert rotation_error_deg(before.T_ref_cam[2], after.T_ref_cam[2]) < 0.02
         assert translation_error_mm(before.T_ref_cam[2], after.T_ref_cam[2]) < 0.5
-    # every camera blank: nothing at all, and the estimate stays put
+    # every camera blank: nothing at all, and the estimate stays put (to a small fraction of a
+    # sigma: the summary forgets a little at each merge, so the window's batches weigh more)
     prev = eng.estimate
     rec = eng.add_batch(still.batch(dict.fromkeys(still.ids)))
     assert rec.stats["points"] == 0 and sorted(rec.stats["unconstrained"]) == sorted(still.ids)
-    for a, b in zip(prev.T_ref_cam, eng.estimate.T_ref_cam, strict=True):
-        assert translation_error_mm(a, b) < 0.05
+    for c, (a, b) in enumerate(zip(prev.T_ref_cam, eng.estimate.T_ref_cam, strict=True)):
+        assert translation_error_mm(a, b) < max(0.05, 100.0 * prev.sigmas(c)[1]), c
 
 
 def test_bad_batches_and_records_are_refused(still):
@@ -171,3 +179,23 @@ def test_bad_batches_and_records_are_refused(still):
         Engine(still.ids[:1], still.K[:1], 0, still.T_prior[:1])
     with pytest.raises(EngineError, match="reference"):
         Engine(still.ids, still.K, 9, still.T_prior)
+
+
+def end_nees(run: Run, scale: float = 1.0) -> list[float]:
+    """Each non-reference camera's 6-dof NEES at the end of a stream (covariance times ``scale``)."""
+    est = run.engine.estimate
+    out = []
+    for i, c in enumerate(run.ids):
+        if i == 0:
+            continue
+        e = np.asarray(gtsam.Pose3.Logmap(gtsam.Pose3(invert(est.T_ref_cam[i]) @ run.gt[c])))
+        out.append(float(e @ np.linalg.solve(scale * est.cov[i], e)))
+    return out
+
+
+def test_end_of_stream_marginals_are_not_optimistic(still, knocked):
+    """The marginals at the end of a stream cover its errors: every camera's NEES within the 95 %
+    chi-square bound (6 dof). (On these clean full-size frames the systematic floor makes them
+    conservative; tests/test_engine_moves.py checks the other side on correlated depth error.)"""
+    nees = np.array(end_nees(still) + end_nees(knocked))
+    assert np.all(nees <= CHI2_95_6DOF), nees
