@@ -527,10 +527,17 @@ def test_camera_status_reads_what_is_there() -> None:
         "sigma": 0.01,
         "points": 900,
         "pairs": [],
+        "rotation": None,
+        "translation": None,
     }
     assert st["c1"]["sigma"] == pytest.approx(4.0) and st["c1"]["pairs"] == ["c0"]  # m -> mm
     assert st["c2"]["axis"] is None and st["c2"]["sigma"] is None and st["c2"]["kind"] is None
     assert st["c2"]["reason"] == "no data links it to the reference"
+    # the solve's own entries also carry both weakest directions: each gets its 1-sigma
+    real = {"status": "ok", "rotation": {"sigma_deg": 0.005}, "translation": {"sigma_m": 0.0003}}
+    calib.stats["camera_status"] = {"c1": real}
+    st = camera_status(calib)
+    assert st is not None and st["c1"]["rotation"] == 0.005 and st["c1"]["translation"] == pytest.approx(0.3)
 
 
 # --------------------------------------------------------------------------------------------

@@ -138,7 +138,7 @@ def draw_rig_top(
     if gt and calib.reference in gt:
         gt = {c: invert(gt[calib.reference]) @ T for c, T in gt.items() if c in poses}
     ell = {c: ellipse_axes(calib.cameras[c].cov, T, (a, b)) for c, T in poses.items()}
-    span = float(np.ptp(P[:, [a, b]], axis=0).min()) if len(P) > 1 else 0.0
+    span = float(np.ptp(P[:, [a, b]], axis=0).max()) if len(P) > 1 else 0.0
     gain = exaggeration(max((e["major_m"] for e in ell.values() if e), default=0.0), span or 8 * s)
     ax: Any = (fig := figure(8, 6.2)).add_subplot()
     for n, (cid, T) in enumerate(poses.items()):
@@ -154,7 +154,8 @@ def draw_rig_top(
             ax.plot(*(c + np.outer([-0.8, 0.8], np.asarray(st["axis"])[[a, b]]) * s).T, color="0.15", ls="--")
         if gt and cid in gt:
             ax.plot(*gt[cid][:3, 3][[a, b]], "+", color="0.2", ms=12)
-    ax.set(aspect="equal", xlabel=f"{AXIS_NAMES[a]} (m)", ylabel=f"{AXIS_NAMES[b]} (m)")
+    ax.set(xlabel=f"{AXIS_NAMES[a]} (m)", ylabel=f"{AXIS_NAMES[b]} (m)")
+    ax.set_aspect("equal", adjustable="datalim")
     ax.margins(0.15)
     ax.grid(True, alpha=0.4)
     notes = [f"{ELLIPSE_SIGMA:g}-sigma ellipses" + (f" drawn x{gain:g}" if gain != 1 else "")]

@@ -19,9 +19,10 @@ def _num(x: Any) -> float | None:
 
 
 def camera_status(calib: Calibration | dict[str, Any]) -> dict[str, dict[str, Any]] | None:
-    """Per camera ``status`` (and its ``reason``), ``kind``, unit ``axis``, ``sigma`` (deg or mm),
-    ``points`` and ``pairs``, None where unknown or of the wrong type; None without
-    ``stats.camera_status``."""
+    """Per camera ``status`` (and its ``reason``), the weakest direction's ``kind``, unit ``axis`` and
+    ``sigma`` (deg or mm), the 1-sigma about the weakest ``rotation`` axis (deg) and along the
+    weakest ``translation`` (mm) where given, ``points`` and ``pairs``; None where unknown or of
+    the wrong type, and None for all without ``stats.camera_status``."""
     stats = calib.stats if isinstance(calib, Calibration) else calib.get("stats") or {}
     doc = stats.get("camera_status") if isinstance(stats, dict) else None
     if not isinstance(doc, dict):
@@ -44,20 +45,26 @@ def camera_status(calib: Calibration | dict[str, Any]) -> dict[str, dict[str, An
             "points": st.get("points"),
             "pairs": [p for p in st.get("pairs") or [] if isinstance(p, str)],
         }
+        # the solve also gives both the weakest rotation and translation: each panel gets a bar
+        rot, tra = (st[k] if isinstance(st.get(k), dict) else {} for k in ("rotation", "translation"))
+        sig_t = _num(tra.get("sigma_m"))
+        out[str(cid)]["rotation"] = _num(rot.get("sigma_deg"))
+        out[str(cid)]["translation"] = None if sig_t is None else sig_t * 1000.0
     return out
 
 
 def draw_status(status: dict[str, dict[str, Any]], camera_ids: list[str]) -> Figure:
-    """Per camera a bar of the 1-sigma along its weakest direction (rotation, translation: a panel
-    each), coloured by and labelled with its status."""
+    """Per camera the 1-sigma along its least constrained rotation axis and translation direction
+    (a panel each; the weaker of the two outlined), coloured by and labelled with its status."""
     ids = [c for c in camera_ids if c in status]
     panels = (fig := figure(8, 1.2 + 0.45 * len(ids))).subplots(1, 2, sharey=True)
     for ax, kind, unit in zip(panels, ("rotation", "translation"), ("deg", "mm"), strict=True):
         for n, st in enumerate(status[c] for c in ids):
-            if st["kind"] == kind and st["sigma"] is not None:
-                ax.barh(n, st["sigma"], color=STATUS_COLORS.get(st["status"], "0.5"))
-                ax.annotate(f" {st['status']}", (st["sigma"], n), va="center", fontsize=8)
-        ax.set(xlabel=f"1-sigma along the weakest {kind} ({unit})", ylim=(len(ids) - 0.5, -0.5))
+            sigma, weakest = st[kind] if st[kind] is not None else st["sigma"], st["kind"] == kind
+            if sigma is not None and (weakest or st[kind] is not None):
+                ax.barh(n, sigma, color=STATUS_COLORS.get(st["status"], "0.5"), ec="k", lw=2 * weakest)
+                ax.annotate(f" {st['status']}" + ", weakest" * weakest, (sigma, n), va="center", fontsize=8)
+        ax.set(xlabel=f"1-sigma, least constrained {kind} ({unit})", ylim=(len(ids) - 0.5, -0.5))
         ax.margins(x=0.3)
         ax.grid(True, axis="x", alpha=0.4)
     panels[0].set_yticks(range(len(ids)), ids)
