@@ -45,7 +45,7 @@ from gmac_graph.report.rig import (
     rig_size,
 )
 from gmac_graph.report.status import camera_status
-from gmac_graph.scene import SceneError, calibration_from_json
+from gmac_graph.scene import SceneError, calibration_from_json, json_safe
 from service.settings import Settings
 
 STATIC = Path(__file__).resolve().parent / "static"
@@ -282,9 +282,8 @@ def view_router(settings: Settings) -> APIRouter:
             data = rig_state(rig, store.calibration(rig_id), events)
         except SceneError as exc:
             return JSONResponse({"detail": str(exc)}, status_code=500)
-        return Response(
-            json.dumps(data | {"stamp": now}, allow_nan=False, default=str), media_type="application/json"
-        )
+        body = json.dumps(json_safe(data | {"stamp": now}), allow_nan=False)  # NaN: null
+        return Response(body, media_type="application/json")
 
     @router.get("/rigs/{rig_id}/view/{name}.png")
     def plot(rig_id: str, name: str, request: Request) -> Response:
