@@ -20,21 +20,28 @@ Three parts, each printed as one table (``--markdown`` for the README):
    are done, so the RSS at the end is the summarized engine's; when they were still alive at
    batch 3, the RSS growth is counted from the batch they were dropped after instead (their
    memory would hide the engine's). ``--baseline-batches 0`` leaves them out entirely.
-3. **Moved camera** (``--knock-trials``, default 3, of ``--knock-batches``, default 20, batches):
-   the inward, bar and outward rigs in turn, camera c3 knocked by 2 deg / 3 cm before batch
-   ``--knock-at`` (default 8); the first ``camera_moved`` event for c3 from the knock on, its delay
-   in batches (0: flagged on the knocked batch itself), the other (false) events, the time of the
-   batch with the event, and the batches after the knock until every camera is within
-   0.1 deg / 5 mm of the ground truth in force (0: already on the knocked batch).
+3. **Moves of every kind** (``--knock-trials`` rigs per scenario, default 3: inward, bar and
+   outward in turn, seeds ``--seed`` + trial; ``--knock-batches`` batches, default 20; the move
+   before batch ``--knock-at``, default 8): knocks of 0.2 deg / 3 mm, 0.5 deg / 8 mm,
+   2 deg / 30 mm and 10 deg / 200 mm of camera c3, a knock of the reference camera c0, c2 and c4
+   knocked at once, c3 drifting 0.02 deg + 0.3 mm per batch, and a still run
+   (``--still-move-batches``, default 40; fresh objects in new places every batch, i.e. objects
+   moving through the view). Per run: the first ``camera_moved`` event of each moved camera (the
+   last of them for the double knock) and its delay in batches (0: flagged on the knocked batch),
+   false events, camera-batches listed as suspect, batches with a re-solve, the CPU seconds
+   (``time.process_time``: the machine may be shared) of the costliest re-solving batch and the
+   median / max of the others, the batches after the move until every camera is within
+   max(0.1 deg, 1.5x) / max(5 mm, 1.5x) of its error before the move and stays there, and for
+   the drift the drifting camera's worst error from the 5th batch of drift on.
 
 A final table says which targets were met. The exit status is 0 whatever the results (this is a
-measurement). ``--quick`` runs a short version (30 batches, 10 baseline batches, one knock trial of
-14 batches); explicit options override it.
+measurement). ``--quick`` runs a short version (30 batches, 10 baseline batches, one rig per move
+scenario, 14 batches); explicit options override it.
 
 Usage::
 
     .venv/bin/python benchmarks/incremental.py [--batches N] [--baseline-batches N] [--knock-trials N]
-        [--knock-batches N] [--knock-at K] [--seed S] [--quick] [--markdown]
+        [--knock-batches N] [--knock-at K] [--still-move-batches N] [--seed S] [--quick] [--markdown]
 
 Progress goes to stderr; the tables go to stdout.
 """
@@ -71,13 +78,21 @@ KNOCK_ROT_DEG = 2.0
 KNOCK_TRANS_M = 0.03
 
 DEFAULTS = {
-    "batches": 200,
+    "batches": 500,
     "baseline_batches": 50,
     "knock_trials": 3,
     "knock_batches": 20,
     "knock_at": 8,
+    "still_move_batches": 40,
 }
-QUICK = {"batches": 30, "baseline_batches": 10, "knock_trials": 1, "knock_batches": 14, "knock_at": 8}
+QUICK = {
+    "batches": 30,
+    "baseline_batches": 10,
+    "knock_trials": 1,
+    "knock_batches": 14,
+    "knock_at": 6,
+    "still_move_batches": 14,
+}
 
 EARLY_WINDOW = (3, 12)  # batches whose median time is the "early" update cost (inclusive)
 LATE_COUNT = 10  # ... and the last this many the "late" one
@@ -380,82 +395,157 @@ def run_still(batches: int, baseline_batches: int, seed: int) -> StillResult:
 
 
 # ------------------------------------------------------------------------------------------------
-# part 3: a knocked camera
+# part 3: moves of every kind
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One kind of move: ``knocks(knock_at, batches, trial)`` gives the stream's knocks; ``cameras``
+    the cameras that move (none: a still stream); ``drift``: a move spread over every batch from
+    the knock on (tracked, not necessarily flagged)."""
+
+    name: str
+    cameras: tuple[str, ...]
+    rot_deg: float
+    trans_m: float
+    drift: bool = False
+
+    def knocks(self, knock_at: int, batches: int, trial: int) -> tuple[Knock, ...]:
+        if self.drift:
+            return tuple(
+                Knock(self.cameras[0], k, self.rot_deg, self.trans_m, seed=100 + trial)
+                for k in range(knock_at, batches)
+            )
+        return tuple(
+            Knock(c, knock_at, self.rot_deg, self.trans_m, seed=10 * trial + n)
+            for n, c in enumerate(self.cameras)
+        )
+
+
+SCENARIOS: tuple[Scenario, ...] = (
+    Scenario("knock 0.2 deg / 3 mm", (KNOCK_CAMERA,), 0.2, 0.003),
+    Scenario("knock 0.5 deg / 8 mm", (KNOCK_CAMERA,), 0.5, 0.008),
+    Scenario("knock 2 deg / 30 mm", (KNOCK_CAMERA,), KNOCK_ROT_DEG, KNOCK_TRANS_M),
+    Scenario("knock 10 deg / 200 mm", (KNOCK_CAMERA,), 10.0, 0.20),
+    Scenario("reference knock 1 deg / 20 mm", ("c0",), 1.0, 0.02),
+    Scenario("double knock c2+c4 1 deg / 20 mm", ("c2", "c4"), 1.0, 0.02),
+    Scenario("drift 0.02 deg + 0.3 mm per batch", (KNOCK_CAMERA,), 0.02, 0.0003, drift=True),
+    Scenario("still, objects moving", (), 0.0, 0.0),
+)
+DRIFT_LAG = 5  # drift: tracked within this many batches' worth of drift
+TARGET_EVENT_CPU_S = 1.0
+TARGET_NON_EVENT_CPU_S = 0.05
 
 
 @dataclass
-class KnockResult:
-    """One knocked-camera trial."""
+class MoveResult:
+    """One scenario on one rig."""
 
-    trial: int
+    scenario: Scenario
     kind: str
     seed: int
     knock_at: int
     batches: int
-    detected_at: int | None
+    detected_at: int | None  # the last of the moved cameras' first events (None: one missed)
     false_events: int
-    event_seconds: float
-    recovered_after: int | None
+    suspect_batches: int  # camera-batches listed as suspect
+    resolves: int  # batches with a re-solve
+    event_cpu_s: float  # the most CPU seconds of a batch with a re-solve
+    non_event_cpu_s: list[float]  # CPU seconds of every other batch after the bootstrap
+    recovered_after: int | None  # batches after the knock until within the target, and staying there
     rot_deg: float
     trans_mm: float
+    drift_err: tuple[float, float] = (float("nan"), float("nan"))  # worst error after the lag
 
     @property
     def delay(self) -> int | None:
         return None if self.detected_at is None else self.detected_at - self.knock_at
 
 
-def run_knock(trial: int, kind: RigKind, seed: int, batches: int, knock_at: int) -> KnockResult:
-    """Stream ``batches`` batches of a rig whose camera c3 is knocked before batch ``knock_at``."""
-    knock = Knock(KNOCK_CAMERA, batch=knock_at, rot_deg=KNOCK_ROT_DEG, trans_m=KNOCK_TRANS_M, seed=trial)
-    stream = SyntheticStream(SyntheticOptions(kind=kind, seed=seed, n_frames=1), knocks=(knock,))
+def run_move(
+    scenario: Scenario, trial: int, kind: RigKind, seed: int, batches: int, knock_at: int
+) -> MoveResult:
+    """Stream ``batches`` batches of a rig moved as ``scenario`` says from batch ``knock_at``.
+    CPU seconds (``time.process_time``) of ``Engine.add_batch`` only: the machine may be shared."""
+    stream = SyntheticStream(
+        SyntheticOptions(kind=kind, seed=seed, n_frames=1), knocks=scenario.knocks(knock_at, batches, trial)
+    )
     scene = stream.scene()
     engine = make_engine(scene)
-    seconds: list[float] = []
-    recovered_after: int | None = None
-    rot = trans = float("nan")
+    cpu: list[float] = []
+    resolved: list[bool] = []
+    errors: list[tuple[float, float]] = []
+    cam_errors: list[tuple[float, float]] = []
+    suspect = 0
     try:
         for k in range(batches):
             frame, gt = stream.batch(k)
-            rec, sec = timed_add(engine, to_batch(scene, frame))
-            seconds.append(sec)
-            rot, trans = max_errors(engine, gt)
-            if (
-                k >= knock_at
-                and recovered_after is None
-                and rot <= TARGET_ROT_DEG
-                and trans <= TARGET_TRANS_MM
-            ):
-                recovered_after = k - knock_at
+            batch = to_batch(scene, frame)
+            t0 = time.process_time()
+            rec = engine.add_batch(batch)
+            cpu.append(time.process_time() - t0)
+            resolved.append("resolve" in rec.stats)
+            suspect += len(rec.stats.get("suspect", []))
+            errors.append(max_errors(engine, gt))
+            if scenario.drift:
+                est = engine.estimate
+                assert est is not None
+                c = engine.camera_ids.index(scenario.cameras[0])
+                cid = scenario.cameras[0]
+                cam_errors.append(
+                    (
+                        rotation_error_deg(gt[cid], est.T_ref_cam[c]),
+                        translation_error_mm(gt[cid], est.T_ref_cam[c]),
+                    )
+                )
             ev = ", ".join(f"{e['type']} {e['camera']}" for e in rec.stats.get("events", []))
+            sus = rec.stats.get("suspect", [])
             _log(
-                f"knock trial {trial} ({kind}) batch {k:3d}: {sec:6.3f} s, max error {rot:6.3f} deg / "
-                f"{trans:7.2f} mm{'  ' + ev if ev else ''}"
+                f"{scenario.name} ({kind}) batch {k:3d}: {cpu[-1]:6.3f} s CPU, max error "
+                f"{errors[-1][0]:6.3f} deg / {errors[-1][1]:7.2f} mm{'  ' + ev if ev else ''}"
+                f"{'  suspect ' + ','.join(sus) if sus else ''}"
             )
     finally:
         stream.close()
-    detection = next(
-        (
-            i
-            for i, e in enumerate(engine.events)
-            if e.get("type") == "camera_moved"
-            and e.get("camera") == KNOCK_CAMERA
-            and int(e["batch"]) >= knock_at
-        ),
-        None,
-    )
-    detected_at = None if detection is None else int(engine.events[detection]["batch"])
-    return KnockResult(
-        trial=trial,
+    moved = [e for e in engine.events if e.get("type") == "camera_moved" and int(e["batch"]) >= knock_at]
+    firsts = []
+    for cam in scenario.cameras:
+        at = [int(e["batch"]) for e in moved if e["camera"] == cam]
+        firsts.append(min(at) if at else None)
+    detected_at = None if not scenario.cameras or None in firsts else max(f for f in firsts if f is not None)
+    if scenario.drift:
+        detected_at = None
+    true_events = 0 if scenario.drift else sum(1 for f in firsts if f is not None)
+    false_events = 0 if scenario.drift else len(engine.events) - true_events
+    rot0, trans0 = errors[knock_at - 1]
+    lim_rot, lim_trans = max(TARGET_ROT_DEG, 1.5 * rot0), max(TARGET_TRANS_MM, 1.5 * trans0)
+    recovered_after: int | None = None
+    for k in range(knock_at, batches):
+        if all(r <= lim_rot and t <= lim_trans for r, t in errors[k:]):
+            recovered_after = k - knock_at
+            break
+    drift_err = (float("nan"), float("nan"))
+    if scenario.drift and len(cam_errors) > knock_at + DRIFT_LAG:
+        tail = cam_errors[knock_at + DRIFT_LAG :]
+        drift_err = (max(r for r, _ in tail), max(t for _, t in tail))
+    non_event = [cpu[k] for k in range(1, batches) if not resolved[k]]
+    event = [cpu[k] for k in range(1, batches) if resolved[k]]
+    return MoveResult(
+        scenario=scenario,
         kind=kind,
         seed=seed,
         knock_at=knock_at,
         batches=batches,
         detected_at=detected_at,
-        false_events=len(engine.events) - (0 if detection is None else 1),
-        event_seconds=float("nan") if detected_at is None else seconds[detected_at],
+        false_events=false_events,
+        suspect_batches=suspect,
+        resolves=len(event),
+        event_cpu_s=max(event) if event else float("nan"),
+        non_event_cpu_s=non_event,
         recovered_after=recovered_after,
-        rot_deg=rot,
-        trans_mm=trans,
+        rot_deg=errors[-1][0],
+        trans_mm=errors[-1][1],
+        drift_err=drift_err,
     )
 
 
@@ -569,35 +659,46 @@ def baseline_table(res: StillResult, markdown: bool) -> str:
     return format_table(headers, body, markdown)
 
 
-def knock_table(results: Sequence[KnockResult], markdown: bool) -> str:
-    """Part 3: one row per knocked-camera trial."""
+def move_table(results: Sequence[MoveResult], markdown: bool) -> str:
+    """Part 3: one row per scenario and rig."""
     headers = [
-        "trial",
+        "scenario",
         "rig",
-        "knock at",
+        "moved at",
         "flagged at",
         "delay (batches)",
         "false events",
-        "event batch (s)",
+        "suspect (camera-batches)",
+        "re-solves",
+        "event batch (CPU s)",
+        "other batches, median / max (CPU s)",
         "recovered after (batches)",
+        "drift: worst error after 5 batches",
         "final rot (deg)",
         "final trans (mm)",
     ]
-    body = [
-        [
-            str(r.trial),
-            f"{r.kind} (seed {r.seed})",
-            str(r.knock_at),
-            _opt_int(r.detected_at),
-            _opt_int(r.delay, "n/a"),
-            str(r.false_events),
-            _num(r.event_seconds, 3),
-            _opt_int(r.recovered_after),
-            _num(r.rot_deg, 4),
-            _num(r.trans_mm, 2),
-        ]
-        for r in results
-    ]
+    body = []
+    for r in results:
+        sc = r.scenario
+        top = max(r.non_event_cpu_s) if r.non_event_cpu_s else float("nan")
+        body.append(
+            [
+                sc.name,
+                f"{r.kind} (seed {r.seed})",
+                str(r.knock_at) if sc.cameras else "-",
+                "-" if not sc.cameras or sc.drift else _opt_int(r.detected_at),
+                "-" if not sc.cameras or sc.drift else _opt_int(r.delay, "n/a"),
+                str(r.false_events),
+                str(r.suspect_batches),
+                str(r.resolves),
+                _num(r.event_cpu_s, 3),
+                f"{_num(_median(r.non_event_cpu_s), 3)} / {_num(top, 3)}",
+                _opt_int(r.recovered_after) if sc.cameras else "-",
+                f"{_num(r.drift_err[0], 3)} deg / {_num(r.drift_err[1], 2)} mm" if sc.drift else "-",
+                _num(r.rot_deg, 4),
+                _num(r.trans_mm, 2),
+            ]
+        )
     return format_table(headers, body, markdown, left=(0, 1))
 
 
@@ -609,7 +710,7 @@ def _check(value: float, ok: bool) -> bool | None:
     return None if not math.isfinite(value) else ok
 
 
-def targets_table(res: StillResult, knocks: Sequence[KnockResult], markdown: bool) -> str:
+def targets_table(res: StillResult, moves: Sequence[MoveResult], markdown: bool) -> str:
     """Every target with the measured value and met / not met (n/a: not measured)."""
     rows: list[list[str]] = []
 
@@ -657,24 +758,64 @@ def targets_table(res: StillResult, knocks: Sequence[KnockResult], markdown: boo
         )
     else:
         add(f"speed-up vs full re-solve >= {TARGET_SPEEDUP:g}x", "n/a", None, "no baselines run")
+    knocks = [r for r in moves if r.scenario.cameras and not r.scenario.drift]
+    drifts = [r for r in moves if r.scenario.drift]
+    stills = [r for r in moves if not r.scenario.cameras]
     if knocks:
         delays = [r.delay for r in knocks]
         add(
-            f"knock flagged within {TARGET_DETECT_DELAY} batches",
+            f"every knock flagged within {TARGET_DETECT_DELAY} batches",
             ", ".join(_opt_int(d, "never") for d in delays),
             all(d is not None and d <= TARGET_DETECT_DELAY for d in delays),
-            f"{len(knocks)} trial(s)",
+            f"{len(knocks)} runs (0.2 deg / 3 mm to 10 deg / 200 mm, reference, double)",
         )
         false = [r.false_events for r in knocks]
-        add("knock: no false event", ", ".join(map(str, false)), all(f == 0 for f in false))
+        add("knocks: no false event", ", ".join(map(str, false)), all(f == 0 for f in false))
         rec = [r.recovered_after for r in knocks]
         add(
-            f"knock: within {TARGET_ROT_DEG} deg / {TARGET_TRANS_MM:g} mm after <= {TARGET_RECOVERY} batches",
+            f"knocks: back within max({TARGET_ROT_DEG} deg, 1.5x) / max({TARGET_TRANS_MM:g} mm, 1.5x) of the "
+            f"pre-knock error within {TARGET_RECOVERY} batches",
             ", ".join(_opt_int(x) for x in rec),
             all(x is not None and x <= TARGET_RECOVERY for x in rec),
         )
-    else:
-        add("knock trials", "n/a", None, "none run")
+        ev = [r.event_cpu_s for r in knocks if math.isfinite(r.event_cpu_s)]
+        worst_ev = max(ev) if ev else float("nan")
+        add(
+            f"event batches <= {TARGET_EVENT_CPU_S:g} s CPU",
+            _num(worst_ev, 3),
+            _check(worst_ev, worst_ev <= TARGET_EVENT_CPU_S),
+            "worst",
+        )
+    if drifts:
+        worst = max(r.drift_err[0] for r in drifts)
+        lim = DRIFT_LAG * drifts[0].scenario.rot_deg
+        add(
+            f"drift tracked within {DRIFT_LAG} batches (rotation error <= {lim:g} deg)",
+            _num(worst, 3),
+            _check(worst, worst <= lim),
+            "the drifting camera, from the 5th batch of drift on",
+        )
+    if stills:
+        false = sum(r.false_events for r in stills)
+        add(
+            "still with moving objects: no event",
+            str(false),
+            false == 0,
+            f"{sum(r.batches for r in stills)} batches",
+        )
+    still_false = len(res.events)
+    add(f"still stream of {res.batches} batches: no event", str(still_false), still_false == 0, "part 1")
+    all_other = [x for r in moves for x in r.non_event_cpu_s]
+    if all_other:
+        med, top = _median(all_other), max(all_other)
+        add(
+            f"non-event batches <= {TARGET_NON_EVENT_CPU_S:g} s CPU",
+            f"median {_num(med, 3)}, max {_num(top, 3)}",
+            _check(top, top <= TARGET_NON_EVENT_CPU_S),
+            "every batch without a re-solve in part 3",
+        )
+    if not moves:
+        add("moves", "n/a", None, "none run")
     return format_table(["target", "measured", "status", "note"], rows, markdown, left=(0, 2, 3))
 
 
@@ -713,13 +854,18 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--knock-trials",
         type=int,
-        help=f"knocked-camera trials (default {DEFAULTS['knock_trials']}; 0: none)",
+        help=f"rigs per move scenario, inward, bar, outward in turn (default {DEFAULTS['knock_trials']})",
     )
     parser.add_argument(
-        "--knock-batches", type=int, help=f"batches per knock trial (default {DEFAULTS['knock_batches']})"
+        "--knock-batches", type=int, help=f"batches per move run (default {DEFAULTS['knock_batches']})"
     )
     parser.add_argument(
-        "--knock-at", type=int, help=f"the batch camera c3 is knocked before (default {DEFAULTS['knock_at']})"
+        "--knock-at", type=int, help=f"the batch the moves start before (default {DEFAULTS['knock_at']})"
+    )
+    parser.add_argument(
+        "--still-move-batches",
+        type=int,
+        help=f"batches of the still run of part 3 (default {DEFAULTS['still_move_batches']})",
     )
     parser.add_argument("--seed", type=int, default=100, help="synthetic rig seed (default 100)")
     parser.add_argument(
@@ -772,26 +918,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         print()
         print(baseline_table(still, md))
 
-    knocks: list[KnockResult] = []
-    for trial in range(args.knock_trials):
-        kind = KNOCK_KINDS[trial % len(KNOCK_KINDS)]
-        knocks.append(run_knock(trial, kind, args.seed + trial, args.knock_batches, args.knock_at))
-    if knocks:
+    moves: list[MoveResult] = []
+    for scenario in SCENARIOS:
+        for trial in range(args.knock_trials):
+            kind = KNOCK_KINDS[trial % len(KNOCK_KINDS)]
+            batches = args.still_move_batches if not scenario.cameras else args.knock_batches
+            moves.append(run_move(scenario, trial, kind, args.seed + trial, batches, args.knock_at))
+    if moves:
         print()
         print(
             _heading(
-                f"moved camera: {KNOCK_CAMERA} knocked {KNOCK_ROT_DEG:g} deg / {KNOCK_TRANS_M * 1000:g} mm "
-                f"before batch {args.knock_at}, {args.knock_batches} batches per trial",
+                f"moves: {args.knock_batches} batches per run, moved before batch {args.knock_at} (the still "
+                f"runs {args.still_move_batches}); one frame per batch at 640x480; CPU seconds of add_batch",
                 md,
             )
         )
         print()
-        print(knock_table(knocks, md))
+        print(move_table(moves, md))
 
-    print()
     print(_heading("targets", md))
     print()
-    print(targets_table(still, knocks, md))
+    print(targets_table(still, moves, md))
     print(f"\ntotal {time.perf_counter() - t_start:.0f} s")
     return 0
 
