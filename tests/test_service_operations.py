@@ -150,7 +150,13 @@ def test_replays_retention_pagination_idle_workers_and_access_logs(tmp_path: Pat
         assert httpx.get(f"{srv.url}/rigs/{rig_id}/events?limit=0").status_code == 422
         # one JSON access line per request, with the request id the client gave
         httpx.get(f"{srv.url}/rigs/{rig_id}", headers={"X-Request-ID": "req-7"})
-        lines = [json.loads(x) for x in srv.log_text().splitlines() if x.startswith('{"ts"')]
+
+        def access_lines() -> list[dict[str, Any]]:
+            return [json.loads(x) for x in srv.log_text().splitlines() if x.startswith('{"ts"')]
+
+        # the line is written once the answer has gone out
+        until(lambda: any(x["request_id"] == "req-7" for x in access_lines()), 10, "the access line")
+        lines = access_lines()
         mine = [x for x in lines if x["request_id"] == "req-7"]
         assert len(mine) == 1 and mine[0]["route"] == "/rigs/{rig_id}" and mine[0]["status"] == 200
         assert {x["status"] for x in lines} >= {201, 202, 409}
