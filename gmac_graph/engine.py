@@ -50,7 +50,7 @@ from gmac_graph.geometry import (
     rotation_error_deg,
     translation_error_mm,
 )
-from gmac_graph.options import AssociationOptions, SolveOptions
+from gmac_graph.options import KEYPOINT_ALIGN, AssociationOptions, SolveOptions
 from gmac_graph.planes import NormalEquations, PairCheck, StepTerm, pair_normal_equations, solve_step
 from gmac_graph.rig import PriorEstimate, RigBatch, concat_batches, sigmas_from_cov
 from gmac_graph.solve import solve_batch
@@ -303,7 +303,10 @@ class Engine:
         self._suspect_streak = [0] * self.n
         self._depth: dict[int, float] = {}  # each camera's median scene depth (latest batch)
         self._marginals: list[FloatArray] = []  # the published marginals before the floor
-        self._steps: dict[int, FloatArray] = {}  # a flagged camera's move-test step
+        self._steps: dict[int, FloatArray] = {}
+        self._schedule = (
+            ""  # the last re-solve's schedule (for its stats)  # a flagged camera's move-test step
+        )
         self._shares: dict[tuple[int, int], deque[float]] = {}  # usual inlier share per pair
         self._overlaps: dict[tuple[int, int], deque[float]] = {}  # ... and covisibility
         self._batch_prior_count = 0
@@ -468,6 +471,17 @@ class Engine:
             if chk.points is not None
         }
 
+    @staticmethod
+    def _information_of(
+        normal: dict[tuple[int, int], NormalEquations], c: int, exclude: set[int]
+    ) -> FloatArray:
+        """Camera ``c``'s information (6x6) over its pairs, those with a camera in ``exclude`` aside."""
+        H = np.zeros((6, 6))
+        for (i, j), (H_s, _g_s, H_t, _g_t) in normal.items():
+            if c in (i, j) and i not in exclude and j not in exclude:
+                H += H_s if i == c else H_t
+        return H
+
     def _step_of(
         self, normal: dict[tuple[int, int], NormalEquations], c: int, exclude: set[int]
     ) -> tuple[float, FloatArray]:
@@ -594,42 +608,39 @@ class Engine:
         cameras at their new pose), the association at those poses and the verdicts."""
         streak = max(self._suspect_streak[c] for c in flagged)
         frames = [*self._recent, batch] if streak > 0 else [batch]
-        T_res, cov_res = self._resolve(concat_batches(frames), T, flagged, collapsed)
-        new_assoc = self._associate(batch, measured, T_res)
-        normal = self._normal_equations(new_assoc.depth, T_res)
-        est = self.estimate
-        held = [d for d in range(self.n) if d not in flagged]
+        rb = concat_batches(frames)
+        rough = self._rough(batch, measured, T, flagged)
+        T_res = self._resolve(rb, T, flagged, collapsed, rough)
+        new_assoc, judged = self._judge(batch, measured, T, T_res, flagged)
+        if rough and not all(j["agrees"] for j in judged.values()):
+            # the keypoint pre-alignment did not bring it back (too few matches in this batch):
+            # start again from the features prior's placement of the flagged cameras
+            start = self._features_start(batch, T, flagged)
+            if start is not None:
+                T_alt = self._resolve(rb, T, flagged, collapsed, rough, start=start)
+                alt_assoc, alt = self._judge(batch, measured, T, T_alt, flagged)
+
+                def score(js: dict[int, dict[str, Any]]) -> tuple[int, float]:
+                    return sum(j["agrees"] for j in js.values()), -sum(j["test_after"] for j in js.values())
+
+                if score(alt) > score(judged):
+                    T_res, new_assoc, judged = T_alt, alt_assoc, alt
         decided: dict[int, str] = {}
         detail: dict[str, Any] = {}
         for c in flagged:
-            rot = rotation_error_deg(T[c], T_res[c])
-            trans = translation_error_mm(T[c], T_res[c]) / 1000.0
-            big = rot >= self.opt.moved_min_rot_deg or trans >= self.opt.moved_min_trans_m
-            d = np.asarray(gtsam.Pose3.Logmap(pose_from_matrix(invert(T[c]) @ T_res[c])))
-            if c == self.reference:  # the gauge holds it: its uncertainty is the others'
-                S = np.mean([cov_res[k] for k in held], axis=0)
-                if est is not None:
-                    S = S + np.mean([est.cov[k] for k in held], axis=0)
-            else:
-                S = cov_res[c] + (est.cov[c] if est is not None else 0.0)
-            S = np.where(np.isfinite(S), S, 0.0) + 1e-14 * np.eye(6)
-            chi2_shift = float(d @ np.linalg.solve(S, d))
-            agree = self._step_of(normal, c, set())[0]
-            agrees = agree <= self._threshold(c)
+            j = judged[c]
             last = self._suspect_streak[c] + 1 >= self.opt.max_suspect_batches
-            if big and agrees and (chi2_shift >= self.opt.moved_chi2 or last):
+            if j["big"] and j["agrees"] and (j["shift_chi2"] >= self.opt.moved_chi2 or last):
                 decided[c] = "moved"
             elif last:
                 decided[c] = "cleared"
             else:
                 decided[c] = "suspect"
             detail[self.camera_ids[c]] = {
-                "rot_deg": rot,
-                "trans_mm": trans * 1000.0,
-                "shift_chi2": chi2_shift,
-                "test_after": agree,
+                **{k: v for k, v in j.items() if k not in ("big", "agrees")},
                 "verdict": decided[c],
                 "batches": len(frames),
+                "schedule": self._schedule,
             }
         stats["resolve"] = detail
         T_out = [T_res[c] if decided.get(c) == "moved" else T[c] for c in range(self.n)]
@@ -639,39 +650,138 @@ class Engine:
             return T_out, self._associate(batch, measured, T_out), decided
         return T_out, assoc, decided
 
+    def _judge(
+        self,
+        batch: RigBatch,
+        measured: Measured,
+        T: list[FloatArray],
+        T_res: list[FloatArray],
+        flagged: list[int],
+    ) -> tuple[Association, dict[int, dict[str, Any]]]:
+        """How the batch agrees with the re-solved poses ``T_res``: per flagged camera its shift
+        from ``T`` (size, and chi-square against this batch's information at the new pose and the
+        estimate's own uncertainty, both without the systematic floor, which the same camera in
+        the same scene shares), its move test there and its pairs still collapsed there."""
+        new_assoc = self._associate(batch, measured, T_res)
+        normal = self._normal_equations(new_assoc.depth, T_res)
+        judged_pairs, collapsed_new = self._collapsed(new_assoc.depth, new_assoc.overlap)
+        held = [d for d in range(self.n) if d not in flagged]
+        out: dict[int, dict[str, Any]] = {}
+        for c in flagged:
+            rot = rotation_error_deg(T[c], T_res[c])
+            trans = translation_error_mm(T[c], T_res[c]) / 1000.0
+            d = np.asarray(gtsam.Pose3.Logmap(pose_from_matrix(invert(T[c]) @ T_res[c])))
+            H_c = self._information_of(normal, c, set())
+            sigma = self._marginals[c] if c < len(self._marginals) else np.zeros((6, 6))
+            if c == self.reference and held and self._marginals:  # the gauge holds it: the others'
+                sigma = np.mean([self._marginals[k] for k in held], axis=0)
+            sigma = np.where(np.isfinite(sigma), sigma, 0.0)
+            chi2_shift = float(d @ H_c @ np.linalg.solve(np.eye(6) + sigma @ H_c, d)) if np.any(H_c) else 0.0
+            agree = self._step_of(normal, c, set())[0]
+            still = [p for p in judged_pairs if c in p and p in collapsed_new]
+            out[c] = {
+                "rot_deg": rot,
+                "trans_mm": trans * 1000.0,
+                "shift_chi2": chi2_shift,
+                "test_after": agree,
+                "collapsed_after": [_pair_name(*p) for p in still],
+                "big": rot >= self.opt.moved_min_rot_deg or trans >= self.opt.moved_min_trans_m,
+                "agrees": agree <= self._threshold(c) and not still,
+            }
+        return new_assoc, out
+
+    def _features_start(
+        self, batch: RigBatch, T: list[FloatArray], flagged: list[int]
+    ) -> list[FloatArray] | None:
+        """``T`` with the flagged cameras where the features prior places them relative to the
+        held ones (None where it places too few)."""
+        from gmac_graph.priors.features import FeaturesPrior  # only for large moves
+
+        try:
+            pe = FeaturesPrior().estimate(batch)
+        except Exception:  # a prior that fails leaves the first re-solve standing
+            return None
+        held = [d for d in range(self.n) if d not in flagged and pe.placed[d]]
+        if not held or not all(pe.placed[c] for c in flagged):
+            return None
+        s, S = align_poses([pe.T_ref_cam[d] for d in held], [T[d] for d in held], not pe.metric)
+        aligned = apply_similarity(s, S, pe.T_ref_cam)
+        start = list(T)
+        for c in flagged:
+            start[c] = aligned[c]
+        return start
+
+    def _rough(self, batch: RigBatch, measured: Measured, T: list[FloatArray], flagged: list[int]) -> bool:
+        """Whether the flagged cameras' depth is far from where it should be: the median depth
+        residual of their pairs at a wide gate above the batch solve's ``rough_median_m``."""
+        wide = associate(batch, measured, T, self._assoc_opt, self.opt.solve.noise, gate_m=0.5, photo="off")
+        raw = [
+            np.abs(chk.points.raw_m)
+            for (i, j), chk in wide.depth.items()
+            if chk.points is not None and (i in flagged or j in flagged)
+        ]
+        return not raw or float(np.median(np.concatenate(raw))) > self.opt.solve.rough_median_m
+
     def _resolve(
-        self, rb: RigBatch, T: list[FloatArray], flagged: list[int], collapsed: set[int]
-    ) -> tuple[list[FloatArray], list[FloatArray]]:
+        self,
+        rb: RigBatch,
+        T: list[FloatArray],
+        flagged: list[int],
+        collapsed: set[int],
+        rough: bool,
+        start: list[FloatArray] | None = None,
+    ) -> list[FloatArray]:
         """Re-solve the flagged cameras from ``rb`` with the others held (the reference, when
-        flagged, from where the others now sit relative to it). Returns the poses and the
-        re-solve's covariances."""
-        # a small step (and no collapse) needs only the last level; a large or unseen one all of them
-        small = all(
-            c in self._steps
-            and np.degrees(np.linalg.norm(self._steps[c][:3])) < self.opt.fine_resolve_rot_deg
-            and np.linalg.norm(self._steps[c][3:]) < self.opt.fine_resolve_trans_m
-            for c in flagged
+        flagged, from where the others now sit relative to it): every camera's pose. ``start``:
+        the flagged cameras' starting poses (default ``T``), re-solved with the last level only."""
+        # a small step (no collapse, the depth still close) needs only the last level
+        small = start is not None or (
+            not rough
+            and all(
+                c in self._steps
+                and np.degrees(np.linalg.norm(self._steps[c][:3])) < self.opt.fine_resolve_rot_deg
+                and np.linalg.norm(self._steps[c][3:]) < self.opt.fine_resolve_trans_m
+                for c in flagged
+            )
         )
-        opt = replace(self.opt.solve, schedule="fine" if small and not collapsed else "coarse")
+        # the stream's lighter association, its points spread over the frames of the batches
+        frames = max(1, rb.n_frames)
+        a = self._assoc_opt
+        a = replace(
+            a,
+            source_points=max(a.min_pair_points, -(-a.source_points // frames)),
+            points_per_pair=max(a.min_pair_points, -(-a.points_per_pair // frames)),
+        )
+        fine = small and (start is not None or not collapsed)
+        self._schedule = ("features+" if start is not None else "") + ("fine" if fine else "keypoints+fine")
+        T0 = T if start is None else start
+        if fine:
+            # the last level, from where the camera was (no keypoints: they are for rough starts)
+            opt = replace(self.opt.solve, association=a, schedule="fine", use_keypoints=False)
+        else:
+            # a keypoint pre-alignment (its association does not depend on the pose: a camera
+            # knocked by degrees is outside the depth term's gates), then the finer levels
+            stages = (KEYPOINT_ALIGN, *self.opt.solve.stages[1:])
+            opt = replace(self.opt.solve, association=a, schedule="coarse", stages=stages)
         T_new = list(T)
         if self.reference not in flagged:
             scale = [self.opt.held_prior_scale] * self.n
             for c in flagged:
                 scale[c] = 1.0
-            res = solve_batch(rb, T, opt, T_prior=T, prior_scale=scale)
+            res = solve_batch(rb, T0, opt, T_prior=T0, prior_scale=scale)
             for c in flagged:
                 T_new[c] = T[self.reference] @ res.T_ref_cam[c]
-            return T_new, [np.asarray(x) for x in res.cov]
+            return T_new
         # the reference moved: the held cameras kept their poses, so the new reference pose is
         # their chordal mean (the rigid alignment of identities onto where each puts it)
-        res = solve_batch(rb, T, opt)
+        res = solve_batch(rb, T0, opt)
         held = [d for d in range(self.n) if d not in flagged]
         estimates = [T[d] @ invert(res.T_ref_cam[d]) for d in held]
         _scale, T_new[self.reference] = align_poses([np.eye(4)] * len(held), estimates, with_scale=False)
         for c in flagged:
             if c != self.reference:
                 T_new[c] = T_new[self.reference] @ res.T_ref_cam[c]
-        return T_new, [np.asarray(x) for x in res.cov]
+        return T_new
 
     def _clear(self, c: int, test: float, ratios: dict[str, float]) -> None:
         """A camera suspect for too long that did not move: what its batches gave is its usual now."""
