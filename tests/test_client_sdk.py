@@ -564,7 +564,8 @@ def test_submit_scene(server: FakeServer, tmp_path: Path) -> None:
 
 
 def test_the_sdk_reads_a_scene_without_the_library(tmp_path: Path) -> None:
-    """``prepare_scene`` in a fresh interpreter imports nothing of ``gmac_graph``."""
+    """``prepare_scene`` in a fresh interpreter imports neither ``gmac_graph`` nor OpenCV (the SDK
+    stands on httpx and numpy)."""
     from gmac_graph.scene import Camera, Frame, Scene, write_scene
 
     rng = np.random.default_rng(5)
@@ -579,7 +580,7 @@ def test_the_sdk_reads_a_scene_without_the_library(tmp_path: Path) -> None:
         f"rig = Rig.model_validate(json.loads({json.dumps(json.dumps(RIG_DOC))}))\n"
         f"batches = prepare_scene({str(tmp_path)!r}, rig)\n"
         "assert len(batches) == 1 and sorted(batches[0].images) == ['cam0', 'cam1']\n"
-        "print(sorted(m for m in sys.modules if m.startswith('gmac_graph')))\n"
+        "print(sorted(m for m in sys.modules if m.startswith(('gmac_graph', 'cv2'))))\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr

@@ -12,11 +12,11 @@ import io
 import math
 import numbers
 import uuid
+import zlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -290,13 +290,35 @@ def _image_file(cid: str, value: NDArray[np.uint8] | bytes, color_order: ColorOr
             f"image.{cid}",
             (f"{cid}.{'png' if is_png else 'jpg'}", value, f"image/{'png' if is_png else 'jpeg'}"),
         )
-    img: NDArray[Any] = np.ascontiguousarray(value)
-    if img.ndim == 3 and color_order == "rgb":
-        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img))
-    if not ok:  # pragma: no cover - OpenCV fails only on unsupported layouts, refused above
-        raise GmacArgumentError(f"images[{cid!r}]: OpenCV could not encode the image as PNG")
-    return (f"image.{cid}", (f"{cid}.png", buf.tobytes(), "image/png"))
+    img: NDArray[Any] = np.asarray(value)
+    if img.ndim == 3 and color_order == "bgr":
+        img = img[:, :, ::-1]  # PNG stores RGB
+    return (f"image.{cid}", (f"{cid}.png", encode_png(img), "image/png"))
+
+
+def _png_chunk(kind: bytes, body: bytes) -> bytes:
+    return len(body).to_bytes(4, "big") + kind + body + zlib.crc32(kind + body).to_bytes(4, "big")
+
+
+def encode_png(img: NDArray[np.uint8]) -> bytes:
+    """An 8-bit PNG of a ``uint8`` (H, W) gray or (H, W, 3) RGB image: every row with the Sub filter
+    (the difference to the pixel on its left), then zlib at level 1 -- about OpenCV's default size
+    and speed, with no image library (the SDK needs only numpy and httpx)."""
+    img = np.ascontiguousarray(img, dtype=np.uint8)
+    height, width = img.shape[:2]
+    channels = 1 if img.ndim == 2 else int(img.shape[2])
+    rows = img.reshape(height, width * channels)
+    sub = rows.copy()
+    sub[:, channels:] -= rows[:, :-channels]  # uint8 arithmetic wraps, as the filter wants
+    raw = np.empty((height, width * channels + 1), dtype=np.uint8)
+    raw[:, 0] = 1  # filter type Sub
+    raw[:, 1:] = sub
+    colour = 0 if channels == 1 else 2
+    ihdr = width.to_bytes(4, "big") + height.to_bytes(4, "big") + bytes([8, colour, 0, 0, 0])
+    return b"".join(
+        [_PNG_SIGNATURE, _png_chunk(b"IHDR", ihdr), _png_chunk(b"IDAT", zlib.compress(raw.tobytes(), 1)),
+         _png_chunk(b"IEND", b"")]
+    )  # fmt: skip
 
 
 def _depth_file(cid: str, value: NDArray[np.float32] | bytes) -> FileField:
