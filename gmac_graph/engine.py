@@ -57,6 +57,7 @@ from gmac_graph.solve import solve_batch
 
 FloatArray = NDArray[np.float64]
 
+CHI2_MEDIAN_6DOF = 5.348  # the median of a chi-square with 6 degrees of freedom
 RECORD_FORMAT = "gmac-batch/2"  # /2 adds the photometric rows; /1 records (depth rows only) still load
 _RECORD_FORMATS = ("gmac-batch/1", RECORD_FORMAT)
 
@@ -511,11 +512,23 @@ class Engine:
         mine = {p: chk for p, chk in checks.items() if c in p}
         return self._step_of(self._normal_equations(mine, T), c, exclude)
 
-    def _threshold(self, c: int) -> float:
-        """The move test's limit for camera ``c``: well above what its recent batches gave."""
+    def _usual(self, c: int) -> float:
+        """Camera ``c``'s usual move test: the median over its recent batches, or while it has
+        fewer than three, the median over this batch's cameras (correlated depth error makes
+        every camera's test larger than its chi-square: a rig-wide level is no move)."""
         hist = self._baselines.get(c)
-        usual = float(np.median(hist)) if hist else 0.0
-        return max(self.opt.move_chi2, self.opt.move_factor * usual)
+        if hist and len(hist) >= 3:
+            return float(np.median(hist))
+        return self._batch_usual
+
+    def _threshold(self, c: int) -> float:
+        """The move test's limit for camera ``c``: well above what it usually gives."""
+        return max(self.opt.move_chi2, self.opt.move_factor * self._usual(c))
+
+    def _overconfidence(self, c: int) -> float:
+        """How many times the batch's information overstates what its batches scatter by: the
+        usual move test over the median of a 6-dof chi-square (at least 1)."""
+        return max(1.0, self._usual(c) / CHI2_MEDIAN_6DOF)
 
     def _pair_usual(self, p: tuple[int, int]) -> tuple[float, float] | None:
         """A pair's usual inlier share and overlap (medians over recent batches), where it has one."""
@@ -563,6 +576,8 @@ class Engine:
         by_collapse: set[int] = set()
         normal = self._normal_equations(checks, T)
         judged, collapsed = self._collapsed(checks, overlap)
+        first = [self._step_of(normal, c, set())[0] for c in range(self.n)]
+        self._batch_usual = float(np.median(first)) if first else 0.0
         while True:
             out = set(flagged)
             tests = [self._step_of(normal, c, out)[0] for c in range(self.n)]
@@ -630,7 +645,8 @@ class Engine:
         for c in flagged:
             j = judged[c]
             last = self._suspect_streak[c] + 1 >= self.opt.max_suspect_batches
-            if j["big"] and j["agrees"] and (j["shift_chi2"] >= self.opt.moved_chi2 or last):
+            significant = j["shift_chi2"] / self._overconfidence(c) >= self.opt.moved_chi2
+            if j["big"] and j["agrees"] and (significant or last):
                 decided[c] = "moved"
             elif last:
                 decided[c] = "cleared"
