@@ -8,17 +8,30 @@ One batch is one synchronized capture (one or more frames per camera). For each 
    :class:`BatchRecord`, which serializes to a compact file and replays into an identical engine;
 2. tests the batch against the estimate before folding it in: per camera, one robust Gauss-Newton
    step over its pairs with the others held (:meth:`Engine.move_test`) says where this batch alone
-   wants it, and the step's chi-square how strongly. A camera far above its usual value (a knock,
-   a loose mount) is re-solved with the core's batch solve, the others held; when that moves it
-   and the batch agrees with the new pose, the camera is *moved*: it gets a new variable (an
-   epoch; the old one keeps its history apart) and a ``camera_moved`` event. Otherwise its pairs
-   are left out of this batch and it is listed as ``suspect``. Objects that move in the scene
-   are seen consistently by synchronized cameras and do not pull any camera away;
+   wants it, and the step's chi-square (against the batch's and the estimate's uncertainty) how
+   strongly; per pair, an inlier share or covisibility fallen below half its usual says that the
+   association collapsed (a camera knocked so far that few of its points still land). A camera
+   far above its usual test, or most of whose pairs collapsed, is *flagged*; the flagged cameras
+   are re-solved together with the core's batch solve, the others held (the last level from a
+   near start; a keypoint pre-alignment, and failing that the features prior's placement, from a
+   far one). A camera the re-solve shifts beyond a size floor and beyond the uncertainty, with the
+   batch agreeing there, is *moved*: it gets a new variable (an epoch; the old one keeps its
+   history apart) and a ``camera_moved`` event. Otherwise its pairs are left out of this batch
+   and it is listed as ``suspect``; after ``max_suspect_batches`` batches in a row it is decided
+   from all of them together: moved, or *cleared* (what those batches gave becomes its usual), so
+   that no camera is re-solved for ever. Objects that move through the view are seen
+   consistently by synchronized cameras and pull no camera away;
 3. updates iSAM2 and summarizes old batches: the batch that leaves the window of recent
    (nonlinear) batches is linearized at the current estimate and merged with the running summary
-   into one ``LinearContainerFactor(HessianFactor)``. The graph therefore holds a bounded number
-   of factors whatever the history, and an update's cost stays flat (design.md);
-4. publishes the estimate with a version number and per-camera marginal covariances.
+   into one ``LinearContainerFactor(HessianFactor)``. Before each merge the summary forgets a
+   random walk's worth of information per camera (``random_walk_*``): it is bounded, a slow drift
+   is followed, and the marginals level off where the data stop adding. The graph holds a
+   bounded number of factors whatever the history (batch priors are summarized too), and an
+   update's cost stays flat (design.md);
+4. publishes the estimate with a version number and per-camera marginal covariances: the
+   batch's variance factor (its rows' robust spread) in the information, and a systematic floor
+   (a fraction of a pixel, :attr:`EngineOptions.systematic_px`) added, so that the sigmas cover
+   the errors (tests/test_engine_moves.py checks the NEES).
 
 The first batch bootstraps: the core's coarse-to-fine batch solve (:func:`solve_batch`) takes the
 prior into the basin, then its measurements are associated at that solution.
@@ -139,7 +152,9 @@ class BatchRecord:
     epochs: list[int]  # each camera's epoch after this batch (its factors bind these)
     kernel_scale: float  # the Huber threshold's scale for this batch (robust residual spread)
     new_values: list[tuple[int, int, FloatArray]]  # (camera, epoch, T_ref_cam) inserted
-    # ("gauge"|"prior", camera, epoch, T_ref_cam, sigma scale of the weak prior)
+    # ("gauge"|"prior", camera, epoch, T_ref_cam, sigma scale of the weak prior): the gauge and each
+    # new variable's prior stay in the graph; the batch's own priors (the last stats["batch_prior"]
+    # of them) are summarized with it
     priors: list[tuple[str, int, int, FloatArray, float]]
     source: NDArray[np.int16]
     target: NDArray[np.int16]
@@ -304,10 +319,8 @@ class Engine:
         self._suspect_streak = [0] * self.n
         self._depth: dict[int, float] = {}  # each camera's median scene depth (latest batch)
         self._marginals: list[FloatArray] = []  # the published marginals before the floor
-        self._steps: dict[int, FloatArray] = {}
-        self._schedule = (
-            ""  # the last re-solve's schedule (for its stats)  # a flagged camera's move-test step
-        )
+        self._steps: dict[int, FloatArray] = {}  # a flagged camera's move-test step
+        self._schedule = ""  # the last re-solve's schedule (for its stats)
         self._shares: dict[tuple[int, int], deque[float]] = {}  # usual inlier share per pair
         self._overlaps: dict[tuple[int, int], deque[float]] = {}  # ... and covisibility
         self._batch_prior_count = 0
@@ -417,7 +430,7 @@ class Engine:
         s, S = align_poses([prior.T_ref_cam[c] for c in placed], [T[c] for c in placed], not prior.metric)
         aligned = apply_similarity(s, S, prior.T_ref_cam)
         scale = float(np.sqrt(2.0 + self._batch_prior_count))
-        return [("batch", c, epochs[c], aligned[c], scale) for c in placed if c != self.reference]
+        return [("prior", c, epochs[c], aligned[c], scale) for c in placed if c != self.reference]
 
     def _check_batch(self, batch: RigBatch) -> None:
         if batch.camera_ids != self.camera_ids:
@@ -904,16 +917,16 @@ class Engine:
             )
         return g
 
-    def priors_of(
-        self, rec: BatchRecord, kinds: tuple[str, ...] = ("gauge", "prior", "batch")
-    ) -> gtsam.NonlinearFactorGraph:
-        """The record's prior factors of ``kinds``: the gauge, a weak prior on each new variable
-        (``"prior"``), and the batch's own priors (``"batch"``)."""
+    def priors_of(self, rec: BatchRecord, which: str = "all") -> gtsam.NonlinearFactorGraph:
+        """The record's prior factors: ``"all"``, ``"kept"`` (the gauge and a weak prior on each new
+        variable: they stay in the graph) or ``"batch"`` (the batch's own priors, the last
+        ``stats["batch_prior"]`` of them: summarized with its data)."""
         noise = self.opt.solve.noise
+        n_batch = int(rec.stats.get("batch_prior", 0) or 0)
+        cut = len(rec.priors) - n_batch
+        chosen = {"all": rec.priors, "kept": rec.priors[:cut], "batch": rec.priors[cut:]}[which]
         g = gtsam.NonlinearFactorGraph()
-        for kind, c, e, T, scale in rec.priors:
-            if kind not in kinds:
-                continue
+        for kind, c, e, T, scale in chosen:
             key = camera_key(c, e)
             g.add(
                 gauge_prior_factor(key, noise)
@@ -931,9 +944,9 @@ class Engine:
         t0 = time.perf_counter()
         # the gauge and each new variable's weak prior stay (one per variable); a batch's own
         # priors are data of that batch: summarized with it, so the graph stays bounded
-        new = self.priors_of(rec, kinds=("gauge", "prior"))
+        new = self.priors_of(rec, "kept")
         batch_graph = self.factors_of(rec)
-        batch_graph.push_back(self.priors_of(rec, kinds=("batch",)))
+        batch_graph.push_back(self.priors_of(rec, "batch"))
         values = gtsam.Values()
         for c, e, T in rec.new_values:
             values.insert(camera_key(c, e), pose_from_matrix(T))
