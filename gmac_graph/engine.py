@@ -372,6 +372,7 @@ class Engine:
         }
         assoc = self._associate(batch, measured, T)
         checks = assoc.depth
+        self._blind = {c for c, src in enumerate(measured.sources) if src is None}
         events: list[dict[str, Any]] = []
         suspect: list[int] = []
         cleared: list[int] = []
@@ -554,11 +555,15 @@ class Engine:
         return usual, float(np.median(overlaps))
 
     def _collapsed(
-        self, checks: dict[tuple[int, int], PairCheck], overlap: dict[tuple[int, int], float]
+        self,
+        checks: dict[tuple[int, int], PairCheck],
+        overlap: dict[tuple[int, int], float],
+        blind: set[int] | frozenset[int] = frozenset(),
     ) -> tuple[set[tuple[int, int]], set[tuple[int, int]]]:
         """Pairs with a usual share (judged), and those whose association collapsed in this batch:
         their inlier share (0 where the pair was not associated at all) or their overlap fell below
-        ``collapse_share`` of the usual."""
+        ``collapse_share`` of the usual. Pairs with a camera in ``blind`` (no depth in this batch:
+        no evidence either way) are not judged."""
         ratios = self._pair_ratios(checks)
         overlaps = self._pair_overlaps(overlap)
         judged: set[tuple[int, int]] = set()
@@ -566,7 +571,7 @@ class Engine:
         f = self.opt.collapse_share
         for p in list(self._shares):
             usual = self._pair_usual(p)
-            if usual is None:
+            if usual is None or p[0] in blind or p[1] in blind:
                 continue
             judged.add(p)
             share, ov = ratios.get(p), overlaps.get(p, 0.0)
@@ -588,7 +593,7 @@ class Engine:
         flagged: list[int] = []
         by_collapse: set[int] = set()
         normal = self._normal_equations(checks, T)
-        judged, collapsed = self._collapsed(checks, overlap)
+        judged, collapsed = self._collapsed(checks, overlap, self._blind)
         first = [self._step_of(normal, c, set())[0] for c in range(self.n)]
         self._batch_usual = float(np.median(first)) if first else 0.0
         while True:
@@ -693,7 +698,7 @@ class Engine:
         the same scene shares), its move test there and its pairs still collapsed there."""
         new_assoc = self._associate(batch, measured, T_res)
         normal = self._normal_equations(new_assoc.depth, T_res)
-        judged_pairs, collapsed_new = self._collapsed(new_assoc.depth, new_assoc.overlap)
+        judged_pairs, collapsed_new = self._collapsed(new_assoc.depth, new_assoc.overlap, self._blind)
         held = [d for d in range(self.n) if d not in flagged]
         out: dict[int, dict[str, Any]] = {}
         for c in flagged:
@@ -989,14 +994,12 @@ class Engine:
 
     def _remember_pairs(self, stats: dict[str, Any]) -> None:
         """Each pair's inlier share and covisibility in this batch, for the collapse test."""
-        index = {cid: c for c, cid in enumerate(self.camera_ids)}
 
-        def pair(name: str) -> tuple[int, int] | None:
-            # camera ids may hold "-": split where both halves are known ids
-            for k in range(1, len(name)):
-                if name[k] == "-" and name[:k] in index and name[k + 1 :] in index:
-                    return index[name[:k]], index[name[k + 1 :]]
-            return None
+        def pair(name: str) -> tuple[int, int] | None:  # "i-j", camera indices
+            a, _, b = name.partition("-")
+            if not (a.isdigit() and b.isdigit()) or max(int(a), int(b)) >= self.n:
+                return None
+            return int(a), int(b)
 
         m = self.opt.baseline_batches
         for name, share in stats.get("ratios", {}).items():

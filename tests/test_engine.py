@@ -152,6 +152,7 @@ def test_degenerate_batches_add_nothing_and_are_flagged(still):
         rec = eng.add_batch(still.batch(d))
         assert rec.stats["unconstrained"] == ["c2"]
         assert rec.stats["events"] == []
+        assert "resolve" not in rec.stats  # no depth is no evidence of a move: nothing re-solved
         assert not np.any((rec.source == 2) | (rec.target == 2))
         after = eng.estimate
         # (it still moves by the summary relinearizing as the other cameras settle: well under 1 sigma)

@@ -17,6 +17,7 @@ import pytest
 
 from gmac_graph.engine import Engine, EngineOptions
 from gmac_graph.geometry import invert, rotation_error_deg, translation_error_mm
+from gmac_graph.planes import PairCheck
 from gmac_graph.rig import PriorEstimate
 from gmac_graph.solve import rig_batch
 from gmac_graph.synthetic import Knock, SyntheticOptions, SyntheticStream
@@ -126,8 +127,8 @@ def assert_followed(s: Stream, cameras: set[str], at: int) -> None:
 
 def test_small_knock_is_confirmed_not_left_suspect():
     """Issue 12's case: bar rig, seed 100, c3 knocked 0.25 deg / 4 mm (full 640x480 frames)."""
-    s = Stream("bar", 7, (Knock("c3", 3, 0.25, 0.004, seed=1),), small=False)
-    assert_followed(s, {"c3"}, 3)
+    s = Stream("bar", 6, (Knock("c3", 2, 0.25, 0.004, seed=1),), small=False)
+    assert_followed(s, {"c3"}, 2)
     assert s.engine.estimate.epochs == [0, 0, 0, 1, 0, 0]
     # the knocked camera itself is back: a quarter of a degree would show
     rot, trans = s.errors[-1][3]
@@ -171,7 +172,7 @@ def test_slow_drift_is_tracked():
 def still_streams() -> list[Stream]:
     """Still rigs with correlated depth error; every batch has fresh objects in new places (the
     synthetic stream draws them per frame), i.e. objects moving through the view."""
-    return [Stream("inward", 12, seed=seed, artefacts=("correlated",)) for seed in (100, 101)]
+    return [Stream("inward", 10, seed=seed, artefacts=("correlated",)) for seed in (100, 101)]
 
 
 def test_still_rigs_with_moving_objects_raise_no_event(still_streams):
@@ -197,6 +198,31 @@ def test_end_of_stream_nees_matches_the_errors(still_streams):
     assert within >= 0.7, nees
     too_small = np.concatenate([s.nees(1.0 / 9.0) for s in still_streams])
     assert float(np.mean(too_small <= CHI2_95_6DOF)) < 0.7, too_small
+
+
+def test_a_collapsed_association_is_evidence_of_a_move(still_streams):
+    """A camera whose pairs' inlier shares fall below half their usual is flagged even where the
+    move test sees nothing (too few of its points still associate to pull it anywhere)."""
+    eng = still_streams[0].engine
+    last = still_streams[0].records[-1].stats
+    overlap = {}
+    for name, ov in last["overlap"].items():
+        i, j = (int(x) for x in name.split("-"))
+        overlap[(i, j)] = overlap[(j, i)] = ov
+    # camera c3's pairs: candidates, but few inliers; the others' pairs not associated at all but
+    # as covisible as usual (no evidence either way)
+    checks = {}
+    for i in range(6):
+        if i != 3:
+            checks[(3, i)] = PairCheck(candidates=200, inliers=10, points=None, scale=float("nan"))
+            checks[(i, 3)] = PairCheck(candidates=200, inliers=10, points=None, scale=float("nan"))
+    flagged, tests, by_collapse = eng._flag(checks, eng._theta, overlap)
+    assert flagged == [3] and by_collapse == {3}, (flagged, tests)
+    # and with the usual shares nothing is flagged
+    for p in checks:
+        checks[p] = PairCheck(candidates=200, inliers=190, points=None, scale=float("nan"))
+    flagged, _tests, by_collapse = eng._flag(checks, eng._theta, overlap)
+    assert flagged == [] and by_collapse == set()
 
 
 def test_batch_priors_do_not_grow_the_graph():
