@@ -92,44 +92,49 @@ def lift_keypoints(
 
 
 def match_keypoints(
-    batch: RigBatch, max_keypoints: int, min_matches: int, noise: NoiseOptions
+    batch: RigBatch,
+    max_keypoints: int,
+    min_matches: int,
+    noise: NoiseOptions,
+    pairs: list[tuple[int, int]] | None = None,
 ) -> dict[tuple[int, int], KeypointPair]:
     """Per ordered pair (i, j): keypoints of i lifted with i's depth and their matches in j, over
     all frames, kept only where PnP-RANSAC agrees (at least ``min_matches``). Images are matched
-    once per unordered pair and frame; both directions share the geometric check."""
+    once per unordered pair (``pairs``, a < b; default all) and frame; both directions share the
+    geometric check."""
     n = len(batch.camera_ids)
     feats = [None if ims is None else [detect(im, max_keypoints) for im in ims] for ims in batch.images]
     lifted: dict[tuple[int, int], tuple[list[FloatArray], list[FloatArray]]] = {}
-    for a in range(n):
-        for b in range(a + 1, n):
-            fa, fb = feats[a], feats[b]
-            if fa is None or fb is None:
+    todo = pairs if pairs is not None else [(a, b) for a in range(n) for b in range(a + 1, n)]
+    for a, b in todo:
+        fa, fb = feats[a], feats[b]
+        if fa is None or fb is None:
+            continue
+        for f in range(batch.n_frames):
+            idx = match(fa[f], fb[f])
+            if len(idx) < 6:
                 continue
-            for f in range(batch.n_frames):
-                idx = match(fa[f], fb[f])
-                if len(idx) < 6:
+            uv = {a: fa[f].uv[idx[:, 0]], b: fb[f].uv[idx[:, 1]]}
+            lift: dict[int, tuple[NDArray[np.bool_], FloatArray]] = {}
+            for cam in (a, b):
+                stack = batch.depths[cam]
+                if stack is not None:
+                    lift[cam] = lift_keypoints(stack.raw, batch.K[cam], f, uv[cam], noise)
+            if not lift:
+                continue
+            src = a if a in lift else b
+            dst = b if src == a else a
+            good_src, X_src = lift[src]
+            inl = np.zeros(len(idx), dtype=bool)
+            inl[good_src] = pnp_inliers(X_src[good_src], uv[dst][good_src], batch.K[dst])
+            for i, j in ((a, b), (b, a)):
+                if i not in lift:
                     continue
-                uv = {a: fa[f].uv[idx[:, 0]], b: fb[f].uv[idx[:, 1]]}
-                lift: dict[int, tuple[NDArray[np.bool_], FloatArray]] = {}
-                for cam in (a, b):
-                    stack = batch.depths[cam]
-                    if stack is not None:
-                        lift[cam] = lift_keypoints(stack.raw, batch.K[cam], f, uv[cam], noise)
-                if not lift:
-                    continue
-                src = a if a in lift else b
-                dst = b if src == a else a
-                good_src, X_src = lift[src]
-                inl = np.zeros(len(idx), dtype=bool)
-                inl[good_src] = pnp_inliers(X_src[good_src], uv[dst][good_src], batch.K[dst])
-                for i, j in ((a, b), (b, a)):
-                    if i not in lift:
-                        continue
-                    good_i, X_i = lift[i]
-                    keep = inl & good_i
-                    Xs, uvs = lifted.setdefault((i, j), ([], []))
-                    Xs.append(X_i[keep])
-                    uvs.append(uv[j][keep])
+                good_i, X_i = lift[i]
+                keep = inl & good_i
+                Xs, uvs = lifted.setdefault((i, j), ([], []))
+                Xs.append(X_i[keep])
+                uvs.append(uv[j][keep])
     out: dict[tuple[int, int], KeypointPair] = {}
     for key, (Xs, uvs) in lifted.items():
         if sum(len(x) for x in Xs) >= min_matches:

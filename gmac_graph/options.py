@@ -73,6 +73,7 @@ class Stage:
     use_depth: bool = True  # False: a keypoint-only pre-alignment
     max_step_deg: float = 0.0  # > 0: each camera's step per association is held within this ...
     max_step_m: float = 0.0  # ... and this (a trust region over re-associations)
+    photo_scale: float = 1.0  # the photometric weight at this stage, as a share of the solve's
     lm_iterations: int = 0  # LM iterations per association (0: the solve's lm_max_iterations); wide
     # gates take one or two, as ICP does: a wrong association is not worth converging on
 
@@ -87,7 +88,7 @@ COARSE_TO_FINE: tuple[Stage, ...] = (
     Stage(gate_m=0.30, kernel="cauchy", photo="off", outer_iterations=10, keypoint_gate_px=80.0,
           lm_iterations=1, max_step_deg=0.5, max_step_m=0.025),
     Stage(gate_m=0.10, kernel="huber", photo="coarse", outer_iterations=6, keypoint_gate_px=40.0,
-          lm_iterations=2, max_step_deg=0.3, max_step_m=0.015),
+          lm_iterations=2, max_step_deg=0.3, max_step_m=0.015, photo_scale=0.25),
     Stage(gate_m=0.05, kernel="huber", photo="fine", outer_iterations=6, use_cycle=True),
 )  # fmt: skip
 
@@ -105,7 +106,7 @@ class SolveOptions:
     photo_weight: float = 2.0  # photometric rows count this much of a depth row
     cycle_points_per_triplet: int = 200
     max_triplets_per_camera: int = 2
-    max_keypoints: int = 1000
+    max_keypoints: int = 600
     min_keypoint_matches: int = 12
     schedule: str = "auto"  # "auto" (coarse to fine, with a keypoint pre-alignment from a rough
     # start) | "fine" (the last stage only) | "coarse" (every stage, no pre-alignment)

@@ -84,42 +84,37 @@ def fit_planes(
 class PlaneCache:
     """Plane fits of one camera's depth (F, H, W), computed at a pixel the first time it is asked
     for and kept: the solve re-associates every outer iteration, and its points land on nearly
-    the same pixels each time."""
+    the same pixels each time. The fits are kept sorted by pixel (a few thousand of them), so a
+    lookup is a binary search, without touching a full-image array."""
 
     def __init__(self, depth: FloatArray, radius: int) -> None:
         self.depth = depth
         self.radius = radius
-        shape = depth.shape
-        self._done = np.zeros(shape, dtype=bool)
-        self._a = np.zeros(shape)
-        self._slope = np.zeros((*shape, 2))
-        self._rms = np.zeros(shape)
-        self._valid = np.zeros(shape, dtype=bool)
+        self._keys = np.zeros(0, dtype=np.int64)
+        self._vals = np.zeros((0, 5))  # a, slope u, slope v, rms, valid
 
     def fit(self, frame: IntArray, centre: IntArray) -> PlaneFit:
         """The fits at integer ``centre`` (N, 2) of ``frame`` (N,), as :func:`fit_planes` gives."""
         _, H, W = self.depth.shape
         u = np.clip(centre[:, 0], 0, W - 1)
         v = np.clip(centre[:, 1], 0, H - 1)
-        todo = ~self._done[frame, v, u]
-        if todo.any():
-            # unique pixels only: several points may land on one
-            lin = np.unique((frame[todo] * H + v[todo]) * W + u[todo])
-            f_t, rem = np.divmod(lin, H * W)
+        lin = (frame * H + v) * W + u
+        pos = np.searchsorted(self._keys, lin)
+        found = pos < len(self._keys)
+        found[found] = self._keys[pos[found]] == lin[found]
+        if not found.all():
+            new = np.unique(lin[~found])  # several points may land on one pixel
+            f_t, rem = np.divmod(new, H * W)
             v_t, u_t = np.divmod(rem, W)
             fit = fit_planes(self.depth, f_t, np.stack([u_t, v_t], axis=1), self.radius)
-            self._a[f_t, v_t, u_t] = fit.a
-            self._slope[f_t, v_t, u_t] = fit.slope
-            self._rms[f_t, v_t, u_t] = fit.rms
-            self._valid[f_t, v_t, u_t] = fit.valid
-            self._done[f_t, v_t, u_t] = True
+            keys = np.concatenate([self._keys, new])
+            order = np.argsort(keys, kind="stable")
+            vals = np.concatenate([self._vals, np.column_stack([fit.a, fit.slope, fit.rms, fit.valid])])
+            self._keys, self._vals = keys[order], vals[order]
+            pos = np.searchsorted(self._keys, lin)
+        got = self._vals[pos]
         inside = (centre[:, 0] == u) & (centre[:, 1] == v)
-        return PlaneFit(
-            a=self._a[frame, v, u],
-            slope=self._slope[frame, v, u],
-            rms=self._rms[frame, v, u],
-            valid=self._valid[frame, v, u] & inside,
-        )
+        return PlaneFit(a=got[:, 0], slope=got[:, 1:3], rms=got[:, 3], valid=(got[:, 4] > 0.5) & inside)
 
 
 def clean_surface(fit: PlaneFit, focal: float, noise: NoiseOptions, max_slope: float = 3.0) -> BoolArray:

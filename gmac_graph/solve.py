@@ -23,7 +23,15 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.association import Association, Measured, associate, prepare, row_factors, rows_of
+from gmac_graph.association import (
+    Association,
+    Measured,
+    associate,
+    covisibility,
+    prepare,
+    row_factors,
+    rows_of,
+)
 from gmac_graph.factors.common import robust_unit
 from gmac_graph.factors.cycle import CycleMeasurement, cycle_factor, cycle_residual
 from gmac_graph.factors.keypoints import KeypointMeasurement, keypoint_factor, keypoint_residual
@@ -71,6 +79,7 @@ class _Problem:
         options: SolveOptions,
         T_prior: list[FloatArray],
         prior_scale: list[float] | None,
+        T_start: list[FloatArray] | None = None,
     ) -> None:
         self.batch = batch
         self.opt = options
@@ -87,8 +96,28 @@ class _Problem:
         self.keypoints: dict[tuple[int, int], KeypointPair] = {}
         if options.use_keypoints:
             self.keypoints = match_keypoints(
-                batch, options.max_keypoints, options.min_keypoint_matches, options.noise
+                batch,
+                options.max_keypoints,
+                options.min_keypoint_matches,
+                options.noise,
+                self._keypoint_pairs(T_start if T_start is not None else T_prior),
             )
+
+    def _keypoint_pairs(self, T: list[FloatArray]) -> list[tuple[int, int]] | None:
+        """Which camera pairs to match images for: all of them on small rigs; on larger ones the
+        pairs that share some depth at the start (a loose overlap test, as a rough start may hide
+        part of an overlap), so that matching grows with the cameras and not with their pairs."""
+        if self.n <= 8:
+            return None
+        loose = replace(self.assoc_opt, gate_m=0.5)
+        cov = covisibility(self.batch, self.measured, T, loose)
+        per_cam = 2 * self.assoc_opt.max_pairs_per_camera
+        chosen: set[tuple[int, int]] = set()
+        for i in range(self.n):
+            ranked = sorted(((c, j) for (a, j), c in cov.items() if a == i and c > 0.01), reverse=True)
+            for _c, j in ranked[:per_cam]:
+                chosen.add((min(i, j), max(i, j)))
+        return sorted(chosen)
 
     def median_depth(self, c: int) -> float:
         """The median depth of camera ``c``'s sampled points (2 m without any)."""
@@ -204,15 +233,22 @@ class _Problem:
             g.push_back(row_factors(rows, pose_key, self.batch.K, stage.kernel, k))
             info["depth"] = len(np.unique(rows.target))
             info["points"] = len(rows)
-            links |= {(int(a), int(b)) for a, b in zip(rows.source, rows.target, strict=True)}
+            links |= _pairs_of(rows)
         if stage.use_depth and stage.photo != "off" and assoc.photo:
             rows = rows_of(assoc, "photo")
             g.push_back(
-                row_factors(rows, pose_key, self.batch.K, "huber", noise.huber_k, self.opt.photo_weight)
+                row_factors(
+                    rows,
+                    pose_key,
+                    self.batch.K,
+                    "huber",
+                    noise.huber_k,
+                    self.opt.photo_weight * stage.photo_scale,
+                )
             )
             info["photo"] = len(np.unique(rows.target))
             info["photo_points"] = len(rows)
-            links |= {(int(a), int(b)) for a, b in zip(rows.source, rows.target, strict=True)}
+            links |= _pairs_of(rows)
         if self.opt.use_keypoints:
             for (i, j), km in self.keypoint_rows(T, stage.keypoint_gate_px).items():
                 g.add(
@@ -289,6 +325,14 @@ def calibrated_association(problem: _Problem, assoc: Association) -> tuple[Assoc
     return Association(depth=depth, photo=photo, pairs=assoc.pairs, overlap=assoc.overlap), stats
 
 
+def _pairs_of(rows: Any) -> set[tuple[int, int]]:
+    """The (source, target) camera pairs that ``rows`` link."""
+    if not len(rows):
+        return set()
+    both = np.unique(np.stack([rows.source, rows.target], axis=1).astype(np.int64), axis=0)
+    return {(int(a), int(b)) for a, b in both}
+
+
 def _values_of(T: list[FloatArray]) -> gtsam.Values:
     values = gtsam.Values()
     for c, T_ref_cam in enumerate(T):
@@ -309,19 +353,21 @@ def _lm(
     return gtsam.LevenbergMarquardtOptimizer(graph, values, p)
 
 
+WIDE = Stage(gate_m=0.5, kernel="huber", photo="off", outer_iterations=1)  # probes, never solved on
+
+
 def choose_stages(
-    problem: _Problem, T: list[FloatArray], options: SolveOptions
+    problem: _Problem, T: list[FloatArray], options: SolveOptions, wide: Association
 ) -> tuple[list[Stage], float | None]:
-    """``auto``: from a good start the last two levels; from a rough one (median depth residual at a
-    wide gate above ``rough_median_m``) every level, after a keypoint pre-alignment when every
-    camera has matches."""
+    """``auto``: from a good start the last two levels; from a rough one (median depth residual on
+    ``wide``, the association at a wide gate, above ``rough_median_m``) every level; a keypoint
+    pre-alignment first when every camera has matches."""
     levels = list(options.stages)
     if options.schedule == "fine":
         return [levels[-1]], None
     if options.schedule == "coarse":
         return levels, None
-    wide = Stage(gate_m=0.5, kernel="huber", photo="off", outer_iterations=1)
-    rows = rows_of(problem.associate(T, wide), "depth")
+    rows = rows_of(wide, "depth")
     if len(rows) == 0:
         return levels, None
     med = float(np.median(np.abs(_depth_raw(rows, T))))
@@ -339,21 +385,19 @@ def _limit_step(T_old: FloatArray, T_new: FloatArray, max_deg: float, max_m: flo
     ``max_deg`` and ``max_m``: on a wide gate one association's step can carry a camera with
     little overlap into another basin before re-association could correct it."""
     xi = np.asarray(gtsam.Pose3.Logmap(pose_from_matrix(T_old).inverse().compose(pose_from_matrix(T_new))))
-    scale = min(
-        1.0,
-        np.radians(max_deg) / max(np.linalg.norm(xi[:3]), 1e-12),
-        max_m / max(np.linalg.norm(xi[3:]), 1e-12),
-    )
+    rot, trans = max(float(np.linalg.norm(xi[:3])), 1e-12), max(float(np.linalg.norm(xi[3:])), 1e-12)
+    scale = min(1.0, float(np.radians(max_deg)) / rot, max_m / trans)
     if scale >= 1.0:
         return T_new
     return matrix_from_pose(pose_from_matrix(T_old).compose(gtsam.Pose3.Expmap(xi * scale)))
 
 
-def _agreeing_points(problem: _Problem, T: list[FloatArray], tol_m: float = 0.02) -> int:
-    """How many sampled points land on another camera's depth within ``tol_m`` at ``T`` (at a wide
-    gate, so a pose that is off is not hidden by its own association)."""
-    wide = Stage(gate_m=0.5, kernel="huber", photo="off", outer_iterations=1)
-    rows = rows_of(problem.associate(T, wide), "depth")
+def _agreeing_points(
+    problem: _Problem, T: list[FloatArray], tol_m: float = 0.02, wide: Association | None = None
+) -> int:
+    """How many sampled points land on another camera's depth within ``tol_m`` at ``T`` (on an
+    association at a wide gate, so a pose that is off is not hidden by its own association)."""
+    rows = rows_of(wide if wide is not None else problem.associate(T, WIDE), "depth")
     return int(np.sum(np.abs(_depth_raw(rows, T)) < tol_m)) if len(rows) else 0
 
 
@@ -550,11 +594,11 @@ def solve_batch(
     T_start = list(T)
     prior = [T_ref @ Tp for Tp in (T_prior or T_init)]
     timing = {"setup": 0.0, "associate": 0.0, "optimize": 0.0, "marginals": 0.0}
-    problem = _Problem(batch, opt, prior, prior_scale)
-    stages, start_median = choose_stages(problem, T, opt)
+    problem = _Problem(batch, opt, prior, prior_scale, T)
+    wide = problem.associate(T, WIDE)
+    stages, start_median = choose_stages(problem, T, opt, wide)
     last = stages[-1]
-    assoc0 = problem.associate(T, last)
-    before = term_medians(problem, T, assoc0)
+    before = term_medians(problem, T, wide)
     timing["setup"] = time.perf_counter() - t0
     iterations = outer = 0
     failures: list[str] = []
@@ -595,7 +639,10 @@ def solve_batch(
                 and max(s[1] for s in steps) < opt.convergence_trans_m
             ):
                 break
-        if not stage.use_depth and _agreeing_points(problem, T) < _agreeing_points(problem, T_before):
+        start = wide if all(a is b for a, b in zip(T_before, T_start, strict=True)) else None
+        if not stage.use_depth and _agreeing_points(problem, T) < _agreeing_points(
+            problem, T_before, wide=start
+        ):
             # the keypoint pre-alignment trusts matches alone: where the depth agrees less after it
             # (wrong matches on repetitive texture, little overlap), the start is kept
             T = T_before

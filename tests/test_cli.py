@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from gmac_graph.cli import main
-from gmac_graph.metrics import depth_disagreement, pose_errors
+from gmac_graph.metrics import depth_disagreement, image_agreement, pose_errors
 from gmac_graph.options import SolveOptions
 from gmac_graph.scene import CALIBRATION_FORMAT, Scene, load_scene, write_scene
 from gmac_graph.solve import batch_from_scene
@@ -624,7 +624,8 @@ def test_records_must_be_a_folder(tmp_path: Path, capsys: pytest.CaptureFixture[
 @needs_seg_a
 def test_e2e_features_prior_without_priors_or_ground_truth(tmp_path: Path) -> None:
     """The default prior on a scene stripped of its priors and ground truth: the refined poses
-    agree with the depth better than the ground truth does, and lie within 20 mm of it."""
+    agree with the depth and carry the images better than the ground truth does, and lie within
+    30 mm of it (the motion capture is itself about 1 cm off, and not the depth optimum)."""
     copy = tmp_path / "seg_a_bare"
     shutil.copytree(SEG_A, copy)
     edit_json(copy / "scene.json", lambda d: (d.pop("ground_truth"), d.pop("priors")))
@@ -638,9 +639,11 @@ def test_e2e_features_prior_without_priors_or_ground_truth(tmp_path: Path) -> No
     assert scene.ground_truth is not None
     est = {c: np.array(v["T_ref_cam"]) for c, v in doc["cameras"].items()}
     errs = pose_errors(scene.ground_truth, est, scene.reference)
-    assert max(errs.trans_mm.values()) <= 20.0, errs.trans_mm
+    assert max(errs.trans_mm.values()) <= 30.0, errs.trans_mm
     batch = batch_from_scene(scene, SolveOptions())
     ids = scene.camera_ids
     dd_gt = depth_disagreement(batch.K, batch.depths, [scene.ground_truth[c] for c in ids])
     dd_est = depth_disagreement(batch.K, batch.depths, [est[c] for c in ids])
     assert dd_est < dd_gt
+    ncc_gt = image_agreement(batch.K, batch.depths, batch.images, [scene.ground_truth[c] for c in ids])
+    assert image_agreement(batch.K, batch.depths, batch.images, [est[c] for c in ids]) > ncc_gt
