@@ -3,6 +3,7 @@ maps agree and how well their band-passed images correlate where depth carries o
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +46,46 @@ def pose_errors(gt: dict[str, FloatArray], est: dict[str, FloatArray], reference
     return PoseErrors(rot_deg=rot, trans_mm=trans)
 
 
+@dataclass(frozen=True)
+class Carried:
+    """Camera i's depth pixels (every ``stride``-th, one frame) carried into camera j."""
+
+    i: int
+    j: int
+    frame: NDArray[np.int64]  # (N,)
+    uv_i: FloatArray  # (N, 2) the pixels in i
+    p_j: FloatArray  # (N, 3) their points in j's axes
+    uv_j: FloatArray  # (N, 2) where they land in j
+    z_j: FloatArray  # (N,) j's depth there
+    seen: NDArray[np.bool_]  # (N,) in front of j, inside its image, on valid depth
+
+
+def carried_pixels(
+    K: list[FloatArray], depths: list[DepthStack | None], T_ref_cam: list[FloatArray], stride: int = 4
+) -> Iterator[Carried]:
+    """Every ordered camera pair and frame: i's depth pixels moved into j at ``T_ref_cam``."""
+    for i, si in enumerate(depths):
+        if si is None:
+            continue
+        F, H, W = si.raw.shape
+        rows, cols = np.mgrid[0:H:stride, 0:W:stride]
+        for f in range(F):
+            z = si.raw[f, rows, cols].reshape(-1)
+            ok = z > 0
+            uv = np.stack([cols.reshape(-1), rows.reshape(-1)], axis=1)[ok].astype(np.float64)
+            X_i = backproject(K[i], uv, z[ok])
+            frame = np.full(len(uv), f, dtype=np.int64)
+            for j, sj in enumerate(depths):
+                if j == i or sj is None:
+                    continue
+                T_j_i = relative(T_ref_cam[i], T_ref_cam[j])
+                p_j = X_i @ T_j_i[:3, :3].T + T_j_i[:3, 3]
+                front = p_j[:, 2] > 0.05
+                uv_j = project(K[j], np.where(front[:, None], p_j, 1.0))
+                s = sample_level(sj.level(0.0), frame, uv_j, False)
+                yield Carried(i, j, frame, uv, p_j, uv_j, s.value, front & s.valid)
+
+
 def depth_disagreement(
     K: list[FloatArray],
     depths: list[DepthStack | None],
@@ -56,28 +97,11 @@ def depth_disagreement(
     ``stride``-th pixel) moved into camera j and compared with j's depth there. Differences over
     ``max_abs_m`` (occlusions, pixels that see different surfaces) are left out of both."""
     medians = []
-    for i, si in enumerate(depths):
-        if si is None:
-            continue
-        F, H, W = si.raw.shape
-        rows, cols = np.mgrid[0:H:stride, 0:W:stride]
-        for f in range(F):
-            z = si.raw[f, rows, cols].reshape(-1)
-            ok = z > 0
-            uv = np.stack([cols.reshape(-1), rows.reshape(-1)], axis=1)[ok].astype(np.float64)
-            X_i = backproject(K[i], uv, z[ok])
-            for j, sj in enumerate(depths):
-                if j == i or sj is None:
-                    continue
-                T_j_i = relative(T_ref_cam[i], T_ref_cam[j])
-                p_j = X_i @ T_j_i[:3, :3].T + T_j_i[:3, 3]
-                s = sample_level(
-                    sj.level(0.0), np.full(len(p_j), f, dtype=np.int64), project(K[j], p_j), False
-                )
-                d = np.abs(p_j[:, 2] - s.value)[s.valid & (p_j[:, 2] > 0)]
-                d = d[d < max_abs_m]
-                if len(d) > 50:
-                    medians.append(float(np.median(d)))
+    for c in carried_pixels(K, depths, T_ref_cam, stride):
+        d = np.abs(c.p_j[:, 2] - c.z_j)[c.seen]
+        d = d[d < max_abs_m]
+        if len(d) > 50:
+            medians.append(float(np.median(d)))
     return float(np.median(medians)) if medians else float("nan")
 
 
@@ -95,40 +119,15 @@ def image_agreement(
     registration of the texture, 0 none. NaN without two cameras with depth and images."""
     bands = [None if ims is None else band_pass(ims, band) for ims in images]
     nccs = []
-    for i, si in enumerate(depths):
-        bi = bands[i]
-        if si is None or bi is None:
+    for c in carried_pixels(K, depths, T_ref_cam, stride):
+        bi, bj = bands[c.i], bands[c.j]
+        if bi is None or bj is None:
             continue
-        F, H, W = si.raw.shape
-        rows, cols = np.mgrid[0:H:stride, 0:W:stride]
-        for f in range(F):
-            z = si.raw[f, rows, cols].reshape(-1)
-            ok = z > 0
-            uv = np.stack([cols.reshape(-1), rows.reshape(-1)], axis=1)[ok].astype(np.float64)
-            X_i = backproject(K[i], uv, z[ok])
-            frame = np.full(len(uv), f, dtype=np.int64)
-            c_i = bilinear(bi.value, frame, uv)
-            for j, sj in enumerate(depths):
-                bj = bands[j]
-                if j == i or sj is None or bj is None:
-                    continue
-                T_j_i = relative(T_ref_cam[i], T_ref_cam[j])
-                p_j = X_i @ T_j_i[:3, :3].T + T_j_i[:3, 3]
-                front = p_j[:, 2] > 0.05
-                uv_j = project(K[j], np.where(front[:, None], p_j, 1.0))
-                inside = (
-                    front
-                    & (uv_j[:, 0] >= 0)
-                    & (uv_j[:, 0] <= W - 1)
-                    & (uv_j[:, 1] >= 0)
-                    & (uv_j[:, 1] <= H - 1)
-                )
-                s = sample_level(sj.level(0.0), frame, uv_j, False)
-                vis = inside & s.valid & (np.abs(s.value - p_j[:, 2]) < 0.03 + 0.02 * p_j[:, 2])
-                if vis.sum() < 200:
-                    continue
-                a = c_i[vis] - c_i[vis].mean()
-                b = bilinear(bj.value, frame[vis], uv_j[vis])
-                b = b - b.mean()
-                nccs.append(float(a @ b / max(np.sqrt((a @ a) * (b @ b)), 1e-12)))
+        vis = c.seen & (np.abs(c.z_j - c.p_j[:, 2]) < 0.03 + 0.02 * c.p_j[:, 2])
+        if vis.sum() < 200:
+            continue
+        a = bilinear(bi.value, c.frame[vis], c.uv_i[vis])
+        b = bilinear(bj.value, c.frame[vis], c.uv_j[vis])
+        a, b = a - a.mean(), b - b.mean()
+        nccs.append(float(a @ b / max(np.sqrt((a @ a) * (b @ b)), 1e-12)))
     return float(np.median(nccs)) if nccs else float("nan")

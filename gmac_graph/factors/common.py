@@ -108,3 +108,66 @@ def fill_grouped(
     H[0] = J_target
     for n in range(n_sources):
         H[n + 1] = np.where((source == n)[:, None], J_source, 0.0)
+
+
+class GroupedMeasurement(Protocol):
+    """Rows landing in one target camera from several sources: each row's source index and its
+    point in that source's axes."""
+
+    @property
+    def source(self) -> NDArray[np.int64]: ...
+
+    @property
+    def X(self) -> FloatArray: ...
+
+
+GroupedResidualFn = Callable[
+    [list[tuple[FloatArray, FloatArray]], tuple[FloatArray, FloatArray], Any, bool],
+    tuple[FloatArray, FloatArray | None, FloatArray | None],
+]
+
+
+def grouped_points(
+    sources: list[tuple[FloatArray, FloatArray]], target: tuple[FloatArray, FloatArray], m: GroupedMeasurement
+) -> tuple[FloatArray, FloatArray]:
+    """Each row's ``R_j_i`` (N, 3, 3) and its point moved into the target, ``p_j`` (N, 3), for
+    ``T_ref_*`` given as (R, t) of every source and of the target."""
+    R_j, t_j = target
+    R_ji = np.stack([R_j.T @ R_i for R_i, _ in sources])
+    t_ji = np.stack([R_j.T @ (t_i - t_j) for _, t_i in sources])
+    Rn = R_ji[m.source]
+    p_j = np.einsum("nab,nb->na", Rn, m.X) + t_ji[m.source]
+    return Rn, p_j
+
+
+def _grouped_error(
+    residual: GroupedResidualFn,
+    key_j: int,
+    source_keys: list[int],
+    m: GroupedMeasurement,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    H: list[FloatArray] | None,
+) -> FloatArray:
+    sources = [pose_parts(values, k) for k in source_keys]
+    r, J_s, J_t = residual(sources, pose_parts(values, key_j), m, H is not None)
+    if H is not None:
+        assert J_s is not None and J_t is not None
+        fill_grouped(H, J_t, J_s, m.source, len(source_keys))
+    return r
+
+
+def grouped_factor(
+    residual: GroupedResidualFn,
+    key_j: int,
+    source_keys: list[int],
+    m: GroupedMeasurement,
+    noise: gtsam.noiseModel.Base,
+) -> gtsam.CustomFactor:
+    """Bind a grouped residual ``residual(sources, target, m, want_jacobians)`` (every row landing
+    in camera j, from several sources) to keys (j, then the sources) as one ``CustomFactor``."""
+    if len(set([key_j, *source_keys])) != len(source_keys) + 1:
+        raise ValueError("grouped factor: the target and source keys must be distinct")
+    return gtsam.CustomFactor(
+        noise, [key_j, *source_keys], partial(_grouped_error, residual, key_j, list(source_keys), m)
+    )

@@ -14,13 +14,12 @@ is what the engine stores and replays) and the factor is smooth (no masked rows)
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import partial
 
 import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.factors.common import fill_grouped, pose_parts, source_jacobian, target_jacobian
+from gmac_graph.factors.common import grouped_factor, grouped_points, source_jacobian, target_jacobian
 from gmac_graph.geometry import project, project_jacobian
 
 FloatArray = NDArray[np.float64]
@@ -48,11 +47,7 @@ def plane_residual(
 ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
     """Whitened residuals (N,) and, when asked, (J_source (N, 6) w.r.t. each row's own source,
     J_target (N, 6)); tangents [rot, trans], right perturbation."""
-    R_j, t_j = target
-    R_ji = np.stack([R_j.T @ R_i for R_i, _ in sources])
-    t_ji = np.stack([R_j.T @ (t_i - t_j) for _, t_i in sources])
-    Rn = R_ji[m.source]
-    p_j = np.einsum("nab,nb->na", Rn, m.X) + t_ji[m.source]
+    Rn, p_j = grouped_points(sources, target, m)
     uv = project(m.K_j, p_j)
     plane = m.z0 + np.einsum("nk,nk->n", m.grad, uv - m.uv0)
     r = (p_j[:, 2] - plane) * m.inv_sigma
@@ -66,28 +61,8 @@ def plane_residual(
     return r, source_jacobian(m.X, g_X), target_jacobian(p_j, g_p)
 
 
-def _plane_error(
-    key_j: int,
-    source_keys: list[int],
-    m: PlaneMeasurement,
-    this: gtsam.CustomFactor,
-    values: gtsam.Values,
-    H: list[FloatArray] | None,
-) -> FloatArray:
-    sources = [pose_parts(values, k) for k in source_keys]
-    r, J_s, J_t = plane_residual(sources, pose_parts(values, key_j), m, H is not None)
-    if H is not None:
-        assert J_s is not None and J_t is not None
-        fill_grouped(H, J_t, J_s, m.source, len(source_keys))
-    return r
-
-
 def plane_factor(
     key_j: int, source_keys: list[int], m: PlaneMeasurement, noise: gtsam.noiseModel.Base
 ) -> gtsam.CustomFactor:
     """One ``CustomFactor`` for every point landing in camera j (keys: j, then the sources)."""
-    if len(set([key_j, *source_keys])) != len(source_keys) + 1:
-        raise ValueError("plane_factor: the target and source keys must be distinct")
-    return gtsam.CustomFactor(
-        noise, [key_j, *source_keys], partial(_plane_error, key_j, list(source_keys), m)
-    )
+    return grouped_factor(plane_residual, key_j, source_keys, m, noise)
