@@ -78,7 +78,9 @@ def test_keys_are_stored_hashed_and_listed_without_secrets(world: dict[str, Any]
     with sqlite3.connect(data / "gmac.sqlite3") as db:
         dump = "\n".join(db.iterdump())
     for key in (world["a"], world["b"], world["a_read"]):
-        assert key not in dump and key.split("_")[-1] not in dump
+        secret = key.split("_", 2)[2]  # gmac_<hex id>_<secret> (the secret may hold "_" itself)
+        assert key not in dump
+        assert secret not in dump
     listing = keys(data, "list").stdout
     assert world["a_id"] in listing and "team a" in listing and world["a"] not in listing
 
