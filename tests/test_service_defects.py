@@ -338,10 +338,11 @@ def test_d4_a_second_server_on_the_same_data_directory_refuses_to_start(tmp_path
         t = threading.Thread(target=uploads)
         t.start()
         try:
-            for _ in range(3):  # even with orphans swept at age 0, a refused server sweeps nothing
-                second = Server(data, env={"GMAC_ORPHAN_AGE_S": "0"})
-                with pytest.raises(RuntimeError, match="in use by another gmac server"):
-                    second.start(timeout=30)
+            # even with orphans swept at age 0, a refused server sweeps nothing (the soak and the
+            # repro runs start it many times; once is enough here)
+            second = Server(data, env={"GMAC_ORPHAN_AGE_S": "0"})
+            with pytest.raises(RuntimeError, match="in use by another gmac server"):
+                second.start(timeout=30)
         finally:
             stop.set()
             t.join()
