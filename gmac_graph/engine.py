@@ -119,6 +119,9 @@ class EngineOptions:
     # usual (median) share, where that was at least collapse_min_usual: evidence for a move that
     # the move test cannot see (a camera knocked so far that few of its points still associate)
     collapse_share: float = 0.5
+    # a re-solved pose is agreed with where its pairs' inlier shares are back to this fraction of
+    # their usual (on average), beside its move test there
+    agree_share: float = 0.8
     collapse_min_usual: float = 0.3
     # between batches each camera may drift by this much (1 sigma of a random walk, per batch):
     # the summary's information is down-weighted accordingly at each merge, so it forgets, a
@@ -643,21 +646,46 @@ class Engine:
         frames = [*self._recent, batch] if streak > 0 else [batch]
         rb = concat_batches(frames)
         rough = self._rough(batch, measured, T, flagged)
+
+        def score(js: dict[int, dict[str, Any]]) -> tuple[int, float]:
+            return sum(j["agrees"] for j in js.values()), float(np.mean([j["share"] for j in js.values()]))
+
+        # from the cheapest re-solve to the costliest, until the batch agrees: the last level from
+        # where the cameras were (a near start), a keypoint pre-alignment first (a far start), the
+        # features prior's placement of the flagged cameras (the keypoints matched too little)
         T_res = self._resolve(rb, T, flagged, collapsed, rough)
+        schedule = self._schedule
         new_assoc, judged = self._judge(batch, measured, T, T_res, flagged)
-        if rough and not all(j["agrees"] for j in judged.values()):
-            # the keypoint pre-alignment did not bring it back (too few matches in this batch):
-            # start again from the features prior's placement of the flagged cameras
+        tries = [False] if self._schedule == "fine" else []
+        tries.append(True)
+        for use_features in tries:
+            if all(j["agrees"] for j in judged.values()):
+                break
+            if use_features:
+                start = self._features_start(batch, T, flagged)
+                if start is None:
+                    continue
+                T_alt = self._resolve(rb, T, flagged, collapsed, True, start=start)
+            else:
+                T_alt = self._resolve(rb, T, flagged, collapsed, True)
+            alt_assoc, alt = self._judge(batch, measured, T, T_alt, flagged)
+            if score(alt) > score(judged):
+                T_res, new_assoc, judged, schedule = T_alt, alt_assoc, alt, self._schedule
+        if rough and "features" not in schedule:
+            # depth alone can agree with a pose slid along the scene's planes (measured: an inward
+            # rig's camera knocked 10 deg re-solved 3 deg off, every test passed): where the
+            # features prior, whose evidence is the images', places a camera elsewhere, the
+            # re-solve from there is taken when the batch agrees with it
             start = self._features_start(batch, T, flagged)
-            if start is not None:
-                T_alt = self._resolve(rb, T, flagged, collapsed, rough, start=start)
+            if start is not None and any(
+                rotation_error_deg(start[c], T_res[c]) > 1.0
+                or translation_error_mm(start[c], T_res[c]) > 30.0
+                for c in flagged
+            ):
+                T_alt = self._resolve(rb, T, flagged, collapsed, True, start=start)
                 alt_assoc, alt = self._judge(batch, measured, T, T_alt, flagged)
-
-                def score(js: dict[int, dict[str, Any]]) -> tuple[int, float]:
-                    return sum(j["agrees"] for j in js.values()), -sum(j["test_after"] for j in js.values())
-
-                if score(alt) > score(judged):
-                    T_res, new_assoc, judged = T_alt, alt_assoc, alt
+                if all(j["agrees"] for j in alt.values()):
+                    T_res, new_assoc, judged, schedule = T_alt, alt_assoc, alt, self._schedule
         decided: dict[int, str] = {}
         detail: dict[str, Any] = {}
         for c in flagged:
@@ -674,7 +702,7 @@ class Engine:
                 **{k: v for k, v in j.items() if k not in ("big", "agrees")},
                 "verdict": decided[c],
                 "batches": len(frames),
-                "schedule": self._schedule,
+                "schedule": schedule,
             }
         stats["resolve"] = detail
         T_out = [T_res[c] if decided.get(c) == "moved" else T[c] for c in range(self.n)]
@@ -699,6 +727,7 @@ class Engine:
         new_assoc = self._associate(batch, measured, T_res)
         normal = self._normal_equations(new_assoc.depth, T_res)
         judged_pairs, collapsed_new = self._collapsed(new_assoc.depth, new_assoc.overlap, self._blind)
+        ratios = self._pair_ratios(new_assoc.depth)
         held = [d for d in range(self.n) if d not in flagged]
         out: dict[int, dict[str, Any]] = {}
         for c in flagged:
@@ -713,6 +742,14 @@ class Engine:
             chi2_shift = float(d @ H_c @ np.linalg.solve(np.eye(6) + sigma @ H_c, d)) if np.any(H_c) else 0.0
             agree = self._step_of(normal, c, set())[0]
             still = [p for p in judged_pairs if c in p and p in collapsed_new]
+            # the inlier shares of c's pairs back to their usual (a wrong pose slid along the
+            # planes agrees locally, with fewer inliers)
+            shares = [
+                ratios[p] / usual[0]
+                for p in judged_pairs
+                if c in p and p in ratios and (usual := self._pair_usual(p)) is not None
+            ]
+            share = float(np.mean(shares)) if shares else 1.0
             out[c] = {
                 "rot_deg": rot,
                 "trans_mm": trans * 1000.0,
@@ -720,7 +757,8 @@ class Engine:
                 "test_after": agree,
                 "collapsed_after": [_pair_name(*p) for p in still],
                 "big": rot >= self.opt.moved_min_rot_deg or trans >= self.opt.moved_min_trans_m,
-                "agrees": agree <= self._threshold(c) and not still,
+                "share": share,
+                "agrees": agree <= self._threshold(c) and not still and share >= self.opt.agree_share,
             }
         return new_assoc, out
 
