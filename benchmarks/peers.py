@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from gmac_graph.geometry import invert
-from gmac_graph.metrics import depth_disagreement, pose_errors
+from gmac_graph.metrics import depth_disagreement, image_agreement, pose_errors
 from gmac_graph.pipeline import calibrate_scene
 from gmac_graph.rig import batch_from_scene
 from gmac_graph.scene import Scene, load_scene
@@ -67,7 +67,7 @@ def open3d_pipeline(scene: Scene) -> list[np.ndarray]:
                 for c in (s, d):
                     c.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
                 try:
-                    res = reg.registration_colored_icp(
+                    T = reg.registration_colored_icp(
                         s,
                         d,
                         voxel,
@@ -76,15 +76,18 @@ def open3d_pipeline(scene: Scene) -> list[np.ndarray]:
                         reg.ICPConvergenceCriteria(
                             relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=iters
                         ),
-                    )
-                    T = res.transformation
+                    ).transformation
                 except RuntimeError:
                     break
-            if res.fitness < 0.3:
+            # coverage and information at the 4 cm correspondence distance (the multiway tutorial's)
+            check = reg.evaluate_registration(src, dst, 0.04, T)
+            if check.fitness < 0.3:
                 continue
             info = reg.get_information_matrix_from_point_clouds(src, dst, 0.04, T)
-            # the edge maps node j's frame into node i's: T_i_j = inv(T_j_i)
-            graph.edges.append(reg.PoseGraphEdge(j, i, np.linalg.inv(T), info, uncertain=True))
+            # the edge maps node j's frame into node i's: T_i_j = inv(T_j_i); neighbouring cameras
+            # play the odometry chain (certain), the other pairs are loop closures that the line
+            # process may prune
+            graph.edges.append(reg.PoseGraphEdge(j, i, np.linalg.inv(T), info, uncertain=j != i + 1))
     opt = reg.GlobalOptimizationOption(
         max_correspondence_distance=0.04,
         edge_prune_threshold=0.25,
@@ -104,6 +107,7 @@ def row(name: str, scene: Scene, method: str, T: list[np.ndarray], seconds: floa
     tr = [v for c, v in e.trans_mm.items() if c != scene.reference]
     b = batch_from_scene(scene)
     dd = depth_disagreement(b.K, b.depths, T) * 1000
+    ncc = image_agreement(b.K, b.depths, b.images, T)
     return (
         f"{name:28s} {method:8s} {np.mean(rot):8.3f} {np.max(rot):8.3f} {np.mean(tr):8.2f} {np.max(tr):8.2f}"
         f" {dd:8.2f} {seconds:8.1f}"
@@ -129,7 +133,7 @@ def main() -> None:
     if args.tum:
         for seg in ("seg_a", "seg_b", "seg_c"):
             scenes.append((f"TUM {seg}", load_scene(TUM / seg)))
-    cols = ("rot deg", "worst", "trans mm", "worst", "depth mm", "s")
+    cols = ("rot deg", "worst", "trans mm", "worst", "depth mm", "NCC", "s")
     print(f"{'scene':28s} {'method':8s} " + " ".join(f"{c:>8s}" for c in cols))
     for name, sc in scenes:
         t = time.perf_counter()
