@@ -110,7 +110,7 @@ def row(name: str, scene: Scene, method: str, T: list[np.ndarray], seconds: floa
     ncc = image_agreement(b.K, b.depths, b.images, T)
     return (
         f"{name:28s} {method:8s} {np.mean(rot):8.3f} {np.max(rot):8.3f} {np.mean(tr):8.2f} {np.max(tr):8.2f}"
-        f" {dd:8.2f} {seconds:8.1f}"
+        f" {dd:8.2f} {ncc:8.3f} {seconds:8.1f}"
     )
 
 
