@@ -65,6 +65,7 @@ from service.store import (
     hash_key,
     is_disk_full,
 )
+from service.stores import open_store, sqlite_dir
 from service.workers import WorkerPool
 
 access_log = logging.getLogger("gmac.access")
@@ -477,10 +478,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        lock = DataDirLock(cfg.data_dir)
-        lock.acquire()
+        # SQLite: one server per data directory (its lock); PostgreSQL: any number of API processes
+        lock = DataDirLock(sqlite_dir(cfg.store_url) or cfg.data_dir)
+        if cfg.embedded:
+            lock.acquire()
         try:
-            store = Store(cfg.data_dir)
+            store = open_store(cfg.store_url, cfg.blobs_url, data_dir=cfg.data_dir)
             store.purge_dangling()
             removed = store.remove_orphans(cfg.orphan_age_s)
             if removed:
@@ -490,14 +493,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 if cfg.payload_retention_s >= 0:
                     store.expire_payloads(cfg.payload_retention_s)
 
-            pool = WorkerPool(
-                store,
-                cfg.data_dir,
-                cfg.worker_poll_s,
-                idle_s=cfg.worker_idle_s,
-                max_attempts=cfg.max_attempts,
-                housekeeping=housekeeping,
-            )
+            pool: WorkerPool
+            if cfg.workers == "ray":
+                from service.raypool import RayPool
+
+                pool = RayPool(store, cfg, housekeeping=housekeeping)
+            else:
+                pool = WorkerPool(
+                    store,
+                    cfg.data_dir,
+                    cfg.worker_poll_s,
+                    idle_s=cfg.worker_idle_s,
+                    max_attempts=cfg.max_attempts,
+                    housekeeping=housekeeping,
+                    store_url=cfg.store_url,
+                    blobs=cfg.blobs_url,
+                )
             runtime.store, runtime.pool, runtime.lock = store, pool, lock
             app.state.store = store
             app.state.pool = pool
@@ -567,6 +578,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app.add_exception_handler(OSError, _storage)
     app.add_exception_handler(sqlite3.OperationalError, _storage)
+    try:  # the PostgreSQL store's connection refused (cluster mode; psycopg is optional)
+        import psycopg
+
+        app.add_exception_handler(psycopg.OperationalError, _storage)
+    except ImportError:
+        pass
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -617,7 +634,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             checks["store"] = "writable"
         except Exception as exc:
             checks["store"] = f"not writable: {type(exc).__name__}: {exc}"
-        checks["data_dir_lock"] = "held" if runtime.lock.held else "not held"
+        if cfg.embedded:
+            checks["data_dir_lock"] = "held" if runtime.lock.held else "not held"
         why = runtime.pool.startable()
         checks["workers"] = "startable" if why is None else f"the last start failed: {why}"
         bad = [f"{k}: {v}" for k, v in checks.items() if v not in ("writable", "held", "startable")]

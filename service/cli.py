@@ -30,6 +30,23 @@ def _add_serve(sub: Any) -> None:
         default=None,
         help="the admin key itself (visible in `ps`: prefer --api-key-file or $GMAC_API_KEY)",
     )
+    s.add_argument(
+        "--store",
+        default=None,
+        help="sqlite:///DIR (default: --data-dir) or postgresql://user@host/db ($GMAC_STORE)",
+    )
+    s.add_argument(
+        "--blobs", default=None, help="payloads and records: a shared directory or fsspec URL ($GMAC_BLOBS)"
+    )
+    s.add_argument(
+        "--workers",
+        default=None,
+        choices=("local", "ray"),
+        help="local: a process per rig on this machine (default); ray: a Ray actor per rig ($GMAC_WORKERS)",
+    )
+    s.add_argument(
+        "--ray-address", default=None, help="the Ray cluster (default: a local one; $GMAC_RAY_ADDRESS)"
+    )
     s.add_argument("--no-access-log", action="store_true", help="no JSON access log line per request")
     s.add_argument(
         "--log-level", default="warning", choices=("critical", "error", "warning", "info", "debug")
@@ -37,6 +54,7 @@ def _add_serve(sub: Any) -> None:
     s.set_defaults(func=cmd_serve)
     k = sub.add_parser("keys", help="manage the service's API keys (stored hashed in the data directory)")
     k.add_argument("--data-dir", default=None, help="the service's data directory (default: $GMAC_DATA_DIR)")
+    k.add_argument("--store", default=None, help="the store URL (default: $GMAC_STORE or --data-dir)")
     ks = k.add_subparsers(dest="keys_command", required=True)
     kc = ks.add_parser("create", help="a new key, printed once")
     kc.add_argument("--role", choices=("admin", "write", "read"), default="write")
@@ -94,12 +112,13 @@ def _settings(**overrides: Any) -> Any:
 
 
 def cmd_keys(args: argparse.Namespace) -> int:
-    from service.store import Store
+    from service.stores import open_store, sqlite_dir
 
-    settings = _settings(data_dir=Path(args.data_dir) if args.data_dir else None)
-    if not (settings.data_dir / "gmac.sqlite3").is_file():
-        raise library_cli.UsageError(f"--data-dir: {settings.data_dir}: no gmac database there")
-    store = Store(settings.data_dir)
+    settings = _settings(data_dir=Path(args.data_dir) if args.data_dir else None, store=args.store)
+    folder = sqlite_dir(settings.store_url)
+    if folder is not None and not (folder / "gmac.sqlite3").is_file():
+        raise library_cli.UsageError(f"--data-dir: {folder}: no gmac database there")
+    store = open_store(settings.store_url, settings.blobs, data_dir=settings.data_dir)
     try:
         if args.keys_command == "create":
             tenant, role = args.tenant, args.role
@@ -150,19 +169,30 @@ def cmd_serve(args: argparse.Namespace) -> int:
         data_dir=Path(args.data_dir) if args.data_dir else None,
         api_key=args.api_key,
         api_key_file=Path(args.api_key_file) if args.api_key_file else None,
+        store=args.store,
+        blobs=args.blobs,
+        workers=args.workers,
+        ray_address=args.ray_address,
     )
+    from service.stores import sqlite_dir
+
+    folder = sqlite_dir(settings.store_url) or settings.data_dir
     try:
-        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        folder.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise library_cli.UsageError(
-            f"--data-dir: {settings.data_dir}: cannot create ({exc.strerror})"
-        ) from exc
-    probe = DataDirLock(settings.data_dir)  # a clear message now rather than a failed startup
-    try:
-        probe.acquire()
-    except DataDirLockedError as exc:
-        raise library_cli.UsageError(f"--data-dir: {exc}") from exc
-    probe.release()
+        raise library_cli.UsageError(f"--data-dir: {folder}: cannot create ({exc.strerror})") from exc
+    if settings.embedded:
+        probe = DataDirLock(folder)  # a clear message now rather than a failed startup
+        try:
+            probe.acquire()
+        except DataDirLockedError as exc:
+            raise library_cli.UsageError(f"--data-dir: {exc}") from exc
+        probe.release()
+    if settings.workers == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError as exc:
+            raise library_cli.UsageError("--workers ray: needs Ray (pip install 'gmac[cluster]')") from exc
     handler = logging.StreamHandler()
     handler.setFormatter(logging.Formatter("%(message)s"))
     access = logging.getLogger("gmac.access")

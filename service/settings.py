@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -12,8 +13,9 @@ class Settings(BaseSettings):
     """``GMAC_DATA_DIR``, ``GMAC_API_KEY`` / ``GMAC_API_KEY_FILE``, ``GMAC_MAX_REQUEST_BYTES``,
     ``GMAC_MAX_CAMERAS``, ``GMAC_MAX_PIXELS``, ``GMAC_QUEUE_LENGTH``, ``GMAC_WORKER_POLL_S``,
     ``GMAC_WORKER_IDLE_S``, ``GMAC_MAX_ATTEMPTS``, ``GMAC_ORPHAN_AGE_S``,
-    ``GMAC_PAYLOAD_RETENTION_S``, ``GMAC_REQUEST_TIMEOUT_S``; command-line flags of ``gmac serve``
-    override them."""
+    ``GMAC_PAYLOAD_RETENTION_S``, ``GMAC_REQUEST_TIMEOUT_S``, and for cluster mode ``GMAC_STORE``,
+    ``GMAC_BLOBS``, ``GMAC_WORKERS``, ``GMAC_RAY_ADDRESS``, ``GMAC_RAY_NAMESPACE``, ``GMAC_RAY_CPUS``;
+    command-line flags of ``gmac serve`` override them."""
 
     model_config = SettingsConfigDict(env_prefix="GMAC_", extra="ignore")
 
@@ -42,6 +44,45 @@ class Settings(BaseSettings):
     request_timeout_s: float = Field(
         default=30.0, gt=0, description="an upload that sends nothing for this long is answered 408"
     )
+    store: str | None = Field(
+        default=None,
+        description="sqlite:///DIR or postgresql://... (default: SQLite in data_dir, one server on it)",
+    )
+    blobs: str | None = Field(
+        default=None,
+        description="payloads and records: a (shared) directory or an fsspec URL (default: data_dir)",
+    )
+    workers: Literal["local", "ray"] = Field(
+        default="local", description="local: a process per rig here; ray: a named Ray actor per rig"
+    )
+    ray_address: str | None = Field(default=None, description="the Ray cluster (default: a local one)")
+    ray_namespace: str = Field(default="gmac", description="Ray namespace of the rigs' actors")
+    ray_cpus: float = Field(default=1.0, gt=0, description="CPUs a rig's actor reserves in Ray")
+
+    @property
+    def store_url(self) -> str:
+        return self.store or f"sqlite://{self.data_dir}"
+
+    @property
+    def blobs_url(self) -> str:
+        """Where payloads and records go: ``blobs``, else the SQLite data directory, else data_dir."""
+        if self.blobs:
+            return self.blobs
+        if self.store_url.startswith("sqlite://"):
+            return self.store_url.removeprefix("sqlite://")
+        return str(self.data_dir)
+
+    @property
+    def embedded(self) -> bool:
+        """SQLite: one server owns the data directory (and holds its lock)."""
+        return self.store_url.startswith("sqlite://") or "://" not in self.store_url
+
+    @field_validator("store")
+    @classmethod
+    def _store_url(cls, value: str | None) -> str | None:
+        if value is not None and not value.startswith(("sqlite://", "postgresql://", "postgres://")):
+            raise ValueError(f"GMAC_STORE: {value}: expected sqlite:///DIR or postgresql://...")
+        return value
 
     @field_validator("api_key")
     @classmethod

@@ -29,7 +29,6 @@ import hashlib
 import json
 import os
 import secrets
-import shutil
 import sqlite3
 import threading
 import time
@@ -39,6 +38,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
+
+from service.blobs import BlobStore, LocalBlobs
 
 SCHEMA_V1 = """
 CREATE TABLE IF NOT EXISTS rigs (
@@ -267,12 +268,17 @@ class DataDirLock:
 
 
 class Store:
-    """One SQLite database (WAL) plus the payload folders. Thread-safe (one connection, a lock);
-    every process opens its own ``Store``."""
+    """One SQLite database (WAL) plus the payloads and records in a blob store (by default the
+    data directory itself, :class:`service.blobs.LocalBlobs`). Thread-safe (one connection, a
+    lock); every process opens its own ``Store``. :class:`service.pgstore.PgStore` is the same
+    interface over PostgreSQL; :func:`service.stores.open_store` picks one by URL."""
 
-    def __init__(self, data_dir: Path) -> None:
+    url_scheme = "sqlite"
+
+    def __init__(self, data_dir: Path, blobs: BlobStore | None = None) -> None:
         self.data_dir = Path(data_dir)
         self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.blobs: BlobStore = blobs if blobs is not None else LocalBlobs(self.data_dir)
         self.db_path = self.data_dir / "gmac.sqlite3"
         self._lock = threading.RLock()
         self._db = sqlite3.connect(self.db_path, timeout=30.0, check_same_thread=False, isolation_level=None)
@@ -329,9 +335,33 @@ class Store:
         """Raise unless a write transaction and a file write both go through (for /readyz)."""
         with self.transaction() as db:
             db.execute("PRAGMA user_version")
-        probe = self.data_dir / ".ready-probe"
-        write_durably(probe, b"ok")
-        probe.unlink()
+        probe = ".ready-probe"
+        self.blobs.put(probe, b"ok")
+        self.blobs.delete(probe)
+
+    @contextmanager
+    def lease(self, rig_id: str, give_up: Any = None) -> Iterator[bool]:
+        """Hold the rig's one-worker lease for the block (yields False if ``give_up()`` said stop
+        first, or the rig is gone): an exclusive ``flock`` on the rig's ``worker.lock``, released by
+        the kernel when the holder dies. :class:`service.pgstore.PgStore` uses an advisory lock."""
+        folder = self.blobs.local_dir(f"rigs/{rig_id}")
+        if folder is None:
+            folder = self.data_dir / "rigs" / rig_id
+            folder.mkdir(parents=True, exist_ok=True)
+        if not folder.is_dir():
+            yield False
+            return
+        with open(folder / "worker.lock", "a+") as lock:
+            while True:
+                try:
+                    fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if give_up is not None and give_up():
+                        yield False
+                        return
+                    time.sleep(0.05)
+            yield True
 
     # ----- paths ------------------------------------------------------------------------------------
 
@@ -341,11 +371,27 @@ class Store:
     def payload_path(self, rig_id: str, batch_id: str) -> Path:
         return self.rig_dir(rig_id) / "batches" / f"{batch_id}.payload"
 
+    @staticmethod
+    def payload_key(rig_id: str, batch_id: str) -> str:
+        return f"rigs/{rig_id}/batches/{batch_id}.payload"
+
+    @staticmethod
+    def record_key(rig_id: str, version: int) -> str:
+        return f"rigs/{rig_id}/records/record-{version:06d}.npz"
+
     def read_payload(self, rig_id: str, batch_id: str) -> dict[str, bytes]:
-        return unbundle(self.payload_path(rig_id, batch_id).read_bytes())
+        return unbundle(self.blobs.get(self.payload_key(rig_id, batch_id)))
 
     def record_path(self, rig_id: str, version: int) -> Path:
         return self.rig_dir(rig_id) / "records" / f"record-{version:06d}.npz"
+
+    def write_record(self, rig_id: str, version: int, data: bytes) -> None:
+        """A measurement record, durable when this returns (framed with its format byte)."""
+        self.blobs.put(self.record_key(rig_id, version), frame_record(data))
+
+    def read_record(self, rig_id: str, version: int) -> bytes:
+        key = self.record_key(rig_id, version)
+        return unframe_record(self.blobs.get(key), key)
 
     # ----- keys and audit ---------------------------------------------------------------------------
 
@@ -415,8 +461,9 @@ class Store:
 
     def create_rig(self, config: dict[str, Any], name: str | None, tenant: str = "default") -> str:
         rig_id = uuid.uuid4().hex
-        (self.rig_dir(rig_id) / "batches").mkdir(parents=True)
-        (self.rig_dir(rig_id) / "records").mkdir()
+        if isinstance(self.blobs, LocalBlobs):
+            self.blobs.makedirs(f"rigs/{rig_id}/batches")
+            self.blobs.makedirs(f"rigs/{rig_id}/records")
         with self.transaction() as db:
             db.execute(
                 "INSERT INTO rigs (id, name, config, created, tenant) VALUES (?, ?, ?, ?, ?)",
@@ -480,7 +527,7 @@ class Store:
             db.execute("DELETE FROM events WHERE rig_id = ?", (rig_id,))
             if n and audit is not None:
                 self.audit(action="rig.delete", rig_id=rig_id, db=db, **audit)
-        shutil.rmtree(self.rig_dir(rig_id), ignore_errors=True)
+        self.blobs.delete_prefix(f"rigs/{rig_id}")
         return bool(n)
 
     def purge_dangling(self) -> int:
@@ -534,11 +581,10 @@ class Store:
         if self.queued_count(rig_id) >= queue_length:  # before writing anything
             raise QueueFullError()
         batch_id = uuid.uuid4().hex
-        path = self.payload_path(rig_id, batch_id)
+        key = self.payload_key(rig_id, batch_id)
         try:
             try:
-                write_durably(path, bundle(files))
-                _fsync_dir(path.parent)
+                self.blobs.put(key, bundle(files))
             except FileNotFoundError as exc:  # the rig's folder went with a DELETE
                 if self.rig_config(rig_id) is None:
                     raise RigGoneError() from exc
@@ -551,7 +597,7 @@ class Store:
                         "SELECT * FROM batches WHERE rig_id = ? AND idem = ?", (rig_id, idempotency_key)
                     ).fetchone()
                     if row is not None:
-                        path.unlink(missing_ok=True)
+                        self.blobs.delete(key)
                         if row["digest"] is not None and row["digest"] != digest:
                             raise IdempotencyConflictError(row["id"])
                         return self._ack(_batch_row(row)), False
@@ -571,7 +617,7 @@ class Store:
                 if audit is not None:
                     self.audit(action="batch.submit", rig_id=rig_id, batch_id=batch_id, db=db, **audit)
         except BaseException:
-            path.unlink(missing_ok=True)
+            self.blobs.delete(key)
             raise
         return {"batch_id": batch_id, "rig_id": rig_id, "index": int(idx), "status": "queued"}, True
 
@@ -710,7 +756,7 @@ class Store:
             (cutoff,),
         )
         for r in rows:
-            self.payload_path(r["rig_id"], r["id"]).unlink(missing_ok=True)
+            self.blobs.delete(self.payload_key(r["rig_id"], r["id"]))
         if rows:
             with self.transaction() as db:
                 db.executemany(
@@ -782,18 +828,16 @@ class Store:
         known = {r["id"] for r in self.query("SELECT id FROM batches")}
         cutoff = time.time() - min_age_s
         n = 0
-        for rig in (self.data_dir / "rigs").glob("*"):
-            for path in (rig / "batches").glob("*.payload"):
-                if path.stem in known:
-                    continue
-                try:
-                    if path.stat().st_mtime > cutoff:
-                        continue
-                except FileNotFoundError:
-                    continue
-                if not self.query("SELECT 1 FROM batches WHERE id = ?", (path.stem,)):
-                    path.unlink(missing_ok=True)
-                    n += 1
+        for key, mtime in list(self.blobs.list("rigs")):
+            parts = key.split("/")
+            if len(parts) != 4 or parts[2] != "batches" or not parts[3].endswith(".payload"):
+                continue
+            batch_id = parts[3].removesuffix(".payload")
+            if batch_id in known or mtime > cutoff:
+                continue
+            if not self.query("SELECT 1 FROM batches WHERE id = ?", (batch_id,)):
+                self.blobs.delete(key)
+                n += 1
         return n
 
 

@@ -18,11 +18,9 @@ half-updated). The worker exits when its parent dies, its rig is deleted, or it 
 
 from __future__ import annotations
 
-import fcntl
 import logging
 import os
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,7 +31,7 @@ from gmac_graph.priors.features import FeaturesPrior
 from gmac_graph.priors.scene_prior import ScenePrior
 from gmac_graph.scene import CALIBRATION_FORMAT, json_safe
 from service.payload import cameras_of, load_batch
-from service.store import BatchRow, Store, _fsync_dir, frame_record, unframe_record, write_durably
+from service.store import BatchRow, Store
 
 log = logging.getLogger("gmac.worker")
 
@@ -70,13 +68,13 @@ class RigWorker:
         applied = self.store.applied_batches(self.rig_id)
         for row in applied:
             assert row.record_version is not None
-            path = self.store.record_path(self.rig_id, row.record_version)
+            key = self.store.record_key(self.rig_id, row.record_version)
             try:
                 records.append(
-                    BatchRecord.from_bytes(unframe_record(path.read_bytes(), str(path)), str(path))
+                    BatchRecord.from_bytes(self.store.read_record(self.rig_id, row.record_version), key)
                 )
             except Exception as exc:  # name the file: the operator has to find it
-                raise RecordError(f"{path.name}: {type(exc).__name__}: {exc}") from exc
+                raise RecordError(f"{key.rsplit('/', 1)[-1]}: {type(exc).__name__}: {exc}") from exc
         engine = Engine.replay(
             self.ids, self.K, self.reference, [np.eye(4)] * len(self.ids), records, EngineOptions()
         )
@@ -113,9 +111,7 @@ class RigWorker:
             batch = load_batch(self.store.read_payload(self.rig_id, row.id), self.config, row.meta)
             prior = self.prior_for(row, batch)
             rec = self.engine.add_batch(batch, t=row.t, prior=prior)
-            path = self.store.record_path(self.rig_id, rec.index)
-            write_durably(path, frame_record(rec.to_bytes()))
-            _fsync_dir(path.parent)
+            self.store.write_record(self.rig_id, rec.index, rec.to_bytes())
         except OSError as exc:  # the disk, not the batch: retry after a backoff, up to the cap
             error = f"attempt {attempt} of {self.max_attempts}: {type(exc).__name__}: {exc}"
             log.warning("rig %s: batch %d: %s", self.rig_id, row.index, error)
@@ -196,24 +192,26 @@ def _parent_alive(parent_pid: int) -> bool:
 
 
 def worker_main(
-    data_dir: str, rig_id: str, parent_pid: int, poll_s: float, idle_s: float = 60.0, max_attempts: int = 3
+    data_dir: str,
+    rig_id: str,
+    parent_pid: int,
+    poll_s: float,
+    idle_s: float = 60.0,
+    max_attempts: int = 3,
+    blobs: str | None = None,
 ) -> None:
-    """Entry point of a rig's worker process (spawned by :class:`service.workers.WorkerPool`).
+    """Entry point of a rig's worker process (spawned by :class:`service.workers.WorkerPool`;
+    ``data_dir`` is the data directory or a store URL, ``blobs`` the blob store's URL).
     Exits 0 when done (idle, rig deleted, parent gone) and 1 when the engine cannot be rebuilt."""
+    from service.stores import open_store
+
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    store = Store(Path(data_dir))
-    lock_path = store.rig_dir(rig_id) / "worker.lock"
-    if not lock_path.parent.is_dir():
+    store = open_store(data_dir, blobs)
+    if store.rig_config(rig_id) is None:
         return
-    with open(lock_path, "a+") as lock:
-        while True:
-            try:
-                fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if not _parent_alive(parent_pid):
-                    return
-                time.sleep(0.05)
+    with store.lease(rig_id, give_up=lambda: not _parent_alive(parent_pid)) as held:
+        if not held:
+            return
         first = store.next_queued(rig_id)
         if first is not None and _give_up(store, first, max_attempts):
             first = None

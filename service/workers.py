@@ -45,9 +45,13 @@ class WorkerPool:
         idle_s: float = 60.0,
         max_attempts: int = 3,
         housekeeping: Callable[[], None] | None = None,
+        store_url: str | None = None,
+        blobs: str | None = None,
     ) -> None:
         self.store = store
         self.data_dir = data_dir
+        self.store_url = store_url or str(data_dir)  # what a worker opens (a directory or a URL)
+        self.blobs = blobs
         self.poll_s = poll_s
         self.idle_s = idle_s
         self.max_attempts = max_attempts
@@ -81,7 +85,15 @@ class WorkerPool:
                 return
             proc = self._ctx.Process(
                 target=worker_main,
-                args=(str(self.data_dir), rig_id, os.getpid(), self.poll_s, self.idle_s, self.max_attempts),
+                args=(
+                    self.store_url,
+                    rig_id,
+                    os.getpid(),
+                    self.poll_s,
+                    self.idle_s,
+                    self.max_attempts,
+                    self.blobs,
+                ),
                 name=f"gmac-worker-{rig_id[:8]}",
                 daemon=False,
             )
