@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	touch $@
 
 $(TEST_STAMP): pyproject.toml $(STAMP)
-	$(BIN)/pip install --quiet -e ".[service,test,rerun]"
+	$(BIN)/pip install --quiet -e ".[service,test,rerun,cluster]"
 	test -x /usr/bin/chromium || (apt-get update -qq && apt-get install -y -qq chromium chromium-driver) \
 		|| echo "make: Debian chromium not installed: the browser tests will skip"
 	touch $@
