@@ -30,7 +30,9 @@ from gmac_graph.synthetic import SyntheticOptions, make_rig
 TUM = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tum_fr3_cabinet"
 
 
-def open3d_pipeline(scene: Scene) -> list[np.ndarray]:
+def open3d_pipeline(scene: Scene, certain: str = "none") -> list[np.ndarray]:
+    """``certain``: which kept pairs are certain edges (never pruned): ``chain`` (neighbouring
+    cameras, as odometry), ``all`` or ``none``."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -87,7 +89,8 @@ def open3d_pipeline(scene: Scene) -> list[np.ndarray]:
             # the edge maps node j's frame into node i's: T_i_j = inv(T_j_i); neighbouring cameras
             # play the odometry chain (certain), the other pairs are loop closures that the line
             # process may prune
-            graph.edges.append(reg.PoseGraphEdge(j, i, np.linalg.inv(T), info, uncertain=j != i + 1))
+            sure = certain == "all" or (certain == "chain" and j == i + 1)
+            graph.edges.append(reg.PoseGraphEdge(j, i, np.linalg.inv(T), info, uncertain=not sure))
     opt = reg.GlobalOptimizationOption(
         max_correspondence_distance=0.04,
         edge_prune_threshold=0.25,
