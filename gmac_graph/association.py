@@ -239,14 +239,21 @@ class Rows:
         )
 
 
-def rows_of(assoc: Association, kind: str, exclude: set[int] | frozenset[int] = frozenset()) -> Rows:
-    """The association's rows of one kind, leaving out pairs with a camera in ``exclude``."""
+def rows_of(
+    assoc: Association, kind: str, exclude: set[int] | frozenset[int] = frozenset(), normalize: bool = False
+) -> Rows:
+    """The association's rows of one kind, leaving out pairs with a camera in ``exclude``.
+    ``normalize``: each pair's depth rows whitened by the pair's measured spread as well (a
+    variance component per pair), so that depth whose error exceeds the sensor model (a fixed
+    pattern, correlated noise) does not outweigh the photometric rows, which are whitened by their
+    own measured spread."""
     parts: list[tuple[int, int, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]] = []
     if kind == "depth":
         for (i, j), chk in sorted(assoc.depth.items()):
             p = chk.points
             if p is not None and i not in exclude and j not in exclude:
-                parts.append((i, j, p.X, p.uv0, p.z0, p.grad, p.inv_sigma))
+                w = p.inv_sigma / chk.scale if normalize else p.inv_sigma
+                parts.append((i, j, p.X, p.uv0, p.z0, p.grad, w))
     else:
         for (i, j), q in sorted(assoc.photo.items()):
             if i not in exclude and j not in exclude:

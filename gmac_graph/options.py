@@ -104,6 +104,7 @@ class SolveOptions:
     use_keypoints: bool = True
     use_photo: bool = True
     photo_weight: float = 2.0  # photometric rows count this much of a depth row
+    variance_components: bool = False  # depth rows whitened by each pair's measured spread too
     cycle_points_per_triplet: int = 200
     max_triplets_per_camera: int = 2
     max_keypoints: int = 600

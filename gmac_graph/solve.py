@@ -227,9 +227,11 @@ class _Problem:
         }
         links: set[tuple[int, int]] = set()
         if self.opt.use_reprojection and stage.use_depth:
-            rows = rows_of(assoc, "depth")
+            rows = rows_of(assoc, "depth", normalize=self.opt.variance_components)
             scales = [c.scale for c in assoc.depth.values() if c.points is not None]
-            k = noise.huber_k * (float(np.median(scales)) if scales else 1.0)
+            k = noise.huber_k * (
+                1.0 if self.opt.variance_components or not scales else float(np.median(scales))
+            )
             g.push_back(row_factors(rows, pose_key, self.batch.K, stage.kernel, k))
             info["depth"] = len(np.unique(rows.target))
             info["points"] = len(rows)
