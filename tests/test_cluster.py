@@ -151,7 +151,9 @@ def ray_cluster() -> Iterator[Any]:
     from ray.cluster_utils import Cluster
 
     # the head schedules nothing: every rig's actor lives on a worker node that can be removed
-    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0})
+    # a dead node is declared after 3 missed 1 s health checks (Ray's default: 5 x 3 s)
+    health = {"health_check_period_ms": 1000, "health_check_failure_threshold": 3}
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0, "_system_config": health})
     for _ in range(N_NODES):
         cluster.add_node(num_cpus=1)
     cluster.wait_for_nodes()
@@ -272,7 +274,7 @@ def test_a_node_removed_mid_stream_and_an_api_replica_killed_lose_and_repeat_not
         for rig in rigs:
             assert [x.index for x in acked[rig]] == list(range(len(batches)))  # order across replicas
             check_exactly_once(store, rig, acked[rig])
-        assert recovery_s is not None and recovery_s < 60, recovery_s
+        assert recovery_s is not None and recovery_s < 15, recovery_s  # the target
         print(f"\nrig whose node went: its next batch applied {recovery_s:.1f} s after the removal")
     finally:
         for srv in (a, b):
