@@ -68,8 +68,8 @@ import numpy as np
 
 from gmac_graph.engine import BatchRecord, Engine, EngineOptions, camera_key
 from gmac_graph.geometry import FloatArray, pose_from_matrix, rotation_error_deg, translation_error_mm
+from gmac_graph.rig import RigBatch, rig_batch
 from gmac_graph.scene import Frame, Scene
-from gmac_graph.solve import RigBatch, rig_batch
 from gmac_graph.synthetic import Knock, RigKind, SyntheticOptions, SyntheticStream
 
 KNOCK_KINDS: tuple[RigKind, ...] = ("inward", "bar", "outward")

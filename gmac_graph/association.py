@@ -132,15 +132,14 @@ def associate(
     gate_m: float | None = None,
     photo: str = "fine",
     only: int | None = None,
-    pairs: list[Pair] | None = None,
 ) -> Association:
-    """Associate at estimate ``T`` (``T_ref_cam`` per camera): the covisible pairs (or ``pairs``;
-    only those with camera ``only`` when given), the depth gate ``gate_m`` (default the options'),
+    """Associate at estimate ``T`` (``T_ref_cam`` per camera): the covisible pairs (only those
+    with camera ``only`` when given), the depth gate ``gate_m`` (default the options'),
     photometric rows from the ``"fine"`` or ``"coarse"`` band, or none (``"off"``)."""
     n = len(batch.camera_ids)
     gate = opts.gate_m if gate_m is None else gate_m
     cov = covisibility(batch, m, T, opts)
-    todo = pairs if pairs is not None else select_pairs(cov, n, opts)
+    todo = select_pairs(cov, n, opts)
     if only is not None:
         todo = [p for p in todo if only in p]
     depth: dict[Pair, PairCheck] = {}
@@ -224,18 +223,6 @@ class Rows:
             z,
             np.zeros((0, 2)),
             z,
-        )
-
-    def select(self, keep: NDArray[np.bool_]) -> Rows:
-        return Rows(
-            self.kind,
-            self.source[keep],
-            self.target[keep],
-            self.X[keep],
-            self.uv0[keep],
-            self.level[keep],
-            self.grad[keep],
-            self.inv_sigma[keep],
         )
 
 

@@ -20,8 +20,8 @@ from gmac_graph.metrics import depth_disagreement, pose_errors
 from gmac_graph.options import NoiseOptions, SolveOptions
 from gmac_graph.pipeline import PRIOR_SOURCES, calibrate_scene, calibrate_stream
 from gmac_graph.priors import PriorError
+from gmac_graph.rig import batch_from_scene
 from gmac_graph.scene import SceneError, json_safe, load_scene, read_calibration, write_scene
-from gmac_graph.solve import batch_from_scene
 
 
 class UsageError(Exception):

@@ -67,6 +67,7 @@ from gmac_graph.options import KEYPOINT_ALIGN, AssociationOptions, SolveOptions
 from gmac_graph.planes import NormalEquations, PairCheck, StepTerm, pair_normal_equations, solve_step
 from gmac_graph.rig import PriorEstimate, RigBatch, concat_batches, sigmas_from_cov
 from gmac_graph.solve import solve_batch
+from gmac_graph.uncertainty import systematic_floor
 
 FloatArray = NDArray[np.float64]
 
@@ -269,12 +270,6 @@ class Estimate:
         return sigmas_from_cov(self.cov[c])
 
 
-def _floor(median_depth_m: float, relative: float) -> FloatArray:
-    """A [rot, trans] covariance floor: ``relative`` rad in rotation, ``relative * depth`` in translation."""
-    t = relative * median_depth_m
-    return np.diag([relative**2] * 3 + [t * t] * 3)
-
-
 def _pair_name(i: int, j: int) -> str:
     return f"{i}-{j}"
 
@@ -445,13 +440,12 @@ class Engine:
 
     @property
     def _assoc_opt(self) -> AssociationOptions:
-        a = replace(
-            self.opt.solve.association,
+        return replace(
+            self.opt.solve.effective_association,
             source_points=self.opt.stream_source_points,
             points_per_pair=self.opt.stream_points_per_pair,
             max_pairs_per_camera=self.opt.stream_pairs_per_camera,
         )
-        return a if self.opt.solve.use_photo or not a.photo else replace(a, photo=False)
 
     def _associate(
         self, batch: RigBatch, measured: Measured, T: list[FloatArray], only: int | None = None
@@ -1117,7 +1111,7 @@ class Engine:
         covs = [
             cv
             if c == self.reference or c not in self._depth
-            else cv + _floor(self._depth[c], px / self.K[c][0, 0])
+            else cv + systematic_floor(self._depth[c], px / self.K[c][0, 0])
             for c, cv in enumerate(covs)
         ]
         self.estimate = Estimate(

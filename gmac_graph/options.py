@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -122,5 +122,7 @@ class SolveOptions:
     seed: int = 0
 
     @property
-    def points_per_frame(self) -> int:
-        return self.association.points_per_pair
+    def effective_association(self) -> AssociationOptions:
+        """``association`` with its photometric rows off when ``use_photo`` is."""
+        a = self.association
+        return a if self.use_photo or not a.photo else replace(a, photo=False)

@@ -11,8 +11,9 @@ import numpy as np
 from gmac_graph.engine import Engine, EngineOptions
 from gmac_graph.options import NoiseOptions, SolveOptions
 from gmac_graph.priors import PRIOR_KINDS, PriorEstimate, make_prior, to_metric
+from gmac_graph.rig import RigBatch, batch_from_scene, sigmas_from_cov
 from gmac_graph.scene import Calibration, CameraEstimate, Scene
-from gmac_graph.solve import RigBatch, SolveResult, batch_from_scene, sigmas_from_cov, solve_batch
+from gmac_graph.solve import SolveResult, solve_batch
 
 PRIOR_SOURCES = PRIOR_KINDS
 

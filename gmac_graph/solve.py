@@ -47,13 +47,7 @@ from gmac_graph.geometry import (
 )
 from gmac_graph.options import KEYPOINT_ALIGN, SolveOptions, Stage
 from gmac_graph.planes import clean_surface, fit_planes
-from gmac_graph.rig import (  # noqa: F401  (RigBatch and friends are re-exported for callers)
-    RigBatch,
-    batch_from_scene,
-    pose_key,
-    rig_batch,
-    sigmas_from_cov,
-)
+from gmac_graph.rig import RigBatch, pose_key
 from gmac_graph.uncertainty import design_effect, systematic_floor, variance_factor
 
 FloatArray = NDArray[np.float64]
@@ -86,12 +80,9 @@ class _Problem:
         self.n = len(batch.camera_ids)
         self.T_prior = T_prior
         self.prior_scale = prior_scale or [1.0] * self.n
-        assoc_opt = options.association
-        if not options.use_photo and assoc_opt.photo:
-            assoc_opt = replace(assoc_opt, photo=False)
-        self.assoc_opt = assoc_opt
+        self.assoc_opt = options.effective_association
         self.measured: Measured = prepare(
-            batch, assoc_opt, options.noise, np.random.default_rng(options.seed)
+            batch, self.assoc_opt, options.noise, np.random.default_rng(options.seed)
         )
         self.keypoints: dict[tuple[int, int], KeypointPair] = {}
         if options.use_keypoints:

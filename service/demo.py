@@ -28,8 +28,8 @@ import numpy as np
 from gmac_graph.geometry import rotation_error_deg, translation_error_mm
 from gmac_graph.metrics import depth_disagreement
 from gmac_graph.options import SolveOptions
+from gmac_graph.rig import batch_from_scene
 from gmac_graph.scene import Scene, load_scene
-from gmac_graph.solve import batch_from_scene
 from gmac_graph.synthetic import SyntheticOptions, SyntheticStream
 
 REPO = Path(__file__).resolve().parents[1]

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gmac_graph.geometry import check_intrinsics, check_pose_matrix
-from gmac_graph.solve import RigBatch, rig_batch
+from gmac_graph.rig import RigBatch, rig_batch
 
 FloatArray = NDArray[np.float64]
 CAMERA_ID = re.compile(r"[A-Za-z0-9_.-]{1,64}")

@@ -12,7 +12,7 @@ import pytest
 
 from gmac_graph.engine import BatchRecord, Engine, EngineError, EngineOptions
 from gmac_graph.geometry import invert, rotation_error_deg, translation_error_mm
-from gmac_graph.solve import rig_batch
+from gmac_graph.rig import rig_batch
 from gmac_graph.synthetic import Knock, SyntheticOptions, SyntheticStream
 
 KNOCK_BATCH = 4

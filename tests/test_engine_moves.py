@@ -18,8 +18,7 @@ import pytest
 from gmac_graph.engine import Engine, EngineOptions
 from gmac_graph.geometry import invert, rotation_error_deg, translation_error_mm
 from gmac_graph.planes import PairCheck
-from gmac_graph.rig import PriorEstimate
-from gmac_graph.solve import rig_batch
+from gmac_graph.rig import PriorEstimate, rig_batch
 from gmac_graph.synthetic import Knock, SyntheticOptions, SyntheticStream
 
 SMALL = {"width": 320, "height": 240, "fx": 262.5}

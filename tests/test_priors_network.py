@@ -18,7 +18,7 @@ from gmac_graph.geometry import invert, rotation_error_deg, so3_exp
 from gmac_graph.priors import mapanything as ma
 from gmac_graph.priors import vggt as vg
 from gmac_graph.priors.base import PriorError
-from gmac_graph.solve import rig_batch
+from gmac_graph.rig import rig_batch
 
 
 def pose(R: np.ndarray, t) -> np.ndarray:
@@ -599,7 +599,7 @@ def test_mapanything_lazy_import_and_checkpoint_errors(tmp_path, monkeypatch):
 
 def _synthetic_batch():
     from gmac_graph.options import SolveOptions
-    from gmac_graph.solve import batch_from_scene
+    from gmac_graph.rig import batch_from_scene
     from gmac_graph.synthetic import SyntheticOptions, make_rig
 
     scene = make_rig(SyntheticOptions(kind="inward", n_cameras=3, n_frames=1, seed=2))

@@ -19,8 +19,8 @@ from gmac_client import Client, GmacError
 from gmac_graph.geometry import rotation_error_deg, translation_error_mm
 from gmac_graph.metrics import depth_disagreement, image_agreement
 from gmac_graph.options import SolveOptions
+from gmac_graph.rig import batch_from_scene
 from gmac_graph.scene import Scene, load_scene
-from gmac_graph.solve import batch_from_scene
 from gmac_graph.synthetic import SyntheticOptions, SyntheticStream, make_rig
 from tests.servers import GMAC, Server
 

@@ -10,8 +10,9 @@ import pytest
 from gmac_graph.metrics import pose_errors
 from gmac_graph.options import SolveOptions
 from gmac_graph.pipeline import calibrate_scene
+from gmac_graph.rig import batch_from_scene
 from gmac_graph.scene import Scene
-from gmac_graph.solve import batch_from_scene, solve_batch
+from gmac_graph.solve import solve_batch
 from gmac_graph.synthetic import SyntheticOptions, make_rig
 
 

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from gmac_graph.options import NoiseOptions
 from gmac_graph.priors.align import metric_scale, rescale
 from gmac_graph.priors.base import PriorError, PriorEstimate, PriorProvider
-from gmac_graph.solve import RigBatch
+from gmac_graph.rig import RigBatch
 
 PRIOR_KINDS = ("features", "scene", "vggt", "mapanything")
 

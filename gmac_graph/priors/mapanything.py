@@ -48,7 +48,7 @@ from gmac_graph.priors.vggt import (
     unmap_intrinsics,
     warp_to_network,
 )
-from gmac_graph.solve import RigBatch
+from gmac_graph.rig import RigBatch
 
 FloatArray = NDArray[np.float64]
 

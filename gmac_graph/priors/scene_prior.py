@@ -8,7 +8,7 @@ from numpy.typing import NDArray
 from gmac_graph.geometry import check_pose_matrix, invert
 from gmac_graph.options import NoiseOptions
 from gmac_graph.priors.base import PriorError, PriorEstimate
-from gmac_graph.solve import RigBatch
+from gmac_graph.rig import RigBatch
 
 FloatArray = NDArray[np.float64]
 

@@ -43,7 +43,7 @@ from numpy.typing import NDArray
 from gmac_graph.geometry import invert
 from gmac_graph.priors.align import rescale
 from gmac_graph.priors.base import PriorError, PriorEstimate
-from gmac_graph.solve import RigBatch
+from gmac_graph.rig import RigBatch
 
 FloatArray = NDArray[np.float64]
 Float32Array = NDArray[np.float32]

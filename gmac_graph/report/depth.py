@@ -19,8 +19,8 @@ from gmac_graph.geometry import backproject, check_pose_matrix, project, relativ
 from gmac_graph.metrics import depth_disagreement, image_agreement
 from gmac_graph.options import SolveOptions
 from gmac_graph.report.plotting import figure
+from gmac_graph.rig import batch_from_scene
 from gmac_graph.scene import Calibration, Scene, SceneError
-from gmac_graph.solve import batch_from_scene
 
 FloatArray = NDArray[np.float64]
 MAX_RESIDUAL_M = 0.10  # disagreements beyond this are other surfaces (occlusions), not pose error
