@@ -9,7 +9,7 @@ ground truth:
   the mean over seeds) and the worst camera (the worst over the non-reference cameras and seeds);
 * the solve's seconds (mean over seeds);
 * the median |depth disagreement| between the cameras' depth maps (mm) and the band-passed image
-  NCC between cameras carried by depth (:func:`gmac_graph.metrics.image_agreement`; 1 is perfect),
+  NCC between cameras carried by depth (:func:`gmac_graph.measure.metrics.image_agreement`; 1 is perfect),
   each under the ground-truth poses (``GT``) and under the row's poses (``est``);
 * the cameras the solve flagged in ``stats["camera_status"]`` (weak, unconstrained, summed over
   seeds) and its failed stages (``stats["failures"]``);
@@ -20,7 +20,7 @@ Scenes (``--only`` takes these names):
 * synthetic rigs, 6 cameras x 2 frames at 640x480, structured-light depth noise, priors exactly
   1.1 deg / 50 mm off, seeds 100, 101, ...: ``inward``, ``inward60`` (an inward rig with 60 deg
   between neighbouring cameras: 300 deg around, little overlap), ``bar``, ``outward``, each clean
-  and with every sensor artefact of :mod:`gmac_graph.artefacts` (``inward+art``, ``inward60+art``,
+  and with every sensor artefact of :mod:`gmac_graph.synthetic.artefacts` (``inward+art``, ``inward60+art``,
   ``bar+art``, ``outward100+art``: the outward rig with a 100 deg field of view);
 * the three TUM RGB-D fr3/cabinet segments (``seg_a``, ``seg_b``, ``seg_c``) from their own
   scene priors (``calibrate_scene(scene, options, prior="scene")``).
@@ -61,12 +61,12 @@ from typing import Any
 import numpy as np
 
 from gmac_graph.geometry import FloatArray
-from gmac_graph.metrics import depth_disagreement, image_agreement, pose_errors
+from gmac_graph.io.scene import Calibration, Scene, SceneError, load_scene
+from gmac_graph.measure.metrics import depth_disagreement, image_agreement, pose_errors
 from gmac_graph.options import SolveOptions
 from gmac_graph.pipeline import calibrate_scene, initial_poses
 from gmac_graph.rig import RigBatch, batch_from_scene
-from gmac_graph.scene import Calibration, Scene, SceneError, load_scene
-from gmac_graph.synthetic import RigKind, SyntheticOptions, make_rig
+from gmac_graph.synthetic.generator import RigKind, SyntheticOptions, make_rig
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DATA_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -777,7 +777,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(
             f"Synthetic: 6 cameras x 2 frames, 640x480, structured-light depth noise, priors "
             f"{PRIOR_ROT_DEG} deg / {PRIOR_TRANS_M * 1000:g} mm, seeds {seeds[0]}..{seeds[-1]}; "
-            "'+art': every artefact of gmac_graph.artefacts. TUM: the scenes' own priors."
+            "'+art': every artefact of gmac_graph.synthetic.artefacts. TUM: the scenes' own priors."
         )
     print(
         "Errors: mean over non-reference cameras, then over seeds; worst: the worst non-reference camera "

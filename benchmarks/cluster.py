@@ -46,7 +46,7 @@ from tests.servers import Server  # noqa: E402
 
 
 def stream(n: int) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-    from gmac_graph.synthetic import SyntheticOptions, make_rig
+    from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
     scene = make_rig(SyntheticOptions(kind="outward", seed=5, n_frames=n))
     cams = [{"id": c.id, "width": c.width, "height": c.height, "K": c.K.tolist()} for c in scene.cameras]

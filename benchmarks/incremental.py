@@ -66,11 +66,13 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from gmac_graph.engine import BatchRecord, Engine, EngineOptions, camera_key
 from gmac_graph.geometry import FloatArray, pose_from_matrix, rotation_error_deg, translation_error_mm
+from gmac_graph.io.scene import Frame, Scene
+from gmac_graph.priors.features import FeaturesPrior
 from gmac_graph.rig import RigBatch, rig_batch
-from gmac_graph.scene import Frame, Scene
-from gmac_graph.synthetic import Knock, RigKind, SyntheticOptions, SyntheticStream
+from gmac_graph.solve.engine import Engine, EngineOptions
+from gmac_graph.solve.records import BatchRecord, camera_key
+from gmac_graph.synthetic.generator import Knock, RigKind, SyntheticOptions, SyntheticStream
 
 KNOCK_KINDS: tuple[RigKind, ...] = ("inward", "bar", "outward")
 KNOCK_CAMERA = "c3"
@@ -183,6 +185,7 @@ def make_engine(scene: Scene, options: EngineOptions | None = None) -> Engine:
         ids.index(scene.reference),
         [scene.priors[cid] for cid in ids],
         options or EngineOptions(),
+        FeaturesPrior().estimate,
     )
 
 

@@ -21,11 +21,11 @@ from pathlib import Path
 import numpy as np
 
 from gmac_graph.geometry import invert
-from gmac_graph.metrics import depth_disagreement, image_agreement, pose_errors
+from gmac_graph.io.scene import Scene, load_scene
+from gmac_graph.measure.metrics import depth_disagreement, image_agreement, pose_errors
 from gmac_graph.pipeline import calibrate_scene
 from gmac_graph.rig import batch_from_scene
-from gmac_graph.scene import Scene, load_scene
-from gmac_graph.synthetic import SyntheticOptions, make_rig
+from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
 TUM = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tum_fr3_cabinet"
 

@@ -41,11 +41,11 @@ from typing import Any
 import numpy as np
 
 from gmac_graph.geometry import invert, rotation_error_deg, translation_error_mm
+from gmac_graph.io.scene import Scene, load_scene
 from gmac_graph.options import SolveOptions
 from gmac_graph.pipeline import calibrate_scene, initial_estimate
 from gmac_graph.rig import batch_from_scene
-from gmac_graph.scene import Scene, load_scene
-from gmac_graph.synthetic import SyntheticOptions, make_rig
+from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr3_cabinet"
 WRONG_DEG, WRONG_MM = 10.0, 300.0

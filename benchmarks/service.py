@@ -38,7 +38,7 @@ import numpy as np
 from gmac_client import Client
 from gmac_client.encoding import encode_batch
 
-from gmac_graph.synthetic import SyntheticOptions, make_rig
+from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for tests.servers
 from tests.servers import Server

@@ -5,7 +5,7 @@
 
 What it does:
 
-* ``--rigs`` synthetic rigs (``gmac_graph.synthetic``, kinds ``bar`` and ``outward`` in turn, a
+* ``--rigs`` synthetic rigs (``gmac_graph.synthetic.generator``, kinds ``bar`` and ``outward`` in turn, a
   different seed each), each to receive ``--batches`` distinct frames;
 * ``--clients`` threads, each feeding its rig(s) through the SDK (``gmac_client.Client`` with
   generous ``retries``: connection failures and 429 are retried with the batch's idempotency key);
@@ -74,7 +74,7 @@ from gmac_client import Client, GmacError
 from gmac_client.encoding import encode_batch
 
 from gmac_graph.geometry import rotation_error_deg, translation_error_mm
-from gmac_graph.synthetic import SyntheticOptions, SyntheticStream
+from gmac_graph.synthetic.generator import SyntheticOptions, SyntheticStream
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for tests.servers
 from tests.servers import Server

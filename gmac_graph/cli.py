@@ -15,13 +15,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from gmac_graph.engine import EngineError, EngineOptions
-from gmac_graph.metrics import depth_disagreement, pose_errors
+from gmac_graph.io.scene import SceneError, json_safe, load_scene, read_calibration, write_scene
+from gmac_graph.measure.metrics import depth_disagreement, pose_errors
 from gmac_graph.options import NoiseOptions, SolveOptions
 from gmac_graph.pipeline import PRIOR_SOURCES, calibrate_scene, calibrate_stream
 from gmac_graph.priors import PriorError
 from gmac_graph.rig import batch_from_scene
-from gmac_graph.scene import SceneError, json_safe, load_scene, read_calibration, write_scene
+from gmac_graph.solve.engine import EngineOptions
+from gmac_graph.solve.records import EngineError
 
 
 class UsageError(Exception):
@@ -164,7 +165,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
-    from gmac_graph.synthetic import SyntheticOptions, make_rig
+    from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
     opts = SyntheticOptions(
         kind=args.kind,
@@ -215,8 +216,8 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    """``gmac export``: a calibration in another tool's format (see :mod:`gmac_graph.export`)."""
-    from gmac_graph.export import EXPORT_FORMATS, FILE_FORMATS, ExportError, export_calibration, to_rerun
+    """``gmac export``: a calibration in another tool's format (see :mod:`gmac_graph.io.export`)."""
+    from gmac_graph.io.export import EXPORT_FORMATS, FILE_FORMATS, ExportError, export_calibration, to_rerun
 
     known = EXPORT_FORMATS + FILE_FORMATS
     if args.format not in known:

@@ -8,12 +8,12 @@ from typing import Any
 
 import numpy as np
 
-from gmac_graph.engine import Engine, EngineOptions
+from gmac_graph.io.scene import Calibration, CameraEstimate, Scene
 from gmac_graph.options import NoiseOptions, SolveOptions
 from gmac_graph.priors import PRIOR_KINDS, PriorEstimate, make_prior, to_metric
 from gmac_graph.rig import RigBatch, batch_from_scene, sigmas_from_cov
-from gmac_graph.scene import Calibration, CameraEstimate, Scene
-from gmac_graph.solve import SolveResult, solve_batch
+from gmac_graph.solve.batch import SolveResult, solve_batch
+from gmac_graph.solve.engine import Engine, EngineOptions
 
 PRIOR_SOURCES = PRIOR_KINDS
 
@@ -107,7 +107,8 @@ def calibrate_stream(
     start = initial_estimate(scene, batch_from_scene(scene, opt.solve, frames=[0]), prior, checkpoint, device)
     T_init = start.T_ref_cam
     ids = scene.camera_ids
-    engine = Engine(ids, [c.K for c in scene.cameras], ids.index(scene.reference), T_init, opt)
+    relocalise = make_prior("features").estimate
+    engine = Engine(ids, [c.K for c in scene.cameras], ids.index(scene.reference), T_init, opt, relocalise)
     if records_dir is not None:
         records_dir.mkdir(parents=True, exist_ok=True)
     records = []

@@ -10,8 +10,8 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.depth import DepthStack
-from gmac_graph.scene import Scene
+from gmac_graph.io.scene import Scene
+from gmac_graph.measure.depth import DepthStack
 
 FloatArray = NDArray[np.float64]
 

@@ -26,11 +26,11 @@ import httpx
 import numpy as np
 
 from gmac_graph.geometry import rotation_error_deg, translation_error_mm
-from gmac_graph.metrics import depth_disagreement
+from gmac_graph.io.scene import Scene, load_scene
+from gmac_graph.measure.metrics import depth_disagreement
 from gmac_graph.options import SolveOptions
 from gmac_graph.rig import batch_from_scene
-from gmac_graph.scene import Scene, load_scene
-from gmac_graph.synthetic import SyntheticOptions, SyntheticStream
+from gmac_graph.synthetic.generator import SyntheticOptions, SyntheticStream
 
 REPO = Path(__file__).resolve().parents[1]
 TUM_SCENES = (

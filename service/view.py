@@ -28,6 +28,7 @@ from fastapi import APIRouter, FastAPI, Request, Response
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from gmac_graph.io.scene import SceneError, calibration_from_json, json_safe
 from gmac_graph.report.history import (
     convergence_series,
     draw_convergence,
@@ -45,7 +46,6 @@ from gmac_graph.report.rig import (
     rig_size,
 )
 from gmac_graph.report.status import camera_status
-from gmac_graph.scene import SceneError, calibration_from_json, json_safe
 from service.settings import Settings
 
 STATIC = Path(__file__).resolve().parent / "static"

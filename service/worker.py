@@ -25,11 +25,12 @@ from typing import Any
 
 import numpy as np
 
-from gmac_graph.engine import BatchRecord, Engine, EngineOptions
+from gmac_graph.io.scene import CALIBRATION_FORMAT, json_safe
 from gmac_graph.priors.base import PriorEstimate
 from gmac_graph.priors.features import FeaturesPrior
 from gmac_graph.priors.scene_prior import ScenePrior
-from gmac_graph.scene import CALIBRATION_FORMAT, json_safe
+from gmac_graph.solve.engine import Engine, EngineOptions
+from gmac_graph.solve.records import BatchRecord
 from service.payload import cameras_of, load_batch
 from service.store import BatchRow, Store
 
@@ -76,7 +77,13 @@ class RigWorker:
             except Exception as exc:  # name the file: the operator has to find it
                 raise RecordError(f"{key.rsplit('/', 1)[-1]}: {type(exc).__name__}: {exc}") from exc
         engine = Engine.replay(
-            self.ids, self.K, self.reference, [np.eye(4)] * len(self.ids), records, EngineOptions()
+            self.ids,
+            self.K,
+            self.reference,
+            [np.eye(4)] * len(self.ids),
+            records,
+            EngineOptions(),
+            FeaturesPrior().estimate,
         )
         self.events = [{k: e[k] for k in ("type", "camera", "batch")} for e in self.store.moves(self.rig_id)]
         first = applied[0].stats if applied and applied[0].stats else {}

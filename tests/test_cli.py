@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 
 from gmac_graph.cli import main
-from gmac_graph.metrics import depth_disagreement, image_agreement, pose_errors
+from gmac_graph.io.scene import CALIBRATION_FORMAT, Scene, load_scene, write_scene
+from gmac_graph.measure.metrics import depth_disagreement, image_agreement, pose_errors
 from gmac_graph.options import SolveOptions
 from gmac_graph.rig import batch_from_scene
-from gmac_graph.scene import CALIBRATION_FORMAT, Scene, load_scene, write_scene
-from gmac_graph.synthetic import SyntheticOptions, make_rig
+from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 SEG_A = DATA / "tum_fr3_cabinet" / "seg_a"

@@ -511,7 +511,7 @@ def test_wait_rides_out_a_restarting_server() -> None:
 
 
 def test_submit_scene(server: FakeServer, tmp_path: Path) -> None:
-    from gmac_graph.scene import Camera, Frame, Scene, load_scene, write_scene
+    from gmac_graph.io.scene import Camera, Frame, Scene, load_scene, write_scene
 
     rng = np.random.default_rng(4)
     cams = [Camera(id=c, width=W, height=H, K=np.asarray(K)) for c in ("cam0", "cam1")]
@@ -566,7 +566,7 @@ def test_submit_scene(server: FakeServer, tmp_path: Path) -> None:
 def test_the_sdk_reads_a_scene_without_the_library(tmp_path: Path) -> None:
     """``prepare_scene`` in a fresh interpreter imports neither ``gmac_graph`` nor OpenCV (the SDK
     stands on httpx and numpy)."""
-    from gmac_graph.scene import Camera, Frame, Scene, write_scene
+    from gmac_graph.io.scene import Camera, Frame, Scene, write_scene
 
     rng = np.random.default_rng(5)
     cams = [Camera(id=c, width=W, height=H, K=np.asarray(K)) for c in ("cam0", "cam1")]

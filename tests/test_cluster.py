@@ -164,7 +164,7 @@ def ray_cluster() -> Iterator[Any]:
 
 
 def rig_stream(n: int) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-    from gmac_graph.synthetic import SyntheticOptions, make_rig
+    from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
     scene = make_rig(SyntheticOptions(kind="outward", seed=5, n_frames=n, width=320, height=240, fx=262.5))
     cams = [{"id": c.id, "width": c.width, "height": c.height, "K": c.K.tolist()} for c in scene.cameras]

@@ -6,7 +6,13 @@ import cv2
 import numpy as np
 import pytest
 
-from gmac_graph.depth import DepthFormatError, DepthStack, read_depth_png, smooth_depth, write_depth_png
+from gmac_graph.measure.depth import (
+    DepthFormatError,
+    DepthStack,
+    read_depth_png,
+    smooth_depth,
+    write_depth_png,
+)
 
 
 def test_png_round_trip_and_scale(tmp_path: Path):

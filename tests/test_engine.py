@@ -10,10 +10,11 @@ import gtsam
 import numpy as np
 import pytest
 
-from gmac_graph.engine import BatchRecord, Engine, EngineError, EngineOptions
 from gmac_graph.geometry import invert, rotation_error_deg, translation_error_mm
 from gmac_graph.rig import rig_batch
-from gmac_graph.synthetic import Knock, SyntheticOptions, SyntheticStream
+from gmac_graph.solve.engine import Engine, EngineOptions
+from gmac_graph.solve.records import BatchRecord, EngineError
+from gmac_graph.synthetic.generator import Knock, SyntheticOptions, SyntheticStream
 
 KNOCK_BATCH = 4
 CHI2_95_6DOF = 12.592

@@ -15,11 +15,12 @@ import gtsam
 import numpy as np
 import pytest
 
-from gmac_graph.engine import Engine, EngineOptions
 from gmac_graph.geometry import invert, rotation_error_deg, translation_error_mm
-from gmac_graph.planes import PairCheck
+from gmac_graph.measure.planes import PairCheck
+from gmac_graph.priors.features import FeaturesPrior
 from gmac_graph.rig import PriorEstimate, rig_batch
-from gmac_graph.synthetic import Knock, SyntheticOptions, SyntheticStream
+from gmac_graph.solve.engine import Engine, EngineOptions
+from gmac_graph.synthetic.generator import Knock, SyntheticOptions, SyntheticStream
 
 SMALL = {"width": 320, "height": 240, "fx": 262.5}
 CHI2_95_6DOF = 12.592
@@ -48,7 +49,9 @@ class Stream:
         self.ids = scene.camera_ids
         self.K = [c.K for c in scene.cameras]
         assert scene.priors is not None
-        self.engine = Engine(self.ids, self.K, 0, [scene.priors[c] for c in self.ids], options)
+        self.engine = Engine(
+            self.ids, self.K, 0, [scene.priors[c] for c in self.ids], options, FeaturesPrior().estimate
+        )
         self.records = []
         self.cpu: list[float] = []
         self.errors: list[list[tuple[float, float]]] = []

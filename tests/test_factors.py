@@ -12,7 +12,7 @@ from gmac_graph.factors.cycle import CycleMeasurement, cycle_factor, cycle_resid
 from gmac_graph.factors.keypoints import KeypointMeasurement, keypoint_factor
 from gmac_graph.factors.photo import PhotoMeasurement, photo_factor, photo_residual
 from gmac_graph.geometry import backproject, invert, matrix_from_pose, project
-from gmac_graph.photometric import band_pass, bilinear
+from gmac_graph.measure.photometric import band_pass, bilinear
 from tests.manifold import check_factor_jacobians
 
 H, W = 120, 160

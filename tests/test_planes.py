@@ -10,8 +10,8 @@ import pytest
 from gmac_graph.factors.common import robust_unit
 from gmac_graph.factors.plane import PlaneMeasurement, plane_factor, plane_residual
 from gmac_graph.geometry import backproject, matrix_from_pose, project
+from gmac_graph.measure.planes import associate_pair, clean_surface, fit_planes, sample_sources
 from gmac_graph.options import NoiseOptions
-from gmac_graph.planes import associate_pair, clean_surface, fit_planes, sample_sources
 from tests.manifold import check_factor_jacobians
 
 H, W = 120, 160

@@ -12,14 +12,14 @@ import pytest
 
 from gmac_graph.alignment import align_poses, apply_similarity, umeyama
 from gmac_graph.geometry import perturb, rotation_error_deg, so3_exp, translation_error_mm
+from gmac_graph.io.scene import Scene, load_scene
 from gmac_graph.options import NoiseOptions, SolveOptions
 from gmac_graph.priors import PriorError, PriorEstimate, make_prior, to_metric
 from gmac_graph.priors.align import metric_scale, rescale
 from gmac_graph.priors.features import FeaturesPrior
 from gmac_graph.priors.scene_prior import ScenePrior
 from gmac_graph.rig import RigBatch, batch_from_scene
-from gmac_graph.scene import Scene, load_scene
-from gmac_graph.synthetic import SyntheticOptions, make_rig
+from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr3_cabinet"
 
@@ -228,8 +228,8 @@ def test_features_prior_places_every_tum_camera(segment):
 
 
 def test_engine_aligns_a_non_metric_batch_prior_and_keeps_it_weak():
-    from gmac_graph.engine import Engine, EngineOptions
     from gmac_graph.rig import rig_batch
+    from gmac_graph.solve.engine import Engine, EngineOptions
 
     scene = make_rig(SyntheticOptions(kind="bar", seed=3, n_frames=2))
     ids = scene.camera_ids

@@ -600,7 +600,7 @@ def test_mapanything_lazy_import_and_checkpoint_errors(tmp_path, monkeypatch):
 def _synthetic_batch():
     from gmac_graph.options import SolveOptions
     from gmac_graph.rig import batch_from_scene
-    from gmac_graph.synthetic import SyntheticOptions, make_rig
+    from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
     scene = make_rig(SyntheticOptions(kind="inward", n_cameras=3, n_frames=1, seed=2))
     return scene, batch_from_scene(scene, SolveOptions())

@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 
 from gmac_graph.geometry import invert, perturb, rotation_error_deg, so3_exp, translation_error_mm
+from gmac_graph.io.scene import Scene
 from gmac_graph.priors.cycles import check_cycles, loop_error
 from gmac_graph.priors.features import FeaturesPrior, PairOutcome
 from gmac_graph.priors.fpfh import FpfhFeatures, fpfh_features, fpfh_hypotheses
@@ -22,8 +23,7 @@ from gmac_graph.priors.planes_reg import (
 )
 from gmac_graph.priors.verify import Agreement, Verdict, VerifyOptions, verify_pair
 from gmac_graph.priors.views import View, make_view
-from gmac_graph.scene import Scene
-from gmac_graph.synthetic import SyntheticOptions, make_rig
+from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
 
 @cache
@@ -178,7 +178,7 @@ def test_cycle_check_drops_the_pair_that_breaks_triangles():
 
 def test_calibrate_exits_3_naming_the_camera_the_prior_cannot_place(tmp_path, capsys):
     from gmac_graph.cli import main
-    from gmac_graph.scene import write_scene
+    from gmac_graph.io.scene import write_scene
 
     scene = make_rig(SyntheticOptions(kind="bar", n_cameras=3, seed=5, n_frames=1))
     last = scene.camera_ids[-1]

@@ -1,4 +1,4 @@
-"""The batch solve on each kind of real-sensor artefact (gmac_graph.artefacts), one at a time, and
+"""The batch solve on each kind of real-sensor artefact (gmac_graph.synthetic.artefacts), one at a time, and
 loud failure: a camera the data cannot reach is reported unconstrained and `gmac calibrate`
 exits 3 naming it; scattered invalid depth no longer leaves the prior unchanged."""
 
@@ -7,13 +7,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gmac_graph.artefacts import ARTEFACTS
 from gmac_graph.cli import main
 from gmac_graph.geometry import rotation_error_deg, translation_error_mm
+from gmac_graph.io.scene import write_scene
 from gmac_graph.rig import batch_from_scene
-from gmac_graph.scene import write_scene
-from gmac_graph.solve import solve_batch
-from gmac_graph.synthetic import SyntheticOptions, make_rig
+from gmac_graph.solve.batch import solve_batch
+from gmac_graph.synthetic.artefacts import ARTEFACTS
+from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
 
 def worst(scene, T):

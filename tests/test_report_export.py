@@ -1,4 +1,4 @@
-"""Tests of ``gmac export`` (gmac_graph.export: every format read back to the calibration's poses,
+"""Tests of ``gmac export`` (gmac_graph.io.export: every format read back to the calibration's poses,
 the Rerun recording read back with rerun-sdk's own reader) and ``gmac report`` (gmac_graph.report:
 the page, its plots checked for what they show, the numbers behind them, errors)."""
 
@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from gmac_graph.cli import main
-from gmac_graph.export import (
+from gmac_graph.geometry import invert, perturb, so3_exp
+from gmac_graph.io.export import (
     EXPORT_FORMATS,
     ExportError,
     export_calibration,
@@ -24,14 +25,13 @@ from gmac_graph.export import (
     quaternion_from_rotation,
     rotation_from_quaternion,
 )
-from gmac_graph.geometry import invert, perturb, so3_exp
+from gmac_graph.io.scene import Calibration, CameraEstimate, Scene, SceneError, write_scene
 from gmac_graph.report import parse_history, write_report
 from gmac_graph.report.depth import RigDepth, before_poses, pooled
 from gmac_graph.report.plotting import camera_color
 from gmac_graph.report.rig import ellipse_axes, plot_plane
 from gmac_graph.report.status import camera_status
-from gmac_graph.scene import Calibration, CameraEstimate, Scene, SceneError, write_scene
-from gmac_graph.synthetic import SyntheticOptions, make_rig
+from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
 TOL = 1e-9
 PNGS = (

@@ -1,4 +1,4 @@
-"""Tests of scene and calibration I/O (gmac_graph.scene): the ``gmac-scene/1`` and
+"""Tests of scene and calibration I/O (gmac_graph.io.scene): the ``gmac-scene/1`` and
 ``gmac-calibration/1`` contracts of docs/scene-format.md."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
-from gmac_graph.scene import (
+from gmac_graph.io.scene import (
     CALIBRATION_FORMAT,
     SCENE_FORMAT,
     Calibration,
@@ -25,7 +25,7 @@ from gmac_graph.scene import (
     read_calibration,
     write_scene,
 )
-from gmac_graph.synthetic import SyntheticOptions, make_rig
+from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 SEG_A = DATA / "tum_fr3_cabinet" / "seg_a"

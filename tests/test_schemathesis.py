@@ -29,7 +29,7 @@ import numpy as np
 import pytest
 from gmac_client import Client
 
-from gmac_graph.synthetic import SyntheticOptions, make_rig
+from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 from service.app import openapi_document
 from tests.servers import GMAC, Server
 

@@ -108,7 +108,7 @@ def server(tmp_path: Path) -> Iterator[Server]:
 
 def synthetic(seed: int = 3, n: int = 2) -> tuple[list[dict[str, Any]], list[dict[str, bytes]]]:
     """Cameras and ``n`` batches of PNG images (320x240) of a synthetic bar rig."""
-    from gmac_graph.synthetic import SyntheticOptions, SyntheticStream
+    from gmac_graph.synthetic.generator import SyntheticOptions, SyntheticStream
 
     stream = SyntheticStream(
         SyntheticOptions(kind="bar", seed=seed, n_frames=1, width=320, height=240, fx=262.5)

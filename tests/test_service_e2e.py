@@ -17,11 +17,11 @@ import pytest
 from gmac_client import Client, GmacError
 
 from gmac_graph.geometry import rotation_error_deg, translation_error_mm
-from gmac_graph.metrics import depth_disagreement, image_agreement
+from gmac_graph.io.scene import Scene, load_scene
+from gmac_graph.measure.metrics import depth_disagreement, image_agreement
 from gmac_graph.options import SolveOptions
 from gmac_graph.rig import batch_from_scene
-from gmac_graph.scene import Scene, load_scene
-from gmac_graph.synthetic import SyntheticOptions, SyntheticStream, make_rig
+from gmac_graph.synthetic.generator import SyntheticOptions, SyntheticStream, make_rig
 from tests.servers import GMAC, Server
 
 pytestmark = pytest.mark.skipif(not GMAC.is_file(), reason=f"console script {GMAC} not installed")

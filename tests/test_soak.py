@@ -19,7 +19,7 @@ import httpx
 import pytest
 from gmac_client import Client
 
-from gmac_graph.synthetic import SyntheticOptions, SyntheticStream
+from gmac_graph.synthetic.generator import SyntheticOptions, SyntheticStream
 from tests.servers import GMAC, Server
 
 pytestmark = pytest.mark.skipif(not GMAC.is_file(), reason=f"console script {GMAC} not installed")

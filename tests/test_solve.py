@@ -7,13 +7,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from gmac_graph.metrics import pose_errors
+from gmac_graph.io.scene import Scene
+from gmac_graph.measure.metrics import pose_errors
 from gmac_graph.options import SolveOptions
 from gmac_graph.pipeline import calibrate_scene
 from gmac_graph.rig import batch_from_scene
-from gmac_graph.scene import Scene
-from gmac_graph.solve import solve_batch
-from gmac_graph.synthetic import SyntheticOptions, make_rig
+from gmac_graph.solve.batch import solve_batch
+from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
 
 def errors(scene: Scene, poses: list[np.ndarray]):

@@ -1,4 +1,4 @@
-"""Tests of the synthetic RGB-D rig generator (gmac_graph.synthetic)."""
+"""Tests of the synthetic RGB-D rig generator (gmac_graph.synthetic.generator)."""
 
 from __future__ import annotations
 
@@ -18,8 +18,8 @@ from gmac_graph.geometry import (
     transform,
     translation_error_mm,
 )
-from gmac_graph.scene import Scene, load_scene, write_scene
-from gmac_graph.synthetic import SyntheticOptions, depth_noise_sigma, make_rig
+from gmac_graph.io.scene import Scene, load_scene, write_scene
+from gmac_graph.synthetic.generator import SyntheticOptions, depth_noise_sigma, make_rig
 
 SMALL = SyntheticOptions(width=320, height=240, fx=262.5)  # half resolution, same field of view
 

@@ -1,6 +1,6 @@
 """Sigmas that match the errors: the batch solve's covariance on rigs with spatially correlated
 depth error (a fixed pattern per camera and per-frame noise correlated over pixels), checked by
-the NEES against the ground truth; and the pieces of gmac_graph.uncertainty on known inputs."""
+the NEES against the ground truth; and the pieces of gmac_graph.solve.uncertainty on known inputs."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import pytest
 
 from gmac_graph.geometry import pose_from_matrix
 from gmac_graph.rig import batch_from_scene
-from gmac_graph.solve import solve_batch
-from gmac_graph.synthetic import SyntheticOptions, make_rig
-from gmac_graph.uncertainty import design_effect, systematic_floor, variance_factor
+from gmac_graph.solve.batch import solve_batch
+from gmac_graph.solve.uncertainty import design_effect, systematic_floor, variance_factor
+from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
 CHI2_6_95 = 12.59
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from gmac_client import Client
 
-from gmac_graph.synthetic import SyntheticOptions, make_rig
+from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 from tests.servers import GMAC, Server
 
 CHROMIUM = Path("/usr/bin/chromium")

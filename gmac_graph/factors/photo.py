@@ -1,5 +1,5 @@
 """The photometric factor: band-passed intensity of a source camera's point against the target
-camera's image where the point lands, in the frozen form of :mod:`gmac_graph.photometric`:
+camera's image where the point lands, in the frozen form of :mod:`gmac_graph.measure.photometric`:
 
     p_j = T_ref_j^-1 T_ref_i X,   r = (d0 + g . (pi_j(p_j) - uv0)) * w,
 

@@ -7,8 +7,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gmac_graph.geometry import invert
+from gmac_graph.measure.planes import associate_pair, sample_sources
 from gmac_graph.options import NoiseOptions
-from gmac_graph.planes import associate_pair, sample_sources
 from gmac_graph.rig import RigBatch
 
 FloatArray = NDArray[np.float64]

@@ -1,6 +1,6 @@
 """Agreement between camera pairs: each camera's depth moved into every other one and compared with
 its depth there (histograms before vs after, one pair's points re-projected under each set of
-poses), and per pair :mod:`gmac_graph.metrics`' depth disagreement and image agreement (matrices)."""
+poses), and per pair :mod:`gmac_graph.measure.metrics`' depth disagreement and image agreement (matrices)."""
 
 from __future__ import annotations
 
@@ -14,13 +14,13 @@ import numpy as np
 from matplotlib.figure import Figure
 from numpy.typing import NDArray
 
-from gmac_graph.depth import DepthStack, sample_level
 from gmac_graph.geometry import backproject, check_pose_matrix, project, relative, transform
-from gmac_graph.metrics import depth_disagreement, image_agreement
+from gmac_graph.io.scene import Calibration, Scene, SceneError
+from gmac_graph.measure.depth import DepthStack, sample_level
+from gmac_graph.measure.metrics import depth_disagreement, image_agreement
 from gmac_graph.options import SolveOptions
 from gmac_graph.report.plotting import figure
 from gmac_graph.rig import batch_from_scene
-from gmac_graph.scene import Calibration, Scene, SceneError
 
 FloatArray = NDArray[np.float64]
 MAX_RESIDUAL_M = 0.10  # disagreements beyond this are other surfaces (occlusions), not pose error
@@ -95,7 +95,7 @@ class RigDepth:
     def pair_matrices(self, T_ref_cam: dict[str, FloatArray]) -> tuple[list[str], FloatArray, FloatArray]:
         """Per pair of cameras (symmetric matrices): the median depth disagreement (mm) and the image
         agreement (band-passed NCC where depth carries one image into the other; NaN without
-        images), both as :mod:`gmac_graph.metrics` scores the whole rig."""
+        images), both as :mod:`gmac_graph.measure.metrics` scores the whole rig."""
         ids = [c for c in self.ids if c in T_ref_cam]
         D, I = np.full((len(ids), len(ids)), np.nan), np.full((len(ids), len(ids)), np.nan)
         for a, b in itertools.combinations(range(len(ids)), 2):

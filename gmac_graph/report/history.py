@@ -10,9 +10,9 @@ from matplotlib.figure import Figure
 from numpy.typing import NDArray
 
 from gmac_graph.geometry import check_pose_matrix
-from gmac_graph.metrics import pose_errors
+from gmac_graph.io.scene import SceneError
+from gmac_graph.measure.metrics import pose_errors
 from gmac_graph.report.plotting import camera_color, figure
-from gmac_graph.scene import SceneError
 
 FloatArray = NDArray[np.float64]
 

@@ -12,12 +12,12 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from gmac_graph.metrics import pose_errors
+from gmac_graph.io.scene import Calibration, Scene, SceneError, calibration_from_json, json_safe
+from gmac_graph.measure.metrics import pose_errors
 from gmac_graph.report import depth, rig
 from gmac_graph.report import history as history_plots
 from gmac_graph.report.plotting import save
 from gmac_graph.report.status import camera_status, draw_status
-from gmac_graph.scene import Calibration, Scene, SceneError, calibration_from_json, json_safe
 
 CAPTIONS = {
     "rig_3d.png": "The rig in 3-D: a frustum per camera (thick edge: the image's top).",
@@ -25,7 +25,7 @@ CAPTIONS = {
     "status.png": "Per camera, the 1-sigma along its least constrained direction.",
     "residuals.png": "Depth disagreement of every camera pair (camera i's depth in camera j, up to 100 mm).",
     "reprojection.png": "One pair's depth points re-projected, coloured by disagreement (most overlap).",
-    "pairs.png": "Depth and image agreement of each camera pair under the calibration (gmac_graph.metrics).",
+    "pairs.png": "Depth and image agreement of each camera pair under the calibration (measure.metrics).",
     "convergence.png": "The estimate over the calibration versions.",
     "timeline.png": "The calibration versions and events over the batches.",
 }

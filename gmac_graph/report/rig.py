@@ -13,9 +13,9 @@ from matplotlib.patches import Ellipse
 from numpy.typing import NDArray
 
 from gmac_graph.geometry import backproject, invert, transform
+from gmac_graph.io.scene import Calibration, Scene, SceneError
 from gmac_graph.report.plotting import camera_color, figure
 from gmac_graph.report.status import camera_status
-from gmac_graph.scene import Calibration, Scene, SceneError
 
 FloatArray = NDArray[np.float64]
 ELLIPSE_SIGMA = 2.0

@@ -9,8 +9,8 @@ from typing import Any
 
 from matplotlib.figure import Figure
 
+from gmac_graph.io.scene import Calibration
 from gmac_graph.report.plotting import STATUS_COLORS, figure
-from gmac_graph.scene import Calibration
 
 
 def _num(x: Any) -> float | None:

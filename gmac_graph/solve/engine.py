@@ -3,7 +3,7 @@
 One batch is one synchronized capture (one or more frames per camera). For each batch the engine
 
 1. samples and associates the batch at the current estimate with the batch solve's measurement
-   model (:mod:`gmac_graph.association`: local depth planes and linearized band-passed images,
+   model (:mod:`gmac_graph.measure.association`: local depth planes and linearized band-passed images,
    frozen at association), so a batch's measurements are a few numbers per point: a
    :class:`BatchRecord`, which serializes to a compact file and replays into an identical engine;
 2. tests the batch against the estimate before folding it in: per camera, one robust Gauss-Newton
@@ -39,11 +39,9 @@ prior into the basin, then its measurements are associated at that solution.
 
 from __future__ import annotations
 
-import io
-import json
 import time
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -52,7 +50,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gmac_graph.alignment import align_poses, apply_similarity
-from gmac_graph.association import Association, Measured, Rows, associate, prepare, row_factors, rows_of
 from gmac_graph.factors.prior import gauge_prior_factor, pose_prior_factor
 from gmac_graph.geometry import (
     check_intrinsics,
@@ -63,26 +60,26 @@ from gmac_graph.geometry import (
     rotation_error_deg,
     translation_error_mm,
 )
+from gmac_graph.measure.association import (
+    Association,
+    Measured,
+    Rows,
+    associate,
+    prepare,
+    row_factors,
+    rows_of,
+)
+from gmac_graph.measure.planes import NormalEquations, PairCheck, StepTerm, pair_normal_equations, solve_step
 from gmac_graph.options import KEYPOINT_ALIGN, AssociationOptions, SolveOptions
-from gmac_graph.planes import NormalEquations, PairCheck, StepTerm, pair_normal_equations, solve_step
 from gmac_graph.rig import PriorEstimate, RigBatch, concat_batches, sigmas_from_cov
-from gmac_graph.solve import solve_batch
-from gmac_graph.uncertainty import systematic_floor
+from gmac_graph.solve.batch import solve_batch
+from gmac_graph.solve.records import BatchRecord, EngineError, camera_key
+from gmac_graph.solve.summary import forget
+from gmac_graph.solve.uncertainty import systematic_floor
 
 FloatArray = NDArray[np.float64]
 
 CHI2_MEDIAN_6DOF = 5.348  # the median of a chi-square with 6 degrees of freedom
-RECORD_FORMAT = "gmac-batch/2"  # /2 adds the photometric rows; /1 records (depth rows only) still load
-_RECORD_FORMATS = ("gmac-batch/1", RECORD_FORMAT)
-
-
-class EngineError(Exception):
-    """A batch or record that does not fit the engine (names the field)."""
-
-
-def camera_key(camera: int, epoch: int) -> int:
-    """The variable of camera ``camera`` in epoch ``epoch`` (a new one after each move)."""
-    return int(gtsam.symbol("x", epoch * 10000 + camera))
 
 
 @dataclass(frozen=True)
@@ -142,120 +139,6 @@ class EngineOptions:
     seed: int = 0
 
 
-@dataclass
-class BatchRecord:
-    """Everything one batch added to the engine, in replayable form.
-
-    Point arrays are float32 (the engine builds its factors from the stored values, so a replay is
-    exact): for point n, camera ``source[n]``'s point ``X[n]`` lands in camera ``target[n]`` at
-    ``uv0[n]`` on the plane ``z0 + grad . (uv - uv0)``.
-    """
-
-    index: int
-    t: float
-    epochs: list[int]  # each camera's epoch after this batch (its factors bind these)
-    kernel_scale: float  # the Huber threshold's scale for this batch (robust residual spread)
-    new_values: list[tuple[int, int, FloatArray]]  # (camera, epoch, T_ref_cam) inserted
-    # ("gauge"|"prior", camera, epoch, T_ref_cam, sigma scale of the weak prior): the gauge and each
-    # new variable's prior stay in the graph; the batch's own priors (the last stats["batch_prior"]
-    # of them) are summarized with it
-    priors: list[tuple[str, int, int, FloatArray, float]]
-    source: NDArray[np.int16]
-    target: NDArray[np.int16]
-    X: NDArray[np.float32]
-    uv0: NDArray[np.float32]
-    z0: NDArray[np.float32]
-    grad: NDArray[np.float32]
-    inv_sigma: NDArray[np.float32]
-    stats: dict[str, Any] = field(default_factory=dict)
-    photo: Rows | None = None  # the batch's photometric rows (None in gmac-batch/1 records)
-
-    def depth_rows(self) -> Rows:
-        return Rows("depth", self.source, self.target, self.X, self.uv0, self.z0, self.grad, self.inv_sigma)
-
-    def to_bytes(self) -> bytes:
-        meta = {
-            "format": RECORD_FORMAT,
-            "index": self.index,
-            "t": self.t,
-            "epochs": self.epochs,
-            "kernel_scale": self.kernel_scale,
-            "new_values": [[c, e, T.tolist()] for c, e, T in self.new_values],
-            "priors": [[k, c, e, T.tolist(), sc] for k, c, e, T, sc in self.priors],
-            "stats": self.stats,
-        }
-        buf = io.BytesIO()
-        np.savez_compressed(
-            buf,
-            meta=np.array(json.dumps(meta)),
-            source=self.source,
-            target=self.target,
-            X=self.X,
-            uv0=self.uv0,
-            z0=self.z0,
-            grad=self.grad,
-            inv_sigma=self.inv_sigma,
-            **self._photo_arrays(),
-        )
-        return buf.getvalue()
-
-    def _photo_arrays(self) -> dict[str, Any]:
-        p = self.photo if self.photo is not None else Rows.empty("photo")
-        return {
-            "p_source": p.source.astype(np.int16),
-            "p_target": p.target.astype(np.int16),
-            "p_X": np.asarray(p.X, dtype=np.float32),
-            "p_uv0": np.asarray(p.uv0, dtype=np.float32),
-            "p_d0": np.asarray(p.level, dtype=np.float32),
-            "p_grad": np.asarray(p.grad, dtype=np.float32),
-            "p_inv_sigma": np.asarray(p.inv_sigma, dtype=np.float32),
-        }
-
-    @staticmethod
-    def from_bytes(data: bytes, where: str = "record") -> BatchRecord:
-        try:
-            with np.load(io.BytesIO(data), allow_pickle=False) as z:
-                meta = json.loads(str(z["meta"]))
-                arrays = {k: z[k] for k in ("source", "target", "X", "uv0", "z0", "grad", "inv_sigma")}
-                names = ("p_source", "p_target", "p_X", "p_uv0", "p_d0", "p_grad", "p_inv_sigma")
-                photo = {k: z[k] for k in names} if "p_source" in z.files else None
-        except (OSError, ValueError, KeyError) as exc:
-            raise EngineError(f"{where}: not a {RECORD_FORMAT} file ({exc})") from exc
-        if meta.get("format") not in _RECORD_FORMATS:
-            raise EngineError(f"{where}: format: expected one of {list(_RECORD_FORMATS)}")
-        return BatchRecord(
-            index=int(meta["index"]),
-            t=float(meta["t"]),
-            epochs=[int(e) for e in meta["epochs"]],
-            kernel_scale=float(meta["kernel_scale"]),
-            new_values=[(int(c), int(e), np.asarray(T, dtype=np.float64)) for c, e, T in meta["new_values"]],
-            priors=[
-                (str(k), int(c), int(e), np.asarray(T, dtype=np.float64), float(sc))
-                for k, c, e, T, sc in meta["priors"]
-            ],
-            stats=meta["stats"],
-            source=arrays["source"].astype(np.int16),
-            target=arrays["target"].astype(np.int16),
-            X=arrays["X"].astype(np.float32),
-            uv0=arrays["uv0"].astype(np.float32),
-            z0=arrays["z0"].astype(np.float32),
-            grad=arrays["grad"].astype(np.float32),
-            inv_sigma=arrays["inv_sigma"].astype(np.float32),
-            photo=None
-            if photo is None
-            else Rows(
-                "photo",
-                photo["p_source"].astype(np.int16),
-                photo["p_target"].astype(np.int16),
-                photo["p_X"].astype(np.float32),
-                photo["p_uv0"].astype(np.float32),
-                photo["p_d0"].astype(np.float32),
-                photo["p_grad"].astype(np.float32),
-                photo["p_inv_sigma"].astype(np.float32),
-            ),
-        )
-
-
 @dataclass(frozen=True)
 class Estimate:
     """The published calibration: ``T_ref_cam`` per camera (the reference at the identity), 6x6
@@ -285,7 +168,10 @@ class Engine:
         reference: int,
         T_prior: list[FloatArray],
         options: EngineOptions | None = None,
+        relocalise: Callable[[RigBatch], PriorEstimate] | None = None,
     ) -> None:
+        """``relocalise`` places a batch's cameras from nothing (the features prior, for a
+        camera knocked beyond what a re-solve from its last pose reaches); None: no such start."""
         self.n = len(camera_ids)
         if self.n < 2:
             raise EngineError(f"cameras: expected at least 2, got {self.n}")
@@ -300,6 +186,7 @@ class Engine:
         T_ref = invert(T_prior[reference])
         self.T_prior = [T_ref @ T for T in T_prior]
         self.opt = options or EngineOptions()
+        self.relocalise = relocalise
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(self.opt.relinearize_threshold)
         params.relinearizeSkip = 1
@@ -760,11 +647,11 @@ class Engine:
         self, batch: RigBatch, T: list[FloatArray], flagged: list[int]
     ) -> list[FloatArray] | None:
         """``T`` with the flagged cameras where the features prior places them relative to the
-        held ones (None where it places too few)."""
-        from gmac_graph.priors.features import FeaturesPrior  # only for large moves
-
+        held ones (None where it places too few or no relocaliser was given)."""
+        if self.relocalise is None:
+            return None
         try:
-            pe = FeaturesPrior().estimate(batch)
+            pe = self.relocalise(batch)
         except Exception:  # a prior that fails leaves the first re-solve standing
             return None
         held = [d for d in range(self.n) if d not in flagged and pe.placed[d]]
@@ -1059,7 +946,7 @@ class Engine:
         remove = list(idx)
         if self._summary is not None:
             old = gtsam.HessianFactor(self._summary.linearize(theta))
-            lin.push_back(self._forget(old))
+            lin.push_back(forget(old, self.opt.random_walk_rot_deg, self.opt.random_walk_trans_m))
             assert self._summary_index is not None
             remove.append(self._summary_index)
         hessian = gtsam.HessianFactor(lin)
@@ -1067,33 +954,6 @@ class Engine:
         for key in list(hessian.keys()):
             point.insert(key, theta.atPose3(key))
         return gtsam.LinearContainerFactor(hessian, point), remove
-
-    def _forget(self, h: gtsam.HessianFactor) -> gtsam.GaussianFactor:
-        """``h`` after one batch of the random walk (see :meth:`_summarize`)."""
-        q = np.array([np.radians(self.opt.random_walk_rot_deg)] * 3 + [self.opt.random_walk_trans_m] * 3)
-        if not np.all(q > 0):
-            return h
-        keys = list(h.keys())
-        H = np.asarray(h.information())
-        g = np.asarray(h.linearTerm()).reshape(-1)
-        f = float(h.constantTerm())
-        Q_inv = np.diag(np.tile(1.0 / q**2, len(keys)))
-        M = np.linalg.solve(H + Q_inv, np.column_stack([H, g]))
-        H_new = H - H @ M[:, :-1]
-        H_new = 0.5 * (H_new + H_new.T)
-        g_new = g - H @ M[:, -1]
-        parts = gtsam.GaussianFactorGraph()
-        zero6, zero_v = np.zeros((6, 6)), np.zeros(6)
-        for a, ka in enumerate(keys):
-            sa = slice(6 * a, 6 * a + 6)
-            parts.add(gtsam.HessianFactor(ka, H_new[sa, sa], g_new[sa], f if a == 0 else 0.0))
-            for b in range(a + 1, len(keys)):
-                sb = slice(6 * b, 6 * b + 6)
-                if np.any(H_new[sa, sb]):
-                    parts.add(
-                        gtsam.HessianFactor(ka, keys[b], zero6, H_new[sa, sb], zero_v, zero6, zero_v, 0.0)
-                    )
-        return gtsam.HessianFactor(parts)
 
     def _publish(self) -> None:
         theta = self.isam.calculateEstimate()
@@ -1131,9 +991,10 @@ class Engine:
         T_prior: list[FloatArray],
         records: Iterable[BatchRecord],
         options: EngineOptions | None = None,
+        relocalise: Callable[[RigBatch], PriorEstimate] | None = None,
     ) -> Engine:
         """Rebuild an engine from its stored records (in order)."""
-        eng = cls(camera_ids, K, reference, T_prior, options)
+        eng = cls(camera_ids, K, reference, T_prior, options, relocalise)
         for rec in records:
             eng.apply(rec)
         return eng

@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.depth import DepthFormatError, read_depth_png, write_depth_png
 from gmac_graph.geometry import check_intrinsics, check_pose_matrix
+from gmac_graph.measure.depth import DepthFormatError, read_depth_png, write_depth_png
 
 SCENE_FORMAT = "gmac-scene/1"
 CALIBRATION_FORMAT = "gmac-calibration/1"

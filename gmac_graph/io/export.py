@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gmac_graph.geometry import backproject, invert
-from gmac_graph.scene import Calibration, Camera, Scene
+from gmac_graph.io.scene import Calibration, Camera, Scene
 
 FloatArray = NDArray[np.float64]
 

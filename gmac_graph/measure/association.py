@@ -2,8 +2,8 @@
 
 At one estimate, for every camera i, the cameras it sees most of (covisibility, bounded per camera
 so that the cost grows with the cameras and not with their pairs) are chosen; i's sampled points
-are associated with each chosen target's depth (:func:`gmac_graph.planes.associate_pair`) and,
-where both have images, with its band-passed image (:mod:`gmac_graph.photometric`). The result is
+are associated with each chosen target's depth (:func:`gmac_graph.measure.planes.associate_pair`) and,
+where both have images, with its band-passed image (:mod:`gmac_graph.measure.photometric`). The result is
 a set of frozen measurement rows (:class:`Rows`): which rows count is decided here and nowhere
 else, until the next association. :func:`row_factors` turns rows into GTSAM factors, for both the
 batch solve and the engine (which stores the rows per batch and replays them).
@@ -22,9 +22,9 @@ from gmac_graph.factors.common import robust_unit
 from gmac_graph.factors.photo import PhotoMeasurement, photo_factor
 from gmac_graph.factors.plane import PlaneMeasurement, plane_factor
 from gmac_graph.geometry import invert, project
+from gmac_graph.measure.photometric import BandImages, PhotoPoints, associate_photo, band_pass
+from gmac_graph.measure.planes import PairCheck, PlaneCache, SourcePoints, associate_pair, sample_sources
 from gmac_graph.options import AssociationOptions, NoiseOptions
-from gmac_graph.photometric import BandImages, PhotoPoints, associate_photo, band_pass
-from gmac_graph.planes import PairCheck, PlaneCache, SourcePoints, associate_pair, sample_sources
 from gmac_graph.rig import RigBatch
 
 FloatArray = NDArray[np.float64]

@@ -9,9 +9,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.depth import DepthStack, sample_level
 from gmac_graph.geometry import backproject, project, relative, rotation_error_deg, translation_error_mm
-from gmac_graph.photometric import band_pass, bilinear
+from gmac_graph.measure.depth import DepthStack, sample_level
+from gmac_graph.measure.photometric import band_pass, bilinear
 
 FloatArray = NDArray[np.float64]
 

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gmac_graph.geometry import project
-from gmac_graph.planes import PairPoints, SourcePoints
+from gmac_graph.measure.planes import PairPoints, SourcePoints
 
 FloatArray = NDArray[np.float64]
 F32Array = NDArray[np.float32]

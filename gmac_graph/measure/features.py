@@ -11,8 +11,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gmac_graph.geometry import backproject
+from gmac_graph.measure.planes import clean_surface, fit_planes
 from gmac_graph.options import NoiseOptions
-from gmac_graph.planes import clean_surface, fit_planes
 from gmac_graph.rig import RigBatch
 
 FloatArray = NDArray[np.float64]

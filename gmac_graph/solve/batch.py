@@ -1,10 +1,10 @@
-"""The batch solve: the measurement model of :mod:`gmac_graph.association` iterated to convergence.
+"""The batch solve: the measurement model of :mod:`gmac_graph.measure.association` iterated to convergence.
 
 Each outer iteration associates at the current estimate (which points count, frozen as local depth
 planes and linearized band-passed images), builds the factor graph on those rows, runs LM with
 them fixed, and re-associates, as ICP does. The schedule narrows the depth gate and moves from no
 photometric term to a coarse then a fine band. The stream engine uses the same association and
-the same factors on one batch at a time (:mod:`gmac_graph.engine`).
+the same factors on one batch at a time (:mod:`gmac_graph.solve.engine`).
 
 After the solve, each camera's status comes from the information the data alone gives it (priors
 left out): ``unconstrained`` without data rows linking it to the reference, ``weak`` when its
@@ -23,20 +23,10 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.association import (
-    Association,
-    Measured,
-    associate,
-    covisibility,
-    prepare,
-    row_factors,
-    rows_of,
-)
 from gmac_graph.factors.common import robust_unit
 from gmac_graph.factors.cycle import CycleMeasurement, cycle_factor, cycle_residual
 from gmac_graph.factors.keypoints import KeypointMeasurement, keypoint_factor, keypoint_residual
 from gmac_graph.factors.prior import gauge_prior_factor, pose_prior_factor
-from gmac_graph.features import KeypointPair, match_keypoints
 from gmac_graph.geometry import (
     invert,
     matrix_from_pose,
@@ -45,10 +35,20 @@ from gmac_graph.geometry import (
     rotation_error_deg,
     translation_error_mm,
 )
+from gmac_graph.measure.association import (
+    Association,
+    Measured,
+    associate,
+    covisibility,
+    prepare,
+    row_factors,
+    rows_of,
+)
+from gmac_graph.measure.features import KeypointPair, match_keypoints
+from gmac_graph.measure.planes import clean_surface, fit_planes
 from gmac_graph.options import KEYPOINT_ALIGN, SolveOptions, Stage
-from gmac_graph.planes import clean_surface, fit_planes
 from gmac_graph.rig import RigBatch, pose_key
-from gmac_graph.uncertainty import design_effect, systematic_floor, variance_factor
+from gmac_graph.solve.uncertainty import design_effect, systematic_floor, variance_factor
 
 FloatArray = NDArray[np.float64]
 
@@ -278,7 +278,7 @@ class _Problem:
 
 def calibrated_association(problem: _Problem, assoc: Association) -> tuple[Association, dict[str, Any]]:
     """``assoc`` with every pair's rows whitened for the covariance: divided by the square root of
-    their kind's variance factor times the pair's design effect (see :mod:`gmac_graph.uncertainty`)."""
+    their kind's variance factor times the pair's design effect (see :mod:`gmac_graph.solve.uncertainty`)."""
     srcs = problem.measured.sources
     deff_depth: dict[tuple[int, int], float] = {}
     deff_photo: dict[tuple[int, int], float] = {}
@@ -652,7 +652,7 @@ def solve_batch(
             points[i] = points.get(i, 0) + len(chk.points.X)
             points[j] = points.get(j, 0) + len(chk.points.X)
     status = camera_status(H, T, info["links"], batch.reference, batch.camera_ids, opt, points)
-    # the covariance (gmac_graph.uncertainty): rows re-weighted by their kind's variance factor
+    # the covariance (gmac_graph.solve.uncertainty): rows re-weighted by their kind's variance factor
     # and their pair's design effect, the cycle rows left out, a systematic floor added
     cov_assoc, cov_stats = calibrated_association(problem, assoc)
     cov_graph, _ = problem.data_graph(T, last, cov_assoc, with_cycle=False)

@@ -44,7 +44,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.artefacts import (
+from gmac_graph.geometry import FloatArray, invert, perturb
+from gmac_graph.io.scene import Camera, Frame, Scene
+from gmac_graph.synthetic.artefacts import (
     check_artefacts,
     correlated_noise,
     fixed_pattern,
@@ -53,8 +55,6 @@ from gmac_graph.artefacts import (
     occlusion_edges,
     speckle,
 )
-from gmac_graph.geometry import FloatArray, invert, perturb
-from gmac_graph.scene import Camera, Frame, Scene
 
 RigKind = Literal["inward", "bar", "outward"]
 IntArray = NDArray[np.int64]
@@ -93,7 +93,7 @@ class SyntheticOptions:
     max_range_m: float = 6.0  # depth beyond this (and rays that hit nothing) -> 0
     depth_scale: float = 1000.0
     seed: int = 0
-    # sensor artefacts (names from gmac_graph.artefacts.ARTEFACTS, or "all"); () renders clean depth
+    # sensor artefacts (names from gmac_graph.synthetic.artefacts.ARTEFACTS, or "all"); () renders clean depth
     artefacts: tuple[str, ...] = ()
     speckle_fraction: float = 0.02  # "speckle": share of pixels dropped
     fixed_pattern: float = 0.003  # "correlated": relative scale error of the per-camera pattern

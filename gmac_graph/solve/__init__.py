@@ -1,0 +1,1 @@
+"""The solves: the batch solve, the incremental engine (stream), and their uncertainty."""
