@@ -219,6 +219,7 @@ def load_scene(scene_dir: Path | str, load_images: bool = True) -> Scene:
         frames.append(Frame(t=float(t), images=images, depths=depths))
     priors = _pose_dict(doc["priors"], "priors", ids) if doc.get("priors") is not None else None
     gt = _pose_dict(doc["ground_truth"], "ground_truth", ids) if doc.get("ground_truth") is not None else None
+    extra = _motion_fields(doc, str(path), len(frames))
     return Scene(
         reference=reference,
         depth_scale=float(depth_scale),
@@ -227,7 +228,33 @@ def load_scene(scene_dir: Path | str, load_images: bool = True) -> Scene:
         priors=priors,
         ground_truth=gt,
         root=root,
+        extra=extra,
     )
+
+
+RIG_MOTIONS = ("still", "moving")
+
+
+def _motion_fields(doc: dict[str, Any], where: str, n_frames: int) -> dict[str, Any]:
+    """The optional motion fields: ``rig_motion`` (``"still"``, the default, or ``"moving"``: the
+    rig moved between frames) and ``ground_truth_rig`` (``T_world_rig`` per frame, for evaluation)."""
+    out: dict[str, Any] = {}
+    motion = doc.get("rig_motion")
+    if motion is not None:
+        if motion not in RIG_MOTIONS:
+            raise SceneError(f"{where}: rig_motion: expected one of {list(RIG_MOTIONS)}, got {motion!r:.60}")
+        out["rig_motion"] = motion
+    path = doc.get("ground_truth_rig")
+    if path is not None:
+        if not isinstance(path, list) or len(path) != n_frames:
+            raise SceneError(f"{where}: ground_truth_rig: expected one 4x4 matrix per frame ({n_frames})")
+        try:
+            out["ground_truth_rig"] = [
+                check_pose_matrix(T, f"ground_truth_rig[{n}]").tolist() for n, T in enumerate(path)
+            ]
+        except ValueError as exc:
+            raise SceneError(f"{where}: {exc}") from exc
+    return out
 
 
 def write_scene(scene: Scene, scene_dir: Path | str, image_ext: str = "png") -> Path:

@@ -815,11 +815,19 @@ def _setup(opts: SyntheticOptions) -> _RigSetup:
 
 
 def _render_frame(
-    rig: _RigSetup, f: int, T_world_cams: list[FloatArray], pool: ThreadPoolExecutor, t: float
+    rig: _RigSetup,
+    f: int,
+    T_world_cams: list[FloatArray],
+    pool: ThreadPoolExecutor,
+    t: float,
+    objects: list[_Primitive] | None = None,
 ) -> Frame:
-    """Frame ``f``: fresh objects, every camera rendered from ``T_world_cams``, then noise."""
+    """Frame ``f``: fresh objects (or ``objects``, a static scene's), every camera rendered from
+    ``T_world_cams``, then noise."""
     opts = rig.opts
-    prims = [*rig.room, *_objects(rig.layout, rig.rng_rig, key0=100 * (f + 1))]
+    if objects is None:
+        objects = _objects(rig.layout, rig.rng_rig, key0=100 * (f + 1))
+    prims = [*rig.room, *objects]
     render = partial(_render, prims, K=rig.K, rays_cam=rig.rays_cam, ray_inv_norm=rig.ray_inv_norm)
     views = list(pool.map(render, T_world_cams))
     images: dict[str, NDArray[np.uint8]] = {}
