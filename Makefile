@@ -1,5 +1,9 @@
 # `make demo` and `make test` each bootstrap .venv in the repository root from nothing.
 PY ?= python3
+# The real RGB-D scenes beyond the shipped seg_a (tests/data.py): the folder holding
+# tum_fr3_cabinet/seg_a, ...; unset, their tests skip and say so.
+GMAC_REAL_DATA ?=
+export GMAC_REAL_DATA
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
@@ -17,7 +21,7 @@ $(STAMP): pyproject.toml | $(BIN)/python
 
 $(TEST_STAMP): pyproject.toml $(STAMP)
 	$(BIN)/pip install --quiet -e ".[service,test,rerun,cluster]"
-	test -x /usr/bin/chromium || (apt-get update -qq && apt-get install -y -qq chromium chromium-driver) \
+	test -x /usr/bin/chromium || (apt-get update -qq && apt-get install -y -qq --no-install-recommends chromium chromium-driver) \
 		|| echo "make: Debian chromium not installed: the browser tests will skip"
 	touch $@
 

@@ -69,8 +69,10 @@ from gmac_graph.rig import RigBatch, batch_from_scene
 from gmac_graph.synthetic.generator import RigKind, SyntheticOptions, make_rig
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-DATA_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data"
-TUM_DIR = "tum_fr3_cabinet"
+sys.path.insert(0, str(REPO_ROOT))  # the repository root, for tests.data (where the real scenes are)
+from tests import data  # noqa: E402
+
+TUM_DIR = data.TUM
 
 TUM_SEGMENTS: tuple[str, ...] = ("seg_a", "seg_b", "seg_c")
 FIRST_SEED = 100
@@ -717,7 +719,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     known = [v.name for v in SYNTHETIC] + list(TUM_SEGMENTS)
     parser.add_argument("--only", default="", help=f"comma-separated scene names to run ({', '.join(known)})")
     parser.add_argument(
-        "--data", type=Path, default=DATA_ROOT, help=f"the shared data folder (default {DATA_ROOT})"
+        "--data",
+        type=Path,
+        default=data.data_root(),
+        help=f"the folder holding {TUM_DIR}/seg_a ... (default: ${data.ENV}; seg_a also ships in data/)",
     )
     args = parser.parse_args(argv)
     if args.seeds < 1:
@@ -764,15 +769,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(header_line(sys.argv[1:] if argv is None else argv))
     notes: list[str] = []
     specs = [synthetic_spec(v, seeds, PRIOR_ROT_DEG, PRIOR_TRANS_M) for v in SYNTHETIC if v.name in wanted]
-    tum_root = args.data / TUM_DIR
     for seg in TUM_SEGMENTS:
         if seg not in wanted:
             continue
-        path = tum_root / seg
-        if (path / "scene.json").is_file():
+        path = args.data / TUM_DIR / seg if args.data is not None else data.tum(seg)
+        if path is not None and (path / "scene.json").is_file():
             specs.append(tum_spec(seg, path))
         else:
-            notes.append(f"note: {seg} skipped: {path / 'scene.json'} not found")
+            notes.append(f"note: {seg} skipped: {data.missing_reason(f'{TUM_DIR}/{seg}')}")
     if any(s.synthetic for s in specs):
         print(
             f"Synthetic: 6 cameras x 2 frames, 640x480, structured-light depth noise, priors "

@@ -15,6 +15,7 @@ Needs the ``bench`` extra (open3d-cpu). Prints one table row per scene and metho
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -27,7 +28,8 @@ from gmac_graph.pipeline import calibrate_scene
 from gmac_graph.rig import batch_from_scene
 from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
-TUM = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tum_fr3_cabinet"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for tests.data
+from tests import data
 
 
 def open3d_pipeline(scene: Scene, certain: str = "none") -> list[np.ndarray]:
@@ -135,7 +137,11 @@ def main() -> None:
                 scenes.append((f"{kind} s{seed} {'artefacts' if a else 'clean'}", sc))
     if args.tum:
         for seg in ("seg_a", "seg_b", "seg_c"):
-            scenes.append((f"TUM {seg}", load_scene(TUM / seg)))
+            path = data.tum(seg)
+            if path is None:
+                print(f"TUM {seg}: skipped ({data.missing_reason(f'{data.TUM}/{seg}')})", file=sys.stderr)
+                continue
+            scenes.append((f"TUM {seg}", load_scene(path)))
     cols = ("rot deg", "worst", "trans mm", "worst", "depth mm", "NCC", "s")
     print(f"{'scene':28s} {'method':8s} " + " ".join(f"{c:>8s}" for c in cols))
     for name, sc in scenes:

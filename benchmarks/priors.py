@@ -6,7 +6,7 @@ beside Open3D's FPFH + RANSAC global registration (the peer, run in the same pro
 
 Rows: the synthetic rigs of issue 11 with every sensor artefact (``inward`` 6 cameras 60 deg apart,
 ``outward`` 6 cameras with 100 deg lenses, ``bar``), each for seeds 100, 101, ...; a 10-camera
-inward rig (36 deg apart) for the timing target; the three TUM RGB-D segments from ../shared/data
+inward rig (36 deg apart) for the timing target; the three TUM RGB-D segments (found by tests/data.py)
 when present. Columns:
 
 * ``placed``: cameras with a pose out of all (the reference counts); ``by source``: how many
@@ -47,7 +47,9 @@ from gmac_graph.pipeline import calibrate_scene, initial_estimate
 from gmac_graph.rig import batch_from_scene
 from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr3_cabinet"
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for tests.data
+from tests import data
+
 WRONG_DEG, WRONG_MM = 10.0, 300.0
 SOURCE_LETTERS = {"pnp": "p", "plane-sift": "r", "planes": "l", "fpfh": "f", "chain": "c"}
 
@@ -342,11 +344,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows.append(run(name, make_rig(opts), not args.no_gmac, not args.no_peer))
         print(f"  {name}: done", file=sys.stderr)
     for seg in segments:
-        if (DATA / seg / "scene.json").is_file():
-            rows.append(run(f"TUM {seg}", load_scene(DATA / seg), not args.no_gmac, not args.no_peer))
+        path = data.tum(seg)
+        if path is not None:
+            rows.append(run(f"TUM {seg}", load_scene(path), not args.no_gmac, not args.no_peer))
             print(f"  TUM {seg}: done", file=sys.stderr)
         else:
-            print(f"  TUM {seg}: skipped (no {DATA / seg}/scene.json)", file=sys.stderr)
+            print(f"  TUM {seg}: skipped ({data.missing_reason(f'{data.TUM}/{seg}')})", file=sys.stderr)
     print(table(rows, args.markdown))
     print()
     print(summary(rows))

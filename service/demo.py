@@ -33,10 +33,7 @@ from gmac_graph.rig import batch_from_scene
 from gmac_graph.synthetic.generator import SyntheticOptions, SyntheticStream
 
 REPO = Path(__file__).resolve().parents[1]
-TUM_SCENES = (
-    REPO / "data" / "tum_fr3_cabinet_seg_a",
-    REPO.parent / "shared" / "data" / "tum_fr3_cabinet" / "seg_a",
-)
+TUM_SCENES = (REPO / "data" / "tum_fr3_cabinet_seg_a",)
 
 
 class DemoError(Exception):

@@ -1,6 +1,6 @@
 """One worker process per rig: applies the rig's batches in order with the incremental engine.
 
-The API process never solves (the GIL would stall its event loop, design.md); it starts a worker
+The API process never solves (the GIL would stall its event loop, docs/method.md); it starts a worker
 process per rig with queued batches. The worker holds ``worker.lock`` on the rig's folder (so an
 orphan from a killed server finishes its batch and exits before a new one starts), rebuilds the
 engine from the rig's stored measurement records, then loops: take the lowest queued batch,

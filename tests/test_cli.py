@@ -23,15 +23,13 @@ from gmac_graph.measure.metrics import depth_disagreement, image_agreement, pose
 from gmac_graph.options import SolveOptions
 from gmac_graph.rig import batch_from_scene
 from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
+from tests import data
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-SEG_A = DATA / "tum_fr3_cabinet" / "seg_a"
+SEG_A_NAME = "tum_fr3_cabinet/seg_a"
+SEG_A = data.scene_dir(SEG_A_NAME) or data.SHIPPED[SEG_A_NAME]  # real data: tests/data.py
 GMAC = Path(sys.executable).parent / "gmac"
 
-needs_seg_a = pytest.mark.skipif(
-    not (SEG_A / "scene.json").is_file(),
-    reason=f"real data not available: {SEG_A}/scene.json is absent (expected ../shared/data from the repo)",
-)
+needs_seg_a = data.needs(SEG_A_NAME)
 needs_script = pytest.mark.skipif(
     not GMAC.is_file(), reason=f"console script {GMAC} not installed (pip install -e . into the venv)"
 )
@@ -426,8 +424,7 @@ def test_evaluate_scene_without_ground_truth(tmp_path: Path, capsys: pytest.Capt
 @pytest.fixture(scope="module")
 def seg_a_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """``gmac calibrate SEG_A --out FILE`` once, through the installed console script."""
-    if not (SEG_A / "scene.json").is_file():
-        pytest.skip(f"real data not available: {SEG_A}/scene.json is absent")
+    data.require(SEG_A_NAME)
     if not GMAC.is_file():
         pytest.skip(f"console script {GMAC} not installed")
     out = tmp_path_factory.mktemp("seg_a") / "calibration.json"

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 from functools import cache
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,8 +19,7 @@ from gmac_graph.priors.features import FeaturesPrior
 from gmac_graph.priors.scene_prior import ScenePrior
 from gmac_graph.rig import RigBatch, batch_from_scene
 from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
-
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr3_cabinet"
+from tests import data
 
 
 @cache
@@ -212,9 +210,7 @@ def test_features_prior_reports_a_camera_that_sees_another_scene_unplaced():
 def test_features_prior_places_every_tum_camera(segment):
     """Weak texture (seg_b: plain cabinet faces on a white floor, 12 deg / 35 cm between views):
     the planes and the chains place what SIFT cannot."""
-    path = DATA / segment
-    if not (path / "scene.json").is_file():
-        pytest.skip(f"real data not available: {path}/scene.json is absent")
+    path = data.require(f"{data.TUM}/{segment}")
     scene = load_scene(path)
     est = FeaturesPrior().estimate(batch_of(scene))
     assert est.stats["unplaced"] == []

@@ -1,5 +1,5 @@
 """Tests of scene and calibration I/O (gmac_graph.io.scene): the ``gmac-scene/1`` and
-``gmac-calibration/1`` contracts of docs/scene-format.md."""
+``gmac-calibration/1`` contracts of docs/formats.md."""
 
 from __future__ import annotations
 
@@ -26,14 +26,12 @@ from gmac_graph.io.scene import (
     write_scene,
 )
 from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
+from tests import data
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-SEG_A = DATA / "tum_fr3_cabinet" / "seg_a"
+SEG_A_NAME = "tum_fr3_cabinet/seg_a"
+SEG_A = data.scene_dir(SEG_A_NAME) or data.SHIPPED[SEG_A_NAME]  # real data: tests/data.py
 
-needs_seg_a = pytest.mark.skipif(
-    not (SEG_A / "scene.json").is_file(),
-    reason=f"real data not available: {SEG_A}/scene.json is absent (expected ../shared/data from the repo)",
-)
+needs_seg_a = data.needs(SEG_A_NAME)
 
 
 @cache

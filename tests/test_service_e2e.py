@@ -22,10 +22,11 @@ from gmac_graph.measure.metrics import depth_disagreement, image_agreement
 from gmac_graph.options import SolveOptions
 from gmac_graph.rig import batch_from_scene
 from gmac_graph.synthetic.generator import SyntheticOptions, SyntheticStream, make_rig
+from tests import data
 from tests.servers import GMAC, Server
 
 pytestmark = pytest.mark.skipif(not GMAC.is_file(), reason=f"console script {GMAC} not installed")
-SEG_A = Path(__file__).resolve().parents[2] / "shared" / "data" / "tum_fr3_cabinet" / "seg_a"
+SEG_A_NAME = "tum_fr3_cabinet/seg_a"
 
 
 @pytest.fixture
@@ -51,12 +52,11 @@ def rgb(bgr: np.ndarray) -> np.ndarray:
 
 
 def test_tum_segment_through_the_sdk(server: Server) -> None:
-    if not (SEG_A / "scene.json").is_file():
-        pytest.skip(f"real data not available: {SEG_A}/scene.json is absent")
-    scene = load_scene(SEG_A)
+    seg_a = data.require(SEG_A_NAME)
+    scene = load_scene(seg_a)
     with Client(server.url) as client:
         rig = client.create_rig(cameras=cameras_of(scene), reference=scene.reference, prior="scene")
-        acks = client.submit_scene(rig.id, SEG_A)
+        acks = client.submit_scene(rig.id, seg_a)
         assert len(acks) == len(scene.frames)
         cal = client.wait(rig.id, timeout=180)
     doc = cal.model_dump()

@@ -1,4 +1,4 @@
-"""The multi-view cycle factor of a camera triplet (paper eq. 8-11; design.md, constraint 2).
+"""The multi-view cycle factor of a camera triplet (paper eq. 8-11; docs/method.md).
 
 From a pixel u of camera i with depth: ``p_j = T_j^-1 T_i X_i``, ``u_j = pi_j(p_j)``, lifted again
 with j's depth ``X^_j = D_j(u_j) K_j^-1 [u_j, 1]``; on to k the same way; back to i:
@@ -9,7 +9,7 @@ As every depth term here, both lookups are frozen at association as local planes
 (``D(u) ~ z0 + g . (u - uv0)``): the rows that count are fixed, and the cost is smooth.
 
 Under absolute poses the cycle residual reduces exactly to two depth residuals along viewing rays
-(design.md): it re-reads the pair factor's information. The solve therefore weights it by
+(docs/method.md): it re-reads the pair factor's information. The solve therefore weights it by
 ``lambda`` (eq. 12) and leaves it out of the covariance and of the per-camera status.
 """
 

@@ -3,7 +3,7 @@ sampled source points and their association to another camera at one estimate.
 
 Association decides which points count and freezes the target's depth around each landing pixel
 as a plane (:mod:`gmac_graph.factors.plane`); nothing downstream re-tests validity, so the cost LM
-sees does not change under it (design.md).
+sees does not change under it (docs/method.md).
 
 Everything here works on the sampled points only (no whole-image filtering), so that one batch of
 six 640x480 depth maps costs a few milliseconds: a point's depth, its slope and whether it sits on

@@ -27,7 +27,7 @@ One batch is one synchronized capture (one or more frames per camera). For each 
    random walk's worth of information per camera (``random_walk_*``): it is bounded, a slow drift
    is followed, and the marginals level off where the data stop adding. The graph holds a
    bounded number of factors whatever the history (batch priors are summarized too), and an
-   update's cost stays flat (design.md);
+   update's cost stays flat (docs/method.md);
 4. publishes the estimate with a version number and per-camera marginal covariances: the
    batch's variance factor (its rows' robust spread) in the information, and a systematic floor
    (a fraction of a pixel, :attr:`EngineOptions.systematic_px`) added, so that the sigmas cover

@@ -15,7 +15,7 @@ was 0.03 deg against errors of ~0.9 deg). Three corrections, each measurable wit
   a lens model error): a fraction of the camera's median depth in translation and its angle in
   rotation, added to the marginal covariance.
 
-The cycle rows re-read the depth residuals (design.md) and stay out of the covariance.
+The cycle rows re-read the depth residuals (docs/method.md) and stay out of the covariance.
 """
 
 from __future__ import annotations
