@@ -88,7 +88,17 @@ class RigVariant:
     artefacts: tuple[str, ...] = ()
     fov_deg: float | None = None
     spacing_deg: float | None = None
+    n_cameras: int = 6
+    dist: tuple[float, ...] = ()
+    dist_model: str = "radtan"
+    depth_gains: tuple[float, ...] = ()
+    depth_sensor_m: tuple[float, float, float] | None = None
 
+
+# real cameras (issue 20): a 90 deg lens with k1 about -0.3, a 150 deg fisheye, depth gains
+LENS_90 = (-0.30, 0.12, 0.0006, -0.0004, -0.01)
+FISHEYE_150 = (0.02, -0.006, 0.001, -0.0002)
+GAINS_5 = (1.0, 1.01, 0.993, 1.0, 0.99)
 
 SYNTHETIC: tuple[RigVariant, ...] = (
     RigVariant("inward", "inward", "inward rig, clean"),
@@ -112,6 +122,42 @@ SYNTHETIC: tuple[RigVariant, ...] = (
         fov_deg=100.0,
     ),
 )
+REAL_CAMERAS: tuple[RigVariant, ...] = (
+    RigVariant(
+        "bar+lens", "bar", "forward bar of 5, 90 deg lens, k1 -0.3", n_cameras=5, fov_deg=90.0, dist=LENS_90
+    ),
+    RigVariant("inward+lens", "inward", "inward rig of 6, 90 deg lens, k1 -0.3", fov_deg=90.0, dist=LENS_90),
+    RigVariant(
+        "bar+fisheye",
+        "bar",
+        "forward bar of 5, 150 deg fisheye (Kannala-Brandt)",
+        n_cameras=5,
+        fov_deg=150.0,
+        dist=FISHEYE_150,
+        dist_model="fisheye",
+    ),
+    RigVariant(
+        "bar+gain", "bar", "forward bar of 5, depth gains 0.99-1.01", n_cameras=5, depth_gains=GAINS_5
+    ),
+    RigVariant(
+        "bar+depthcam",
+        "bar",
+        "forward bar of 5, depth sensor 25 mm beside colour (not registered)",
+        n_cameras=5,
+        depth_sensor_m=(0.025, 0.0, 0.0),
+    ),
+    RigVariant(
+        "bar+real",
+        "bar",
+        "forward bar of 5: 90 deg lens, depth gains, unregistered depth",
+        n_cameras=5,
+        fov_deg=90.0,
+        dist=LENS_90,
+        depth_gains=GAINS_5,
+        depth_sensor_m=(0.025, 0.0, 0.0),
+    ),
+)
+SYNTHETIC = SYNTHETIC + REAL_CAMERAS
 SYNTHETIC_BY_NAME = {v.name: v for v in SYNTHETIC}
 QUICK_SCENES = ("inward", "bar", "outward", "inward+art")
 
@@ -358,6 +404,11 @@ def _rig_options(
         artefacts=variant.artefacts,
         fov_deg=variant.fov_deg,
         spacing_deg=variant.spacing_deg,
+        n_cameras=variant.n_cameras,
+        dist=variant.dist,
+        dist_model=variant.dist_model,
+        depth_gains=variant.depth_gains,
+        depth_sensor_m=variant.depth_sensor_m,
         **extra,
     )
 

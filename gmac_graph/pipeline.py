@@ -11,7 +11,7 @@ import numpy as np
 from gmac_graph.io.scene import Calibration, CameraEstimate, Scene
 from gmac_graph.options import NoiseOptions, SolveOptions
 from gmac_graph.priors import PRIOR_KINDS, PriorEstimate, make_prior, to_metric
-from gmac_graph.rig import RigBatch, batch_from_scene, sigmas_from_cov
+from gmac_graph.rig import RigBatch, batch_from_scene, sigmas_from_cov, view_intrinsics
 from gmac_graph.solve.batch import SolveResult, solve_batch
 from gmac_graph.solve.engine import Engine, EngineOptions
 
@@ -108,7 +108,7 @@ def calibrate_stream(
     T_init = start.T_ref_cam
     ids = scene.camera_ids
     relocalise = make_prior("features").estimate
-    engine = Engine(ids, [c.K for c in scene.cameras], ids.index(scene.reference), T_init, opt, relocalise)
+    engine = Engine(ids, view_intrinsics(scene), ids.index(scene.reference), T_init, opt, relocalise)
     if records_dir is not None:
         records_dir.mkdir(parents=True, exist_ok=True)
     records = []

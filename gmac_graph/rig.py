@@ -35,24 +35,31 @@ class RigBatch:
 
 
 def batch_from_scene(scene: Scene, options: Any = None, frames: list[int] | None = None) -> RigBatch:
-    """Stack a scene's frames (all, or the listed ones) per camera. ``options`` is accepted for
-    older callers and ignored."""
+    """Stack a scene's frames (all, or the listed ones) per camera, each resampled into the
+    camera's pinhole view (lens undone, depth registered to colour: :mod:`gmac_graph.measure.lens`);
+    the batch's ``K`` are the views'. ``options`` is accepted for older callers and ignored."""
     idx = list(range(len(scene.frames))) if frames is None else frames
     depths: list[DepthStack | None] = []
     images: list[list[NDArray[np.uint8]] | None] = []
     for cam in scene.cameras:
-        maps = [scene.frames[f].depths[cam.id] for f in idx if cam.id in scene.frames[f].depths]
+        view = cam.view
+        maps = [view.depth(scene.frames[f].depths[cam.id]) for f in idx if cam.id in scene.frames[f].depths]
         depths.append(DepthStack(raw=np.stack(maps)) if len(maps) == len(idx) else None)
-        imgs = [scene.frames[f].images[cam.id] for f in idx if cam.id in scene.frames[f].images]
+        imgs = [view.image(scene.frames[f].images[cam.id]) for f in idx if cam.id in scene.frames[f].images]
         images.append(imgs if len(imgs) == len(idx) else None)
     return RigBatch(
         camera_ids=scene.camera_ids,
-        K=[c.K for c in scene.cameras],
+        K=view_intrinsics(scene),
         reference=scene.camera_ids.index(scene.reference),
         depths=depths,
         images=images,
         n_frames=len(idx),
     )
+
+
+def view_intrinsics(scene: Scene) -> list[FloatArray]:
+    """Each camera's ``K`` as the solve sees it: that of its pinhole view."""
+    return [c.view.K for c in scene.cameras]
 
 
 def rig_batch(

@@ -4,7 +4,8 @@ FileStorage YAML, a Kalibr camchain and a COLMAP rig configuration (text), and a
 
 Conventions: the calibration holds ``T_ref_cam`` (camera-to-reference, OpenCV camera axes,
 metres); ``T_cam_ref`` is its inverse. Intrinsics are not part of a calibration, so they come from
-the scene (``K``, ``width``, ``height``, optional OpenCV ``dist`` = [k1, k2, p1, p2, k3]); the
+the scene (``K``, ``width``, ``height``, optional ``dist`` of the ``dist_model``: OpenCV radtan
+[k1, k2, p1, p2, k3, ...] or fisheye [k1, k2, k3, k4], written in each format's own terms); the
 formats listed in :data:`NEEDS_INTRINSICS` cannot be written without one. Cameras are written in
 the calibration's order with the reference moved first.
 """
@@ -111,7 +112,11 @@ def scene_cameras(calib: Calibration, scene: Scene | None) -> dict[str, Camera]:
 
 
 def _dist5(cam: Camera) -> FloatArray:
-    return np.zeros(5) if cam.dist is None else np.asarray(cam.dist, dtype=np.float64)
+    """The radtan coefficients padded to at least 5 (zeros without a lens; a fisheye's as given)."""
+    if cam.dist is None:
+        return np.zeros(5)
+    d = np.asarray(cam.dist, dtype=np.float64)
+    return d if cam.dist_model == "fisheye" or len(d) >= 5 else np.concatenate([d, np.zeros(5 - len(d))])
 
 
 def _poses(calib: Calibration) -> dict[str, FloatArray]:
@@ -154,6 +159,7 @@ def to_json(calib: Calibration, scene: Scene | None = None) -> str:
             entry["K"] = cam.K.tolist()
             if cam.dist is not None:
                 entry["dist"] = cam.dist.tolist()
+                entry["dist_model"] = cam.dist_model
             entry["width"], entry["height"] = cam.width, cam.height
         out["cameras"][cid] = entry
     return _dumps(out) + "\n"
@@ -170,8 +176,9 @@ def opencv_key(cam_id: str) -> str:
 def to_opencv_yaml(calib: Calibration, scene: Scene) -> str:
     """An OpenCV FileStorage YAML written by ``cv2.FileStorage`` itself: ``reference``,
     ``cameras`` (ids), ``camera_keys`` (the key prefix of each id, see :func:`opencv_key`) and per
-    camera ``<key>_T_ref_cam`` (4x4), ``<key>_K`` (3x3), ``<key>_dist`` (1x5, zeros when unknown)
-    and ``<key>_image_size`` ([width, height])."""
+    camera ``<key>_T_ref_cam`` (4x4), ``<key>_K`` (3x3), ``<key>_dist`` (1xN: 1x5 zeros when
+    unknown, 1x4 for a fisheye), ``<key>_dist_model`` (``radtan`` or ``fisheye``) and
+    ``<key>_image_size`` ([width, height])."""
     order = camera_order(calib)
     cams = scene_cameras(calib, scene)
     poses = _poses(calib)
@@ -192,7 +199,9 @@ def to_opencv_yaml(calib: Calibration, scene: Scene) -> str:
         cam, key = cams[cid], keys[cid]
         fs.write(f"{key}_T_ref_cam", np.ascontiguousarray(poses[cid]))
         fs.write(f"{key}_K", np.ascontiguousarray(cam.K))
-        fs.write(f"{key}_dist", _dist5(cam).reshape(1, 5))
+        d = _dist5(cam)
+        fs.write(f"{key}_dist", d.reshape(1, len(d)))
+        fs.write(f"{key}_dist_model", cam.dist_model)
         fs.startWriteStruct(f"{key}_image_size", cv2.FileNode_SEQ | cv2.FileNode_FLOW)
         fs.write("", int(cam.width))
         fs.write("", int(cam.height))
@@ -212,7 +221,8 @@ def _flow(values: Any) -> str:
 
 def to_kalibr(calib: Calibration, scene: Scene) -> str:
     """A Kalibr camchain YAML: ``cam0`` (the reference), ``cam1``, ... each with a pinhole-radtan
-    model from the scene and, from ``cam1`` on, ``T_cn_cnm1 = T_cam_n_ref @ T_ref_cam_{n-1}``
+    model from the scene (pinhole-equidistant for a fisheye lens) and, from ``cam1`` on,
+    ``T_cn_cnm1 = T_cam_n_ref @ T_ref_cam_{n-1}``
     (maps points of the previous camera into this one). Kalibr's radtan has [k1, k2, r1, r2]:
     a non-zero k3 cannot be written and is named in a comment; skew is dropped likewise."""
     order = camera_order(calib)
@@ -227,16 +237,17 @@ def to_kalibr(calib: Calibration, scene: Scene) -> str:
             T_cn_cnm1 = invert(poses[cid]) @ poses[order[n - 1]]
             lines.append("  T_cn_cnm1:")
             lines += [f"  - {_flow(row)}" for row in T_cn_cnm1]
+        fisheye = cam.dist_model == "fisheye"
         lines += [
             "  camera_model: pinhole",
             f"  intrinsics: {_flow([K[0, 0], K[1, 1], K[0, 2], K[1, 2]])}",
-            "  distortion_model: radtan",
+            f"  distortion_model: {'equidistant' if fisheye else 'radtan'}",
             f"  distortion_coeffs: {_flow(d[:4])}",
             f"  resolution: [{int(cam.width)}, {int(cam.height)}]",
             f"  rostopic: /{cid}/image_raw",
         ]
-        if d[4] != 0:
-            lines.append(f"  # k3 = {_num(d[4])} not written: radtan has 4 coefficients")
+        if not fisheye and np.any(d[4:]):
+            lines.append(f"  # {_flow(d[4:])} (k3 and on) not written: radtan has 4 coefficients")
         if K[0, 1] != 0:
             lines.append(f"  # skew K[0][1] = {_num(K[0, 1])} not written: pinhole has none")
     return "\n".join(lines) + "\n"
@@ -264,12 +275,16 @@ def to_colmap_rig(calib: Calibration, scene: Scene | None = None) -> str:
             cam = cams[cid]
             K, d = cam.K, _dist5(cam)
             pinhole = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]
-            if not np.any(d):
+            if cam.dist_model == "fisheye":
+                entry["camera_model_name"], params = "OPENCV_FISHEYE", pinhole + list(d[:4])
+            elif not np.any(d):
                 entry["camera_model_name"], params = "PINHOLE", pinhole
-            elif d[4] == 0:
+            elif not np.any(d[4:]):
                 entry["camera_model_name"], params = "OPENCV", pinhole + list(d[:4])
-            else:  # FULL_OPENCV: k1, k2, p1, p2, k3, k4, k5, k6
-                entry["camera_model_name"], params = "FULL_OPENCV", pinhole + list(d) + [0.0, 0.0, 0.0]
+            else:  # FULL_OPENCV: k1, k2, p1, p2, k3, k4, k5, k6 (thin-prism terms have no place)
+                full = np.zeros(8)
+                full[: min(8, len(d))] = d[:8]
+                entry["camera_model_name"], params = "FULL_OPENCV", pinhole + list(full)
             entry["camera_params"] = [float(p) for p in params]
         entries.append(entry)
     return _dumps([{"cameras": entries}]) + "\n"
@@ -348,12 +363,13 @@ def to_rerun(
     for cid in order:
         pose(f"world/{cid}", poses[cid], static=not versions)
         cam = cams.get(cid)
+        view = cam.view if cam is not None else None  # the pinhole view: the lens undone
         K = (
-            cam.K
-            if cam is not None
+            view.K
+            if view is not None
             else np.array([[554.0, 0.0, 319.5], [0.0, 554.0, 239.5], [0.0, 0.0, 1.0]])
         )
-        size = (cam.width, cam.height) if cam is not None else (640, 480)
+        size = (view.width, view.height) if view is not None else (640, 480)
         rec.log(f"world/{cid}/image", rr.Pinhole(image_from_camera=K, resolution=size), static=True)
         C = np.asarray(calib.cameras[cid].cov, dtype=np.float64)[3:, 3:]
         if np.all(np.isfinite(C)):
@@ -366,7 +382,9 @@ def to_rerun(
         frame = scene.frames[0] if scene is not None and scene.frames else None
         if cam is None or frame is None or cid not in frame.depths:
             continue
-        D, img = frame.depths[cid], frame.images.get(cid)
+        assert view is not None
+        D = view.depth(frame.depths[cid])
+        img = view.image(frame.images[cid]) if cid in frame.images else None
         rows, cols = (g.reshape(-1) for g in np.mgrid[0 : D.shape[0] : stride, 0 : D.shape[1] : stride])
         ok = D[rows, cols] > 0
         uv = np.stack([cols[ok], rows[ok]], axis=1).astype(np.float64)

@@ -18,6 +18,15 @@ from numpy.typing import NDArray
 
 from gmac_graph.geometry import check_intrinsics, check_pose_matrix
 from gmac_graph.measure.depth import DepthFormatError, read_depth_png, write_depth_png
+from gmac_graph.measure.lens import (
+    DepthSensor,
+    Lens,
+    LensError,
+    PinholeView,
+    check_lens,
+    lens_from_json,
+    make_view,
+)
 
 SCENE_FORMAT = "gmac-scene/1"
 CALIBRATION_FORMAT = "gmac-calibration/1"
@@ -47,13 +56,33 @@ class SceneError(ValueError):
 
 @dataclass(frozen=True)
 class Camera:
-    """A pinhole camera of the rig; ``K`` (3, 3) in pixels, ``dist`` OpenCV [k1, k2, p1, p2, k3]."""
+    """A camera of the rig: ``K`` (3, 3) in pixels, its lens (``dist`` coefficients of the
+    ``dist_model``, see :mod:`gmac_graph.measure.lens`; None: a pinhole) and, when its depth is not
+    registered to colour, its depth sensor. The solve works in its :attr:`view`."""
 
     id: str
     width: int
     height: int
     K: FloatArray
     dist: FloatArray | None = None
+    dist_model: str = "radtan"
+    depth: DepthSensor | None = None
+
+    @property
+    def lens(self) -> Lens | None:
+        if self.dist is None:
+            return None
+        return Lens(self.dist_model, tuple(float(v) for v in self.dist))
+
+    @property
+    def view(self) -> PinholeView:
+        """The pinhole view the solve uses (the identity for a pinhole with registered depth)."""
+        return make_view(self.K, self.width, self.height, self.lens, self.depth)
+
+    @property
+    def depth_size(self) -> tuple[int, int]:
+        """(width, height) of the camera's depth images."""
+        return (self.depth.width, self.depth.height) if self.depth is not None else (self.width, self.height)
 
 
 @dataclass
@@ -118,6 +147,62 @@ def _pose_dict(obj: Any, where: str, cam_ids: set[str]) -> dict[str, FloatArray]
     return out
 
 
+def _camera_lens(
+    c: dict[str, Any], where: str, cid: str, K: FloatArray, width: int, height: int
+) -> tuple[Lens | None, DepthSensor | None]:
+    """A camera entry's lens (``dist``, ``dist_model``) and depth sensor (``depth``), checked."""
+    try:
+        lens = lens_from_json(c.get("dist"), c.get("dist_model"), where)
+        if lens is not None:
+            check_lens(lens, K, width, height, where)
+    except LensError as exc:
+        raise SceneError(f"{exc} (camera {cid})") from exc
+    d = c.get("depth")
+    if d is None:
+        return lens, None
+    w = f"{where}.depth"
+    if not isinstance(d, dict):
+        raise SceneError(
+            f"{w}: expected an object {{width, height, K, dist?, dist_model?, T_color_depth}} (camera {cid})"
+        )
+    dw, dh = _field(d, "width", w), _field(d, "height", w)
+    for name, val in (("width", dw), ("height", dh)):
+        if not isinstance(val, int) or isinstance(val, bool) or val < 2:
+            raise SceneError(f"{w}.{name}: expected a positive integer, got {val!r} (camera {cid})")
+    try:
+        K_d = check_intrinsics(_field(d, "K", w), f"{w}.K (camera {cid})")
+        T = check_pose_matrix(_field(d, "T_color_depth", w), f"{w}.T_color_depth (camera {cid})")
+    except ValueError as exc:
+        raise SceneError(str(exc)) from exc
+    try:
+        lens_d = lens_from_json(d.get("dist"), d.get("dist_model"), w)
+        if lens_d is not None:
+            check_lens(lens_d, K_d, dw, dh, w)
+    except LensError as exc:
+        raise SceneError(f"{exc} (camera {cid})") from exc
+    return lens, DepthSensor(width=dw, height=dh, K=K_d, lens=lens_d, T_color_depth=T)
+
+
+def camera_json(c: Camera) -> dict[str, Any]:
+    """A camera entry of ``gmac-scene/1`` (the lens and depth sensor only where present)."""
+    out: dict[str, Any] = {"id": c.id, "width": c.width, "height": c.height, "K": c.K.tolist()}
+    if c.dist is not None:
+        out["dist"] = c.dist.tolist()
+        out["dist_model"] = c.dist_model
+    if c.depth is not None:
+        s = c.depth
+        out["depth"] = {
+            "width": s.width,
+            "height": s.height,
+            "K": s.K.tolist(),
+            "T_color_depth": s.T_color_depth.tolist(),
+        }
+        if s.lens is not None:
+            out["depth"]["dist"] = list(s.lens.coeffs)
+            out["depth"]["dist_model"] = s.lens.model
+    return out
+
+
 def load_scene(scene_dir: Path | str, load_images: bool = True) -> Scene:
     """Read and validate ``SCENE_DIR/scene.json`` with its images and depth maps."""
     root = Path(scene_dir)
@@ -157,16 +242,18 @@ def load_scene(scene_dir: Path | str, load_images: bool = True) -> Scene:
             K = check_intrinsics(_field(c, "K", where), f"{where}.K (camera {cid})")
         except ValueError as exc:
             raise SceneError(str(exc)) from exc
-        dist = c.get("dist")
-        dist_arr = None
-        if dist is not None:
-            try:
-                dist_arr = np.asarray(dist, dtype=np.float64)
-            except (TypeError, ValueError):
-                dist_arr = np.zeros(0)
-            if dist_arr.shape != (5,) or not np.all(np.isfinite(dist_arr)):
-                raise SceneError(f"{where}.dist: expected 5 finite numbers [k1, k2, p1, p2, k3]")
-        cameras.append(Camera(id=cid, width=width, height=height, K=K, dist=dist_arr))
+        lens, sensor = _camera_lens(c, where, cid, K, width, height)
+        cameras.append(
+            Camera(
+                id=cid,
+                width=width,
+                height=height,
+                K=K,
+                dist=None if lens is None else np.array(lens.coeffs),
+                dist_model=lens.model if lens is not None else "radtan",
+                depth=sensor,
+            )
+        )
     ids = {c.id for c in cameras}
     reference = _field(doc, "reference", str(path))
     if reference not in ids:
@@ -207,10 +294,12 @@ def load_scene(scene_dir: Path | str, load_images: bool = True) -> Scene:
                 d = read_depth_png(root / str(rel), float(depth_scale))
             except DepthFormatError as exc:
                 raise SceneError(f"{where}.depths.{cid}: {exc}") from exc
-            if d.shape != (cam.height, cam.width):
+            dw, dh = cam.depth_size
+            if d.shape != (dh, dw):
+                what = "depth camera" if cam.depth is not None else "image"
                 raise SceneError(
                     f"{where}.depths.{cid}: {root / str(rel)} is {d.shape[1]}x{d.shape[0]}, expected "
-                    f"{cam.width}x{cam.height} (the size of camera {cid}'s image)"
+                    f"{dw}x{dh} (the size of camera {cid}'s {what})"
                 )
             depths[cid] = d
         t = fr.get("t", float(n))
@@ -280,11 +369,7 @@ def write_scene(scene: Scene, scene_dir: Path | str, image_ext: str = "png") -> 
         **scene.extra,
         "reference": scene.reference,
         "depth_scale": scene.depth_scale,
-        "cameras": [
-            {"id": c.id, "width": c.width, "height": c.height, "K": c.K.tolist()}
-            | ({"dist": c.dist.tolist()} if c.dist is not None else {})
-            for c in scene.cameras
-        ],
+        "cameras": [camera_json(c) for c in scene.cameras],
         "frames": frames_doc,
     }
     if scene.ground_truth is not None:

@@ -46,6 +46,7 @@ from numpy.typing import NDArray
 
 from gmac_graph.geometry import FloatArray, invert, perturb
 from gmac_graph.io.scene import Camera, Frame, Scene
+from gmac_graph.measure.lens import DepthSensor, Lens, check_lens, lens_from_json, pixel_rays
 from gmac_graph.synthetic.artefacts import (
     check_artefacts,
     correlated_noise,
@@ -99,12 +100,28 @@ class SyntheticOptions:
     fixed_pattern: float = 0.003  # "correlated": relative scale error of the per-camera pattern
     fov_deg: float | None = None  # horizontal field of view; overrides fx when given
     spacing_deg: float | None = None  # inward rigs: angle between neighbouring cameras
+    # real cameras (issue 20): every camera's lens (rendered through it: each pixel's ray is the
+    # undistorted pixel), each camera's depth gain and offset (measured = gain * z + offset), and a
+    # depth sensor beside the colour camera (not registered to it)
+    dist: tuple[float, ...] = ()  # () a pinhole; else the coefficients of dist_model
+    dist_model: str = "radtan"  # "radtan" | "fisheye"
+    depth_gains: tuple[float, ...] = ()  # one per camera, or () for all 1
+    depth_offsets_m: tuple[float, ...] = ()  # one per camera, or () for all 0
+    depth_sensor_m: tuple[float, float, float] | None = None  # the depth sensor's offset in the
+    # colour camera's axes (T_color_depth's translation); None: depth registered to colour
+    depth_sensor_focal: float = 0.9  # its focal length, as a share of the colour camera's
 
     @property
     def focal(self) -> float:
         if self.fov_deg is None:
             return self.fx
+        if self.dist_model == "fisheye" and self.dist:  # equidistant: radius = f theta
+            return (self.width / 2.0) / math.radians(self.fov_deg / 2.0)
         return (self.width / 2.0) / math.tan(math.radians(self.fov_deg) / 2.0)
+
+    @property
+    def lens(self) -> Lens | None:
+        return lens_from_json(list(self.dist), self.dist_model, "dist") if self.dist else None
 
 
 def depth_noise_sigma(z: FloatArray) -> FloatArray:
@@ -402,20 +419,24 @@ class _View:
     cos_incidence: FloatArray  # (H, W) |cos| between the ray and the surface normal
 
 
-def _pixel_rays(K: FloatArray, width: int, height: int) -> FloatArray:
-    """``K^-1 [c, r, 1]`` for every pixel: (3, H, W), z = 1."""
-    cols, rows = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    uv1 = np.stack([cols, rows, np.ones_like(cols)])
-    out: FloatArray = np.einsum("ij,jhw->ihw", np.linalg.inv(K), uv1)
-    return out
+def _pixel_rays(K: FloatArray, width: int, height: int, lens: Lens | None = None) -> FloatArray:
+    """Every pixel's ray with z = 1: ``K^-1 [c, r, 1]`` undistorted through ``lens`` (the ray
+    each pixel of a real lens sees), (3, H, W); NaN where the lens sees 90 deg or more off axis."""
+    return pixel_rays(lens, K, width, height)
 
 
 def _screen_rect(
-    corners: FloatArray | None, T_world_cam: FloatArray, K: FloatArray, width: int, height: int
+    corners: FloatArray | None,
+    T_world_cam: FloatArray,
+    K: FloatArray,
+    width: int,
+    height: int,
+    rays_cam: FloatArray | None = None,
 ) -> tuple[int, int, int, int] | None:
     """Pixel rectangle (r0, r1, c0, c1) that holds the projection of the convex hull of
     ``corners``, or None when it is off screen. Conservative: the whole image when a corner is
-    behind the camera."""
+    behind the camera. With ``rays_cam`` (a lens), the pixels whose rays fall in the hull's
+    bounding box on the z = 1 plane (a pinhole projection keeps the hull convex)."""
     if corners is None:
         return 0, height, 0, width
     Xc = (corners - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
@@ -423,6 +444,23 @@ def _screen_rect(
         return None
     if Xc[:, 2].min() < 1e-3:
         return 0, height, 0, width
+    if rays_cam is not None:
+        x, y = Xc[:, 0] / Xc[:, 2], Xc[:, 1] / Xc[:, 2]
+        m = (
+            (rays_cam[0] >= x.min())
+            & (rays_cam[0] <= x.max())
+            & (rays_cam[1] >= y.min())
+            & (rays_cam[1] <= y.max())
+        )
+        rows_hit, cols_hit = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+        if not len(rows_hit):
+            return None
+        return (
+            max(0, int(rows_hit[0]) - 1),
+            min(height, int(rows_hit[-1]) + 2),
+            max(0, int(cols_hit[0]) - 1),
+            min(width, int(cols_hit[-1]) + 2),
+        )
     u = K[0, 0] * Xc[:, 0] / Xc[:, 2] + K[0, 2]
     v = K[1, 1] * Xc[:, 1] / Xc[:, 2] + K[1, 2]
     c0 = max(0, math.floor(u.min()) - 1)
@@ -441,9 +479,11 @@ def _render(
     K: FloatArray,
     rays_cam: FloatArray,
     ray_inv_norm: FloatArray,
+    lens: bool = False,
 ) -> _View:
     """Ray-cast every pixel against every primitive and shade the nearest hit. ``rays_cam``
-    (3, H, W) are the pixel rays with z = 1, ``ray_inv_norm`` (H, W) their inverse lengths."""
+    (3, H, W) are the pixel rays with z = 1 (through the lens when ``lens``; pixels that have no
+    such ray are (0, 0, 0) and hit nothing), ``ray_inv_norm`` (H, W) their inverse lengths."""
     height, width = rays_cam.shape[1:]
     n_px = height * width
     R = T_world_cam[:3, :3]
@@ -452,7 +492,7 @@ def _render(
     t_best = np.full((height, width), np.inf)
     idx = np.full((height, width), -1, dtype=np.int16)
     for k, prim in enumerate(prims):
-        rect = _screen_rect(prim.corners(), T_world_cam, K, width, height)
+        rect = _screen_rect(prim.corners(), T_world_cam, K, width, height, rays_cam if lens else None)
         if rect is None:
             continue
         r0, r1, c0, c1 = rect
@@ -726,6 +766,11 @@ def _check(opts: SyntheticOptions) -> None:
         raise ValueError(
             f"spacing_deg: expected the cameras to span at most 360 degrees, got {opts.spacing_deg}"
         )
+    for name, vals in (("depth_gains", opts.depth_gains), ("depth_offsets_m", opts.depth_offsets_m)):
+        if vals and len(vals) != opts.n_cameras:
+            raise ValueError(f"{name}: expected one value per camera ({opts.n_cameras}), got {len(vals)}")
+    if any(not g > 0 for g in opts.depth_gains):
+        raise ValueError(f"depth_gains: expected positive numbers, got {list(opts.depth_gains)}")
     if not 0.0 <= opts.speckle_fraction < 0.5:
         raise ValueError(f"speckle_fraction: expected 0 to 0.5, got {opts.speckle_fraction}")
     check_artefacts(opts.artefacts)
@@ -748,6 +793,10 @@ class _RigSetup:
     priors: dict[str, FloatArray]
     rays_cam: FloatArray
     ray_inv_norm: FloatArray
+    lens: Lens | None
+    depth_sensor: DepthSensor | None
+    depth_rays: FloatArray | None  # the depth sensor's pixel rays (z = 1), with their inverse norms
+    depth_inv_norm: FloatArray | None
     rng_rig: np.random.Generator
     rng_noise: np.random.Generator
     rng_art: np.random.Generator
@@ -795,7 +844,24 @@ def _setup(opts: SyntheticOptions) -> _RigSetup:
     priors = {ids[0]: np.eye(4)}
     for cid in ids[1:]:
         priors[cid] = perturb(ground_truth[cid], opts.prior_rot_deg, opts.prior_trans_m, rng_prior)
-    rays_cam = _pixel_rays(K, opts.width, opts.height)
+    lens = opts.lens
+    if lens is not None:
+        check_lens(lens, K, opts.width, opts.height, "dist")
+    rays_cam = np.nan_to_num(_pixel_rays(K, opts.width, opts.height, lens), nan=0.0)
+    sensor = None
+    depth_rays = depth_inv = None
+    if opts.depth_sensor_m is not None:
+        f_d = opts.focal * opts.depth_sensor_focal
+        K_d = np.array(
+            [[f_d, 0.0, (opts.width - 1) / 2.0], [0.0, f_d, (opts.height - 1) / 2.0], [0.0, 0.0, 1.0]]
+        )
+        T_cd = np.eye(4)
+        T_cd[:3, 3] = opts.depth_sensor_m
+        sensor = DepthSensor(width=opts.width, height=opts.height, K=K_d, lens=None, T_color_depth=T_cd)
+        depth_rays = _pixel_rays(K_d, opts.width, opts.height)
+        depth_inv = 1.0 / np.linalg.norm(depth_rays, axis=0)
+    with np.errstate(divide="ignore"):
+        inv_norm = np.where(rays_cam[2] > 0, 1.0 / np.linalg.norm(rays_cam, axis=0), 0.0)
     return _RigSetup(
         opts=opts,
         layout=layout,
@@ -805,7 +871,11 @@ def _setup(opts: SyntheticOptions) -> _RigSetup:
         ground_truth=ground_truth,
         priors=priors,
         rays_cam=rays_cam,
-        ray_inv_norm=1.0 / np.linalg.norm(rays_cam, axis=0),
+        ray_inv_norm=inv_norm,
+        lens=lens,
+        depth_sensor=sensor,
+        depth_rays=depth_rays,
+        depth_inv_norm=depth_inv,
         rng_rig=rng_rig,
         rng_noise=rng_noise,
         rng_art=rng_art,
@@ -828,14 +898,30 @@ def _render_frame(
     if objects is None:
         objects = _objects(rig.layout, rig.rng_rig, key0=100 * (f + 1))
     prims = [*rig.room, *objects]
-    render = partial(_render, prims, K=rig.K, rays_cam=rig.rays_cam, ray_inv_norm=rig.ray_inv_norm)
+    render = partial(
+        _render,
+        prims,
+        K=rig.K,
+        rays_cam=rig.rays_cam,
+        ray_inv_norm=rig.ray_inv_norm,
+        lens=rig.lens is not None,
+    )
     views = list(pool.map(render, T_world_cams))
+    depth_views = views
+    sensor = rig.depth_sensor
+    if sensor is not None and rig.depth_rays is not None and rig.depth_inv_norm is not None:
+        render_d = partial(
+            _render, prims, K=sensor.K, rays_cam=rig.depth_rays, ray_inv_norm=rig.depth_inv_norm
+        )
+        depth_views = list(pool.map(render_d, [T @ sensor.T_color_depth for T in T_world_cams]))
     images: dict[str, NDArray[np.uint8]] = {}
     depths: dict[str, FloatArray] = {}
     art = rig.artefacts
     max_range = max(opts.max_range_m, 8.5) if "far" in art else opts.max_range_m
-    for c, (cid, view) in enumerate(zip(rig.ids, views, strict=True)):
-        z = view.depth
+    gains = opts.depth_gains or (1.0,) * len(rig.ids)
+    offsets = opts.depth_offsets_m or (0.0,) * len(rig.ids)
+    for c, (cid, view, dview) in enumerate(zip(rig.ids, views, depth_views, strict=True)):
+        z = dview.depth
         valid = np.isfinite(z) & (z > 0) & (z <= max_range)
         z = np.where(valid, z, 0.0)
         noise = rig.rng_noise.standard_normal(z.shape)  # always drawn: the stream never depends on hits
@@ -843,9 +929,12 @@ def _render_frame(
         if pattern is not None:
             z = z * (1.0 + pattern)
             noise = correlated_noise(z.shape, rig.rng_art)
+        sigma = depth_noise_sigma(z)
+        if opts.depth_gains or opts.depth_offsets_m:  # the sensor's own scale and offset
+            z = np.where(valid, gains[c] * z + offsets[c], 0.0)
         if opts.depth_noise:
-            z = np.where(valid, z + noise * depth_noise_sigma(z), 0.0)
-            z[(view.cos_incidence < _GRAZING_COS) | (z <= 0) | (z > max_range)] = 0.0
+            z = np.where(valid, z + noise * sigma, 0.0)
+            z[(dview.cos_incidence < _GRAZING_COS) | (z <= 0) | (z > max_range)] = 0.0
         if "edges" in art:
             z = occlusion_edges(z, rig.rng_art)
         if "holes" in art:
@@ -865,7 +954,18 @@ def _scene(rig: _RigSetup, frames: list[Frame], ground_truth: dict[str, FloatArr
     return Scene(
         reference=rig.ids[0],
         depth_scale=float(opts.depth_scale),
-        cameras=[Camera(id=cid, width=opts.width, height=opts.height, K=rig.K.copy()) for cid in rig.ids],
+        cameras=[
+            Camera(
+                id=cid,
+                width=opts.width,
+                height=opts.height,
+                K=rig.K.copy(),
+                dist=None if rig.lens is None else np.array(rig.lens.coeffs),
+                dist_model=opts.dist_model if rig.lens is not None else "radtan",
+                depth=rig.depth_sensor,
+            )
+            for cid in rig.ids
+        ],
         frames=frames,
         priors=dict(rig.priors),
         ground_truth=ground_truth,
