@@ -793,15 +793,15 @@ class _RigSetup:
     priors: dict[str, FloatArray]
     rays_cam: FloatArray
     ray_inv_norm: FloatArray
-    lens: Lens | None
-    depth_sensor: DepthSensor | None
-    depth_rays: FloatArray | None  # the depth sensor's pixel rays (z = 1), with their inverse norms
-    depth_inv_norm: FloatArray | None
     rng_rig: np.random.Generator
     rng_noise: np.random.Generator
     rng_art: np.random.Generator
     artefacts: tuple[str, ...]
     patterns: list[FloatArray | None]  # "correlated": each camera's fixed relative depth error
+    lens: Lens | None = None
+    depth_sensor: DepthSensor | None = None
+    depth_rays: FloatArray | None = None  # the depth sensor's pixel rays (z = 1), with their inverse norms
+    depth_inv_norm: FloatArray | None = None
 
 
 def _setup(opts: SyntheticOptions) -> _RigSetup:
