@@ -84,14 +84,16 @@ def fit_planes(
 class PlaneCache:
     """Plane fits of one camera's depth (F, H, W), computed at a pixel the first time it is asked
     for and kept: the solve re-associates every outer iteration, and its points land on nearly
-    the same pixels each time. The fits are kept sorted by pixel (a few thousand of them), so a
-    lookup is a binary search, without touching a full-image array."""
+    the same pixels each time. A full-image map of int32 row numbers (-1: not yet fitted) points
+    into the fits made so far, so a lookup is one gather: no sort, no search, and only the pixels
+    that points land on are ever fitted (the stream touches a few thousand per batch)."""
 
     def __init__(self, depth: FloatArray, radius: int) -> None:
         self.depth = depth
         self.radius = radius
-        self._keys = np.zeros(0, dtype=np.int64)
+        self._row = np.full(depth.size, -1, dtype=np.int32)
         self._vals = np.zeros((0, 5))  # a, slope u, slope v, rms, valid
+        self._used = 0
 
     def fit(self, frame: IntArray, centre: IntArray) -> PlaneFit:
         """The fits at integer ``centre`` (N, 2) of ``frame`` (N,), as :func:`fit_planes` gives."""
@@ -99,20 +101,23 @@ class PlaneCache:
         u = np.clip(centre[:, 0], 0, W - 1)
         v = np.clip(centre[:, 1], 0, H - 1)
         lin = (frame * H + v) * W + u
-        pos = np.searchsorted(self._keys, lin)
-        found = pos < len(self._keys)
-        found[found] = self._keys[pos[found]] == lin[found]
-        if not found.all():
-            new = np.unique(lin[~found])  # several points may land on one pixel
+        row = self._row[lin]
+        missing = row < 0
+        if missing.any():
+            new = np.unique(lin[missing])  # several points may land on one pixel
             f_t, rem = np.divmod(new, H * W)
             v_t, u_t = np.divmod(rem, W)
             fit = fit_planes(self.depth, f_t, np.stack([u_t, v_t], axis=1), self.radius)
-            keys = np.concatenate([self._keys, new])
-            order = np.argsort(keys, kind="stable")
-            vals = np.concatenate([self._vals, np.column_stack([fit.a, fit.slope, fit.rms, fit.valid])])
-            self._keys, self._vals = keys[order], vals[order]
-            pos = np.searchsorted(self._keys, lin)
-        got = self._vals[pos]
+            end = self._used + len(new)
+            if end > len(self._vals):  # grow by doubling: appends stay amortized O(1)
+                grown = np.zeros((max(2 * len(self._vals), end, 1024), 5))
+                grown[: self._used] = self._vals[: self._used]
+                self._vals = grown
+            self._vals[self._used : end] = np.column_stack([fit.a, fit.slope, fit.rms, fit.valid])
+            self._row[new] = np.arange(self._used, end, dtype=np.int32)
+            self._used = end
+            row = self._row[lin]
+        got = self._vals[row]
         inside = (centre[:, 0] == u) & (centre[:, 1] == v)
         return PlaneFit(a=got[:, 0], slope=got[:, 1:3], rms=got[:, 3], valid=(got[:, 4] > 0.5) & inside)
 

@@ -226,7 +226,7 @@ class _Problem:
             g.push_back(row_factors(rows, pose_key, self.batch.K, stage.kernel, k))
             info["depth"] = len(np.unique(rows.target))
             info["points"] = len(rows)
-            links |= _pairs_of(rows)
+            links |= {p for p, c in assoc.depth.items() if c.points is not None}
         if stage.use_depth and stage.photo != "off" and assoc.photo:
             rows = rows_of(assoc, "photo")
             g.push_back(
@@ -241,7 +241,7 @@ class _Problem:
             )
             info["photo"] = len(np.unique(rows.target))
             info["photo_points"] = len(rows)
-            links |= _pairs_of(rows)
+            links |= set(assoc.photo)
         if self.opt.use_keypoints:
             for (i, j), km in self.keypoint_rows(T, stage.keypoint_gate_px).items():
                 g.add(
@@ -318,14 +318,6 @@ def calibrated_association(problem: _Problem, assoc: Association) -> tuple[Assoc
     return Association(depth=depth, photo=photo, pairs=assoc.pairs, overlap=assoc.overlap), stats
 
 
-def _pairs_of(rows: Any) -> set[tuple[int, int]]:
-    """The (source, target) camera pairs that ``rows`` link."""
-    if not len(rows):
-        return set()
-    both = np.unique(np.stack([rows.source, rows.target], axis=1).astype(np.int64), axis=0)
-    return {(int(a), int(b)) for a, b in both}
-
-
 def _values_of(T: list[FloatArray]) -> gtsam.Values:
     values = gtsam.Values()
     for c, T_ref_cam in enumerate(T):
@@ -346,6 +338,7 @@ def _lm(
     return gtsam.LevenbergMarquardtOptimizer(graph, values, p)
 
 
+NO_ASSOCIATION = Association(depth={}, photo={}, pairs=[])
 WIDE = Stage(gate_m=0.5, kernel="huber", photo="off", outer_iterations=1)  # probes, never solved on
 
 
@@ -603,7 +596,8 @@ def solve_batch(
         for _ in range(stage.outer_iterations):
             outer += 1
             t_a = time.perf_counter()
-            assoc = problem.associate(T, stage)
+            # a keypoint-only stage uses no association (its matches do not depend on the pose)
+            assoc = problem.associate(T, stage) if stage.use_depth else NO_ASSOCIATION
             graph, loop_info = problem.data_graph(T, stage, assoc, with_cycle=True)
             cycles_used = loop_info["cycle"]
             graph.push_back(priors)
