@@ -21,7 +21,6 @@ from gmac_graph.options import NoiseOptions, SolveOptions
 from gmac_graph.pipeline import PRIOR_SOURCES, calibrate_scene, calibrate_stream
 from gmac_graph.priors import PriorError
 from gmac_graph.rig import batch_from_scene
-from gmac_graph.solve.engine import EngineOptions
 from gmac_graph.solve.records import EngineError
 
 
@@ -73,6 +72,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.records and not args.stream:
         raise UsageError("--records: only with --stream")
     if args.stream:
+        from gmac_graph.solve.engine import EngineOptions  # the engine is loaded for --stream only
+
         records = Path(args.records) if args.records else None
         if records is not None and records.exists() and not records.is_dir():
             raise UsageError(f"--records: {records}: expected a folder")

@@ -76,6 +76,8 @@ class Stage:
     photo_scale: float = 1.0  # the photometric weight at this stage, as a share of the solve's
     lm_iterations: int = 0  # LM iterations per association (0: the solve's lm_max_iterations); wide
     # gates take one or two, as ICP does: a wrong association is not worth converging on
+    tolerance_scale: float = 1.0  # the stage ends once every step is under the solve's convergence
+    # bounds times this: a coarse stage only has to bring the poses into the next stage's basin
 
 
 # From a rough start the matched keypoints (whose association does not depend on the pose) pull

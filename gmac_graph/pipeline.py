@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -13,7 +13,9 @@ from gmac_graph.options import NoiseOptions, SolveOptions
 from gmac_graph.priors import PRIOR_KINDS, PriorEstimate, make_prior, to_metric
 from gmac_graph.rig import RigBatch, batch_from_scene, sigmas_from_cov, view_intrinsics
 from gmac_graph.solve.batch import SolveResult, solve_batch
-from gmac_graph.solve.engine import Engine, EngineOptions
+
+if TYPE_CHECKING:  # the stream engine is loaded only by the stream (gmac calibrate --stream)
+    from gmac_graph.solve.engine import EngineOptions
 
 PRIOR_SOURCES = PRIOR_KINDS
 
@@ -103,6 +105,8 @@ def calibrate_stream(
     """Feed a scene's frames one batch at a time through the incremental engine, from the chosen
     prior on the first batch. With ``records_dir``, each batch's measurements are written there as
     ``batch-NNNNNN.npz``."""
+    from gmac_graph.solve.engine import Engine, EngineOptions
+
     opt = options or EngineOptions()
     start = initial_estimate(scene, batch_from_scene(scene, opt.solve, frames=[0]), prior, checkpoint, device)
     T_init = start.T_ref_cam

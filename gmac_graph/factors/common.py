@@ -105,9 +105,35 @@ def fill_grouped(
 ) -> None:
     """Jacobians of a grouped factor (keys: the target, then its sources): each source's block
     holds the rows of its own points and zeros elsewhere."""
-    H[0] = J_target
+    fill_blocks(H, J_target, J_source, source_blocks(source, n_sources))
+
+
+Blocks = list[slice | NDArray[np.int64]]
+
+
+def source_blocks(source: NDArray[np.int64], n_sources: int) -> Blocks:
+    """Each source's rows of a grouped factor, as a slice where they are contiguous (as
+    :func:`gmac_graph.measure.association.row_factors` lays them out) or else as indices: computed
+    once per factor, not on every linearization."""
+    out: Blocks = []
     for n in range(n_sources):
-        H[n + 1] = np.where((source == n)[:, None], J_source, 0.0)
+        idx = np.flatnonzero(source == n)
+        contiguous = len(idx) > 0 and idx[-1] - idx[0] + 1 == len(idx)
+        out.append(slice(int(idx[0]), int(idx[-1]) + 1) if contiguous else idx)
+    return out
+
+
+def fill_blocks(H: list[FloatArray], J_target: FloatArray, J_source: FloatArray, blocks: Blocks) -> None:
+    """:func:`fill_grouped` with the sources' rows given by :func:`source_blocks`: a single source
+    takes the Jacobian as it is; otherwise each block is zeros with its own rows copied in."""
+    H[0] = J_target
+    if len(blocks) == 1 and isinstance(blocks[0], slice) and blocks[0] == slice(0, len(J_source)):
+        H[1] = J_source
+        return
+    for n, rows in enumerate(blocks):
+        block = np.zeros_like(J_source)
+        block[rows] = J_source[rows]
+        H[n + 1] = block
 
 
 class GroupedMeasurement(Protocol):
@@ -145,6 +171,7 @@ def _grouped_error(
     key_j: int,
     source_keys: list[int],
     m: GroupedMeasurement,
+    blocks: Blocks,
     this: gtsam.CustomFactor,
     values: gtsam.Values,
     H: list[FloatArray] | None,
@@ -153,7 +180,7 @@ def _grouped_error(
     r, J_s, J_t = residual(sources, pose_parts(values, key_j), m, H is not None)
     if H is not None:
         assert J_s is not None and J_t is not None
-        fill_grouped(H, J_t, J_s, m.source, len(source_keys))
+        fill_blocks(H, J_t, J_s, blocks)
     return r
 
 
@@ -168,6 +195,7 @@ def grouped_factor(
     in camera j, from several sources) to keys (j, then the sources) as one ``CustomFactor``."""
     if len(set([key_j, *source_keys])) != len(source_keys) + 1:
         raise ValueError("grouped factor: the target and source keys must be distinct")
+    blocks = source_blocks(np.asarray(m.source), len(source_keys))
     return gtsam.CustomFactor(
-        noise, [key_j, *source_keys], partial(_grouped_error, residual, key_j, list(source_keys), m)
+        noise, [key_j, *source_keys], partial(_grouped_error, residual, key_j, list(source_keys), m, blocks)
     )

@@ -75,17 +75,62 @@ def _blur(g: F32Array, sigma: float) -> F32Array:
 
 def bilinear(img: F32Array, frame: IntArray, uv: FloatArray) -> FloatArray:
     """``img[frame]`` (F, H, W) sampled bilinearly at ``uv`` (N, 2), clamped to the image."""
-    _, H, W = img.shape
+    return bilinear_many((img,), frame, uv)[0]
+
+
+def bilinear_many(imgs: tuple[F32Array, ...], frame: IntArray, uv: FloatArray) -> list[FloatArray]:
+    """Each of ``imgs`` (same shape (F, H, W)) sampled bilinearly at ``uv`` (N, 2) as :func:`bilinear`
+    does, the pixel indices and weights computed once for all of them."""
+    _, H, W = imgs[0].shape
     u = np.clip(uv[:, 0], 0.0, W - 1.001)
     v = np.clip(uv[:, 1], 0.0, H - 1.001)
     u0 = np.floor(u).astype(np.int64)
     v0 = np.floor(v).astype(np.int64)
     du, dv = u - u0, v - v0
-    flat = img.reshape(-1)  # a view: gather first, then widen only the gathered values
     base = (frame * H + v0) * W + u0
-    a, b, c, d = (flat[base + k].astype(np.float64) for k in (0, 1, W, W + 1))
-    out: FloatArray = (a * (1 - du) + b * du) * (1 - dv) + (c * (1 - du) + d * du) * dv
+    out: list[FloatArray] = []
+    for img in imgs:
+        flat = img.reshape(-1)  # a view: gather first, then widen only the gathered values
+        a, b, c, d = (flat[base + k].astype(np.float64) for k in (0, 1, W, W + 1))
+        out.append((a * (1 - du) + b * du) * (1 - dv) + (c * (1 - du) + d * du) * dv)
     return out
+
+
+def _median(x: FloatArray) -> float:
+    """``np.median`` of a non-empty 1-D array, without its general-purpose overhead."""
+    n = len(x)
+    h = n // 2
+    if n % 2:
+        return float(np.partition(x, h)[h])
+    part = np.partition(x, [h - 1, h])
+    return float((part[h - 1] + part[h]) / 2.0)
+
+
+def _quantile(x: FloatArray, q: float) -> float:
+    """``np.quantile(x, q)`` (its default, linear method) of a non-empty 1-D array."""
+    n = len(x)
+    virtual = n * q + (1.0 + q * (1.0 - 1.0 - 1.0)) - 1.0  # numpy's virtual index, alpha = beta = 1
+    lo = int(np.floor(virtual))
+    if lo < 0:
+        return float(np.min(x))
+    if lo >= n - 1:
+        return float(np.max(x))
+    gamma = virtual - lo
+    part = np.partition(x, [lo, lo + 1])
+    a, b = float(part[lo]), float(part[lo + 1])
+    return b - (b - a) * (1.0 - gamma) if gamma >= 0.5 else a + (b - a) * gamma
+
+
+def _line_fit(x: FloatArray, y: FloatArray) -> tuple[float, float]:
+    """Least-squares ``y ~ gain * x + offset``."""
+    xm, ym = float(x.mean()), float(y.mean())
+    dx = x - xm
+    sxx = float(dx @ dx)
+    if sxx <= 0.0:  # a constant x: the minimum-norm solution, as lstsq gives
+        sol, *_ = np.linalg.lstsq(np.stack([x, np.ones(len(x))], axis=1), y, rcond=None)
+        return float(sol[0]), float(sol[1])
+    gain = float(dx @ (y - ym)) / sxx
+    return gain, ym - gain * xm
 
 
 @dataclass(frozen=True)
@@ -121,22 +166,22 @@ def associate_photo(
     c_i = bilinear(band_i.value, frame, uv_i)
     p = pts.X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
     uv0 = project(K_j, p)
-    i0 = bilinear(band_j.value, frame, uv0)
-    grad = np.stack([bilinear(band_j.grad_u, frame, uv0), bilinear(band_j.grad_v, frame, uv0)], axis=1)
+    i0, g_u, g_v = bilinear_many((band_j.value, band_j.grad_u, band_j.grad_v), frame, uv0)
+    grad = np.stack([g_u, g_v], axis=1)
     # the pair's gain and offset (i ~ gain * j + offset), from the central 80 % of the points
     gain, offset = 1.0, 0.0
     for _ in range(2):
         e = c_i - (gain * i0 + offset)
-        keep = np.abs(e - np.median(e)) <= np.quantile(np.abs(e - np.median(e)), 0.8)
+        dev = np.abs(e - _median(e))
+        keep = dev <= _quantile(dev, 0.8)
         if keep.sum() < min_points:
             return None
-        A = np.stack([i0[keep], np.ones(int(keep.sum()))], axis=1)
-        sol, *_ = np.linalg.lstsq(A, c_i[keep], rcond=None)
-        gain = float(np.clip(sol[0], 0.3, 3.0))
-        offset = float(sol[1])
+        g, o = _line_fit(i0[keep], c_i[keep])
+        gain = float(np.clip(g, 0.3, 3.0))
+        offset = o
     c = (c_i - offset) / gain
     d0 = i0 - c
-    spread = 1.4826 * float(np.median(np.abs(d0 - np.median(d0))))
+    spread = 1.4826 * _median(np.abs(d0 - _median(d0)))
     sigma = max(spread, sigma_floor)
     return PhotoPoints(
         X=pts.X,

@@ -621,9 +621,10 @@ def solve_batch(
             T = T_new
             if on_iteration is not None:
                 on_iteration(outer, stage, T)
+            tol = stage.tolerance_scale
             if (
-                max(s[0] for s in steps) < opt.convergence_rot_deg
-                and max(s[1] for s in steps) < opt.convergence_trans_m
+                max(s[0] for s in steps) < tol * opt.convergence_rot_deg
+                and max(s[1] for s in steps) < tol * opt.convergence_trans_m
             ):
                 break
         start = wide if all(a is b for a, b in zip(T_before, T_start, strict=True)) else None
