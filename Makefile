@@ -15,12 +15,13 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-$(STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/pip install --quiet -e ".[service]"
+# the SDK (clients/, its own distribution gmac-client) first: the service extra depends on it
+$(STAMP): pyproject.toml clients/pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet -e ./clients -e ".[service]"
 	touch $@
 
 $(TEST_STAMP): pyproject.toml $(STAMP)
-	$(BIN)/pip install --quiet -e ".[service,test,rerun,cluster]"
+	$(BIN)/pip install --quiet -e ./clients -e ".[service,test,rerun,cluster]"
 	test -x /usr/bin/chromium || (apt-get update -qq && apt-get install -y -qq --no-install-recommends chromium chromium-driver) \
 		|| echo "make: Debian chromium not installed: the browser tests will skip"
 	touch $@

@@ -18,7 +18,7 @@ RUN apt-get update \
 
 WORKDIR /src
 COPY . /src
-RUN pip install ".[service]" \
+RUN pip install ./clients ".[service]" \
     && rm -rf /src/build
 
 # A non-root user owning the data volume.

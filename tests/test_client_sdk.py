@@ -620,3 +620,100 @@ def test_async_client(server: FakeServer) -> None:
     keys = [p.multipart()[0]["idempotency_key"] for p in posts]
     assert len(posts) == 4 and len(set(keys[:3])) == 1 and keys[3] != keys[0]
     assert all(r.headers.get("x-api-key") == "k" for r in server.seen)
+
+
+# -- (6) one implementation behind both clients ----------------------------------------------------
+def test_sync_and_async_clients_offer_the_same_methods() -> None:
+    import inspect
+
+    def public(cls: type) -> dict[str, Any]:
+        return {n: f for n, f in inspect.getmembers(cls, inspect.isfunction) if not n.startswith("_")}
+
+    sync, aio = public(Client), public(AsyncClient)
+    assert set(sync) == set(aio)
+    routes = {"create_rig", "rigs", "rig", "delete_rig", "submit_frames", "submit_scene", "batch"}
+    routes |= {"calibration", "history", "events", "wait", "healthz", "close"}
+    assert routes <= set(sync)
+    for name in routes:
+        assert inspect.signature(sync[name]) == inspect.signature(aio[name]), name
+        assert inspect.iscoroutinefunction(aio[name]) and not inspect.iscoroutinefunction(sync[name]), name
+
+
+def _history_entry(version: int) -> dict[str, Any]:
+    return {
+        "version": version,
+        "batch_index": version - 1,
+        "created": 1.0,
+        "cameras": {"cam0": {"T_ref_cam": np.eye(4).tolist()}},
+    }
+
+
+@pytest.mark.parametrize("kind", ["sync", "async"])
+def test_both_clients_send_the_same_requests(server: FakeServer, kind: str) -> None:
+    """The same script through either client: pagination followed, a lost answer retried, a 404
+    answered with the service's detail, and the same requests on the wire."""
+    history = "/rigs/r1/calibration/history"
+    server.routes[("GET", f"{history}?after=0")] = [
+        (0, {}, None),  # the first answer is lost: retried
+        (200, {}, {"versions": [_history_entry(1), _history_entry(2)], "next": 2}),
+    ]
+    server.routes[("GET", f"{history}?after=2")] = [
+        (200, {}, {"versions": [_history_entry(3)], "next": None})
+    ]
+    server.routes[("GET", "/rigs/r1/events?after=0")] = [
+        (200, {}, {"events": [{"type": "camera_moved", "camera": "cam1", "batch": 3, "created": 2.0}]})
+    ]
+    server.routes[("DELETE", "/rigs/r1")] = [(204, {}, None)]
+
+    async def script_async() -> tuple[list[int], list[str | None]]:
+        async with AsyncClient(server.url, backoff_s=0.01) as client:
+            versions = [h.version for h in await client.history("r1")]
+            cams = [e.camera for e in await client.events("r1")]
+            await client.delete_rig("r1")
+            with pytest.raises(GmacError) as info:
+                await client.batch("r1", "b9")
+            assert info.value.status_code == 404 and "not found" in info.value.message
+            return versions, cams
+
+    def script_sync() -> tuple[list[int], list[str | None]]:
+        with Client(server.url, backoff_s=0.01) as client:
+            versions = [h.version for h in client.history("r1")]
+            cams = [e.camera for e in client.events("r1")]
+            client.delete_rig("r1")
+            with pytest.raises(GmacError) as info:
+                client.batch("r1", "b9")
+            assert info.value.status_code == 404 and "not found" in info.value.message
+            return versions, cams
+
+    versions, cams = asyncio.run(script_async()) if kind == "async" else script_sync()
+    assert versions == [1, 2, 3] and cams == ["cam1"]
+    assert [(r.method, r.path) for r in server.seen] == [
+        ("GET", f"{history}?after=0"),
+        ("GET", f"{history}?after=0"),
+        ("GET", f"{history}?after=2"),
+        ("GET", "/rigs/r1/events?after=0"),
+        ("DELETE", "/rigs/r1"),
+        ("GET", "/rigs/r1/batches/b9"),
+    ]
+
+
+def test_the_sdk_distribution_needs_only_httpx_numpy_and_pydantic() -> None:
+    """``clients/`` is a distribution of its own (``pip install ./clients``): what its modules import
+    is the standard library, itself and the three dependencies its pyproject declares."""
+    import ast
+    import tomllib
+
+    clients = Path(__file__).resolve().parents[1] / "clients"
+    project = tomllib.loads((clients / "pyproject.toml").read_text())["project"]
+    declared = {d.split(">")[0].split("=")[0].split("<")[0].strip() for d in project["dependencies"]}
+    assert project["name"] == "gmac-client" and declared == {"httpx", "numpy", "pydantic"}
+    imported: set[str] = set()
+    for module in (clients / "gmac_client").glob("*.py"):
+        for node in ast.walk(ast.parse(module.read_text())):
+            if isinstance(node, ast.Import):
+                imported |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                imported.add(node.module.split(".")[0])
+    assert {"httpx", "numpy", "pydantic", "gmac_client"} <= imported
+    foreign = imported - set(sys.stdlib_module_names) - declared - {"gmac_client"}
+    assert not foreign, foreign

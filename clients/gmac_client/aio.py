@@ -1,41 +1,20 @@
-"""The asyncio client of the GMAC service (``httpx.AsyncClient``); it mirrors :class:`Client`."""
+"""The asyncio client of the GMAC service (``httpx.AsyncClient``): the calls of
+:mod:`gmac_client._core`, performed with asyncio; it mirrors :class:`~gmac_client.Client`."""
 
 from __future__ import annotations
 
 import asyncio
-import json
 import os
-import time
 from collections.abc import Mapping, Sequence
 from types import TracebackType
 from typing import Any
 
 import httpx
 
-from gmac_client._base import (
-    ClientBase,
-    M,
-    connection_error,
-    error_from_response,
-    failed_batch_error,
-    parse_json,
-    parse_list,
-    parse_model,
-    rig_create_body,
-    segment,
-    wait_timeout_error,
-)
-from gmac_client._scene import prepare_scene
-from gmac_client.client import WAIT_TRANSIENT, check_wait_args
-from gmac_client.encoding import (
-    ColorOrder,
-    PreparedBatch,
-    check_against_rig,
-    encode_prepared,
-    new_idempotency_key,
-    prepare_batch,
-)
-from gmac_client.errors import GmacError
+from gmac_client import _core
+from gmac_client._base import ClientBase
+from gmac_client._core import Call, Op, Send, Sleep, T
+from gmac_client.encoding import ColorOrder
 from gmac_client.models import BatchAck, BatchStatus, Calibration, Event, HistoryEntry, Rig, RigCamera
 
 
@@ -60,82 +39,35 @@ class AsyncClient(ClientBase):
         )
 
     # -- plumbing --------------------------------------------------------------------------------
-    async def _request(
-        self,
-        method: str,
-        path: str,
-        *,
-        retries: int | None = None,
-        timeout: float | None = None,
-        **kwargs: Any,
-    ) -> httpx.Response:
-        """Send one request with the retry policy; a 2xx answer, or :class:`GmacError`."""
-        what = f"{method} {path}"
-        budget = self.retries if retries is None else retries
-        if timeout is not None:
-            kwargs["timeout"] = timeout
-        attempt = 0
+    async def _perform(self, op: Op) -> Any:
+        if isinstance(op, Send):
+            return await self._http.request(op.method, op.path, **op.kwargs)
+        if isinstance(op, Sleep):
+            await asyncio.sleep(op.seconds)
+            return None
+        return await asyncio.to_thread(op.fn, *op.args)
+
+    async def _run(self, call: Call[T]) -> T:
+        """The async twin of :func:`gmac_client._core.drive`: an exception of ``_perform`` is
+        thrown into the call at its ``yield``."""
+        outcome: Any = None
+        error: Exception | None = None
         while True:
             try:
-                response = await self._http.request(method, path, **kwargs)
-            except httpx.TransportError as exc:
-                delay = self.retry_delay(attempt, budget, None, exc)
-                if delay is None:
-                    raise connection_error(exc, what, self.base_url, attempt + 1) from exc
-            else:
-                if response.is_success:
-                    return response
-                delay = self.retry_delay(attempt, budget, response, None)
-                if delay is None:
-                    raise error_from_response(response)
-            await asyncio.sleep(delay)
-            attempt += 1
-
-    async def _get_rig(self, rig_id: str, **kwargs: Any) -> Rig:
-        path = f"/rigs/{segment('rig_id', rig_id)}"
-        response = await self._request("GET", path, **kwargs)
-        rig = parse_model(Rig, parse_json(response, f"GET {path}"), response, f"GET {path}")
-        self.remember_rig(rig)
-        return rig
-
-    async def _rig_for_upload(self, rig_id: str) -> Rig:
-        cached = self._cached_rig(rig_id)
-        return cached if cached is not None else await self._get_rig(rig_id)
-
-    async def _upload(self, rig_id: str, batch: PreparedBatch) -> BatchAck:
-        path = f"/rigs/{segment('rig_id', rig_id)}/batches"
-        key = new_idempotency_key()  # one per batch, the same across its retries
-        meta, files = await asyncio.to_thread(encode_prepared, batch, key)
-        try:
-            response = await self._request("POST", path, data={"meta": json.dumps(meta)}, files=files)
-        except GmacError as exc:
-            if exc.status_code == 404:
-                self.forget_rig(rig_id)
-            raise
-        ack = parse_model(BatchAck, parse_json(response, f"POST {path}"), response, f"POST {path}")
-        self.note_ack(rig_id, ack.index)
-        return ack
-
-    async def _pages(self, model: type[M], path: str, key: str, after: int) -> list[M]:
-        """Every row of a paginated list, following ``next``."""
-        out: list[M] = []
-        while True:
-            response = await self._request("GET", path, params={"after": after})
-            out += parse_list(model, response, key, f"GET {path}")
-            nxt = parse_json(response, f"GET {path}").get("next")
-            if not isinstance(nxt, int) or isinstance(nxt, bool) or nxt <= after:
-                return out
-            after = nxt
+                op = call.throw(error) if error is not None else call.send(outcome)
+            except StopIteration as stop:
+                result: T = stop.value
+                return result
+            outcome, error = None, None
+            try:
+                outcome = await self._perform(op)
+            except Exception as exc:  # handed to the call, which decides
+                error = exc
 
     # -- routes ----------------------------------------------------------------------------------
     async def healthz(self) -> bool:
         """True when ``GET /healthz`` answers 200 ``{"status": "ok"}``; False otherwise (one try)."""
-        try:
-            response = await self._request("GET", "/healthz", retries=0)
-            body = response.json()
-        except (GmacError, ValueError):
-            return False
-        return isinstance(body, dict) and body.get("status") == "ok"
+        return await self._run(_core.healthz(self))
 
     async def create_rig(
         self,
@@ -144,29 +76,21 @@ class AsyncClient(ClientBase):
         prior: str = "features",
         name: str | None = None,
     ) -> Rig:
-        """Create a rig (``POST /rigs``); see :meth:`Client.create_rig`."""
-        body = rig_create_body(cameras, reference, prior, name)
-        response = await self._request("POST", "/rigs", json=body)
-        rig = parse_model(Rig, parse_json(response, "POST /rigs"), response, "POST /rigs")
-        self.remember_rig(rig)
-        return rig
+        """Create a rig (``POST /rigs``): ``cameras`` are ``{"id", "width", "height", "K"}`` objects,
+        ``reference`` one of their ids, ``prior`` ``"features"`` or ``"scene"``."""
+        return await self._run(_core.create_rig(self, cameras, reference, prior, name))
 
     async def rigs(self) -> list[Rig]:
         """Every rig (``GET /rigs``)."""
-        response = await self._request("GET", "/rigs")
-        out = parse_list(Rig, response, "rigs", "GET /rigs")
-        for rig in out:
-            self.remember_rig(rig)
-        return out
+        return await self._run(_core.rigs(self))
 
     async def rig(self, rig_id: str) -> Rig:
-        """One rig (``GET /rigs/{rig_id}``)."""
-        return await self._get_rig(rig_id)
+        """One rig with its batch counters and calibration version (``GET /rigs/{rig_id}``)."""
+        return await self._run(_core.get_rig(self, rig_id))
 
     async def delete_rig(self, rig_id: str) -> None:
-        """Delete a rig (``DELETE /rigs/{rig_id}``)."""
-        await self._request("DELETE", f"/rigs/{segment('rig_id', rig_id)}")
-        self.forget_rig(rig_id)
+        """Delete a rig and everything stored for it (``DELETE /rigs/{rig_id}``)."""
+        await self._run(_core.delete_rig(self, rig_id))
 
     async def submit_frames(
         self,
@@ -179,88 +103,54 @@ class AsyncClient(ClientBase):
         color_order: ColorOrder = "rgb",
         depth_scale: Mapping[str, float] | None = None,
     ) -> BatchAck:
-        """Upload one synchronized capture; see :meth:`Client.submit_frames`."""
-        segment("rig_id", rig_id)
-        batch = prepare_batch(images, depths, t, priors, color_order=color_order, depth_scale=depth_scale)
-        rig = await self._rig_for_upload(rig_id)
-        check_against_rig(batch, rig.cameras, rig_id)
-        return await self._upload(rig_id, batch)
+        """Upload one synchronized capture (``POST /rigs/{rig_id}/batches``).
+
+        ``images``: per camera of the rig a ``uint8`` (H, W, 3) array in ``color_order`` (RGB by
+        default) or (H, W) gray, or PNG/JPEG bytes sent as they are; ``depths`` (optional): float
+        (H, W) metres, 0 = no depth (or 16-bit PNG / ``.npy`` float32 bytes; ``depth_scale`` gives the
+        units per metre of 16-bit PNGs); ``priors`` (optional): 4x4 ``T_ref_cam`` per camera; ``t``:
+        the capture time in seconds. Everything is checked against the rig's cameras before sending
+        (the rig is fetched once and cached). Retries reuse one idempotency key, so the batch is
+        stored once.
+        """
+        return await self._run(
+            _core.submit_frames(self, rig_id, images, depths, t, priors, color_order, depth_scale)
+        )
 
     async def submit_scene(self, rig_id: str, path: str | os.PathLike[str]) -> list[BatchAck]:
-        """Upload every frame of a ``gmac-scene/1`` folder, in order; see :meth:`Client.submit_scene`."""
-        segment("rig_id", rig_id)
-        rig = await self._rig_for_upload(rig_id)
-        batches = await asyncio.to_thread(prepare_scene, path, rig)
-        return [await self._upload(rig_id, batch) for batch in batches]
+        """Upload every frame of a ``gmac-scene/1`` folder, in order (the scene's priors go with the
+        first frame). Every frame is checked against the rig before the first is sent."""
+        return await self._run(_core.submit_scene(self, rig_id, path))
 
     async def batch(self, rig_id: str, batch_id: str) -> BatchStatus:
         """Where one batch stands (``GET /rigs/{rig_id}/batches/{batch_id}``)."""
-        path = f"/rigs/{segment('rig_id', rig_id)}/batches/{segment('batch_id', batch_id)}"
-        response = await self._request("GET", path)
-        return parse_model(BatchStatus, parse_json(response, f"GET {path}"), response, f"GET {path}")
+        return await self._run(_core.batch(self, rig_id, batch_id))
 
     async def calibration(self, rig_id: str) -> Calibration:
-        """The rig's current calibration (``GET /rigs/{rig_id}/calibration``)."""
-        path = f"/rigs/{segment('rig_id', rig_id)}/calibration"
-        response = await self._request("GET", path)
-        return parse_model(Calibration, parse_json(response, f"GET {path}"), response, f"GET {path}")
+        """The rig's current calibration (``GET /rigs/{rig_id}/calibration``; 404 before any)."""
+        return await self._run(_core.calibration(self, rig_id))
 
     async def history(self, rig_id: str) -> list[HistoryEntry]:
-        """Every calibration version of the rig."""
-        path = f"/rigs/{segment('rig_id', rig_id)}/calibration/history"
-        return await self._pages(HistoryEntry, path, "versions", 0)
+        """Every calibration version of the rig (``GET /rigs/{rig_id}/calibration/history``)."""
+        return await self._run(_core.history(self, rig_id))
 
     async def events(self, rig_id: str) -> list[Event]:
-        """What the service noticed about the rig."""
-        path = f"/rigs/{segment('rig_id', rig_id)}/events"
-        return await self._pages(Event, path, "events", 0)
+        """What the service noticed about the rig, e.g. cameras that moved (``GET .../events``)."""
+        return await self._run(_core.events(self, rig_id))
 
     async def wait(
         self, rig_id: str, timeout: float = 120.0, poll_s: float = 0.2, raise_on_failure: bool = True
     ) -> Calibration:
-        """Wait (``asyncio.sleep``) until the rig is settled, then return its calibration; see
-        :meth:`Client.wait`. Raises ``GmacError(408, "wait: ...")`` after ``timeout`` seconds."""
-        segment("rig_id", rig_id)
-        check_wait_args(timeout, poll_s)
-        deadline = time.monotonic() + timeout
-        rig: Rig | None = None
-        last_error: GmacError | None = None
-        since: int | None = None
-        failed_seen = -1
-        while True:
-            remaining = deadline - time.monotonic()
-            per_request = max(0.05, min(remaining, self.timeout if self.timeout is not None else remaining))
-            try:
-                rig = await self._get_rig(rig_id, retries=0, timeout=per_request)
-                last_error = None
-            except GmacError as exc:
-                if exc.status_code not in WAIT_TRANSIENT:
-                    raise
-                last_error = exc
-            else:
-                if since is None:
-                    since = self.watch_from(rig_id, rig.batches)
-                if raise_on_failure and rig.failed != failed_seen and rig.failed > 0:
-                    failed_seen = rig.failed
-                    path = f"/rigs/{rig_id}/batches"
-                    params = {"status": "failed", "after": since - 1}
-                    try:
-                        response = await self._request(
-                            "GET", path, params=params, retries=0, timeout=per_request
-                        )
-                    except GmacError as exc:
-                        if exc.status_code != 404:  # 404: a service without the batch listing
-                            raise
-                    else:
-                        failure = failed_batch_error(rig_id, parse_json(response, f"GET {path}"), since)
-                        if failure is not None:
-                            raise failure
-                if rig.settled:
-                    return await self.calibration(rig_id)
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise wait_timeout_error(rig_id, timeout, rig, last_error)
-            await asyncio.sleep(min(poll_s, remaining))
+        """Wait (``asyncio.sleep``) until every acknowledged batch is folded in (``applied + failed ==
+        batches``) and a calibration exists (``version >= 1``), then return it.
+
+        Polls ``GET /rigs/{rig_id}`` every ``poll_s`` seconds; connection failures and 429/502/503/504
+        are ridden out until the deadline. Raises ``GmacError(408, "wait: ...")`` after ``timeout``
+        seconds, and (``raise_on_failure``) :class:`BatchFailedError` as soon as a batch fails that
+        this client sent since its last ``wait`` on the rig (without one: sent after this wait
+        began), with the service's error.
+        """
+        return await self._run(_core.wait(self, rig_id, timeout, poll_s, raise_on_failure))
 
     # -- lifetime --------------------------------------------------------------------------------
     async def close(self) -> None:
