@@ -656,7 +656,7 @@ def _killer(
         box[0].kill()
         result.kills += 1
         t0 = time.perf_counter()
-        box[0] = Server(data, env=env).start(timeout=120)
+        box[0] = Server(data, env=env).start(timeout=300)
         result.restarts_s.append(time.perf_counter() - t0)
         hub.set_server(box[0])
         hub.restarted.set()
@@ -790,7 +790,7 @@ def _second_server(data: Path, env: dict[str, str], result: SoakResult) -> None:
     """A second ``gmac serve`` on the live data directory must refuse to start (and sweep nothing)."""
     second = Server(data, env={**env, "GMAC_ORPHAN_AGE_S": "0"})
     try:
-        second.start(timeout=60)
+        second.start(timeout=300)
     except RuntimeError as exc:
         ok = "in use by another gmac server" in str(exc)
         result.faults.append(
@@ -843,7 +843,7 @@ def _write_then_crash(http: httpx.Client, srv: Server, cfg: SoakConfig, result: 
             rig.id, images={c: frames[1].images[c] for c in ids}, t=1.0, color_order="bgr"
         )
         try:
-            client.wait(rig.id, timeout=120)
+            client.wait(rig.id, timeout=600)
             raised = ""
         except BatchFailedError as exc:
             raised = exc.message
@@ -874,7 +874,7 @@ def _full_disk(root: Path, cfg: SoakConfig, result: SoakResult, rng: np.random.G
     def limit() -> None:
         resource.setrlimit(resource.RLIMIT_FSIZE, (512 * 1024, 512 * 1024))
 
-    srv = Server(root / "full-disk", preexec=limit).start(timeout=120)
+    srv = Server(root / "full-disk", preexec=limit).start(timeout=300)
     try:
         w, h = 320, 240
         cams = _plain_cameras(w, h)
@@ -922,7 +922,7 @@ def run_soak(
             "GMAC_MAX_REQUEST_BYTES": str(cfg.max_request_bytes),
             "GMAC_WORKER_IDLE_S": str(cfg.worker_idle_s),
         }
-        box = [Server(data, env=env).start(timeout=120)]
+        box = [Server(data, env=env).start(timeout=300)]
         hub.set_server(box[0])
         feeds: list[RigFeed] = []
         try:

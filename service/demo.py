@@ -78,7 +78,7 @@ class LocalServer:
                 stderr=subprocess.STDOUT,
                 cwd=str(REPO),
             )
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 300  # a hang guard: the first start on a loaded machine is slow
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise DemoError(f"the service exited with status {self.proc.returncode}; see {self.log}")

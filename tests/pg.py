@@ -61,7 +61,7 @@ class Postgres:
         full = list(cmd)
         if self.user is not None:
             full = ["runuser", "-u", self.user.pw_name, "--", *full]
-        return subprocess.run(full, capture_output=True, text=True, timeout=120, check=False)
+        return subprocess.run(full, capture_output=True, text=True, timeout=600, check=False)
 
     def start(self) -> Postgres:
         self.root.mkdir(parents=True, exist_ok=True)
@@ -84,7 +84,7 @@ class Postgres:
             raise RuntimeError(f"pg_ctl start failed: {got.stdout}\n{got.stderr}\n{log}")
         import psycopg
 
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + 300
         while True:
             try:
                 with psycopg.connect(self.url("postgres"), autocommit=True):

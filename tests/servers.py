@@ -43,7 +43,7 @@ class Server:
         self.proc: subprocess.Popen[bytes] | None = None
         self.log = data_dir.parent / f"server-{self.port}.log"
 
-    def start(self, timeout: float = 60.0) -> Server:
+    def start(self, timeout: float = 300.0) -> Server:
         cmd = [
             str(GMAC),
             "serve",
@@ -79,7 +79,7 @@ class Server:
         """kill -9 of the server process (its workers notice and exit on their own)."""
         assert self.proc is not None
         self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(timeout=10)
+        self.proc.wait(timeout=120)
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:

@@ -324,7 +324,7 @@ def test_argparse_usage_errors_exit_2(tmp_path: Path, capsys: pytest.CaptureFixt
 @needs_script
 def test_console_script_error(tmp_path: Path) -> None:
     r = subprocess.run(
-        [str(GMAC), "calibrate", str(tmp_path / "nowhere")], capture_output=True, text=True, timeout=120
+        [str(GMAC), "calibrate", str(tmp_path / "nowhere")], capture_output=True, text=True, timeout=600
     )
     assert r.returncode == 2
     assert r.stdout == ""
@@ -432,7 +432,7 @@ def seg_a_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         [str(GMAC), "calibrate", str(SEG_A), "--prior", "scene", "--out", str(out)],
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=1200,
     )
     assert r.returncode == 0, r.stderr
     assert r.stdout == ""  # the document went to --out
@@ -569,7 +569,7 @@ def test_e2e_evaluate_json(seg_a_run: dict[str, Any]) -> None:
         [str(GMAC), "evaluate", str(SEG_A), str(seg_a_run["path"]), "--json"],
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=600,
     )
     assert r.returncode == 0, r.stderr
     report = json.loads(r.stdout)

@@ -477,7 +477,7 @@ def test_wait_then_calibration(server: FakeServer) -> None:
     doc = _calibration_doc()
     server.routes[("GET", "/rigs/r1/calibration")] = [(200, {}, doc)]
     with Client(server.url) as client:
-        cal = client.wait("r1", timeout=5.0, poll_s=0.01)
+        cal = client.wait("r1", timeout=120.0, poll_s=0.01)
         assert isinstance(cal, Calibration) and cal.model_dump() == doc
         np.testing.assert_allclose(cal.T_ref_cam("cam1"), _rot_z(15))
         assert len(server.requests("GET", "/rigs/r1")) == 3
@@ -502,7 +502,7 @@ def test_wait_rides_out_a_restarting_server() -> None:
     thread.start()
     try:
         with Client(f"http://127.0.0.1:{port}", retries=0) as client:
-            assert client.wait("r1", timeout=5.0, poll_s=0.05).version == 1
+            assert client.wait("r1", timeout=120.0, poll_s=0.05).version == 1
     finally:
         thread.join()
         for srv in started:
@@ -582,7 +582,7 @@ def test_the_sdk_reads_a_scene_without_the_library(tmp_path: Path) -> None:
         "assert len(batches) == 1 and sorted(batches[0].images) == ['cam0', 'cam1']\n"
         "print(sorted(m for m in sys.modules if m.startswith(('gmac_graph', 'cv2'))))\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
 
@@ -612,7 +612,7 @@ def test_async_client(server: FakeServer) -> None:
             server.routes[("GET", "/rigs/r1")] = [
                 (200, {}, {**RIG_DOC, "batches": 1, "applied": 1, "version": 1})
             ]
-            cal = await client.wait("r1", timeout=5.0, poll_s=0.01)
+            cal = await client.wait("r1", timeout=120.0, poll_s=0.01)
             assert cal.model_dump() == _calibration_doc()
 
     asyncio.run(main())

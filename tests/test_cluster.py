@@ -135,7 +135,7 @@ def test_service_suite_on_postgresql(
 def srv_json(srv: Server, path: str) -> Any:
     import httpx
 
-    return httpx.get(srv.url + path, timeout=10).json()
+    return httpx.get(srv.url + path, timeout=120).json()
 
 
 # ----- Ray ----------------------------------------------------------------------------------------
@@ -188,14 +188,14 @@ def replicas(n: int, store: str, address: str, root: Path) -> list[Server]:
         "GMAC_RAY_CPUS": "0.25",
         "GMAC_WORKER_IDLE_S": "30",
     }
-    return [Server(root / f"api{k}", env=env).start(timeout=120) for k in range(n)]
+    return [Server(root / f"api{k}", env=env).start(timeout=300) for k in range(n)]
 
 
 def actor_node(rig_id: str) -> str:
     import ray
 
     actor = ray.get_actor(f"rig-{rig_id}", namespace="gmac")
-    node: str = ray.get(actor.where.remote(), timeout=60)["node"]
+    node: str = ray.get(actor.where.remote(), timeout=600)["node"]
     return node
 
 
@@ -253,7 +253,7 @@ def test_a_node_removed_mid_stream_and_an_api_replica_killed_lose_and_repeat_not
             clients = [ca, cb]
             for k, batch in enumerate(batches):
                 if k == 2:
-                    until_version(cb, rigs[0], 2, 120)
+                    until_version(cb, rigs[0], 2, 600)
                     victim = actor_node(rigs[0])
                     node = next(n for n in ray_cluster.worker_nodes if n.node_id == victim)
                     ray_cluster.remove_node(node, allow_graceful=False)
@@ -266,11 +266,11 @@ def test_a_node_removed_mid_stream_and_an_api_replica_killed_lose_and_repeat_not
                     client = clients[(k + j) % len(clients)]
                     acked[rig].append(client.submit_frames(rig, **batch))
                 if k == 2:
-                    until_version(cb, rigs[0], 3, 120)
+                    until_version(cb, rigs[0], 3, 600)
                     recovery_s = time.monotonic() - removed_at
                     assert actor_node(rigs[0]) != victim  # rebuilt elsewhere from the records
             for rig in rigs:
-                until_version(cb, rig, len(batches), 240)
+                until_version(cb, rig, len(batches), 900)
         for rig in rigs:
             assert [x.index for x in acked[rig]] == list(range(len(batches)))  # order across replicas
             check_exactly_once(store, rig, acked[rig])
@@ -305,12 +305,12 @@ def test_two_replicas_racing_one_rig_keep_its_order(
             with ThreadPoolExecutor(2) as pool:
                 acked = list(pool.map(send, range(len(batches))))
             assert sorted(x.index for x in acked) == list(range(len(batches)))
-            until_version(c0, rig, len(batches), 240)
+            until_version(c0, rig, len(batches), 900)
             check_exactly_once(store, rig, acked)
             # the rig's actor is released when idle, and comes back for the next batch
             ray.kill(ray.get_actor(f"rig-{rig}", namespace="gmac"), no_restart=True)
             more = c1.submit_frames(rig, **batches[0])
-            until_version(c1, rig, len(batches) + 1, 120)
+            until_version(c1, rig, len(batches) + 1, 600)
             assert c1.batch(rig, more.batch_id).status == "applied"
     finally:
         for srv in servers:

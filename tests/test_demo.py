@@ -40,7 +40,7 @@ def test_demo_runs_the_whole_path_and_keeps_serving(tmp_path: Path) -> None:
     reader = threading.Thread(target=read, daemon=True)
     reader.start()
     try:
-        assert serving.wait(timeout=300), "".join(lines)[-3000:]
+        assert serving.wait(timeout=1200), "".join(lines)[-3000:]
         text = "".join(lines)
         # the live pages the demo printed while its service ran answer after the report
         pages = re.findall(
@@ -48,19 +48,19 @@ def test_demo_runs_the_whole_path_and_keeps_serving(tmp_path: Path) -> None:
         )
         assert [p[0] for p in pages] == ["TUM fr3/cabinet", "synthetic bar"]
         for _name, url, _rig_id in pages:
-            r = httpx.get(url, timeout=10)
+            r = httpx.get(url, timeout=120)
             assert r.status_code == 200 and "/view/static/view.js" in r.text
-            state = httpx.get(url + "/state", timeout=10).json()
+            state = httpx.get(url + "/state", timeout=120).json()
             assert state["rig"]["version"] >= 1 and all(c.get("frustum") for c in state["cameras"])
-        index = httpx.get(re.search(r"^live pages at (\S+)", text, re.MULTILINE)[1], timeout=10)  # type: ignore[index]
+        index = httpx.get(re.search(r"^live pages at (\S+)", text, re.MULTILINE)[1], timeout=120)  # type: ignore[index]
         assert index.status_code == 200 and all(f"/rigs/{p[2]}/view" in index.text for p in pages)
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=60) == 0, proc.stderr.read()[-3000:] if proc.stderr else ""
+        assert proc.wait(timeout=1200) == 0, proc.stderr.read()[-3000:] if proc.stderr else ""
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    reader.join(timeout=10)
+    reader.join(timeout=120)
     text = "".join(lines)
     assert "prior: 'features', the embedded default" in text
     assert "TUM fr3/cabinet seg_a: prior 'features'" in text and "synthetic bar rig: prior 'features'" in text

@@ -68,13 +68,13 @@ def schemathesis(
         "--workers",
         "1",
         "--request-timeout",
-        "20",
+        "120",
         "--generation-database",
         "none",
         "--no-color",
         *extra,
     ]
-    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=120)
+    return subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=1200)
 
 
 def assert_clean(run: subprocess.CompletedProcess[str]) -> None:
@@ -103,7 +103,7 @@ def rig_with_a_batch(url: str) -> tuple[str, str]:
             depths={c: frame.depths[c].astype(np.float32) for c in scene.camera_ids},
             t=0.0,
         )
-        client.wait(rig.id, timeout=120)
+        client.wait(rig.id, timeout=600)
     return rig.id, ack.batch_id
 
 

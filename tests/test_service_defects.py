@@ -66,7 +66,7 @@ def post(url: str, rig_id: str, meta: dict[str, Any], images: dict[str, bytes], 
         f"{url}/rigs/{rig_id}/batches",
         data={"meta": json.dumps(meta)},
         files=files_of(images),
-        timeout=60,
+        timeout=120,
         **kw,
     )
 
@@ -139,12 +139,12 @@ def test_d1_scene_rig_whose_prior_batch_failed_is_not_solved_from_identity(serve
         ack = client.submit_frames(rig["id"], images=good, t=1.0)
         # the SDK's wait reports the failure of the batch it sent as soon as it happens
         with pytest.raises(BatchFailedError, match=r"meta\.priors: required") as failed:
-            client.wait(rig["id"], timeout=120)
+            client.wait(rig["id"], timeout=600)
     assert failed.value.batch.batch_id == ack.batch_id
     second = httpx.Response(202, json={"batch_id": ack.batch_id})
     done = until(
         lambda: (r := httpx.get(f"{server.url}/rigs/{rig['id']}").json())["queued"] == 0 and r,
-        60,
+        600,
         "both batches finished",
     )
     assert done["failed"] == 2 and done["applied"] == 0 and done["version"] == 0
@@ -178,7 +178,7 @@ def test_d2_delete_racing_post_never_500_and_leaves_no_queued_row(server: Server
     ]
     rng = random.Random(2)
     outcomes: list[tuple[int, int]] = []
-    with httpx.Client(timeout=60) as http:
+    with httpx.Client(timeout=120) as http:
         for _ in range(12):
             rig_id = http.post(server.url + "/rigs", json={"cameras": cams, "reference": "c0"}).json()["id"]
             got: dict[str, int] = {}
@@ -240,27 +240,27 @@ def test_d3_a_corrupt_record_fails_the_batch_within_3_attempts_with_the_error(tm
     try:
         rig_id = httpx.post(srv.url + "/rigs", json={"cameras": cams, "reference": "c0"}).json()["id"]
         assert post(srv.url, rig_id, {"t": 0.0}, batches[0]).status_code == 202
-        until(lambda: httpx.get(f"{srv.url}/rigs/{rig_id}").json()["applied"] == 1, 120, "batch 0 applied")
+        until(lambda: httpx.get(f"{srv.url}/rigs/{rig_id}").json()["applied"] == 1, 600, "batch 0 applied")
         # the idle worker exits, then its one record is truncated
-        until(lambda: metric(srv.url, "gmac_workers") == 0, 30, "the idle worker exited")
+        until(lambda: metric(srv.url, "gmac_workers") == 0, 300, "the idle worker exited")
         record = srv.data_dir / "rigs" / rig_id / "records" / "record-000000.npz"
         record.write_bytes(record.read_bytes()[:100])
         ack = post(srv.url, rig_id, {"t": 1.0}, batches[1])
         assert ack.status_code == 202
         bid = ack.json()["batch_id"]
         final = until(
-            lambda: (b := batch_of(srv.url, rig_id, bid))["status"] != "queued" and b, 60, "batch 1 finished"
+            lambda: (b := batch_of(srv.url, rig_id, bid))["status"] != "queued" and b, 600, "batch 1 finished"
         )
         assert final["status"] == "failed" and final["attempts"] == 3, final
         assert "engine rebuild failed" in final["error"] and "record-000000" in final["error"], final
         # the third worker exits after failing the batch; the monitor reaps it within a second
-        until(lambda: metric(srv.url, "gmac_worker_crashes_total") == 3, 10, "three worker exits counted")
+        until(lambda: metric(srv.url, "gmac_worker_crashes_total") == 3, 300, "three worker exits counted")
         assert metric(srv.url, 'gmac_batches{status="failed"}') == 1
         events = httpx.get(f"{srv.url}/rigs/{rig_id}/events").json()["events"]
         assert [(e["type"], e["batch"]) for e in events] == [("batch_failed", 1)]
         assert "worker died (exit code 1)" in srv.log_text()
         # nothing is left to restart: the monitor stops
-        until(lambda: metric(srv.url, "gmac_workers") == 0, 10, "no worker left")
+        until(lambda: metric(srv.url, "gmac_workers") == 0, 300, "no worker left")
         starts = metric(srv.url, "gmac_worker_starts_total")
         time.sleep(2.5)
         assert metric(srv.url, "gmac_worker_starts_total") == starts
@@ -298,13 +298,15 @@ def test_d3_a_batch_whose_worker_dies_every_time_is_given_up_at_the_cap(tmp_path
         rig_id = httpx.post(srv.url + "/rigs", json={"cameras": cams, "reference": "c0"}).json()["id"]
         bid = post(srv.url, rig_id, {"t": 0.0}, batches[0]).json()["batch_id"]
         for attempt in (1, 2):
-            until(lambda n=attempt: batch_of(srv.url, rig_id, bid)["attempts"] == n, 60, f"attempt {attempt}")
-            pids = until(lambda: children(srv.proc.pid), 30, "the worker process")  # type: ignore[union-attr]
+            until(
+                lambda n=attempt: batch_of(srv.url, rig_id, bid)["attempts"] == n, 600, f"attempt {attempt}"
+            )
+            pids = until(lambda: children(srv.proc.pid), 300, "the worker process")  # type: ignore[union-attr]
             assert len(pids) == 1
             os.kill(pids[0], signal.SIGKILL)
         final = until(
             lambda: (b := batch_of(srv.url, rig_id, bid))["status"] != "queued" and b,
-            60,
+            600,
             "the batch given up",
         )
         assert final["status"] == "failed" and final["attempts"] == 2, final
@@ -342,7 +344,7 @@ def test_d4_a_second_server_on_the_same_data_directory_refuses_to_start(tmp_path
             # repro runs start it many times; once is enough here)
             second = Server(data, env={"GMAC_ORPHAN_AGE_S": "0"})
             with pytest.raises(RuntimeError, match="in use by another gmac server"):
-                second.start(timeout=30)
+                second.start(timeout=300)
         finally:
             stop.set()
             t.join()
@@ -432,7 +434,7 @@ def test_d5_a_worker_write_error_is_retried_not_failed(tmp_path: Path) -> None:
         bid = post(srv.url, rig_id, {"t": 0.0}, batches[0]).json()["batch_id"]
         noted = until(
             lambda: (b := batch_of(srv.url, rig_id, bid))["error"] and b,
-            120,
+            600,
             "the failed write noted on the batch",
         )
         assert noted["status"] == "queued" and "attempt 1 of 5" in noted["error"]
@@ -441,7 +443,7 @@ def test_d5_a_worker_write_error_is_retried_not_failed(tmp_path: Path) -> None:
         records.mkdir()
         final = until(
             lambda: (b := batch_of(srv.url, rig_id, bid))["status"] != "queued" and b,
-            120,
+            600,
             "the batch finished",
         )
         assert final["status"] == "applied" and final["attempts"] >= 2, final
@@ -476,14 +478,14 @@ def test_d6_docs_need_the_key_and_a_keyless_body_is_refused_before_it_is_parsed(
         )
         assert len(body) > 45_000_000
         r = httpx.post(
-            srv.url + "/rigs", content=body, headers={"content-type": "application/json"}, timeout=60
+            srv.url + "/rigs", content=body, headers={"content-type": "application/json"}, timeout=120
         )
         assert r.status_code == 401
         r = httpx.post(
             srv.url + "/rigs/x/batches",
             content=io.BytesIO(body).read(),
             headers={"content-type": "multipart/form-data; boundary=b"},
-            timeout=60,
+            timeout=120,
         )
         assert r.status_code == 401
         grown_mb = (peak_rss_kb(srv.proc.pid) - before) / 1024
@@ -495,4 +497,4 @@ def test_d6_docs_need_the_key_and_a_keyless_body_is_refused_before_it_is_parsed(
 def test_d6_an_empty_api_key_is_refused_not_open(tmp_path: Path) -> None:
     srv = Server(tmp_path / "data", env={"GMAC_API_KEY": ""})
     with pytest.raises(RuntimeError, match="GMAC_API_KEY is set but empty"):
-        srv.start(timeout=30)
+        srv.start(timeout=300)

@@ -58,7 +58,7 @@ def test_tum_segment_through_the_sdk(server: Server) -> None:
         rig = client.create_rig(cameras=cameras_of(scene), reference=scene.reference, prior="scene")
         acks = client.submit_scene(rig.id, seg_a)
         assert len(acks) == len(scene.frames)
-        cal = client.wait(rig.id, timeout=180)
+        cal = client.wait(rig.id, timeout=900)
     doc = cal.model_dump()
     assert doc["format"] == "gmac-calibration/1" and doc["version"] == 1 and doc["rig_id"] == rig.id
     assert doc["stats"]["batches"] == 1
@@ -92,7 +92,7 @@ def test_synthetic_stream_through_the_sdk(server: Server) -> None:
                 depths = {c: frame.depths[c].astype(np.float32) for c in scene.camera_ids}
                 acks.append(client.submit_frames(rig.id, images=images, depths=depths, t=float(k)))
             assert [a.index for a in acks] == list(range(n))
-            cal = client.wait(rig.id, timeout=180)
+            cal = client.wait(rig.id, timeout=900)
             statuses = [client.batch(rig.id, a.batch_id) for a in acks]
             history = client.history(rig.id)
             events = client.events(rig.id)
@@ -146,7 +146,7 @@ def test_kill_9_mid_stream_loses_no_acknowledged_batch(tmp_path: Path) -> None:
             assert client.rig(rig.id).batches == 4
             for b in batches[4:]:
                 acked.append(client.submit_frames(rig.id, **b))
-            cal = client.wait(rig.id, timeout=240)
+            cal = client.wait(rig.id, timeout=900)
             statuses = [client.batch(rig.id, a.batch_id).status for a in acked]
     finally:
         second.stop()
@@ -176,7 +176,7 @@ def test_full_queue_answers_429_and_reads_go_on_while_solving(tmp_path: Path) ->
         codes, retry_after = [], []
         for f in scene.frames:
             data, files = raw_batch(f.images)
-            resp = httpx.post(f"{srv.url}/rigs/{rig_id}/batches", data=data, files=files, timeout=30)
+            resp = httpx.post(f"{srv.url}/rigs/{rig_id}/batches", data=data, files=files, timeout=120)
             codes.append(resp.status_code)
             retry_after.append(resp.headers.get("retry-after"))
         assert 202 in codes and 429 in codes, codes

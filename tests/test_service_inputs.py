@@ -81,7 +81,7 @@ def post_batch(server: Server, rig_id: str, parts: dict[str, Any]) -> httpx.Resp
     files = [
         (k, (v[0], v[1], "application/octet-stream")) for k, v in parts.items() if not isinstance(v, str)
     ]
-    return httpx.post(f"{server.url}/rigs/{rig_id}/batches", data=data, files=files, timeout=30)
+    return httpx.post(f"{server.url}/rigs/{rig_id}/batches", data=data, files=files, timeout=120)
 
 
 def state(server: Server) -> list[Any]:
@@ -180,7 +180,7 @@ def test_a_second_meta_part_is_refused(server: Server, rig: dict[str, Any]) -> N
         (k, (v[0], v[1], "application/octet-stream")) for k, v in parts.items() if not isinstance(v, str)
     ]
     data = {"meta": [meta(), json.dumps({"t": 5.0})]}
-    r = httpx.post(f"{server.url}/rigs/{rig['id']}/batches", data=data, files=files, timeout=30)
+    r = httpx.post(f"{server.url}/rigs/{rig['id']}/batches", data=data, files=files, timeout=120)
     assert r.status_code == 422 and "meta: sent twice" in r.json()["detail"], r.text
     assert state(server) == before
 

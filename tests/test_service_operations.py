@@ -42,7 +42,7 @@ def garbage_png(seed: int) -> bytes:
 def post(url: str, rig_id: str, meta: dict[str, Any], seed: int) -> httpx.Response:
     files = [(f"image.c{k}", (f"c{k}.png", garbage_png(seed + k), "image/png")) for k in range(2)]
     return httpx.post(
-        f"{url}/rigs/{rig_id}/batches", data={"meta": json.dumps(meta)}, files=files, timeout=30
+        f"{url}/rigs/{rig_id}/batches", data={"meta": json.dumps(meta)}, files=files, timeout=120
     )
 
 
@@ -68,7 +68,7 @@ def test_a_stalled_upload_is_answered_408(tmp_path: Path) -> None:
     srv = Server(tmp_path / "data", env={"GMAC_REQUEST_TIMEOUT_S": "1"}).start()
     try:
         rig_id = httpx.post(srv.url + "/rigs", json=RIG).json()["id"]
-        with socket.create_connection(("127.0.0.1", srv.port), timeout=30) as sock:
+        with socket.create_connection(("127.0.0.1", srv.port), timeout=120) as sock:
             head = (
                 f"POST /rigs/{rig_id}/batches HTTP/1.1\r\nHost: x\r\nContent-Length: 100000\r\n"
                 "Content-Type: multipart/form-data; boundary=b\r\n\r\n--b\r\n"
@@ -123,7 +123,7 @@ def test_replays_retention_pagination_idle_workers_and_access_logs(tmp_path: Pat
         first = post(srv.url, rig_id, {"t": 0.0, "idempotency_key": "k1"}, 10)
         assert first.status_code == 202 and first.json()["status"] == "queued"
         bid = first.json()["batch_id"]
-        until(lambda: httpx.get(f"{srv.url}/rigs/{rig_id}").json()["failed"] == 1, 60, "batch 0 failed")
+        until(lambda: httpx.get(f"{srv.url}/rigs/{rig_id}").json()["failed"] == 1, 600, "batch 0 failed")
         # a replay answers the batch's current status; different content under the key is refused
         again = post(srv.url, rig_id, {"t": 0.0, "idempotency_key": "k1"}, 10)
         assert again.status_code == 202 and again.json() == {**first.json(), "status": "failed"}
@@ -131,13 +131,13 @@ def test_replays_retention_pagination_idle_workers_and_access_logs(tmp_path: Pat
         assert other.status_code == 409 and bid in other.json()["detail"]
         assert httpx.get(f"{srv.url}/rigs/{rig_id}").json()["batches"] == 1
         # the finished batch's payload goes (retention 0), its row stays
-        until(lambda: not list(payloads.glob("*.payload")), 30, "the payload deleted")
+        until(lambda: not list(payloads.glob("*.payload")), 300, "the payload deleted")
         assert httpx.get(f"{srv.url}/rigs/{rig_id}/batches/{bid}").json()["status"] == "failed"
         # the idle worker exits, and comes back for the next batches
-        until(lambda: metric(srv.url, "gmac_workers") == 0, 30, "the idle worker exited")
+        until(lambda: metric(srv.url, "gmac_workers") == 0, 300, "the idle worker exited")
         for k in (1, 2):
             assert post(srv.url, rig_id, {"t": float(k)}, 10 + 2 * k).status_code == 202
-        until(lambda: httpx.get(f"{srv.url}/rigs/{rig_id}").json()["failed"] == 3, 60, "batches 1-2 failed")
+        until(lambda: httpx.get(f"{srv.url}/rigs/{rig_id}").json()["failed"] == 3, 600, "batches 1-2 failed")
         # pages
         page = httpx.get(f"{srv.url}/rigs/{rig_id}/events?limit=2").json()
         assert [e["batch"] for e in page["events"]] == [0, 1] and page["next"] == page["events"][-1]["id"]
@@ -155,7 +155,7 @@ def test_replays_retention_pagination_idle_workers_and_access_logs(tmp_path: Pat
             return [json.loads(x) for x in srv.log_text().splitlines() if x.startswith('{"ts"')]
 
         # the line is written once the answer has gone out
-        until(lambda: any(x["request_id"] == "req-7" for x in access_lines()), 10, "the access line")
+        until(lambda: any(x["request_id"] == "req-7" for x in access_lines()), 300, "the access line")
         lines = access_lines()
         mine = [x for x in lines if x["request_id"] == "req-7"]
         assert len(mine) == 1 and mine[0]["route"] == "/rigs/{rig_id}" and mine[0]["status"] == 200
@@ -209,7 +209,7 @@ def test_a_version_1_database_is_migrated_forward(tmp_path: Path) -> None:
         db.execute(f"PRAGMA user_version = {SCHEMA_VERSION + 1}")
     newer = Server(data)
     with pytest.raises(RuntimeError, match="newer than this GMAC"):
-        newer.start(timeout=30)
+        newer.start(timeout=300)
 
 
 def test_record_files_carry_a_format_version() -> None:

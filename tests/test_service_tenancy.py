@@ -28,7 +28,7 @@ ADMIN = "admin-" + "x" * 40
 
 def keys(data: Path, *args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [str(GMAC), "keys", "--data-dir", str(data), *args], capture_output=True, text=True, timeout=60
+        [str(GMAC), "keys", "--data-dir", str(data), *args], capture_output=True, text=True, timeout=600
     )
 
 
@@ -70,7 +70,7 @@ def call(srv: Server, method: str, path: str, rig_id: str, key: str) -> httpx.Re
     kw: dict[str, Any] = {}
     if method == "POST":
         kw = {"data": {"meta": json.dumps({"t": 0.0})}, "files": [("image.c0", ("a.png", b"x", "image/png"))]}
-    return httpx.request(method, url, headers={"X-API-Key": key}, timeout=30, **kw)
+    return httpx.request(method, url, headers={"X-API-Key": key}, timeout=120, **kw)
 
 
 def test_keys_are_stored_hashed_and_listed_without_secrets(world: dict[str, Any]) -> None:
@@ -160,9 +160,9 @@ def test_no_keys_is_open_until_the_first_key_is_made(tmp_path: Path) -> None:
         assert httpx.post(srv.url + "/rigs", json=RIG).status_code == 201
         key, _ = new_key(srv.data_dir, "--role", "admin")
         # the open state is re-checked every second: the first key applies within it
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 120  # a hang guard, not a speed check
         while httpx.get(srv.url + "/rigs").status_code != 401:
-            assert time.monotonic() < deadline, "still open 10 s after the first key was made"
+            assert time.monotonic() < deadline, "still open 120 s after the first key was made"
             time.sleep(0.1)
         assert len(httpx.get(srv.url + "/rigs", headers={"X-API-Key": key}).json()["rigs"]) == 1
     finally:

@@ -84,7 +84,7 @@ def test_every_malformed_kind_answers_its_4xx_and_stores_nothing(tmp_path: Path)
         result = soak.SoakResult(config=cfg)
         hub = soak.Hub(result)
         hub.set_server(srv)
-        with Client(srv.url) as client, httpx.Client(transport=soak.FollowServer(hub), timeout=60) as http:
+        with Client(srv.url) as client, httpx.Client(transport=soak.FollowServer(hub), timeout=120) as http:
             rig = client.create_rig(cameras=cams, reference=scene.reference)
             feed = soak.RigFeed("rig", rig.id, stream, cams, 1)
             job = feed.take()

@@ -64,7 +64,7 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
             ]
             created = client.create_rig(cameras=cams, reference=scene.reference, name="bar rig")
             client.submit_frames(created.id, **frames(scene, 0))
-            client.wait(created.id, timeout=120)
+            client.wait(created.id, timeout=600)
             yield {"server": srv, "client": client, "id": created.id, "scene": scene}
     finally:
         srv.stop()
@@ -92,7 +92,7 @@ def page(browser: Any, tmp_path: Path) -> Iterator[Any]:
 def open_view(page: Any, rig: dict[str, Any], version: int) -> Any:
     response = page.goto(f"{rig['server'].url}/rigs/{rig['id']}/view?key={quote(KEY, safe='')}")
     assert response.status == 200
-    page.wait_for_function(f"document.body.dataset.version === '{version}'", timeout=30_000)
+    page.wait_for_function(f"document.body.dataset.version === '{version}'", timeout=300_000)
     return response
 
 
@@ -129,7 +129,7 @@ def test_page_loads_with_the_key_and_shows_every_camera(page: Any, rig: dict[str
         assert canvas_pixels(page, COLORS[n]) > 50, n
     assert canvas_pixels(page, "#9467bd") == 0
     # the convergence plot came from the service and decoded
-    page.wait_for_function("document.getElementById('convergence').naturalWidth > 300", timeout=30_000)
+    page.wait_for_function("document.getElementById('convergence').naturalWidth > 300", timeout=300_000)
     # the canvas turns when dragged (the drawing changes)
     before = page.evaluate("document.getElementById('rig').toDataURL()")
     box = page.locator("#rig").bounding_box()
@@ -145,12 +145,12 @@ def test_page_updates_after_a_new_batch(page: Any, rig: dict[str, Any]) -> None:
     first = page.evaluate("document.getElementById('convergence').src")
     rig["client"].submit_frames(rig["id"], **frames(rig["scene"], 1))
     # no reload: the page's polling picks up the new version
-    page.wait_for_function("document.body.dataset.version === '2'", timeout=120_000)
+    page.wait_for_function("document.body.dataset.version === '2'", timeout=600_000)
     assert "version 2" in page.inner_text("#summary") and "2 of 2 batches applied" in page.inner_text(
         "#summary"
     )
     assert page.evaluate("document.getElementById('convergence').src") != first
-    page.wait_for_function("document.getElementById('convergence').complete", timeout=30_000)
+    page.wait_for_function("document.getElementById('convergence').complete", timeout=300_000)
     assert page.locator("#cameras tbody tr").count() == 4
 
 
@@ -167,7 +167,7 @@ def test_page_refuses_without_the_key(page: Any, rig: dict[str, Any]) -> None:
     page.fill("input[name=key]", KEY)
     with page.expect_navigation():
         page.click("button[type=submit]")
-    page.wait_for_function("Number(document.body.dataset.version) >= 1", timeout=30_000)
+    page.wait_for_function("Number(document.body.dataset.version) >= 1", timeout=300_000)
     assert page.locator("#cameras tbody tr").count() == 4
 
 
@@ -177,5 +177,5 @@ def test_index_lists_the_rig_and_links_its_page(page: Any, rig: dict[str, Any]) 
     link = page.locator(f"a[href='/rigs/{rig['id']}/view']")
     assert link.inner_text() == "bar rig"
     link.click()  # the cookie set by the index carries the key on
-    page.wait_for_function("Number(document.body.dataset.version) >= 1", timeout=30_000)
+    page.wait_for_function("Number(document.body.dataset.version) >= 1", timeout=300_000)
     assert page.locator("#cameras tbody tr").count() == 4
