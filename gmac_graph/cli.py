@@ -19,6 +19,7 @@ from gmac_graph.io.scene import SceneError, json_safe, load_scene, read_calibrat
 from gmac_graph.measure.metrics import depth_disagreement, pose_errors
 from gmac_graph.options import NoiseOptions, SolveOptions
 from gmac_graph.pipeline import PRIOR_SOURCES, calibrate_scene, calibrate_stream
+from gmac_graph.pipeline_motion import RIG_MOTIONS, calibrate_moving_scene, rig_moves
 from gmac_graph.priors import PriorError
 from gmac_graph.rig import batch_from_scene
 from gmac_graph.solve.records import EngineError
@@ -71,6 +72,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise UsageError("--backbone-checkpoint: only with --prior vggt or --prior mapanything")
     if args.records and not args.stream:
         raise UsageError("--records: only with --stream")
+    if args.stream and rig_moves(scene, args.motion):
+        raise UsageError("--stream: not for a moving rig (rig_motion 'moving' or --motion moving)")
     if args.stream:
         from gmac_graph.solve.engine import EngineOptions  # the engine is loaded for --stream only
 
@@ -80,6 +83,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         calib = calibrate_stream(
             scene, EngineOptions(solve=_options(args)), args.prior, records, checkpoint, args.device
         )
+    elif rig_moves(scene, args.motion):
+        calib = calibrate_moving_scene(scene, _options(args), args.prior, checkpoint, args.device)
     else:
         calib = calibrate_scene(scene, _options(args), args.prior, checkpoint, args.device)
     text = json.dumps(json_safe(calib.to_json()), indent=1, default=_json_default)
@@ -289,6 +294,13 @@ def build_parser(extend: Callable[[Any], None] | None = None) -> argparse.Argume
     )
     c.add_argument(
         "--records", default=None, help="with --stream: write each batch's measurements into this folder"
+    )
+    c.add_argument(
+        "--motion",
+        choices=RIG_MOTIONS,
+        default="auto",
+        help="whether the rig moved between frames: auto (default: the scene's rig_motion, still when "
+        "absent), still, or moving (one step of the rig per frame; calibrated from its motion)",
     )
     c.add_argument("--out", default=None, help="write the calibration here (default: stdout)")
     c.set_defaults(func=cmd_calibrate)

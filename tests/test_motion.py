@@ -2,17 +2,37 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from functools import cache
+from pathlib import Path
 
+import gtsam
 import numpy as np
 import pytest
 
-from gmac_graph.geometry import FloatArray, invert, rotation_error_deg
+from gmac_graph.cli import main
+from gmac_graph.factors.photo import PhotoMeasurement
+from gmac_graph.factors.plane import PlaneMeasurement
+from gmac_graph.geometry import FloatArray, invert, matrix_from_pose, rotation_error_deg, translation_error_mm
 from gmac_graph.io.scene import SceneError, load_scene, write_scene
-from gmac_graph.synthetic.generator import depth_noise_sigma
-from gmac_graph.synthetic.motion import MotionOptions, MovingRig, make_moving_rig
+from gmac_graph.measure.odometry import hand_eye
+from gmac_graph.options import SolveOptions
+from gmac_graph.pipeline import calibrate_scene
+from gmac_graph.pipeline_motion import rig_moves
+from gmac_graph.rig import RigBatch, batch_from_scene, pose_key
+from gmac_graph.solve.motion import (
+    Views,
+    camera_trajectory,
+    motion_kind,
+    rig_key,
+    rig_row_factor,
+    solve_motion,
+)
+from gmac_graph.synthetic.generator import SyntheticOptions, depth_noise_sigma, make_rig
+from gmac_graph.synthetic.motion import MotionOptions, MovingRig, _moving_setup, make_moving_rig
+from tests.manifold import check_factor_jacobians
 
 SMALL = {"width": 160, "height": 120}
 SEEDS = (0, 1, 2)
@@ -131,10 +151,8 @@ def test_mixed_rig_overlaps_within_pairs_only(seed: int) -> None:
             assert _agreement(rig, (ids[a], t), (ids[b], t)) < 0.01
 
 
-def test_moving_scene_round_trip(tmp_path: object) -> None:
-    from pathlib import Path
-
-    root = Path(str(tmp_path))
+def test_moving_scene_round_trip(tmp_path: Path) -> None:
+    root = tmp_path
     rig = _rig(n_steps=3)
     write_scene(rig.scene, root / "s")
     back = load_scene(root / "s")
@@ -160,3 +178,197 @@ def test_bad_motion_options() -> None:
         make_moving_rig(MotionOptions(kind="inward", **SMALL))  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="n_steps"):
         make_moving_rig(MotionOptions(n_steps=0, **SMALL))
+
+
+# --------------------------------------------------------------------------------------------
+# the factor on (rig pose, extrinsics)
+
+
+def _random_pose(rng: np.random.Generator, rot: float = 0.3, trans: float = 0.5) -> gtsam.Pose3:
+    return gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(0, rot, 3)), rng.normal(0, trans, 3))
+
+
+@pytest.mark.parametrize("kind", ["depth", "photo"])
+def test_rig_row_factor_jacobians_against_central_differences(kind: str) -> None:
+    rng = np.random.default_rng(7)
+    views = Views(n_cameras=3, n_steps=3, reference=0)
+    # the target (step 1, camera 0); sources share its rig pose, its camera, or neither
+    target, sources = views.view(1, 0), [views.view(1, 2), views.view(2, 0), views.view(0, 1)]
+    N = 12
+    K = np.array([[200.0, 0.0, 80.0], [0.0, 200.0, 60.0], [0.0, 0.0, 1.0]])
+    common = dict(
+        X=rng.normal(0, 0.3, (N, 3)) + np.array([0.0, 0.0, 2.0]),
+        source=np.arange(N) % 3,
+        uv0=rng.uniform(20, 140, (N, 2)),
+        grad=rng.normal(0, 0.01, (N, 2)),
+        inv_sigma=rng.uniform(50, 200, N),
+        K_j=K,
+    )
+    m = (
+        PlaneMeasurement(z0=rng.uniform(1.5, 2.5, N), **common)
+        if kind == "depth"
+        else PhotoMeasurement(d0=rng.normal(0, 0.1, N), **common)
+    )
+    factor = rig_row_factor(views, kind, target, sources, m, gtsam.noiseModel.Unit.Create(N))
+    keys = list(factor.keys())
+    assert sorted(keys) == sorted({rig_key(0), rig_key(1), rig_key(2), pose_key(0), pose_key(1), pose_key(2)})
+    poses = [_random_pose(rng, 0.1, 0.1) for _ in keys]
+    J = check_factor_jacobians(factor, keys, poses, rtol=1e-4, atol=1e-5)
+    assert all(np.abs(j).max() > 0 for j in J)  # every variable moves the residual
+
+
+# --------------------------------------------------------------------------------------------
+# motion classes and hand-eye on exact motions
+
+
+def _steps_of(rig: MovingRig) -> list[RigBatch]:
+    return [batch_from_scene(rig.scene, frames=[t]) for t in range(len(rig.scene.frames))]
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_motion_kind_names_the_hand_eye_cases(seed: int) -> None:
+    opts = MotionOptions(seed=seed, n_steps=6, width=160, height=120)
+    arc = _moving_setup(opts)[1]
+    line = _moving_setup(dataclasses.replace(opts, path="line"))[1]
+    still = _moving_setup(dataclasses.replace(opts, path="still"))[1]
+    wobble = _moving_setup(dataclasses.replace(opts, wobble_deg=4.0))[1]
+    assert motion_kind(arc)["kind"] == "rotation about one axis"
+    k_line = motion_kind(line)
+    assert k_line["kind"] == "translation only" and k_line["line"]
+    assert motion_kind(still)["kind"] == "still"
+    assert motion_kind(wobble)["kind"] == "general"
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_hand_eye_recovers_extrinsics_from_exact_motion(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    E = matrix_from_pose(_random_pose(rng, 1.0, 0.2))
+    opts = MotionOptions(seed=seed, n_steps=8, width=160, height=120)
+    # general motion (turns about different axes): everything observed
+    X = [np.eye(4)] + [matrix_from_pose(_random_pose(rng, 0.4, 0.5)) for _ in range(5)]
+    P = [invert(E) @ Xt @ E for Xt in X]
+    he = hand_eye(X, P)
+    assert he.planar_axis is None
+    assert rotation_error_deg(E, he.T_ref_cam) < 1e-6 and translation_error_mm(E, he.T_ref_cam) < 1e-6
+    # planar motion: the rotation and the translation across the axis; along it 0 (unobserved)
+    X = _moving_setup(opts)[1]
+    P = [invert(E) @ Xt @ E for Xt in X]
+    he = hand_eye(X, P)
+    assert he.planar_axis is not None
+    k = he.planar_axis
+    assert rotation_error_deg(E, he.T_ref_cam) < 1e-6
+    d = E[:3, 3] - he.T_ref_cam[:3, 3]
+    assert np.linalg.norm(d - (d @ k) * k) < 1e-9
+    assert abs(he.T_ref_cam[:3, 3] @ k) < 1e-9
+    with pytest.raises(ValueError, match="did not rotate"):
+        line = _moving_setup(dataclasses.replace(opts, path="line"))[1]
+        hand_eye(line, [invert(E) @ Xt @ E for Xt in line])
+
+
+# --------------------------------------------------------------------------------------------
+# the solve
+
+
+def _errors(rig: MovingRig, E: list[FloatArray]) -> FloatArray:
+    gt = rig.scene.ground_truth
+    assert gt is not None
+    ids = rig.scene.camera_ids
+    return np.array(
+        [[rotation_error_deg(gt[c], E[n]), translation_error_mm(gt[c], E[n])] for n, c in enumerate(ids) if n]
+    )
+
+
+@pytest.mark.parametrize("seed", (0, 1))
+def test_outward_rig_calibrated_from_motion_from_priors(seed: int) -> None:
+    rig = _rig(seed=seed)
+    steps = _steps_of(rig)
+    assert rig.scene.priors is not None
+    E0 = [rig.scene.priors[c] for c in rig.scene.camera_ids]
+    X0, _ = camera_trajectory(steps, 0)
+    res = solve_motion(steps, E0, X0)
+    err = _errors(rig, res.T_ref_cam)
+    prior_err = _errors(rig, E0)
+    assert np.allclose(prior_err[:, 0], 1.1) and np.allclose(prior_err[:, 1], 50.0)
+    # at 160x120 (a quarter of the benchmark's pixels) the mean is well under the prior's tenth
+    assert err[:, 0].mean() < 0.2 and err[:, 1].mean() < 5.0, err
+    assert err[:, 0].max() < 0.4 and err[:, 1].max() < 10.0, err
+    for cid in rig.scene.camera_ids[1:]:
+        st = res.stats["camera_status"][cid]
+        assert st["status"] == "ok", st
+        assert st["linked_by"] == "overlap"  # across time: no two cameras overlap at one instant
+    assert res.stats["motion"]["kind"] == "rotation about one axis"
+    path_err = max(translation_error_mm(a, b) for a, b in zip(rig.T_world_rig, res.T_world_rig, strict=True))
+    assert path_err < 20.0
+
+
+def test_straight_line_names_the_unobserved_directions() -> None:
+    rig = _rig(path="line", seed=0, n_steps=6)
+    steps = _steps_of(rig)
+    assert rig.scene.priors is not None
+    E0 = [rig.scene.priors[c] for c in rig.scene.camera_ids]
+    X0, _ = camera_trajectory(steps, 0)
+    res = solve_motion(steps, E0, X0)
+    travel = rig.T_world_rig[-1][:3, 3] / np.linalg.norm(rig.T_world_rig[-1][:3, 3])  # rig frame at step 0
+    assert res.stats["motion"]["kind"] == "translation only"
+    assert res.stats["unconstrained"] == rig.scene.camera_ids[1:]
+    for n, cid in enumerate(rig.scene.camera_ids[1:], start=1):
+        st = res.stats["camera_status"][cid]
+        kinds = [u["kind"] for u in st["unobserved"]]
+        assert kinds.count("translation") == 3, st["unobserved"]
+        rot = [np.asarray(u["axis"]) for u in st["unobserved"] if u["kind"] == "rotation"]
+        assert len(rot) == 1 and abs(float(rot[0] @ travel)) > 0.98  # about the direction of travel
+        assert "translation only" in st["reason"] and "turn the rig" in st["advice"]
+        # what the data cannot see stays at the start rather than drifting
+        assert translation_error_mm(E0[n], res.T_ref_cam[n]) < 5.0
+
+
+# --------------------------------------------------------------------------------------------
+# gmac calibrate
+
+
+def test_cli_straight_line_exits_3_naming_each_camera(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rig = _rig(path="line", seed=1, n_steps=5)
+    write_scene(rig.scene, tmp_path / "s")
+    out = tmp_path / "calib.json"
+    assert main(["calibrate", str(tmp_path / "s"), "--prior", "scene", "--out", str(out)]) == 3
+    err = capsys.readouterr().err
+    for cid in rig.scene.camera_ids[1:]:
+        line = next(ln for ln in err.splitlines() if f"camera {cid}: unconstrained" in ln)
+        assert "translation only" in line and "translation along" in line and "rotation about" in line
+    doc = json.loads(out.read_text())
+    assert doc["format"] == "gmac-calibration/1" and len(doc["stats"]["rig_path"]) == 5
+    assert doc["stats"]["motion"]["kind"] == "translation only"
+
+
+def test_cli_moving_rig_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rig = _rig(n_steps=3)
+    write_scene(rig.scene, tmp_path / "s")
+    assert main(["calibrate", str(tmp_path / "s"), "--stream"]) == 2
+    assert "--stream: not for a moving rig" in capsys.readouterr().err
+    one = tmp_path / "one"
+    write_scene(dataclasses.replace(rig.scene, frames=rig.scene.frames[:1], extra={}), one)
+    assert main(["calibrate", str(one), "--motion", "moving"]) == 2
+    assert "frames: a moving rig needs at least 2 frames, got 1" in capsys.readouterr().err
+    assert rig_moves(rig.scene) and rig_moves(rig.scene, "auto") and not rig_moves(rig.scene, "still")
+    with pytest.raises(ValueError, match="motion: expected one of"):
+        rig_moves(rig.scene, "sideways")
+
+
+def test_still_rig_with_overlap_calibrates_as_today(tmp_path: Path) -> None:
+    """A scene that says ``rig_motion: "still"`` (or nothing) takes today's path, bit for bit."""
+    scene = make_rig(SyntheticOptions(width=160, height=120, fx=130.0, n_cameras=3, n_frames=1, seed=3))
+    scene.extra["rig_motion"] = "still"
+    write_scene(scene, tmp_path / "s")
+    assert load_scene(tmp_path / "s").extra["rig_motion"] == "still"
+    out = tmp_path / "c.json"
+    main(["calibrate", str(tmp_path / "s"), "--prior", "scene", "--out", str(out)])
+    doc = json.loads(out.read_text())
+    assert "rig_path" not in doc["stats"]
+    # today's solve on the same (written, so millimetre-quantized) scene, without the field
+    loaded = load_scene(tmp_path / "s")
+    loaded.extra.pop("rig_motion")
+    again = calibrate_scene(loaded, SolveOptions(), "scene")
+    for cid, est in again.cameras.items():
+        assert np.array_equal(np.array(doc["cameras"][cid]["T_ref_cam"]), est.T_ref_cam)

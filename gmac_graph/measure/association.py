@@ -132,14 +132,16 @@ def associate(
     gate_m: float | None = None,
     photo: str = "fine",
     only: int | None = None,
+    pairs: list[Pair] | None = None,
 ) -> Association:
     """Associate at estimate ``T`` (``T_ref_cam`` per camera): the covisible pairs (only those
-    with camera ``only`` when given), the depth gate ``gate_m`` (default the options'),
-    photometric rows from the ``"fine"`` or ``"coarse"`` band, or none (``"off"``)."""
+    with camera ``only`` when given; ``pairs`` when given, chosen by the caller), the depth gate
+    ``gate_m`` (default the options'), photometric rows from the ``"fine"`` or ``"coarse"`` band,
+    or none (``"off"``)."""
     n = len(batch.camera_ids)
     gate = opts.gate_m if gate_m is None else gate_m
-    cov = covisibility(batch, m, T, opts)
-    todo = select_pairs(cov, n, opts)
+    cov = covisibility(batch, m, T, opts) if pairs is None else {}
+    todo = select_pairs(cov, n, opts) if pairs is None else list(pairs)
     if only is not None:
         todo = [p for p in todo if only in p]
     depth: dict[Pair, PairCheck] = {}
@@ -259,12 +261,26 @@ def rows_of(
     )
 
 
+# binds one grouped measurement (kind, target camera, source cameras, measurement, noise) to a
+# factor on other variables than one pose per camera (the moving rig's: gmac_graph.solve.motion)
+Bind = Callable[
+    [str, int, list[int], PlaneMeasurement | PhotoMeasurement, gtsam.noiseModel.Base], gtsam.NonlinearFactor
+]
+
+
 def row_factors(
-    rows: Rows, key_of: Callable[[int], int], K: list[FloatArray], kernel: str, k: float, weight: float = 1.0
+    rows: Rows,
+    key_of: Callable[[int], int],
+    K: list[FloatArray],
+    kernel: str,
+    k: float,
+    weight: float = 1.0,
+    bind: Bind | None = None,
 ) -> gtsam.NonlinearFactorGraph:
     """One grouped factor per target camera over ``rows`` (plane factors for depth rows,
     photometric factors for photo rows), rows whitened by ``inv_sigma * weight`` under a per-row
-    robust kernel of threshold ``k`` (in sigmas)."""
+    robust kernel of threshold ``k`` (in sigmas); ``bind``, when given, makes each factor instead
+    of the pose-per-camera plane and photometric factors."""
     g = gtsam.NonlinearFactorGraph()
     for j in np.unique(rows.target):
         sel = rows.target == j
@@ -281,7 +297,14 @@ def row_factors(
         level = np.asarray(rows.level[sel], dtype=np.float64)
         keys = [key_of(int(i)) for i in src_cams]
         noise = robust_unit(int(sel.sum()), kernel, k)
-        if rows.kind == "depth":
+        if bind is not None:
+            m: PlaneMeasurement | PhotoMeasurement = (
+                PlaneMeasurement(z0=level, **args)
+                if rows.kind == "depth"
+                else PhotoMeasurement(d0=level, **args)
+            )
+            g.add(bind(rows.kind, int(j), [int(i) for i in src_cams], m, noise))
+        elif rows.kind == "depth":
             g.add(plane_factor(key_of(int(j)), keys, PlaneMeasurement(z0=level, **args), noise))
         else:
             g.add(photo_factor(key_of(int(j)), keys, PhotoMeasurement(d0=level, **args), noise))

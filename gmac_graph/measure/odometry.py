@@ -1,0 +1,255 @@
+"""Each camera's own motion between the steps of a moving rig, and the hand-eye solution for the
+extrinsics from those motions.
+
+Odometry: keypoints matched between a camera's captures at consecutive steps, lifted with its depth
+and registered by PnP-RANSAC (:mod:`gmac_graph.measure.features`), chained, then refined by the
+project's own depth + photometric alignment over all of the camera's steps at once (the moving-rig
+solve of :mod:`gmac_graph.solve.motion` with the camera as a one-camera rig).
+
+Hand-eye: with ``X_t`` the rig's (the reference camera's) pose at step t and ``P_t`` camera c's
+own, both relative to step 0, ``X_t E = E P_t`` for the extrinsics ``E = T_ref_cam``: the classical
+``AX = XB`` over every pair of steps (``A = X_a^-1 X_b``, ``B = P_a^-1 P_b``). The rotation follows
+from the rotation vectors, ``log R_A = R_E log R_B`` (an orthogonal Procrustes / Kabsch fit, as in
+Park and Martin), the translation from ``(R_A - I) t_E = R_E t_B - t_A`` by least squares. Where
+every rotation is about one axis k (planar motion) the rotation vectors fix only where k lies in
+the camera; the rotation about k then comes from the translations, and the translation along k is
+unobserved by motion (it is returned as 0, with the axis, for a caller to resolve from overlap).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from gmac_graph.geometry import invert, skew
+from gmac_graph.measure.association import Measured
+from gmac_graph.measure.features import match_keypoints
+from gmac_graph.options import NoiseOptions
+from gmac_graph.rig import RigBatch
+
+FloatArray = NDArray[np.float64]
+
+
+def _log_so3(R: FloatArray) -> FloatArray:
+    rvec, _ = cv2.Rodrigues(np.asarray(R, dtype=np.float64))
+    return np.asarray(rvec, dtype=np.float64).reshape(3)
+
+
+def _exp_so3(w: object) -> FloatArray:
+    R, _ = cv2.Rodrigues(np.asarray(w, dtype=np.float64).reshape(3, 1))
+    return np.asarray(R, dtype=np.float64)
+
+
+def pnp_step(
+    a: RigBatch, b: RigBatch, cam: int, noise: NoiseOptions, max_keypoints: int = 800
+) -> FloatArray | None:
+    """Camera ``cam``'s pose at ``b`` in its own frame at ``a`` (``T_a_b``) from keypoints matched
+    between the two captures and PnP-RANSAC, or None with too few consistent matches (tried again
+    with more keypoints)."""
+    for k in (max_keypoints, 3 * max_keypoints):
+        out = pnp_views(a, cam, b, cam, noise, k)
+        if out is not None:
+            return out[0]
+    return None
+
+
+def pnp_views(
+    a: RigBatch, cam_a: int, b: RigBatch, cam_b: int, noise: NoiseOptions, max_keypoints: int = 800
+) -> tuple[FloatArray, int] | None:
+    """The pose of view (``b``, ``cam_b``) in the frame of view (``a``, ``cam_a``) (``T_a_b``) from
+    keypoints of a lifted with its depth, matched in b, PnP-RANSAC then refined on the inliers;
+    with the number of inliers. None with fewer than 12 consistent matches."""
+    pair = RigBatch(
+        camera_ids=["a", "b"],
+        K=[a.K[cam_a], b.K[cam_b]],
+        reference=0,
+        depths=[a.depths[cam_a], b.depths[cam_b]],
+        images=[a.images[cam_a], b.images[cam_b]],
+        n_frames=1,
+    )
+    kp = match_keypoints(pair, max_keypoints, 12, noise, [(0, 1)]).get((0, 1))
+    if kp is None or len(kp.X_i) < 12:
+        return None
+    cam = cam_b
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(
+        kp.X_i, kp.uv_j, b.K[cam], None, iterationsCount=200, reprojectionError=2.0, confidence=0.999,
+        flags=cv2.SOLVEPNP_EPNP,
+    )  # fmt: skip
+    if not ok or inl is None or len(inl) < 12:
+        return None
+    idx = inl.reshape(-1)
+    ok, rvec, tvec = cv2.solvePnP(
+        kp.X_i[idx], kp.uv_j[idx], b.K[cam], None, rvec, tvec, True, cv2.SOLVEPNP_ITERATIVE
+    )
+    T_b_a = np.eye(4)
+    T_b_a[:3, :3] = _exp_so3(rvec.reshape(3))
+    T_b_a[:3, 3] = tvec.reshape(3)
+    return invert(T_b_a), len(idx)
+
+
+@dataclass
+class HandEye:
+    """The hand-eye estimate of one camera's extrinsics and what the motion left unobserved."""
+
+    T_ref_cam: FloatArray
+    planar_axis: FloatArray | None  # rotation about one axis only (rig frame): its translation along it is 0
+    rot_residual_deg: float
+    trans_residual_m: float
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+def _pairs(n: int) -> list[tuple[int, int]]:
+    return [(a, b) for a in range(n) for b in range(a + 1, n)]
+
+
+def hand_eye(X: list[FloatArray], P: list[FloatArray], min_rot_deg: float = 2.0) -> HandEye:
+    """``E`` with ``X_t E = E P_t`` (both lists relative to step 0): see the module docstring."""
+    A, B = [], []
+    for a, b in _pairs(len(X)):
+        Ra = invert(X[a]) @ X[b]
+        Rb = invert(P[a]) @ P[b]
+        A.append(Ra)
+        B.append(Rb)
+    alpha = np.array([_log_so3(T[:3, :3]) for T in A])  # rig
+    beta = np.array([_log_so3(T[:3, :3]) for T in B])  # camera
+    big = np.linalg.norm(alpha, axis=1) > np.radians(min_rot_deg)
+    if big.sum() < 1:
+        raise ValueError("hand-eye: the rig did not rotate (at least 2 deg between two steps is needed)")
+    M = alpha[big].T @ beta[big]  # sum of alpha beta^T: R_E = argmax tr(R^T M)
+    U, s, Vt = np.linalg.svd(M)
+    planar = s[1] < 0.1 * s[0]
+    if not planar:
+        D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(U @ Vt)))])
+        R = U @ D @ Vt
+        Ms, ys = [], []
+        for Ta, Tb in zip(A, B, strict=True):
+            Ms.append(Ta[:3, :3] - np.eye(3))
+            ys.append(R @ Tb[:3, 3] - Ta[:3, 3])
+        t = np.linalg.lstsq(np.concatenate(Ms), np.concatenate(ys), rcond=None)[0]
+        axis = None
+    else:
+        # the axis in both frames (sign-aligned), then the rotation about it from the translations
+        sgn = np.sign(alpha[big] @ alpha[big][0])[:, None]
+        k = (alpha[big] * sgn).sum(axis=0)
+        k /= np.linalg.norm(k)
+        kc = (beta[big] * sgn).sum(axis=0)
+        kc /= np.linalg.norm(kc)
+        R0 = _align(kc, k)
+        e1 = np.cross(k, [1.0, 0.0, 0.0] if abs(k[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(k, e1)
+        basis = np.stack([e1, e2], axis=1)  # t_E = basis @ (p, q)
+        rows, ys = [], []
+        for Ta, Tb in zip(A, B, strict=True):
+            v = R0 @ Tb[:3, 3]
+            v_par = (k @ v) * k
+            rows.append(
+                np.concatenate(
+                    [(Ta[:3, :3] - np.eye(3)) @ basis, -(v - v_par)[:, None], -np.cross(k, v)[:, None]],
+                    axis=1,
+                )
+            )
+            ys.append(v_par - Ta[:3, 3])
+        sol = np.linalg.lstsq(np.concatenate(rows), np.concatenate(ys), rcond=None)[0]
+        psi = float(np.arctan2(sol[3], sol[2]))
+        R = _exp_so3(k * psi) @ R0
+        Ms, ys2 = [], []
+        for Ta, Tb in zip(A, B, strict=True):
+            Ms.append((Ta[:3, :3] - np.eye(3)) @ basis)
+            ys2.append(R @ Tb[:3, 3] - Ta[:3, 3])
+        t = basis @ np.linalg.lstsq(np.concatenate(Ms), np.concatenate(ys2), rcond=None)[0]
+        axis = k
+    E = np.eye(4)
+    E[:3, :3] = R
+    E[:3, 3] = t
+    rot_res, trans_res = [], []
+    for Ta, Tb in zip(A, B, strict=True):
+        D = invert(Ta @ E) @ (E @ Tb)
+        rot_res.append(np.degrees(np.linalg.norm(_log_so3(D[:3, :3]))))
+        trans_res.append(np.linalg.norm(D[:3, 3]))
+    return HandEye(
+        T_ref_cam=E,
+        planar_axis=axis,
+        rot_residual_deg=float(np.median(rot_res)),
+        trans_residual_m=float(np.median(trans_res)),
+        stats={"motions": int(big.sum()), "singular_values": s.tolist()},
+    )
+
+
+def _align(a: FloatArray, b: FloatArray) -> FloatArray:
+    """The smallest rotation taking unit vector ``a`` to unit vector ``b``."""
+    v = np.cross(a, b)
+    c = float(a @ b)
+    if np.linalg.norm(v) < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        w = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        return _exp_so3(np.pi * w / float(np.linalg.norm(w)))
+    V = skew(v)
+    out: FloatArray = np.eye(3) + V + V @ V * (1.0 / (1.0 + c))
+    return out
+
+
+def agreement(
+    batch: RigBatch,
+    m: Measured,
+    W: list[FloatArray],
+    pairs: list[tuple[int, int]],
+    tol_m: float,
+    probe: int = 200,
+) -> int:
+    """How many of a probe of each source view's sampled points land on the target view's depth
+    within ``tol_m`` at view poses ``W``, summed over ``pairs``."""
+    total = 0
+    for i, j in pairs:
+        s, stack = m.sources[i], batch.depths[j]
+        if s is None or stack is None:
+            continue
+        X = s.X[:probe]
+        T_j_i = invert(W[j]) @ W[i]
+        p = X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
+        front = p[:, 2] > 0.05
+        K = batch.K[j]
+        z = np.where(front, p[:, 2], 1.0)
+        u = np.rint(K[0, 0] * p[:, 0] / z + K[0, 2]).astype(np.int64)
+        v = np.rint(K[1, 1] * p[:, 1] / z + K[1, 2]).astype(np.int64)
+        _, H, Wd = stack.raw.shape
+        inside = front & (u >= 0) & (u < Wd) & (v >= 0) & (v < H)
+        d = np.zeros(len(X))
+        d[inside] = stack.raw[0, v[inside], u[inside]]
+        total += int(np.sum(inside & (d > 0) & (np.abs(d - p[:, 2]) < tol_m)))
+    return total
+
+
+def search_along(
+    batch: RigBatch,
+    m: Measured,
+    poses: Any,
+    axis: FloatArray,
+    pairs: list[tuple[int, int]],
+    span_m: float = 0.3,
+    step_m: float = 0.02,
+) -> tuple[float, int]:
+    """The offset along ``axis`` (metres, in ``[-span_m, span_m]``) at which ``pairs`` of views
+    agree most; ``poses(offset)`` gives the view poses. Coarse, then at a quarter of the step."""
+    best = (0.0, -1)
+    for grid, tol in ((np.arange(-span_m, span_m + 1e-9, step_m), 0.03), (None, 0.015)):
+        if grid is None:
+            grid = best[0] + np.arange(-step_m, step_m + 1e-9, step_m / 4.0)
+            best = (best[0], -1)
+        for h in grid:
+            score = agreement(batch, m, poses(float(h)), pairs, tol)
+            if score > best[1]:
+                best = (float(h), score)
+    return best
+
+
+def rotate_axis(T: FloatArray, axis: FloatArray, offset: float) -> FloatArray:
+    """``T`` shifted by ``offset`` along ``axis`` (rig frame)."""
+    out = T.copy()
+    out[:3, 3] = T[:3, 3] + offset * np.asarray(axis)
+    return out

@@ -1,0 +1,77 @@
+"""Scene in, calibration out for a moving rig (``rig_motion: "moving"``): the offline path behind
+``gmac calibrate`` when the rig moved between frames (see :mod:`gmac_graph.solve.motion`).
+
+The chosen prior runs on the first frame; cameras it places start there, the others from the
+cameras' own motion (odometry, hand-eye, keypoints across time:
+:func:`gmac_graph.solve.motion.initialize_motion`); the rig path starts from the reference camera's
+own odometry. The calibration is the extrinsics; ``stats.rig_path`` holds ``T_rig0_rigt`` per frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from gmac_graph.io.scene import Calibration, Scene, SceneError
+from gmac_graph.options import SolveOptions
+from gmac_graph.pipeline import calibration_from_result, initial_estimate, prior_stats
+from gmac_graph.rig import batch_from_scene
+from gmac_graph.solve.batch import SolveResult
+from gmac_graph.solve.motion import MotionSolveOptions, initialize_motion, solve_motion
+
+RIG_MOTIONS = ("auto", "still", "moving")
+
+
+def rig_moves(scene: Scene, motion: str = "auto") -> bool:
+    """Whether to calibrate ``scene`` as a moving rig: ``motion`` ``"moving"`` / ``"still"``, or
+    ``"auto"``: the scene's ``rig_motion`` (still when absent)."""
+    if motion not in RIG_MOTIONS:
+        raise ValueError(f"motion: expected one of {list(RIG_MOTIONS)}, got {motion!r}")
+    if motion == "auto":
+        return scene.extra.get("rig_motion") == "moving"
+    return motion == "moving"
+
+
+def calibrate_moving_scene(
+    scene: Scene,
+    options: SolveOptions | None = None,
+    prior: str = "features",
+    checkpoint: Path | None = None,
+    device: str = "cpu",
+    motion_options: MotionSolveOptions | None = None,
+) -> Calibration:
+    """Calibrate a moving rig: one step per frame (see the module docstring)."""
+    if len(scene.frames) < 2:
+        raise SceneError(f"frames: a moving rig needs at least 2 frames, got {len(scene.frames)}")
+    ids = scene.camera_ids
+    for n, fr in enumerate(scene.frames):
+        missing = [cid for cid in ids if cid not in fr.depths]
+        if missing:
+            raise SceneError(
+                f"frames[{n}].depths: a moving rig needs every camera's depth, missing {missing}"
+            )
+    mopt = motion_options or MotionSolveOptions()
+    if options is not None:
+        mopt = replace(mopt, solve=options)
+    steps = [batch_from_scene(scene, frames=[t]) for t in range(len(scene.frames))]
+    est = initial_estimate(scene, steps[0], prior, checkpoint, device, mopt.solve.noise)
+    ref = ids.index(scene.reference)
+    given = [
+        T if ok and c != ref else None
+        for c, (T, ok) in enumerate(zip(est.T_ref_cam, est.placed, strict=True))
+    ]
+    E0, X0, init_stats = initialize_motion(steps, mopt, given)
+    res = solve_motion(steps, E0, X0, mopt)
+    res.stats["prior"] = prior_stats(scene, prior, est)
+    # cameras the first frame's prior could not place were placed from the motion: not unplaced
+    res.stats["prior"]["placed_from_motion"] = res.stats["prior"].get("unplaced", [])
+    res.stats["prior"]["unplaced"] = []
+    res.stats["initialization"] = init_stats | {
+        "T_ref_cam": {cid: T.tolist() for cid, T in zip(ids, E0, strict=True)}
+    }
+    result = SolveResult(T_ref_cam=res.T_ref_cam, cov=res.cov, stats=res.stats)
+    calib = calibration_from_result(scene, result, prior)
+    calib.stats["rig_path"] = [np.asarray(T).tolist() for T in res.T_world_rig]
+    return calib

@@ -1,0 +1,766 @@
+"""The batch solve of a moving rig: a rig pose per time step and the fixed extrinsics as variables.
+
+Every capture of camera c at step t is a *view* ``v = t * n + c`` whose pose in the frame of the
+rig at step 0 is ``T_0_v = X_t E_c``, with ``X_t = T_rig0_rigt`` the rig pose at step t (the rig
+frame is the reference camera's; ``X_0`` is the gauge) and ``E_c = T_ref_cam`` camera c's
+extrinsics. The views form one :class:`~gmac_graph.rig.RigBatch` of one frame each, so the project's
+association (:mod:`gmac_graph.measure.association`: sampled local planes, depth gate, band-passed
+images) works on them unchanged: camera i at step t is associated with camera j at step t' where
+they see the same surfaces, chosen by covisibility through the current estimate and bounded per
+view (``same_camera_pairs`` targets of the same camera at other steps, which carry the rig's motion,
+and ``cross_camera_pairs`` of other cameras at any step, which carry the extrinsics). The rows are
+bound by :func:`rig_row_factor` to the rig pose and extrinsic variables: the plane and photometric
+residuals of :mod:`gmac_graph.factors` are evaluated at the composed poses and their Jacobians
+chained (``X Exp(a) E = X E Exp(Ad(E^-1) a)``).
+
+The status of each camera comes from the data alone, as in :mod:`gmac_graph.solve.batch`: the
+information of the extrinsics with the rig poses eliminated (a Schur complement). Directions it
+leaves unobserved (straight-line motion leaves the translation and the rotation about the direction
+of travel; rotation about one axis leaves the translation along it, unless cross-time overlap pins
+it) are named per camera, with the motion that would observe them, and make the camera
+``unconstrained``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from functools import partial
+from typing import Any
+
+import gtsam
+import numpy as np
+from numpy.typing import NDArray
+
+from gmac_graph.factors.photo import PhotoMeasurement, photo_residual
+from gmac_graph.factors.plane import PlaneMeasurement, plane_residual
+from gmac_graph.factors.prior import gauge_prior_factor, pose_prior_factor
+from gmac_graph.geometry import invert, matrix_from_pose, pose_from_matrix, rotation_angle_deg
+from gmac_graph.measure.association import (
+    Association,
+    Measured,
+    associate,
+    covisibility,
+    prepare,
+    row_factors,
+    rows_of,
+)
+from gmac_graph.measure.odometry import agreement, hand_eye, pnp_step, pnp_views, rotate_axis, search_along
+from gmac_graph.options import SolveOptions, Stage
+from gmac_graph.rig import RigBatch, pose_key
+from gmac_graph.solve.batch import WIDE, _limit_step, _lm, _step_px, camera_status
+from gmac_graph.solve.uncertainty import systematic_floor
+
+FloatArray = NDArray[np.float64]
+
+
+def rig_key(step: int) -> int:
+    """The variable of the rig pose ``X_t = T_rig0_rigt`` at step ``step``."""
+    return int(gtsam.symbol("r", step))
+
+
+@dataclass(frozen=True)
+class MotionSolveOptions:
+    """The moving-rig solve on top of the batch solve's options."""
+
+    solve: SolveOptions = field(default_factory=SolveOptions)
+    same_camera_pairs: int = 2  # per view: targets of the same camera at other steps
+    cross_camera_pairs: int = 3  # per view: targets of other cameras (any step)
+    points_per_pair: int = 120  # depth rows per ordered view pair
+    source_points: int = 400  # sampled points per view
+    unobserved_rot_deg: float = 5.0  # a direction whose data-only 1-sigma exceeds this is unobserved
+    unobserved_trans_m: float = 0.2
+    max_outer_per_stage: int = 3  # associations per level of the schedule (each LM runs longer)
+    lm_iterations: int = 4  # LM iterations per association (0: the stage's)
+    init_pnp_pairs: int = 4  # initialization: cross-time view pairs registered by keypoints per camera
+
+
+@dataclass
+class Views:
+    """The views of a moving rig: view ``v`` is camera ``cam[v]`` at step ``step[v]``."""
+
+    n_cameras: int
+    n_steps: int
+    reference: int
+
+    def view(self, step: int, cam: int) -> int:
+        return step * self.n_cameras + cam
+
+    def step(self, v: int) -> int:
+        return v // self.n_cameras
+
+    def cam(self, v: int) -> int:
+        return v % self.n_cameras
+
+    def poses(self, X: list[FloatArray], E: list[FloatArray]) -> list[FloatArray]:
+        """``T_0_v = X_t E_c`` of every view."""
+        return [X[self.step(v)] @ E[self.cam(v)] for v in range(self.n_cameras * self.n_steps)]
+
+
+def view_batch(steps: list[RigBatch]) -> tuple[RigBatch, Views]:
+    """The views of per-step batches (one frame each, the same cameras) as one batch."""
+    first = steps[0]
+    n = len(first.camera_ids)
+    depths, images, K, ids = [], [], [], []
+    for t, b in enumerate(steps):
+        if b.camera_ids != first.camera_ids or b.n_frames != 1:
+            raise ValueError(f"steps[{t}]: expected one frame of cameras {first.camera_ids}")
+        for c in range(n):
+            ids.append(f"{b.camera_ids[c]}@{t}")
+            K.append(b.K[c])
+            depths.append(b.depths[c])
+            images.append(b.images[c])
+    batch = RigBatch(camera_ids=ids, K=K, reference=first.reference, depths=depths, images=images, n_frames=1)
+    return batch, Views(n_cameras=n, n_steps=len(steps), reference=first.reference)
+
+
+# --------------------------------------------------------------------------------------------
+# factors on (rig pose, extrinsics)
+
+
+def _rig_error(
+    residual: Any,
+    views: Views,
+    target: int,
+    sources: list[int],
+    keys: list[int],
+    m: PlaneMeasurement | PhotoMeasurement,
+    this: gtsam.CustomFactor,
+    values: gtsam.Values,
+    H: list[FloatArray] | None,
+) -> FloatArray:
+    parts: dict[int, tuple[FloatArray, FloatArray]] = {}
+    adj: dict[int, FloatArray] = {}
+    for v in {target, *sources}:
+        X = values.atPose3(rig_key(views.step(v)))
+        E = values.atPose3(pose_key(views.cam(v)))
+        W = X.compose(E)
+        parts[v] = (np.asarray(W.rotation().matrix()), np.asarray(W.translation()))
+        adj[v] = np.asarray(E.inverse().AdjointMap())
+    r, J_s, J_t = residual([parts[s] for s in sources], parts[target], m, H is not None)
+    if H is not None:
+        assert J_s is not None and J_t is not None
+        index = {k: a for a, k in enumerate(keys)}
+        blocks = [np.zeros((len(r), 6)) for _ in keys]
+
+        def add(v: int, J: FloatArray) -> None:
+            blocks[index[rig_key(views.step(v))]] += J @ adj[v]
+            blocks[index[pose_key(views.cam(v))]] += J
+
+        add(target, J_t)
+        for n, s in enumerate(sources):
+            add(s, np.where((m.source == n)[:, None], J_s, 0.0))
+        for a in range(len(keys)):
+            H[a] = blocks[a]
+    out: FloatArray = r
+    return out
+
+
+def rig_row_factor(
+    views: Views,
+    kind: str,
+    target: int,
+    sources: list[int],
+    m: PlaneMeasurement | PhotoMeasurement,
+    noise: gtsam.noiseModel.Base,
+) -> gtsam.CustomFactor:
+    """The grouped plane (``kind`` ``"depth"``) or photometric factor of rows landing in view
+    ``target`` from views ``sources``, on the rig poses and extrinsics of those views."""
+    keys = sorted({k for v in (target, *sources) for k in (rig_key(views.step(v)), pose_key(views.cam(v)))})
+    residual = plane_residual if kind == "depth" else photo_residual
+    return gtsam.CustomFactor(
+        noise, keys, partial(_rig_error, residual, views, target, list(sources), keys, m)
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# association over views
+
+
+def select_view_pairs(
+    cov: dict[tuple[int, int], float], views: Views, opt: MotionSolveOptions
+) -> list[tuple[int, int]]:
+    """Per view its best-overlapping views of the same camera at other steps and of other cameras,
+    each bounded, plus the reverse of every chosen pair: linear in the views."""
+    min_overlap = opt.solve.association.min_overlap
+    chosen: set[tuple[int, int]] = set()
+    for v in range(views.n_cameras * views.n_steps):
+        same: list[tuple[float, int]] = []
+        other: list[tuple[float, int]] = []
+        for (a, u), c in cov.items():
+            if a != v or c < min_overlap:
+                continue
+            (same if views.cam(u) == views.cam(v) else other).append((c, u))
+        for group, bound in ((same, opt.same_camera_pairs), (other, opt.cross_camera_pairs)):
+            for _c, u in sorted(group, reverse=True)[:bound]:
+                chosen.add((v, u))
+    for a, b in list(chosen):
+        if cov.get((b, a), 0.0) >= min_overlap:
+            chosen.add((b, a))
+    return sorted(chosen)
+
+
+@dataclass
+class _Problem:
+    batch: RigBatch
+    views: Views
+    measured: Measured
+    opt: MotionSolveOptions
+
+    def associate(self, W: list[FloatArray], stage: Stage) -> Association:
+        a = self.measured.opts
+        cov = covisibility(self.batch, self.measured, W, replace(a, gate_m=max(stage.gate_m, a.gate_m)))
+        pairs = select_view_pairs(cov, self.views, self.opt)
+        photo = stage.photo if a.photo else "off"
+        assoc = associate(
+            self.batch, self.measured, W, a, self.opt.solve.noise, stage.gate_m, photo, pairs=pairs
+        )
+        assoc.overlap = cov
+        return assoc
+
+    def data_graph(
+        self, stage: Stage, assoc: Association
+    ) -> tuple[gtsam.NonlinearFactorGraph, dict[str, Any]]:
+        so = self.opt.solve
+        g = gtsam.NonlinearFactorGraph()
+        bind = partial(_bind, self.views)
+        info: dict[str, Any] = {"depth": 0, "photo": 0, "points": 0, "photo_points": 0}
+        rows = rows_of(assoc, "depth")
+        if len(rows):
+            scales = [c.scale for c in assoc.depth.values() if c.points is not None]
+            k = so.noise.huber_k * (float(np.median(scales)) if scales else 1.0)
+            g.push_back(row_factors(rows, pose_key, self.batch.K, stage.kernel, k, bind=bind))
+            info["depth"], info["points"] = len(np.unique(rows.target)), len(rows)
+        photo = rows_of(assoc, "photo")
+        if stage.photo != "off" and len(photo):
+            g.push_back(
+                row_factors(
+                    photo,
+                    pose_key,
+                    self.batch.K,
+                    "huber",
+                    so.noise.huber_k,
+                    so.photo_weight * stage.photo_scale,
+                    bind=bind,
+                )
+            )
+            info["photo"], info["photo_points"] = len(np.unique(photo.target)), len(photo)
+        info["view_pairs"] = _view_pairs(rows)
+        return g, info
+
+
+def _bind(
+    views: Views, kind: str, target: int, sources: list[int], m: Any, noise: gtsam.noiseModel.Base
+) -> Any:
+    return rig_row_factor(views, kind, target, sources, m, noise)
+
+
+def _view_pairs(rows: Any) -> set[tuple[int, int]]:
+    if not len(rows):
+        return set()
+    both = np.unique(np.stack([rows.source, rows.target], axis=1).astype(np.int64), axis=0)
+    return {(int(a), int(b)) for a, b in both}
+
+
+def _values(X: list[FloatArray], E: list[FloatArray]) -> gtsam.Values:
+    values = gtsam.Values()
+    for t, T in enumerate(X):
+        values.insert(rig_key(t), pose_from_matrix(T))
+    for c, T in enumerate(E):
+        values.insert(pose_key(c), pose_from_matrix(T))
+    return values
+
+
+def _depth_median(assoc: Association, W: list[FloatArray]) -> float | None:
+    rows = rows_of(assoc, "depth")
+    if not len(rows):
+        return None
+    out = []
+    for (i, j), chk in assoc.depth.items():
+        if chk.points is None:
+            continue
+        T_j_i = invert(W[j]) @ W[i]
+        p = chk.points.X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
+        out.append(p[:, 2] - chk.points.z0)
+    return float(np.median(np.abs(np.concatenate(out)))) if out else None
+
+
+# --------------------------------------------------------------------------------------------
+# what the data observes
+
+
+def motion_kind(X: list[FloatArray], min_rot_deg: float = 1.0, min_trans_m: float = 0.02) -> dict[str, Any]:
+    """How the rig moved over ``X`` (``T_rig0_rigt`` per step): ``still``, ``translation only``
+    (with its direction when it is one line), ``rotation about one axis`` (with the axis, in the
+    rig frame) or ``general``: the classical hand-eye cases."""
+    rots, trans = [], []
+    for a in range(len(X)):
+        for b in range(a + 1, len(X)):
+            D = invert(X[a]) @ X[b]
+            ang = rotation_angle_deg(D[:3, :3])
+            if ang > min_rot_deg:
+                w, v = np.linalg.eig(D[:3, :3])
+                axis = np.real(v[:, int(np.argmin(np.abs(w - 1.0)))])
+                rots.append(X[a][:3, :3] @ axis)
+            if np.linalg.norm(D[:3, 3]) > min_trans_m:
+                trans.append(X[a][:3, :3] @ D[:3, 3] / np.linalg.norm(D[:3, 3]))
+    if not rots and not trans:
+        return {"kind": "still"}
+    if not rots:
+        T = np.array(trans)
+        _, s, vt = np.linalg.svd(T)
+        line = len(s) < 2 or s[1] < 0.1 * s[0]
+        out: dict[str, Any] = {"kind": "translation only", "line": bool(line)}
+        if line:
+            out["direction"] = vt[0].tolist()
+        return out
+    A = np.array(rots)
+    A = A * np.sign(A @ A[0])[:, None]
+    _, s, vt = np.linalg.svd(A)
+    if len(s) < 2 or s[1] < 0.05 * s[0]:
+        return {"kind": "rotation about one axis", "axis": vt[0].tolist()}
+    return {"kind": "general"}
+
+
+def _advice(kind: dict[str, Any]) -> str:
+    if kind["kind"] == "still":
+        return "move the rig: rotate it about its vertical axis by 90 deg while driving, then tilt it"
+    if kind["kind"] == "translation only":
+        return (
+            "turn the rig: rotate it about its vertical axis by 90 deg, and about a second axis "
+            "by 10 deg or more"
+        )
+    if kind["kind"] == "rotation about one axis":
+        axis = np.round(np.asarray(kind["axis"]), 2).tolist()
+        return f"tilt the rig: rotate it by 10 deg or more about an axis perpendicular to {axis}"
+    return "more motion with larger rotations about different axes"
+
+
+def extrinsic_information(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, views: Views
+) -> FloatArray:
+    """The (6n, 6n) data information of the extrinsics with every rig pose but the gauge ``X_0``
+    eliminated (rows of the reference camera and of ``X_0`` held: the gauge)."""
+    n, T = views.n_cameras, views.n_steps
+    H = np.zeros((6 * n, 6 * n))
+    if graph.size() == 0:
+        return H
+    present = sorted({int(k) for f in range(graph.size()) for k in graph.at(f).keys()})  # noqa: SIM118
+    ordering = gtsam.Ordering()
+    for key in present:
+        ordering.push_back(key)
+    Hp, _ = graph.linearize(values).hessian(ordering)
+    pos = {k: a for a, k in enumerate(present)}
+    e_idx = [(c, pos[pose_key(c)]) for c in range(n) if c != views.reference and pose_key(c) in pos]
+    x_idx = [pos[rig_key(t)] for t in range(1, T) if rig_key(t) in pos]
+    ie = np.concatenate([np.arange(6 * a, 6 * a + 6) for _, a in e_idx]) if e_idx else np.zeros(0, int)
+    ix = np.concatenate([np.arange(6 * a, 6 * a + 6) for a in x_idx]) if x_idx else np.zeros(0, int)
+    Hee = Hp[np.ix_(ie, ie)]
+    if len(ix):
+        Hxx = Hp[np.ix_(ix, ix)]
+        Hex = Hp[np.ix_(ie, ix)]
+        Hee = Hee - Hex @ np.linalg.pinv(Hxx, rcond=1e-12, hermitian=True) @ Hex.T
+    for a, (c, _) in enumerate(e_idx):
+        for b, (d, _) in enumerate(e_idx):
+            H[6 * c : 6 * c + 6, 6 * d : 6 * d + 6] = Hee[6 * a : 6 * a + 6, 6 * b : 6 * b + 6]
+    return H
+
+
+def unobserved_directions(
+    H: FloatArray, E: list[FloatArray], reference: int, opt: MotionSolveOptions
+) -> dict[int, list[dict[str, Any]]]:
+    """Per camera the directions (rotation axes, translation directions, in the rig frame) whose
+    data-only 1-sigma exceeds ``unobserved_rot_deg`` / ``unobserved_trans_m``."""
+    n = len(E)
+    free = [c for c in range(n) if c != reference]
+    if not free:
+        return {}
+    idx = np.concatenate([np.arange(6 * c, 6 * c + 6) for c in free])
+    Hf = H[np.ix_(idx, idx)]
+    scale = max(float(np.max(np.abs(np.diag(Hf)))), 1e-300)
+    C = np.linalg.inv(Hf + 1e-12 * scale * np.eye(len(idx)))
+    out: dict[int, list[dict[str, Any]]] = {}
+    for a, c in enumerate(free):
+        Cc = C[6 * a : 6 * a + 6, 6 * a : 6 * a + 6]
+        R = E[c][:3, :3]
+        found = []
+        for kind, block, bound, unit in (
+            ("rotation", Cc[:3, :3], np.radians(opt.unobserved_rot_deg), np.degrees(1.0)),
+            ("translation", Cc[3:, 3:], opt.unobserved_trans_m, 1.0),
+        ):
+            w, v = np.linalg.eigh(0.5 * (block + block.T))
+            for k in range(3):
+                sigma = float(np.sqrt(max(w[k], 0.0)))
+                if sigma > bound:
+                    found.append(
+                        {"kind": kind, "axis": np.round(R @ v[:, k], 3).tolist(), "sigma": sigma * unit}
+                    )
+        out[c] = found
+    return out
+
+
+def hold_unobserved(E_start: FloatArray, E_end: FloatArray, unobserved: list[dict[str, Any]]) -> FloatArray:
+    """``E_end`` with its step from ``E_start`` along the ``unobserved`` directions (rig-frame axes,
+    as :func:`unobserved_directions` names them) taken back: where the data says nothing, the
+    estimate stays where it started instead of drifting on noise."""
+    xi = np.asarray(gtsam.Pose3.Logmap(pose_from_matrix(E_start).inverse().compose(pose_from_matrix(E_end))))
+    R = E_start[:3, :3]
+    for u in unobserved:
+        a = R.T @ np.asarray(u["axis"], dtype=np.float64)  # into the camera's tangent axes
+        a /= max(float(np.linalg.norm(a)), 1e-12)
+        part = slice(0, 3) if u["kind"] == "rotation" else slice(3, 6)
+        xi[part] -= (xi[part] @ a) * a
+    return matrix_from_pose(pose_from_matrix(E_start).compose(gtsam.Pose3.Expmap(xi)))
+
+
+def _describe(u: dict[str, Any]) -> str:
+    what = "rotation about" if u["kind"] == "rotation" else "translation along"
+    return f"{what} {u['axis']}"
+
+
+# --------------------------------------------------------------------------------------------
+# the solve
+
+
+@dataclass
+class MotionResult:
+    T_ref_cam: list[FloatArray]
+    T_world_rig: list[FloatArray]  # T_rig0_rigt per step
+    cov: list[FloatArray]
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+def solve_motion(
+    steps: list[RigBatch],
+    E_init: list[FloatArray],
+    X_init: list[FloatArray],
+    options: MotionSolveOptions | None = None,
+    E_prior: list[FloatArray] | None = None,
+) -> MotionResult:
+    """Refine every camera's extrinsics ``T_ref_cam`` and the rig pose of every step from
+    ``E_init`` (per camera) and ``X_init`` (``T_rig0_rigt`` per step; the first is the gauge and is
+    held at the identity). ``steps``: one single-frame batch per step. ``E_prior`` (default
+    ``E_init``) anchors the weak extrinsic priors. Stats as the batch solve's, with
+    ``camera_status`` from the motion's information and ``motion`` (how the rig moved)."""
+    opt = options or MotionSolveOptions()
+    so = opt.solve
+    t0 = time.perf_counter()
+    batch, views = view_batch(steps)
+    n, T_n, ref = views.n_cameras, views.n_steps, views.reference
+    if len(E_init) != n or len(X_init) != T_n:
+        raise ValueError(f"E_init, X_init: expected {n} extrinsics and {T_n} rig poses")
+    if T_n < 2:
+        raise ValueError("steps: a moving rig needs at least 2 steps")
+    E = [invert(E_init[ref]) @ Ec for Ec in E_init]
+    X0 = invert(X_init[0])
+    X = [X0 @ Xt for Xt in X_init]
+    E_start = list(E)
+    prior = [invert((E_prior or E_init)[ref]) @ P for P in (E_prior or E_init)]
+    a_opt = replace(
+        so.effective_association, points_per_pair=opt.points_per_pair, source_points=opt.source_points
+    )
+    measured = prepare(batch, a_opt, so.noise, np.random.default_rng(so.seed))
+    problem = _Problem(batch=batch, views=views, measured=measured, opt=opt)
+    timing = {"setup": time.perf_counter() - t0, "associate": 0.0, "optimize": 0.0, "status": 0.0}
+    t_a = time.perf_counter()
+    wide = problem.associate(views.poses(X, E), WIDE)
+    start_median = _depth_median(wide, views.poses(X, E))
+    timing["associate"] += time.perf_counter() - t_a
+    levels = list(so.stages)
+    if so.schedule == "fine":
+        stages = levels[-1:]
+    elif so.schedule == "coarse" or start_median is None or start_median > so.rough_median_m:
+        stages = levels
+    else:
+        stages = levels[1:]
+    priors = gtsam.NonlinearFactorGraph()
+    priors.add(gauge_prior_factor(rig_key(0), so.noise))
+    priors.add(gauge_prior_factor(pose_key(ref), so.noise))
+    for c in range(n):
+        if c != ref:
+            priors.add(pose_prior_factor(pose_key(c), pose_from_matrix(prior[c]), so.noise))
+    iterations = outer = 0
+    failures: list[str] = []
+    assoc = wide
+    for stage in stages:
+        for _ in range(min(stage.outer_iterations, opt.max_outer_per_stage)):
+            outer += 1
+            t_a = time.perf_counter()
+            assoc = problem.associate(views.poses(X, E), stage)
+            graph, _info = problem.data_graph(stage, assoc)
+            graph.push_back(priors)
+            timing["associate"] += time.perf_counter() - t_a
+            t_o = time.perf_counter()
+            optimizer = _lm(graph, _values(X, E), so, max(stage.lm_iterations, opt.lm_iterations))
+            try:
+                result = optimizer.optimize()
+            except RuntimeError as exc:
+                failures.append(f"stage gate {stage.gate_m} m: {str(exc).splitlines()[0]}")
+                break
+            timing["optimize"] += time.perf_counter() - t_o
+            iterations += optimizer.iterations()
+            X_new = [matrix_from_pose(result.atPose3(rig_key(t))) for t in range(T_n)]
+            E_new = [matrix_from_pose(result.atPose3(pose_key(c))) for c in range(n)]
+            if stage.max_step_deg > 0:
+                X_new = [
+                    _limit_step(a, b, stage.max_step_deg, stage.max_step_m)
+                    for a, b in zip(X, X_new, strict=True)
+                ]
+                E_new = [
+                    _limit_step(a, b, stage.max_step_deg, stage.max_step_m)
+                    for a, b in zip(E, E_new, strict=True)
+                ]
+            steps_px = [_step_px(a, b) for a, b in zip(X + E, X_new + E_new, strict=True)]
+            X, E = X_new, E_new
+            if (
+                max(s[0] for s in steps_px) < so.convergence_rot_deg
+                and max(s[1] for s in steps_px) < so.convergence_trans_m
+            ):
+                break
+    t_s = time.perf_counter()
+    # the status on the last association (its rows frozen, as LM saw them) at the final estimate
+    W = views.poses(X, E)
+    data, info = problem.data_graph(stages[-1], assoc)
+    values = _values(X, E)
+    H = extrinsic_information(data, values, views)
+    # camera-level links: overlap between different cameras (at any steps), and motion (each
+    # camera's own views over several steps, as the reference's are)
+    view_pairs = info["view_pairs"]
+    overlap = {(views.cam(a), views.cam(b)) for a, b in view_pairs if views.cam(a) != views.cam(b)}
+    moving = {views.cam(a) for a, b in view_pairs if views.cam(a) == views.cam(b)}
+    links = sorted(overlap | ({(c, ref) for c in moving if c != ref} if ref in moving else set()))
+    points: dict[int, int] = {}
+    for (i, j), chk in assoc.depth.items():
+        if chk.points is not None:
+            for v in (i, j):
+                points[views.cam(v)] = points.get(views.cam(v), 0) + len(chk.points.X)
+    ids = steps[0].camera_ids
+    status = camera_status(H, E, links, ref, ids, so, points)
+    kind = motion_kind(X)
+    unobserved = unobserved_directions(H, E, ref, opt)
+    for c, cid in enumerate(ids):
+        entry = status[cid]
+        if c == ref:
+            continue
+        partners = {d for a, d in overlap if a == c} | {a for a, d in overlap if d == c}
+        entry["linked_by"] = "overlap" if partners else ("motion only" if c in moving else "nothing")
+        if unobserved.get(c) and entry["status"] != "unconstrained":
+            entry["status"] = "unconstrained"
+            entry["reason"] = f"the rig's motion ({kind['kind']}) leaves unobserved: " + "; ".join(
+                _describe(u) for u in unobserved[c]
+            )
+        if entry["status"] == "unconstrained":
+            entry["unobserved"] = unobserved.get(c, [])
+            entry["advice"] = _advice(kind)
+        if unobserved.get(c):
+            E[c] = hold_unobserved(E_start[c], E[c], unobserved[c])
+    full = gtsam.NonlinearFactorGraph()
+    full.push_back(data)
+    full.push_back(priors)
+    covs = []
+    try:
+        marg = gtsam.Marginals(full, values)
+        covs = [np.asarray(marg.marginalCovariance(pose_key(c))) for c in range(n)]
+    except RuntimeError:
+        covs = [np.full((6, 6), np.nan) for _ in range(n)]
+    for c in range(n):
+        s = measured.sources[views.view(0, c)]
+        depth = float(np.median(s.X[:, 2])) if s is not None and len(s.X) else 2.0
+        if c != ref and np.all(np.isfinite(covs[c])):
+            covs[c] = covs[c] + systematic_floor(depth, so.noise.systematic_relative)
+    timing["status"] = time.perf_counter() - t_s
+    after = _depth_median(assoc, W)
+    if not len(rows_of(assoc, "depth")):
+        failures.append("no depth point was associated between any two views")
+    cross = sorted({(a, b) for a, b in view_pairs if views.cam(a) != views.cam(b)})
+    stats: dict[str, Any] = {
+        "batches": 1,
+        "frames": T_n,
+        "steps": T_n,
+        "factors": {k: info.get(k, 0) for k in ("depth", "photo", "points", "photo_points")},
+        "view_pairs": len(view_pairs),
+        "cross_camera_view_pairs": [f"{batch.camera_ids[a]}-{batch.camera_ids[b]}" for a, b in cross],
+        "pairs": sorted({f"{ids[a]}-{ids[b]}" for a, b in overlap}),
+        "iterations": iterations,
+        "outer_iterations": outer,
+        "stages": [f"{s.gate_m:g} m/{s.photo}" for s in stages],
+        "start_median_depth_m": start_median,
+        "final_error": float(data.error(values)),
+        "seconds": time.perf_counter() - t0,
+        "seconds_by_phase": timing,
+        "residual_medians_before": {"depth_m": start_median},
+        "residual_medians_after": {"depth_m": after},
+        "camera_status": status,
+        "unconstrained": [cid for cid, s in status.items() if s["status"] == "unconstrained"],
+        "weak": [cid for cid, s in status.items() if s["status"] == "weak"],
+        "motion": kind,
+        "rig_path": [Xt.tolist() for Xt in X],
+        "failures": failures,
+        "notes": [],
+    }
+    return MotionResult(T_ref_cam=E, T_world_rig=X, cov=covs, stats=stats)
+
+
+# --------------------------------------------------------------------------------------------
+# initialization from the cameras' own motion
+
+
+def _one_camera(steps: list[RigBatch], c: int) -> list[RigBatch]:
+    return [
+        RigBatch(
+            camera_ids=[b.camera_ids[c]],
+            K=[b.K[c]],
+            reference=0,
+            depths=[b.depths[c]],
+            images=[b.images[c]],
+            n_frames=1,
+        )
+        for b in steps
+    ]
+
+
+def camera_trajectory(
+    steps: list[RigBatch], c: int, options: MotionSolveOptions | None = None
+) -> tuple[list[FloatArray], dict[str, Any]]:
+    """Camera ``c``'s own poses ``T_c0_ct`` over the steps: PnP between consecutive steps,
+    chained, then refined by the depth + photometric alignment of all its steps together."""
+    opt = options or MotionSolveOptions()
+    P = [np.eye(4)]
+    failed = []
+    for t in range(1, len(steps)):
+        D = pnp_step(steps[t - 1], steps[t], c, opt.solve.noise)
+        if D is None:
+            failed.append(t)
+            D = np.eye(4) if len(P) < 2 else invert(P[-2]) @ P[-1]  # keep the last step's motion
+        P.append(P[-1] @ D)
+    res = solve_motion(_one_camera(steps, c), [np.eye(4)], P, opt)
+    return res.T_world_rig, {"pnp_failed_steps": failed, "seconds": res.stats["seconds"]}
+
+
+def initialize_motion(
+    steps: list[RigBatch],
+    options: MotionSolveOptions | None = None,
+    E_given: list[FloatArray | None] | None = None,
+) -> tuple[list[FloatArray], list[FloatArray], dict[str, Any]]:
+    """Initial extrinsics and rig path from the cameras' own motion: every camera's trajectory
+    (:func:`camera_trajectory`), the reference's as the rig path, hand-eye for every camera that
+    ``E_given`` does not place, and, where the motion was a rotation about one axis only, the
+    translation along it that agrees most with the cameras already placed (cross-time overlap).
+    Returns ``(E, X, stats)``."""
+    opt = options or MotionSolveOptions()
+    t0 = time.perf_counter()
+    batch0 = steps[0]
+    n, ref = len(batch0.camera_ids), batch0.reference
+    given = E_given or [None] * n
+    trajectories, traj_stats = [], {}
+    for c in range(n):
+        P, st = camera_trajectory(steps, c, opt) if given[c] is None or c == ref else ([], {})
+        trajectories.append(P)
+        traj_stats[batch0.camera_ids[c]] = st
+    X = trajectories[ref]
+    E: list[FloatArray | None] = [np.eye(4) if c == ref else given[c] for c in range(n)]
+    handeye: dict[str, Any] = {}
+    axes: dict[int, FloatArray] = {}
+    for c in range(n):
+        if E[c] is not None:
+            continue
+        he = hand_eye(X, trajectories[c])
+        E[c] = he.T_ref_cam
+        handeye[batch0.camera_ids[c]] = {
+            "rot_residual_deg": he.rot_residual_deg,
+            "trans_residual_m": he.trans_residual_m,
+            "planar_axis": None if he.planar_axis is None else he.planar_axis.tolist(),
+        }
+        if he.planar_axis is not None:
+            axes[c] = he.planar_axis
+    todo = {c for c in range(n) if given[c] is None and c != ref}
+    if todo:
+        batch, views = view_batch(steps)
+        a_opt = replace(opt.solve.effective_association, source_points=opt.source_points)
+        measured = prepare(batch, a_opt, opt.solve.noise, np.random.default_rng(opt.solve.seed))
+        placed = set(range(n)) - todo
+        while todo:
+            best: tuple[int, float, list[tuple[int, int]]] | None = None
+            for c in sorted(todo):
+                pairs = [
+                    (views.view(u, d), views.view(t, c))
+                    for t in range(views.n_steps)
+                    for u in range(views.n_steps)
+                    for d in sorted(placed)
+                ]
+
+                def poses(h: float, c: int = c) -> list[FloatArray]:
+                    Ec = [rotate_axis(E[d], axes[c], h) if d == c else E[d] for d in range(n)]  # type: ignore[arg-type]
+                    return views.poses(X, Ec)  # type: ignore[arg-type]
+
+                h = 0.0
+                if c in axes:  # planar motion: first the offset along the axis that agrees most
+                    h, _ = search_along(batch, measured, poses, axes[c], pairs + [(b, a) for a, b in pairs])
+                W = poses(h)
+                scored = sorted(
+                    ((agreement(batch, measured, W, [p, p[::-1]], 0.3), p) for p in pairs), reverse=True
+                )
+                score = float(scored[0][0]) if scored else 0.0
+                if best is None or score > best[1]:
+                    best = (c, score, [p for sc, p in scored[: opt.init_pnp_pairs] if sc > 0])
+                if c in axes:
+                    E[c] = rotate_axis(E[c], axes[c], h)  # type: ignore[arg-type]
+                    handeye[batch0.camera_ids[c]]["along_axis_m"] = h
+            assert best is not None
+            c, _score, cand = best
+            E[c] = _place_across_time(steps, views, X, E, c, cand, opt, handeye[batch0.camera_ids[c]])  # type: ignore[arg-type]
+            placed.add(c)
+            todo.discard(c)
+    stats = {"trajectories": traj_stats, "hand_eye": handeye, "seconds": time.perf_counter() - t0}
+    return [e if e is not None else np.eye(4) for e in E], X, stats
+
+
+def _place_across_time(
+    steps: list[RigBatch],
+    views: Views,
+    X: list[FloatArray],
+    E: list[FloatArray],
+    c: int,
+    candidates: list[tuple[int, int]],
+    opt: MotionSolveOptions,
+    info: dict[str, Any],
+) -> FloatArray:
+    """Camera ``c``'s extrinsics from keypoints matched across time: for each candidate view pair
+    (a view of a placed camera, a view of c) PnP gives c's view in the placed one's frame, so
+    ``E_c = X_t^-1 X_u E_d T``; the estimates agreeing with the best-supported one are averaged.
+    Returns ``E[c]`` unchanged where no pair registers."""
+    found: list[tuple[FloatArray, int]] = []
+    for a, b in candidates:
+        d, u, t = views.cam(a), views.step(a), views.step(b)
+        out = pnp_views(steps[u], d, steps[t], c, opt.solve.noise)
+        if out is not None:
+            T_a_b, inliers = out
+            found.append((invert(X[t]) @ X[u] @ E[d] @ T_a_b, inliers))
+    info["cross_time_pnp"] = [k for _, k in found]
+    if not found:
+        info["placed_by"] = "hand-eye"
+        return E[c]
+    found.sort(key=lambda f: -f[1])
+    top = found[0][0]
+    near = [
+        (T, k)
+        for T, k in found
+        if rotation_angle_deg(top[:3, :3].T @ T[:3, :3]) < 2.0
+        and np.linalg.norm(T[:3, 3] - top[:3, 3]) < 0.05
+    ]
+    w = np.array([k for _, k in near], dtype=np.float64)
+    w /= w.sum()
+    rv = sum(wk * _rotvec(top[:3, :3].T @ T[:3, :3]) for (T, _), wk in zip(near, w, strict=True))
+    out_T = np.eye(4)
+    out_T[:3, :3] = top[:3, :3] @ _rotmat(np.asarray(rv))
+    out_T[:3, 3] = sum(wk * T[:3, 3] for (T, _), wk in zip(near, w, strict=True))
+    info["placed_by"] = f"hand-eye, then keypoints across time ({len(near)} of {len(found)} view pairs)"
+    return out_T
+
+
+def _rotvec(R: FloatArray) -> FloatArray:
+    return np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(R)))
+
+
+def _rotmat(w: FloatArray) -> FloatArray:
+    return np.asarray(gtsam.Rot3.Expmap(w).matrix())
