@@ -41,7 +41,7 @@ import numpy as np  # noqa: E402
 from gmac_client import Client  # noqa: E402
 from gmac_client.encoding import encode_batch  # noqa: E402
 
-from tests.pg import Postgres  # noqa: E402
+from service.testing.pg import Postgres  # noqa: E402
 from tests.servers import Server  # noqa: E402
 
 

@@ -48,7 +48,7 @@ class RigActor:
         self, store_url: str, blobs: str | None, data_dir: str, rig_id: str, max_attempts: int, idle_s: float
     ) -> None:
         from service.stores import open_store
-        from service.worker import RigWorker, _give_up
+        from service.worker import RigWorker, fail_if_spent
 
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
         self.rig_id = rig_id
@@ -68,7 +68,7 @@ class RigActor:
             self.error = "the rig's lease is held by another worker"
             return
         first = self.store.next_queued(rig_id)
-        if first is not None and _give_up(self.store, first, max_attempts):
+        if first is not None and fail_if_spent(self.store, first, max_attempts):
             first = None
         self.claimed = first
         if first is not None:
@@ -96,7 +96,7 @@ class RigActor:
     def drain(self) -> int:
         """Apply the rig's queued batches in order; returns how many were finished. Exits the actor
         (no restart) when it cannot work or has been idle for ``idle_s``."""
-        from service.worker import _give_up
+        from service.worker import fail_if_spent
 
         if self.worker is None:
             self._exit(self.error or "no engine")
@@ -112,7 +112,7 @@ class RigActor:
                 if before < 0:
                     continue  # deleted, or another transaction holds it: look again
             if before >= self.max_attempts:
-                _give_up(self.store, row, self.max_attempts)
+                fail_if_spent(self.store, row, self.max_attempts)
                 continue
             done = self.worker.process(row, attempt=before + 1)
             self.last_work = time.monotonic()

@@ -1,5 +1,5 @@
 """The store by URL: ``sqlite:///DIR`` (or a plain path: the data directory, today's default) or
-``postgresql://...`` (:class:`service.pgstore.PgStore`); blobs by URL (:func:`service.blobs.open_blobs`)."""
+``postgresql://...``; blobs by URL (:func:`service.blobs.open_blobs`)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,7 @@ from pathlib import Path
 
 from service.blobs import open_blobs
 from service.store import Store
-
-PG_SCHEMES = ("postgresql://", "postgres://")
+from service.store.db import PG_SCHEMES
 
 
 def sqlite_dir(url: str | Path) -> Path | None:
@@ -27,10 +26,8 @@ def open_store(url: str | Path, blobs: str | Path | None = None, data_dir: Path 
     text = str(url)
     folder = sqlite_dir(text)
     if folder is not None:
-        return Store(folder, open_blobs(blobs) if blobs is not None else None)
+        return Store(str(folder), open_blobs(blobs) if blobs is not None else None, None)
     if text.startswith(PG_SCHEMES):
-        from service.pgstore import PgStore
-
         blob_store = open_blobs(blobs if blobs is not None else (data_dir or Path("gmac-data")))
-        return PgStore(text, blob_store, data_dir=data_dir)
+        return Store(text, blob_store, data_dir)
     raise ValueError(f"store: {text}: expected sqlite:///DIR, a directory, or postgresql://...")

@@ -26,9 +26,7 @@ from typing import Any
 import numpy as np
 
 from gmac_graph.io.scene import CALIBRATION_FORMAT, json_safe
-from gmac_graph.priors.base import PriorEstimate
-from gmac_graph.priors.features import FeaturesPrior
-from gmac_graph.priors.scene_prior import ScenePrior
+from gmac_graph.priors import PriorEstimate, make_prior
 from gmac_graph.solve.engine import Engine, EngineOptions
 from gmac_graph.solve.records import BatchRecord
 from service.payload import cameras_of, load_batch
@@ -83,7 +81,7 @@ class RigWorker:
             [np.eye(4)] * len(self.ids),
             records,
             EngineOptions(),
-            FeaturesPrior().estimate,
+            make_prior("features").estimate,
         )
         self.events = [{k: e[k] for k in ("type", "camera", "batch")} for e in self.store.moves(self.rig_id)]
         first = applied[0].stats if applied and applied[0].stats else {}
@@ -99,9 +97,9 @@ class RigWorker:
     def prior_for(self, row: BatchRow, batch: Any) -> PriorEstimate | None:
         priors = row.meta.get("priors")
         if priors is not None:
-            return ScenePrior({c: np.asarray(T) for c, T in priors.items()}).estimate(batch)
+            return make_prior("scene", {c: np.asarray(T) for c, T in priors.items()}).estimate(batch)
         if self.engine.version == 0 and self.config["prior"] == "features":
-            return FeaturesPrior().estimate(batch)
+            return make_prior("features").estimate(batch)
         if self.engine.version == 0 and self.config["prior"] == "scene":
             # the API asked for priors on the first *acknowledged* batch; if that one failed, this
             # would be solved from identity poses and reported with confident sigmas
@@ -220,7 +218,7 @@ def worker_main(
         if not held:
             return
         first = store.next_queued(rig_id)
-        if first is not None and _give_up(store, first, max_attempts):
+        if first is not None and fail_if_spent(store, first, max_attempts):
             first = None
         if first is not None:
             store.claim(first)  # a rebuild that kills the process counts as an attempt at this batch
@@ -261,7 +259,7 @@ def worker_main(
                 if before < 0:
                     continue  # deleted meanwhile
             if before >= max_attempts:
-                _give_up(store, row, max_attempts)
+                fail_if_spent(store, row, max_attempts)
                 continue
             done = worker.process(row, attempt=before + 1)
             if not done:
@@ -269,7 +267,7 @@ def worker_main(
             last_work = time.monotonic()
 
 
-def _give_up(store: Store, row: BatchRow, max_attempts: int) -> bool:
+def fail_if_spent(store: Store, row: BatchRow, max_attempts: int) -> bool:
     """Fail ``row`` if its attempts are used up (earlier workers died in it); returns whether."""
     if row.attempts < max_attempts:
         return False

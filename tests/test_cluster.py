@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tests.pg import Postgres, why_no_postgres
+from service.testing.pg import Postgres, why_no_postgres
 from tests.servers import GMAC, Server
 
 NO_PG = why_no_postgres()
@@ -52,21 +52,24 @@ def fresh_db(pg: Postgres) -> str:
 # ----- the store ----------------------------------------------------------------------------------
 
 
-def test_postgresql_store_has_the_sqlite_schema_version_and_migrations(
+def test_postgresql_store_has_the_sqlite_schema_revision_and_migrations(
     postgres: Postgres, tmp_path: Path
 ) -> None:
-    from service.pgstore import PG_MIGRATIONS, pg_sql
-    from service.store import MIGRATIONS, SCHEMA_VERSION
+    from sqlalchemy.dialects import postgresql, sqlite
+
+    from service.store.queue import claim_statement
+    from service.store.schema import head_revision
     from service.stores import open_store
 
-    assert [v for v, _ in PG_MIGRATIONS] == [v for v, _ in MIGRATIONS]
     store = open_store(fresh_db(postgres), tmp_path / "blobs")
     try:
-        assert store.schema_version() == SCHEMA_VERSION
-        assert store.migrate() == SCHEMA_VERSION  # idempotent
-        assert "FOR UPDATE SKIP LOCKED" in pg_sql(
-            "SELECT attempts FROM batches WHERE id = ? AND status = 'queued'"
-        )
+        assert store.schema_revision() == head_revision() == store.revision
+        assert store.migrate() == head_revision()  # idempotent
+        assert schema_drift(store) == []  # the tables are the ones SQLAlchemy queries
+        # the queue's head is claimed without waiting on a row another transaction holds
+        claim = claim_statement("b")
+        assert "FOR UPDATE SKIP LOCKED" in str(claim.compile(dialect=postgresql.dialect()))
+        assert "FOR UPDATE" not in str(claim.compile(dialect=sqlite.dialect()))
         rig = store.create_rig({"cameras": [], "reference": "c0", "prior": "none"}, "r")
         a, new_a = store.add_batch(rig, 0.0, {"t": 0.0}, {"x": b"1"}, "k", 4)
         b, new_b = store.add_batch(rig, 0.0, {"t": 0.0}, {"x": b"1"}, "k", 4)
@@ -76,6 +79,13 @@ def test_postgresql_store_has_the_sqlite_schema_version_and_migrations(
         assert store.delete_rig(rig) and not list(store.blobs.list(f"rigs/{rig}"))
     finally:
         store.close()
+
+
+def schema_drift(store: Any) -> list[Any]:
+    from service.store.schema import schema_drift
+
+    with store.read() as conn:
+        return schema_drift(conn)
 
 
 def test_fsspec_blobs_round_trip(tmp_path: Path) -> None:

@@ -18,11 +18,30 @@ import httpx
 import numpy as np
 import pytest
 
-from service.store import RECORD_MAGIC, SCHEMA_V1, SCHEMA_VERSION, frame_record, unframe_record
+from service.store import RECORD_MAGIC, frame_record, unframe_record
+from service.store.schema import head_revision
 from tests.servers import GMAC, Server
 
 pytestmark = pytest.mark.skipif(not GMAC.is_file(), reason=f"console script {GMAC} not installed")
 
+# what GMAC wrote before schema versions (PRAGMA user_version 0)
+SCHEMA_V1 = """
+CREATE TABLE rigs (id TEXT PRIMARY KEY, name TEXT, config TEXT NOT NULL, created REAL NOT NULL);
+CREATE TABLE batches (
+    id TEXT PRIMARY KEY, rig_id TEXT NOT NULL, idx INTEGER NOT NULL, t REAL NOT NULL,
+    status TEXT NOT NULL, error TEXT, created REAL NOT NULL, applied_at REAL, stats TEXT,
+    meta TEXT NOT NULL, idem TEXT, record_version INTEGER, UNIQUE (rig_id, idx), UNIQUE (rig_id, idem)
+);
+CREATE INDEX batches_queue ON batches (rig_id, status, idx);
+CREATE TABLE calibrations (
+    rig_id TEXT NOT NULL, version INTEGER NOT NULL, batch_idx INTEGER NOT NULL, created REAL NOT NULL,
+    doc TEXT NOT NULL, PRIMARY KEY (rig_id, version)
+);
+CREATE TABLE events (
+    rig_id TEXT NOT NULL, batch_idx INTEGER NOT NULL, type TEXT NOT NULL, camera TEXT NOT NULL,
+    created REAL NOT NULL
+);
+"""
 W, H = 64, 48
 K = [[60.0, 0.0, 31.5], [0.0, 60.0, 23.5], [0.0, 0.0, 1.0]]
 RIG = {"cameras": [{"id": f"c{k}", "width": W, "height": H, "K": K} for k in range(2)], "reference": "c0"}
@@ -205,8 +224,9 @@ def test_a_version_1_database_is_migrated_forward(tmp_path: Path) -> None:
     finally:
         srv.stop()
     with sqlite3.connect(data / "gmac.sqlite3") as db:
-        assert db.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
-        db.execute(f"PRAGMA user_version = {SCHEMA_VERSION + 1}")
+        assert db.execute("SELECT version_num FROM alembic_version").fetchone()[0] == head_revision()
+        assert db.execute("PRAGMA user_version").fetchone()[0] == 3  # a GMAC before Alembic refuses it
+        db.execute("UPDATE alembic_version SET version_num = 'f00d'")  # a revision of a newer GMAC
     newer = Server(data)
     with pytest.raises(RuntimeError, match="newer than this GMAC"):
         newer.start(timeout=300)

@@ -1,4 +1,5 @@
-"""Shared helper: a real PostgreSQL server (Debian's postgresql-15 binaries) in a temporary folder.
+"""A real PostgreSQL server (Debian's postgresql-15 binaries) in a temporary folder, for the tests
+and the benchmarks.
 
 PostgreSQL refuses to run as root, so as root the server runs as the ``postgres`` user (or
 ``nobody``) through ``runuser``; as anyone else it runs as that user. It listens on 127.0.0.1 on a
@@ -10,14 +11,19 @@ from __future__ import annotations
 import os
 import pwd
 import shutil
+import socket
 import subprocess
 import tempfile
 import time
 from pathlib import Path
 
-from tests.servers import free_port
-
 PG_BIN = Path("/usr/lib/postgresql/15/bin")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
 
 
 def pg_tool(name: str) -> str | None:
