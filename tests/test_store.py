@@ -18,7 +18,7 @@ import pytest
 from gmac_client import Client
 
 from gmac_graph.synthetic.generator import SyntheticOptions, SyntheticStream
-from service.store.schema import head_revision, metadata
+from service.store.schema import head_revision
 from service.stores import open_store
 from tests.servers import GMAC, Server
 
