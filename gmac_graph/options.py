@@ -86,11 +86,15 @@ KEYPOINT_ALIGN = Stage(
     gate_m=0.0, kernel="cauchy", photo="off", outer_iterations=2, keypoint_gate_px=300.0, use_depth=False
 )
 
+# The two coarse levels end once every step is under 30x the solve's convergence bounds (0.06 deg,
+# 3 mm): what they leave is refined by the next level, and their own optimum at a wide gate is
+# biased anyway (measured on 20 rigs of the accuracy benchmark and 8 from rough priors: the same
+# errors, 30 % fewer outer iterations; 100x lost accuracy on one rig with artefacts).
 COARSE_TO_FINE: tuple[Stage, ...] = (
     Stage(gate_m=0.30, kernel="cauchy", photo="off", outer_iterations=10, keypoint_gate_px=80.0,
-          lm_iterations=1, max_step_deg=0.5, max_step_m=0.025),
+          lm_iterations=1, max_step_deg=0.5, max_step_m=0.025, tolerance_scale=30.0),
     Stage(gate_m=0.10, kernel="huber", photo="coarse", outer_iterations=6, keypoint_gate_px=40.0,
-          lm_iterations=2, max_step_deg=0.3, max_step_m=0.015, photo_scale=0.25),
+          lm_iterations=2, max_step_deg=0.3, max_step_m=0.015, photo_scale=0.25, tolerance_scale=30.0),
     Stage(gate_m=0.05, kernel="huber", photo="fine", outer_iterations=6, use_cycle=True),
 )  # fmt: skip
 

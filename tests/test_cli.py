@@ -333,6 +333,27 @@ def test_console_script_error(tmp_path: Path) -> None:
     assert "nowhere" in lines[0]
 
 
+def test_calibrate_loads_neither_the_engine_nor_the_network_priors_nor_the_report(tmp_path: Path) -> None:
+    """``gmac calibrate`` (batch, scene prior) in a fresh interpreter: the modules it never uses
+    stay unloaded (issue 19: their imports cost every command), and it still writes a calibration."""
+    root = write_valid(tmp_path)
+    out = tmp_path / "calibration.json"
+    code = (
+        "import sys, json\n"
+        "from service.cli import main\n"
+        f"rc = main(['calibrate', {str(root)!r}, '--prior', 'scene', '--out', {str(out)!r}])\n"
+        "print(json.dumps([rc, sorted(m for m in sys.modules if m.startswith('gmac_graph'))]))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    rc, loaded = json.loads(r.stdout.splitlines()[-1])
+    assert rc in (0, 3)  # 3: a camera of the tiny rig may be weak or unconstrained; still written
+    assert json.loads(out.read_text())["format"] == CALIBRATION_FORMAT
+    assert "gmac_graph.solve.batch" in loaded  # what it did use
+    unwanted = ("gmac_graph.solve.engine", "gmac_graph.priors.vggt", "gmac_graph.priors.mapanything")
+    assert not [m for m in loaded if m in unwanted or m.startswith("gmac_graph.report")]
+
+
 # --------------------------------------------------------------------------------------------
 # gmac evaluate on the small scene
 

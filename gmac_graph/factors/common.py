@@ -35,22 +35,29 @@ def robust_unit(dim: int, kernel: str, k: float) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Robust.Create(est, base)
 
 
-def cross(a: FloatArray, b: FloatArray) -> FloatArray:
-    """a x b over the last axis (broadcasting); cheaper than ``np.cross`` on small batches."""
+def _cross_then(a: FloatArray, b: FloatArray, rest: FloatArray) -> FloatArray:
+    """``[a x b, rest]`` over the last axis (broadcasting), written into one (..., 6) array: no
+    stacked or concatenated temporaries (this runs in every factor callback)."""
+    shape = np.broadcast_shapes(a.shape, b.shape, rest.shape)
+    out = np.empty((*shape[:-1], 6))
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+    np.subtract(a1 * b2, a2 * b1, out=out[..., 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[..., 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[..., 2])
+    out[..., 3:] = rest
+    return out
 
 
 def source_jacobian(X: FloatArray, g_X: FloatArray) -> FloatArray:
     """d r / d xi_a for a point X of camera a moved by ``T_b^-1 T_a``, given g_X = d r / d X
     (..., 3): [X x g_X, g_X] (right perturbation ``T_a Exp(xi)``; tangent [rot, trans])."""
-    return np.concatenate([cross(np.broadcast_to(X, g_X.shape), g_X), g_X], axis=-1)
+    return _cross_then(X, g_X, g_X)
 
 
 def target_jacobian(p: FloatArray, g_p: FloatArray) -> FloatArray:
     """d r / d xi_b for p = T_b^-1 T_a X, given g_p = d r / d p (..., 3): [g_p x p, -g_p]."""
-    return np.concatenate([cross(g_p, np.broadcast_to(p, g_p.shape)), -g_p], axis=-1)
+    return _cross_then(g_p, p, -g_p)
 
 
 def relative_rotation(

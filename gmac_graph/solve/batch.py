@@ -569,7 +569,7 @@ def solve_batch(
     among them ``camera_status`` per camera and ``failures`` (empty when the solve succeeded).
     """
     opt = options or SolveOptions()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     n = len(batch.camera_ids)
     if len(T_init) != n:
         raise ValueError(f"T_init: expected {n} poses, got {len(T_init)}")
@@ -580,12 +580,13 @@ def solve_batch(
     T_start = list(T)
     prior = [T_ref @ Tp for Tp in (T_prior or T_init)]
     timing = {"setup": 0.0, "associate": 0.0, "optimize": 0.0, "marginals": 0.0}
+    cpu = dict(timing)  # the same phases in CPU seconds (time.process_time: the machine may be shared)
     problem = _Problem(batch, opt, prior, prior_scale, T)
     wide = problem.associate(T, WIDE)
     stages, start_median = choose_stages(problem, T, opt, wide)
     last = stages[-1]
     before = term_medians(problem, T, wide)
-    timing["setup"] = time.perf_counter() - t0
+    timing["setup"], cpu["setup"] = time.perf_counter() - t0, time.process_time() - c0
     iterations = outer = 0
     failures: list[str] = []
     notes: list[str] = []
@@ -595,14 +596,15 @@ def solve_batch(
         T_before = list(T)
         for _ in range(stage.outer_iterations):
             outer += 1
-            t_a = time.perf_counter()
+            t_a, c_a = time.perf_counter(), time.process_time()
             # a keypoint-only stage uses no association (its matches do not depend on the pose)
             assoc = problem.associate(T, stage) if stage.use_depth else NO_ASSOCIATION
             graph, loop_info = problem.data_graph(T, stage, assoc, with_cycle=True)
             cycles_used = loop_info["cycle"]
             graph.push_back(priors)
             timing["associate"] += time.perf_counter() - t_a
-            t_o = time.perf_counter()
+            cpu["associate"] += time.process_time() - c_a
+            t_o, c_o = time.perf_counter(), time.process_time()
             optimizer = _lm(graph, _values_of(T), opt, stage.lm_iterations)
             try:
                 result = optimizer.optimize()
@@ -610,6 +612,7 @@ def solve_batch(
                 failures.append(f"stage gate {stage.gate_m} m: {str(exc).splitlines()[0]}")
                 break
             timing["optimize"] += time.perf_counter() - t_o
+            cpu["optimize"] += time.process_time() - c_o
             iterations += optimizer.iterations()
             T_new = [matrix_from_pose(result.atPose3(pose_key(c))) for c in range(n)]
             if stage.max_step_deg > 0:
@@ -635,7 +638,7 @@ def solve_batch(
             # (wrong matches on repetitive texture, little overlap), the start is kept
             T = T_before
             notes.append("keypoint pre-alignment reverted: the depth agreed less after it")
-    t_m = time.perf_counter()
+    t_m, c_m = time.perf_counter(), time.process_time()
     assoc = problem.associate(T, last)
     data, info = problem.data_graph(T, last, assoc, with_cycle=False)
     info["cycle"] = cycles_used  # in the last solve; left out of the covariance and the status
@@ -660,7 +663,7 @@ def solve_batch(
     vf_depth = cov_stats["variance_factor_depth"]
     rows = rows_of(assoc, "depth")
     after = term_medians(problem, T, assoc)
-    timing["marginals"] = time.perf_counter() - t_m
+    timing["marginals"], cpu["marginals"] = time.perf_counter() - t_m, time.process_time() - c_m
     moved = max(max(_step_px(a, b)) for a, b in zip(T_start, T, strict=True))
     d0 = before.get("depth_m")
     if moved == 0.0 and d0 is not None and d0 > 3.0 * float(opt.noise.depth_sigma(np.array(1.5))):
@@ -684,6 +687,8 @@ def solve_batch(
         "uncertainty": cov_stats,
         "seconds": time.perf_counter() - t0,
         "seconds_by_phase": timing,
+        "cpu_seconds": time.process_time() - c0,
+        "cpu_seconds_by_phase": cpu,
         "residual_medians_before": before,
         "residual_medians_after": after,
         "camera_status": status,
