@@ -41,8 +41,8 @@ import numpy as np  # noqa: E402
 from gmac_client import Client  # noqa: E402
 from gmac_client.encoding import encode_batch  # noqa: E402
 
+from service.launcher import Server  # noqa: E402
 from service.testing.pg import Postgres  # noqa: E402
-from tests.servers import Server  # noqa: E402
 
 
 def stream(n: int) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:

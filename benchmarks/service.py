@@ -40,8 +40,8 @@ from gmac_client.encoding import encode_batch
 
 from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for tests.servers
-from tests.servers import Server
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for service
+from service.launcher import Server
 
 
 def pct(xs: Sequence[float], q: float) -> float:

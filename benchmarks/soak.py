@@ -9,7 +9,7 @@ What it does:
   different seed each), each to receive ``--batches`` distinct frames;
 * ``--clients`` threads, each feeding its rig(s) through the SDK (``gmac_client.Client`` with
   generous ``retries``: connection failures and 429 are retried with the batch's idempotency key);
-* the real ``gmac serve`` (``tests.servers.Server``) killed with SIGKILL ``--kills`` times at random
+* the real ``gmac serve`` (``service.launcher.Server``) killed with SIGKILL ``--kills`` times at random
   points of the stream (after a random number of acknowledgements, plus a random delay of up to
   0.5 s, so kills land mid-upload and mid-solve) and restarted on the SAME data directory. Every
   start gets a new port; every client's ``httpx`` transport sends each request, retries included,
@@ -76,8 +76,8 @@ from gmac_client.encoding import encode_batch
 from gmac_graph.geometry import rotation_error_deg, translation_error_mm
 from gmac_graph.synthetic.generator import SyntheticOptions, SyntheticStream
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for tests.servers
-from tests.servers import Server
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root, for service
+from service.launcher import Server
 
 KINDS = ("bar", "outward")
 CORE_ROT_DEG = 0.1  # the core's accuracy at 640x480

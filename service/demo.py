@@ -15,14 +15,11 @@ import dataclasses
 import json
 import shutil
 import signal
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 
 from gmac_graph.geometry import rotation_error_deg, translation_error_mm
@@ -31,6 +28,7 @@ from gmac_graph.measure.metrics import depth_disagreement
 from gmac_graph.options import SolveOptions
 from gmac_graph.rig import batch_from_scene
 from gmac_graph.synthetic.generator import SyntheticOptions, SyntheticStream
+from service.launcher import Server, ServerError
 
 REPO = Path(__file__).resolve().parents[1]
 TUM_SCENES = (REPO / "data" / "tum_fr3_cabinet_seg_a",)
@@ -40,64 +38,12 @@ class DemoError(Exception):
     """The demo could not run (names what is missing)."""
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _progress(label: str, done: int, total: int, width: int = 30) -> None:
     filled = int(width * done / max(total, 1))
     sys.stderr.write(f"\r  {label:<28} [{'#' * filled}{'.' * (width - filled)}] {done}/{total}")
     if done >= total:
         sys.stderr.write("\n")
     sys.stderr.flush()
-
-
-class LocalServer:
-    """``gmac serve`` in a child process on 127.0.0.1."""
-
-    def __init__(self, data_dir: Path) -> None:
-        self.port = _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log = data_dir.parent / "server.log"
-        data_dir.mkdir(parents=True, exist_ok=True)
-        with open(self.log, "ab") as log:
-            self.proc = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "service.cli",
-                    "serve",
-                    "--port",
-                    str(self.port),
-                    "--data-dir",
-                    str(data_dir),
-                ],
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                cwd=str(REPO),
-            )
-        deadline = time.monotonic() + 300  # a hang guard: the first start on a loaded machine is slow
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise DemoError(f"the service exited with status {self.proc.returncode}; see {self.log}")
-            try:
-                if httpx.get(self.url + "/healthz", timeout=1.0).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                time.sleep(0.1)
-        self.stop()
-        raise DemoError(f"the service did not answer /healthz within 60 s; see {self.log}")
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
 
 
 def _cameras(scene: Scene) -> list[dict[str, Any]]:
@@ -179,7 +125,10 @@ def run_demo(
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"GMAC demo: the service on a free loopback port, data in {out / 'data'}")
-    server = LocalServer(out / "data")
+    try:
+        server = Server(out / "data", log=out / "server.log").start()
+    except ServerError as exc:
+        raise DemoError(str(exc)) from exc
     print(f"  serving at {server.url} (prior: 'features', the embedded default; no network weights)")
     print(f"  live pages: {server.url}/ (every rig, refreshing as batches are applied)")
     results = []
@@ -241,6 +190,7 @@ def run_demo(
         if keep_serving:
             print(f"live pages at {server.url}/ (the service is still running; Ctrl-C stops it)", flush=True)
             signal.signal(signal.SIGTERM, _interrupt)  # a plain kill stops the service too
+            assert server.proc is not None
             server.proc.wait()
     except KeyboardInterrupt:
         if not keep_serving:

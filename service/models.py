@@ -6,6 +6,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from gmac_graph.priors import WeightlessKind
+
 
 class CameraIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -19,7 +21,7 @@ class RigCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
     cameras: list[CameraIn]
     reference: str = Field(description="the camera whose frame the calibration is expressed in")
-    prior: Literal["features", "scene"] = Field(
+    prior: WeightlessKind = Field(
         default="features", description="features: no weights needed; scene: poses sent with the batches"
     )
     name: str | None = None

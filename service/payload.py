@@ -22,10 +22,10 @@ from numpy.typing import NDArray
 
 from gmac_graph.geometry import check_intrinsics, check_pose_matrix
 from gmac_graph.rig import RigBatch, rig_batch
+from service.models import RigCreate
 
 FloatArray = NDArray[np.float64]
 CAMERA_ID = re.compile(r"[A-Za-z0-9_.-]{1,64}")
-PRIOR_KINDS = ("features", "scene")
 META_KEYS = {"t", "depth_scale", "priors", "idempotency_key"}
 DEPTH_SCALE_MIN, DEPTH_SCALE_MAX = 1e-3, 1e9  # units per metre: from km steps to nanometres
 NPY_MAGIC = b"\x93NUMPY"
@@ -62,16 +62,11 @@ def _number(value: Any, where: str) -> float:
     return number
 
 
-def check_rig(body: Any, max_cameras: int, max_pixels: int) -> dict[str, Any]:
-    """A rig definition (see API.md) checked and normalized; returns the stored config."""
-    if not isinstance(body, dict):
-        raise InputError("body: expected a JSON object with 'cameras' and 'reference'")
-    unknown = sorted(set(body) - {"cameras", "reference", "prior", "name"})
-    if unknown:
-        raise InputError(f"{unknown[0]}: unexpected field (expected cameras, reference, prior, name)")
-    cams = body.get("cameras")
-    if not isinstance(cams, list):
-        raise InputError("cameras: expected a list of {id, width, height, K}")
+def check_rig(body: RigCreate, max_cameras: int, max_pixels: int) -> dict[str, Any]:
+    """A rig definition (see API.md) checked and normalized; returns the stored config. The model
+    has checked the shape (fields, types, the prior's kind); this checks what it cannot: counts,
+    ids, sizes, intrinsics and the reference."""
+    cams = body.cameras
     if len(cams) < 2:
         raise InputError(f"cameras: expected at least 2 cameras, got {len(cams)}")
     if len(cams) > max_cameras:
@@ -80,39 +75,27 @@ def check_rig(body: Any, max_cameras: int, max_pixels: int) -> dict[str, Any]:
     seen: set[str] = set()
     for k, cam in enumerate(cams):
         where = f"cameras[{k}]"
-        if not isinstance(cam, dict):
-            raise InputError(f"{where}: expected an object with id, width, height, K")
-        extra = sorted(set(cam) - {"id", "width", "height", "K"})
-        if extra:
-            raise InputError(f"{where}.{extra[0]}: unexpected field")
-        cid = cam.get("id")
-        if not isinstance(cid, str) or not CAMERA_ID.fullmatch(cid):
-            raise InputError(f"{where}.id: expected 1-64 characters of A-Z a-z 0-9 _ . -, got {cid!r:.40}")
-        if cid in seen:
-            raise InputError(f"{where}.id: duplicate camera id {cid!r}")
-        seen.add(cid)
-        size = []
-        for key in ("width", "height"):
-            v = cam.get(key)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 16:
+        if not CAMERA_ID.fullmatch(cam.id):
+            raise InputError(f"{where}.id: expected 1-64 characters of A-Z a-z 0-9 _ . -, got {cam.id!r:.40}")
+        if cam.id in seen:
+            raise InputError(f"{where}.id: duplicate camera id {cam.id!r}")
+        seen.add(cam.id)
+        for key, v in (("width", cam.width), ("height", cam.height)):
+            if v < 16:
                 raise InputError(f"{where}.{key}: expected an integer of at least 16 pixels, got {v!r:.40}")
-            size.append(v)
-        if size[0] * size[1] > max_pixels:
+        if cam.width * cam.height > max_pixels:
             raise InputError(
-                f"{where}: {size[0]}x{size[1]} exceeds the limit of {max_pixels} pixels per image"
+                f"{where}: {cam.width}x{cam.height} exceeds the limit of {max_pixels} pixels per image"
             )
-        K = check_K(cam.get("K"), f"{where}.K", size[0], size[1])
-        out.append({"id": cid, "width": size[0], "height": size[1], "K": K.tolist()})
-    ref = body.get("reference")
-    if not isinstance(ref, str) or ref not in seen:
-        raise InputError(f"reference: expected one of the camera ids {sorted(seen)}, got {ref!r:.40}")
-    prior = body.get("prior", "features")
-    if prior not in PRIOR_KINDS:
-        raise InputError(f"prior: expected one of {', '.join(PRIOR_KINDS)}, got {prior!r:.40}")
-    name = body.get("name")
-    if name is not None and (not isinstance(name, str) or len(name) > 200):
+        K = check_K(cam.K, f"{where}.K", cam.width, cam.height)
+        out.append({"id": cam.id, "width": cam.width, "height": cam.height, "K": K.tolist()})
+    if body.reference not in seen:
+        raise InputError(
+            f"reference: expected one of the camera ids {sorted(seen)}, got {body.reference!r:.40}"
+        )
+    if body.name is not None and len(body.name) > 200:
         raise InputError("name: expected a string of at most 200 characters")
-    return {"cameras": out, "reference": ref, "prior": prior, "name": name}
+    return {"cameras": out, "reference": body.reference, "prior": body.prior, "name": body.name}
 
 
 def check_K(value: Any, where: str, width: int, height: int) -> FloatArray:

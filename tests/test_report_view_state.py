@@ -1,4 +1,4 @@
-"""The live page's data (service.view.rig_state) from a calibration, without a browser: where each
+"""The live page's data (service.api.pages.rig_state) from a calibration, without a browser: where each
 camera's frustum and ellipsoid are, what the page is told about status, and the change stamp."""
 
 from __future__ import annotations
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
-from service.view import rig_state, stamp
+from service.api.pages import rig_state, stamp
 from tests.test_report_export import STATUS, make_calibration
 
 

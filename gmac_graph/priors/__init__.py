@@ -12,6 +12,7 @@ scale against sensor depth.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal, get_args
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,9 +22,22 @@ from gmac_graph.priors.align import metric_scale, rescale
 from gmac_graph.priors.base import PriorError, PriorEstimate, PriorProvider
 from gmac_graph.rig import RigBatch
 
-PRIOR_KINDS = ("features", "scene", "vggt", "mapanything")
+WeightlessKind = Literal["features", "scene"]  # priors that need no network weights (the service's)
+PriorKind = Literal[WeightlessKind, "vggt", "mapanything"]
+PRIOR_KINDS: tuple[str, ...] = get_args(PriorKind)  # every kind, the one spelling of the names
+WEIGHTLESS_KINDS: tuple[str, ...] = get_args(WeightlessKind)
 
-__all__ = ["PRIOR_KINDS", "PriorError", "PriorEstimate", "PriorProvider", "make_prior", "to_metric"]
+__all__ = [
+    "PRIOR_KINDS",
+    "WEIGHTLESS_KINDS",
+    "PriorError",
+    "PriorEstimate",
+    "PriorKind",
+    "PriorProvider",
+    "WeightlessKind",
+    "make_prior",
+    "to_metric",
+]
 
 
 def make_prior(

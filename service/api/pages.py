@@ -7,7 +7,8 @@ The pages sit behind the same keys as the API. A browser cannot send ``X-API-Key
 :class:`BrowserKey` lets it carry the key as ``?key=`` once (the answer sets an HttpOnly,
 SameSite=Strict cookie with it, and the page drops it from the address bar) and turns either into
 the ``X-API-Key`` header the service's own key check reads. Without a key the pages answer 401
-with a small form asking for it. :func:`install` adds both to the app.
+with a small form asking for it. The app includes :func:`view_router` and adds :class:`BrowserKey`
+outermost.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from typing import Any
 from urllib.parse import parse_qs, quote, unquote
 
 import numpy as np
-from fastapi import APIRouter, FastAPI, Request, Response
+from fastapi import APIRouter, Request, Response
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -309,10 +310,3 @@ def view_router(settings: Settings) -> APIRouter:
         return FileResponse(path)
 
     return router
-
-
-def install(app: FastAPI, settings: Settings) -> None:
-    """Add the pages to ``app``: their routes and, outermost, :class:`BrowserKey` (call it after
-    the app's own middleware is added)."""
-    app.include_router(view_router(settings))
-    app.add_middleware(BrowserKey)
