@@ -49,7 +49,7 @@ from gmac_graph.report.rig import (
 from gmac_graph.report.status import camera_status
 from service.settings import Settings
 
-STATIC = Path(__file__).resolve().parent / "static"
+STATIC = Path(__file__).resolve().parents[1] / "static"  # service/static
 COOKIE = "gmac_key"
 VIEW_PATH = re.compile(r"^/(?:$|view/|rigs/[^/]+/view(?:/|$))")
 PAGE_PATH = re.compile(r"^/(?:$|rigs/[^/]+/view$)")
