@@ -31,13 +31,23 @@ association kept beside the n(n-1) ordered pairs, and the mean / worst errors.
 
 Usage::
 
-    .venv/bin/python benchmarks/accuracy.py [--seeds N] [--rough] [--quick] [--scaling] [--markdown]
-                                            [--only NAMES]
+    .venv/bin/python benchmarks/accuracy.py [--seeds N] [--rough] [--quick] [--scaling] [--motion]
+                                            [--markdown] [--only NAMES]
 
 Without ``--quick``, ``--only`` or ``--scaling`` every scene and the scaling table run.
 ``--quick``: one seed, the prior and full rows, the clean ``inward``, ``bar`` and ``outward`` rigs and
 ``inward+art`` (a smoke test; with ``--scaling`` the scaling table has 4 and 8 cameras only).
 ``--scaling`` alone runs the scaling table only; with ``--only`` it runs those scenes as well.
+
+The motion table (``--motion``, and part of the default full run; issue 22) calibrates moving rigs
+of :mod:`gmac_graph.synthetic.motion` through ``calibrate_moving_scene`` (what ``gmac calibrate``
+does with a scene that says ``rig_motion: "moving"``): 4 cameras facing outward 90 deg apart with a
+60 deg field of view (no two share a view at any instant; ``mixed``: two pairs 45 deg apart), 10
+steps of 0.2 m and 12 deg of yaw on average, at 320x240; from the scene's priors (1.1 deg / 50 mm
+off) and from none (the features prior places no camera of an outward rig: odometry, hand-eye and
+keypoints across time do); and on a straight line (degenerate: exit 3, the unobserved directions
+named). ``start``: the initial extrinsics' errors; ``exit``: what ``gmac calibrate`` exits with,
+per seed.
 
 Progress goes to stderr; the tables and the summary go to stdout (``--markdown`` for the README). The
 header names the machine and its load average: timings on a shared machine are noisy.
@@ -628,6 +638,135 @@ def scaling_table(results: Sequence[ScalingResult], markdown: bool) -> str:
     return format_table(headers, body, markdown)
 
 
+# ------------------------------------------------------------------------------------------------
+# the motion table (issue 22): cameras that never share a view, calibrated from the rig's motion
+
+MOTION_SIZE = (320, 240)
+
+
+@dataclass(frozen=True)
+class MotionCase:
+    name: str
+    kind: str  # the synthetic motion rig kind
+    path: str
+    prior: str  # "scene": the scene's priors (1.1 deg / 50 mm off); "features": none for outward rigs
+
+
+MOTION_CASES: tuple[MotionCase, ...] = (
+    MotionCase("outward, priors", "outward", "arc", "scene"),
+    MotionCase("outward, no priors", "outward", "arc", "features"),
+    MotionCase("mixed, priors", "mixed", "arc", "scene"),
+    MotionCase("straight line, priors", "outward", "line", "scene"),
+)
+
+
+@dataclass
+class MotionRow:
+    case: MotionCase
+    start: list[FloatArray] = field(default_factory=list)  # per seed: (cameras, 2) rot deg, trans mm
+    final: list[FloatArray] = field(default_factory=list)
+    exits: list[int] = field(default_factory=list)
+    solve_s: list[float] = field(default_factory=list)
+    solve_cpu_s: list[float] = field(default_factory=list)
+    init_cpu_s: list[float] = field(default_factory=list)
+    unobserved: list[str] = field(default_factory=list)
+
+
+def _errors_of(scene: Scene, poses: dict[str, FloatArray]) -> FloatArray:
+    assert scene.ground_truth is not None
+    from gmac_graph.geometry import rotation_error_deg, translation_error_mm
+
+    return np.array(
+        [
+            [
+                rotation_error_deg(scene.ground_truth[c], poses[c]),
+                translation_error_mm(scene.ground_truth[c], poses[c]),
+            ]
+            for c in scene.camera_ids
+            if c != scene.reference
+        ]
+    )
+
+
+def run_motion(seeds: Sequence[int], cases: Sequence[MotionCase] = MOTION_CASES) -> list[MotionRow]:
+    """Each case on every seed through ``calibrate_moving_scene`` (the path of ``gmac calibrate``
+    on a scene with ``rig_motion: "moving"``): 4 cameras, 60 deg field of view, 10 steps of
+    0.2 m and 12 deg of yaw on average (straight line: 0.2 m, no turn)."""
+    from gmac_graph.pipeline_motion import calibrate_moving_scene
+    from gmac_graph.synthetic.motion import MotionOptions, make_moving_rig
+
+    rows = []
+    for case in cases:
+        row = MotionRow(case)
+        for seed in seeds:
+            w, h = MOTION_SIZE
+            rig = make_moving_rig(MotionOptions(kind=case.kind, path=case.path, seed=seed, width=w, height=h))  # type: ignore[arg-type]
+            scene = rig.scene
+            t0 = time.process_time()
+            calib = calibrate_moving_scene(scene, prior=case.prior)
+            st = calib.stats
+            init = st["initialization"]["T_ref_cam"]
+            row.start.append(_errors_of(scene, {c: np.array(T) for c, T in init.items()}))
+            row.final.append(_errors_of(scene, calib.poses()))
+            status = st["camera_status"]
+            incomplete = any(s["status"] == "unconstrained" for s in status.values()) or bool(st["failures"])
+            row.exits.append(3 if incomplete else 0)
+            row.solve_s.append(float(st["seconds"]))
+            row.solve_cpu_s.append(float(st["cpu_seconds"]))
+            row.init_cpu_s.append(time.process_time() - t0 - float(st["cpu_seconds"]))
+            for cid, s in status.items():
+                for u in s.get("unobserved", []):
+                    row.unobserved.append(f"{cid}:{u['kind'][0]}")
+            _log(
+                f"motion {case.name} seed {seed}: start {row.start[-1].mean(0).round(3).tolist()} final "
+                f"{row.final[-1].mean(0).round(3).tolist()} exit {row.exits[-1]} "
+                f"solve {st['cpu_seconds']:.1f} s cpu"
+            )
+        rows.append(row)
+    return rows
+
+
+def motion_table(rows: Sequence[MotionRow], markdown: bool) -> str:
+    headers = [
+        "case",
+        "start rot (deg)",
+        "start trans (mm)",
+        "rot (deg)",
+        "worst rot (deg)",
+        "trans (mm)",
+        "worst trans (mm)",
+        "exit",
+        "unobserved named",
+        "solve s (cpu)",
+        "solve s (wall)",
+        "init s (cpu)",
+    ]
+    body = []
+    for r in rows:
+        start = np.stack([e.mean(0) for e in r.start]).mean(0)
+        mean = np.stack([e.mean(0) for e in r.final]).mean(0)
+        worst = np.stack([e.max(0) for e in r.final]).max(0)
+        n_t = sum(1 for u in r.unobserved if u.endswith(":t"))
+        n_r = sum(1 for u in r.unobserved if u.endswith(":r"))
+        body.append(
+            [
+                r.case.name,
+                _num(float(start[0]), 3),
+                _num(float(start[1]), 1),
+                _num(float(mean[0]), 3),
+                _num(float(worst[0]), 3),
+                _num(float(mean[1]), 2),
+                _num(float(worst[1]), 2),
+                "/".join(str(x) for x in r.exits),
+                f"{n_t} trans, {n_r} rot" if r.unobserved else "-",
+                _num(float(np.mean(r.solve_cpu_s)), 1),
+                _num(float(np.mean(r.solve_s)), 1),
+                _num(float(np.mean(r.init_cpu_s)), 1),
+            ]
+        )
+    return format_table(headers, body, markdown)
+
+
 def _heading(text: str, markdown: bool) -> str:
     return f"### {text}" if markdown else f"== {text} =="
 
@@ -766,6 +905,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         action="store_true",
         help="the scaling table (alone, or with the scenes --only names); the full run includes it",
     )
+    parser.add_argument(
+        "--motion",
+        action="store_true",
+        help="the motion table (issue 22; alone, or with the scenes --only names); the full run includes it",
+    )
     parser.add_argument("--markdown", action="store_true", help="print GitHub-markdown tables")
     known = [v.name for v in SYNTHETIC] + list(TUM_SEGMENTS)
     parser.add_argument("--only", default="", help=f"comma-separated scene names to run ({', '.join(known)})")
@@ -789,7 +933,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
 def _wanted_scenes(args: argparse.Namespace) -> set[str]:
     if args.only:
         return set(args.only)
-    if args.scaling:
+    if args.scaling or args.motion:
         return set()
     if args.quick:
         return set(QUICK_SCENES)
@@ -814,7 +958,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     seeds = tuple(range(FIRST_SEED, FIRST_SEED + n_seeds))
     rows = QUICK_ROWS if args.quick else tuple(name for name, _ in VARIANTS)
     wanted = _wanted_scenes(args)
-    run_scaling_table = args.scaling or not (args.quick or args.only)
+    run_scaling_table = args.scaling or not (args.quick or args.only or args.motion)
+    run_motion_table = args.motion or not (args.quick or args.only or args.scaling)
     sizes = QUICK_SCALING_CAMERAS if args.quick else SCALING_CAMERAS
 
     print(header_line(sys.argv[1:] if argv is None else argv))
@@ -882,6 +1027,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         print()
         print(scaling_table(scaling, args.markdown))
+
+    if run_motion_table:
+        motion = run_motion(seeds)
+        w, h = MOTION_SIZE
+        print()
+        print(
+            _heading(
+                f"motion (issue 22): 4 cameras 90 deg apart (mixed: pairs 45 deg apart), 60 deg field of "
+                f"view, 10 steps of 0.2 m / 12 deg yaw, {w}x{h}, seeds {seeds[0]}..{seeds[-1]}, "
+                f"load average {_load_average()}",
+                args.markdown,
+            )
+        )
+        print()
+        print(motion_table(motion, args.markdown))
 
     print()
     print(_heading("summary", args.markdown))

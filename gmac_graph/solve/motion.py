@@ -39,6 +39,7 @@ from gmac_graph.geometry import invert, matrix_from_pose, pose_from_matrix, rota
 from gmac_graph.measure.association import (
     Association,
     Measured,
+    Rows,
     associate,
     covisibility,
     prepare,
@@ -48,7 +49,7 @@ from gmac_graph.measure.association import (
 from gmac_graph.measure.odometry import agreement, hand_eye, pnp_step, pnp_views, rotate_axis, search_along
 from gmac_graph.options import SolveOptions, Stage
 from gmac_graph.rig import RigBatch, pose_key
-from gmac_graph.solve.batch import WIDE, _limit_step, _lm, _step_px, camera_status
+from gmac_graph.solve.batch import WIDE, _limit_step, _lm, _step_px, camera_status, solve_batch
 from gmac_graph.solve.uncertainty import systematic_floor
 
 FloatArray = NDArray[np.float64]
@@ -207,10 +208,16 @@ class _Problem:
     measured: Measured
     opt: MotionSolveOptions
 
-    def associate(self, W: list[FloatArray], stage: Stage) -> Association:
+    def associate(
+        self, W: list[FloatArray], stage: Stage, pairs: list[tuple[int, int]] | None = None
+    ) -> Association:
+        """Associate the views at ``W``: the view pairs chosen by covisibility (or ``pairs``, a
+        stage's choice kept over its re-associations)."""
         a = self.measured.opts
-        cov = covisibility(self.batch, self.measured, W, replace(a, gate_m=max(stage.gate_m, a.gate_m)))
-        pairs = select_view_pairs(cov, self.views, self.opt)
+        cov: dict[tuple[int, int], float] = {}
+        if pairs is None:
+            cov = covisibility(self.batch, self.measured, W, replace(a, gate_m=max(stage.gate_m, a.gate_m)))
+            pairs = select_view_pairs(cov, self.views, self.opt)
         photo = stage.photo if a.photo else "off"
         assoc = associate(
             self.batch, self.measured, W, a, self.opt.solve.noise, stage.gate_m, photo, pairs=pairs
@@ -221,6 +228,8 @@ class _Problem:
     def data_graph(
         self, stage: Stage, assoc: Association
     ) -> tuple[gtsam.NonlinearFactorGraph, dict[str, Any]]:
+        """The data factors on ``assoc``: one per ordered view pair (a grouped factor over every
+        source of a target would couple all their rig poses and extrinsics in one dense block)."""
         so = self.opt.solve
         g = gtsam.NonlinearFactorGraph()
         bind = partial(_bind, self.views)
@@ -229,24 +238,39 @@ class _Problem:
         if len(rows):
             scales = [c.scale for c in assoc.depth.values() if c.points is not None]
             k = so.noise.huber_k * (float(np.median(scales)) if scales else 1.0)
-            g.push_back(row_factors(rows, pose_key, self.batch.K, stage.kernel, k, bind=bind))
+            for part in _per_source(rows):
+                g.push_back(row_factors(part, pose_key, self.batch.K, stage.kernel, k, bind=bind))
             info["depth"], info["points"] = len(np.unique(rows.target)), len(rows)
         photo = rows_of(assoc, "photo")
         if stage.photo != "off" and len(photo):
-            g.push_back(
-                row_factors(
-                    photo,
-                    pose_key,
-                    self.batch.K,
-                    "huber",
-                    so.noise.huber_k,
-                    so.photo_weight * stage.photo_scale,
-                    bind=bind,
+            weight = so.photo_weight * stage.photo_scale
+            for part in _per_source(photo):
+                g.push_back(
+                    row_factors(part, pose_key, self.batch.K, "huber", so.noise.huber_k, weight, bind=bind)
                 )
-            )
             info["photo"], info["photo_points"] = len(np.unique(photo.target)), len(photo)
         info["view_pairs"] = _view_pairs(rows)
         return g, info
+
+
+def _per_source(rows: Rows) -> list[Rows]:
+    """``rows`` split by source view."""
+    out = []
+    for v in np.unique(rows.source):
+        sel = rows.source == v
+        out.append(
+            Rows(
+                kind=rows.kind,
+                source=rows.source[sel],
+                target=rows.target[sel],
+                X=rows.X[sel],
+                uv0=rows.uv0[sel],
+                level=rows.level[sel],
+                grad=rows.grad[sel],
+                inv_sigma=rows.inv_sigma[sel],
+            )
+        )
+    return out
 
 
 def _bind(
@@ -444,7 +468,7 @@ def solve_motion(
     ``camera_status`` from the motion's information and ``motion`` (how the rig moved)."""
     opt = options or MotionSolveOptions()
     so = opt.solve
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     batch, views = view_batch(steps)
     n, T_n, ref = views.n_cameras, views.n_steps, views.reference
     if len(E_init) != n or len(X_init) != T_n:
@@ -483,10 +507,12 @@ def solve_motion(
     failures: list[str] = []
     assoc = wide
     for stage in stages:
+        chosen: list[tuple[int, int]] | None = None
         for _ in range(min(stage.outer_iterations, opt.max_outer_per_stage)):
             outer += 1
             t_a = time.perf_counter()
-            assoc = problem.associate(views.poses(X, E), stage)
+            assoc = problem.associate(views.poses(X, E), stage, chosen)
+            chosen = assoc.pairs
             graph, _info = problem.data_graph(stage, assoc)
             graph.push_back(priors)
             timing["associate"] += time.perf_counter() - t_a
@@ -587,6 +613,7 @@ def solve_motion(
         "start_median_depth_m": start_median,
         "final_error": float(data.error(values)),
         "seconds": time.perf_counter() - t0,
+        "cpu_seconds": time.process_time() - c0,
         "seconds_by_phase": timing,
         "residual_medians_before": {"depth_m": start_median},
         "residual_medians_after": {"depth_m": after},
@@ -648,7 +675,7 @@ def initialize_motion(
     translation along it that agrees most with the cameras already placed (cross-time overlap).
     Returns ``(E, X, stats)``."""
     opt = options or MotionSolveOptions()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     batch0 = steps[0]
     n, ref = len(batch0.camera_ids), batch0.reference
     given = E_given or [None] * n
@@ -702,21 +729,30 @@ def initialize_motion(
                 )
                 score = float(scored[0][0]) if scored else 0.0
                 if best is None or score > best[1]:
-                    best = (c, score, [p for sc, p in scored[: opt.init_pnp_pairs] if sc > 0])
+                    best = (c, score, [p for sc, p in scored[: 3 * opt.init_pnp_pairs] if sc > 0])
                 if c in axes:
                     E[c] = rotate_axis(E[c], axes[c], h)  # type: ignore[arg-type]
                     handeye[batch0.camera_ids[c]]["along_axis_m"] = h
             assert best is not None
             c, _score, cand = best
-            E[c] = _place_across_time(steps, views, X, E, c, cand, opt, handeye[batch0.camera_ids[c]])  # type: ignore[arg-type]
+            known = [e if e is not None else np.eye(4) for e in E]
+            info_c = handeye[batch0.camera_ids[c]]
+            E[c] = _place_across_time(steps, batch, measured, views, X, known, c, cand, opt, info_c)
             placed.add(c)
             todo.discard(c)
-    stats = {"trajectories": traj_stats, "hand_eye": handeye, "seconds": time.perf_counter() - t0}
+    stats = {
+        "trajectories": traj_stats,
+        "hand_eye": handeye,
+        "seconds": time.perf_counter() - t0,
+        "cpu_seconds": time.process_time() - c0,
+    }
     return [e if e is not None else np.eye(4) for e in E], X, stats
 
 
 def _place_across_time(
     steps: list[RigBatch],
+    batch: RigBatch,
+    measured: Measured,
     views: Views,
     X: list[FloatArray],
     E: list[FloatArray],
@@ -725,26 +761,41 @@ def _place_across_time(
     opt: MotionSolveOptions,
     info: dict[str, Any],
 ) -> FloatArray:
-    """Camera ``c``'s extrinsics from keypoints matched across time: for each candidate view pair
-    (a view of a placed camera, a view of c) PnP gives c's view in the placed one's frame, so
-    ``E_c = X_t^-1 X_u E_d T``; the estimates agreeing with the best-supported one are averaged.
-    Returns ``E[c]`` unchanged where no pair registers."""
+    """Camera ``c``'s extrinsics from keypoints matched across time: for the best-overlapping
+    candidate view pairs (a view of a placed camera d at step u, a view of c at step t) PnP gives
+    c's view in the other's frame, so ``E_c = X_t^-1 X_u E_d T``. Each estimate, and the hand-eye
+    one, is scored by how many points of c's views land on the placed cameras' depth within 3 cm
+    across the candidate pairs; the best one is kept, averaged with those that agree with it
+    (2 deg, 5 cm). A wrong match set (repeated texture, a far pair) scores low and is left out."""
     found: list[tuple[FloatArray, int]] = []
-    for a, b in candidates:
+    for a, b in candidates[: opt.init_pnp_pairs]:
         d, u, t = views.cam(a), views.step(a), views.step(b)
         out = pnp_views(steps[u], d, steps[t], c, opt.solve.noise)
         if out is not None:
             T_a_b, inliers = out
             found.append((invert(X[t]) @ X[u] @ E[d] @ T_a_b, inliers))
-    info["cross_time_pnp"] = [k for _, k in found]
-    if not found:
+    both = candidates + [(b, a) for a, b in candidates]
+
+    def score(Ec: FloatArray) -> int:
+        return agreement(
+            batch, measured, views.poses(X, [Ec if k == c else E[k] for k in range(len(E))]), both, 0.03
+        )
+
+    scored = sorted(((score(T), k, T) for T, k in found), key=lambda x: (-x[0], -x[1]))
+    own = score(E[c])
+    info["cross_time_pnp"] = [[k, sc] for sc, k, _ in scored]
+    info["hand_eye_agreeing_points"] = own
+    if not scored or scored[0][0] <= own:
         info["placed_by"] = "hand-eye"
         return E[c]
-    found.sort(key=lambda f: -f[1])
-    top = found[0][0]
+    top = scored[0][2]
+    refined = _refine_pair(steps, views, X, E, c, candidates, found, top, opt)
+    if refined is not None and score(refined) >= scored[0][0]:
+        info["placed_by"] = "keypoints across time, refined by the depth + photometric alignment"
+        return refined
     near = [
         (T, k)
-        for T, k in found
+        for _, k, T in scored
         if rotation_angle_deg(top[:3, :3].T @ T[:3, :3]) < 2.0
         and np.linalg.norm(T[:3, 3] - top[:3, 3]) < 0.05
     ]
@@ -754,8 +805,46 @@ def _place_across_time(
     out_T = np.eye(4)
     out_T[:3, :3] = top[:3, :3] @ _rotmat(np.asarray(rv))
     out_T[:3, 3] = sum(wk * T[:3, 3] for (T, _), wk in zip(near, w, strict=True))
-    info["placed_by"] = f"hand-eye, then keypoints across time ({len(near)} of {len(found)} view pairs)"
+    if score(out_T) < scored[0][0]:
+        out_T = top
+    info["placed_by"] = f"keypoints across time ({len(near)} of {len(found)} view pairs)"
     return out_T
+
+
+def _refine_pair(
+    steps: list[RigBatch],
+    views: Views,
+    X: list[FloatArray],
+    E: list[FloatArray],
+    c: int,
+    candidates: list[tuple[int, int]],
+    found: list[tuple[FloatArray, int]],
+    top: FloatArray,
+    opt: MotionSolveOptions,
+) -> FloatArray | None:
+    """``top`` (camera c's extrinsics from one cross-time view pair) refined by the batch solve on
+    the best-overlapping view pair alone (the other camera's view held as the reference)."""
+    if not candidates:
+        return None
+    a, b = candidates[0]
+    d, u, t = views.cam(a), views.step(a), views.step(b)
+    pair = RigBatch(
+        camera_ids=["a", "b"],
+        K=[steps[u].K[d], steps[t].K[c]],
+        reference=0,
+        depths=[steps[u].depths[d], steps[t].depths[c]],
+        images=[steps[u].images[d], steps[t].images[c]],
+        n_frames=1,
+    )
+    T_a_b = invert(X[u] @ E[d]) @ X[t] @ top
+    try:
+        res = solve_batch(pair, [np.eye(4), T_a_b], opt.solve)
+    except (RuntimeError, ValueError):
+        return None
+    if res.stats["failures"]:
+        return None
+    out: FloatArray = invert(X[t]) @ X[u] @ E[d] @ res.T_ref_cam[1]
+    return out
 
 
 def _rotvec(R: FloatArray) -> FloatArray:
