@@ -149,13 +149,15 @@ def run_count(n: int, runs: int, command: bool) -> CountResult:
         t0 = time.perf_counter()
         scene = _rig(n, seed)
         _log(f"{n} cameras, seed {seed}: rig built in {time.perf_counter() - t0:.1f} s")
+        c0 = time.process_time()
         calib = calibrate_scene(scene, SolveOptions(seed=seed), prior="scene")
+        cpu = time.process_time() - c0  # the prior's placement included (the scene's: none)
         st = calib.stats
         err = pose_errors(scene.ground_truth or {}, calib.poses(), scene.reference)
         run = SolveRun(
-            cpu_s=float(st["cpu_seconds"]),
+            cpu_s=float(st.get("cpu_seconds", cpu)),
             wall_s=float(st["seconds"]),
-            phases_cpu={k: float(v) for k, v in st["cpu_seconds_by_phase"].items()},
+            phases_cpu={k: float(v) for k, v in (st.get("cpu_seconds_by_phase") or {}).items()},
             outer=int(st["outer_iterations"]),
             rot_deg=err.mean_rot_deg,
             trans_mm=err.mean_trans_mm,
