@@ -179,7 +179,9 @@ VARIANTS: tuple[tuple[str, Callable[[SolveOptions], SolveOptions] | None], ...] 
     ("No KP", lambda o: replace(o, use_keypoints=False)),
     ("No photo", lambda o: replace(o, use_photo=False)),
     ("full", lambda o: o),
+    ("No gain", lambda o: replace(o, depth_gain=False)),  # --rows only: depth gains held at 1
 )
+DEFAULT_ROWS = tuple(name for name, _ in VARIANTS if name != "No gain")
 QUICK_ROWS = ("prior", "full")
 
 PRIOR_ROT_DEG = 1.1
@@ -221,6 +223,8 @@ class Measurement:
     weak: int = 0
     unconstrained: int = 0
     failed_stages: int = 0
+    gain_err: float = float("nan")  # worst |depth gain - truth| over the cameras (rigs with gains)
+    gain_z: float = float("nan")  # ... and the worst |error| / sigma
 
 
 def _finite(vals: Sequence[float]) -> list[float]:
@@ -314,15 +318,33 @@ def _truth(scene: Scene, label: str) -> _Truth:
 
 
 def score(
-    scene: Scene, truth: _Truth, poses: dict[str, FloatArray], seconds: float, stats: dict[str, Any]
+    scene: Scene,
+    truth: _Truth,
+    poses: dict[str, FloatArray],
+    seconds: float,
+    stats: dict[str, Any],
+    calib: Calibration | None = None,
 ) -> Measurement:
-    """One set of poses against the truth (``stats``: the solve's, empty for the prior)."""
+    """One set of poses against the truth (``stats``: the solve's, empty for the prior; ``calib``
+    for its depth gains, scored where the scene knows the true ones)."""
     err = pose_errors(truth.gt, poses, scene.reference)
     rot = list(err.rot_deg.values())
     trans = list(err.trans_mm.values())
     T = _pose_list(scene, poses)
     b = truth.batch
     weak, unconstrained, failed_stages = _status_counts(stats)
+    gain_err = gain_z = float("nan")
+    truth_gains = scene.extra.get("depth_gains_truth")
+    if calib is not None and truth_gains:
+        ref_gain = truth_gains[scene.camera_ids.index(scene.reference)]
+        errs = [
+            (abs(est.depth_gain - g / ref_gain), est.sigma_depth_gain)
+            for cid, g in zip(scene.camera_ids, truth_gains, strict=True)
+            if (est := calib.cameras[cid]).depth_gain is not None and cid != scene.reference
+        ]
+        if errs:
+            gain_err = max(e for e, _ in errs)
+            gain_z = max(e / s if s and math.isfinite(s) else float("inf") for e, s in errs)
     return Measurement(
         rot_deg=err.mean_rot_deg,
         trans_mm=err.mean_trans_mm,
@@ -336,6 +358,8 @@ def score(
         weak=weak,
         unconstrained=unconstrained,
         failed_stages=failed_stages,
+        gain_err=gain_err,
+        gain_z=gain_z,
     )
 
 
@@ -374,7 +398,7 @@ def measure_scene(scene: Scene, rows: Sequence[str], seed: int, label: str) -> d
                 out[name] = None
                 continue
             seconds = float(calib.stats.get("seconds", float("nan")))
-            m = score(scene, truth, calib.poses(), seconds, calib.stats)
+            m = score(scene, truth, calib.poses(), seconds, calib.stats, calib)
         out[name] = m
         _log_measurement(label, name, m)
     return out
@@ -546,6 +570,9 @@ def scene_table(res: SceneResult, markdown: bool) -> str:
     headers = ["method", *ERROR_HEADERS, "time (s)", *AGREEMENT_HEADERS, "flagged"]
     if res.synthetic:
         headers += ["rot gain (%)", "trans gain (%)"]
+    gains = any(math.isfinite(m.gain_err) for row in res.rows.values() for m in row.runs)
+    if gains:
+        headers += ["depth gain err (worst)", "err / sigma (worst)"]
     prior = res.rows.get("prior")
     body = []
     for row in res.rows.values():
@@ -558,6 +585,8 @@ def scene_table(res: SceneResult, markdown: bool) -> str:
         ]
         if res.synthetic:
             cells += _gain_cells(row, prior)
+        if gains:
+            cells += [_num(row.worst("gain_err"), 4), _num(row.worst("gain_z"), 1)]
         body.append(cells)
     return format_table(headers, body, markdown)
 
@@ -911,6 +940,14 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         help="the motion table (issue 22; alone, or with the scenes --only names); the full run includes it",
     )
     parser.add_argument("--markdown", action="store_true", help="print GitHub-markdown tables")
+    parser.add_argument(
+        "--rows",
+        default="",
+        help=f"comma-separated rows ({', '.join(n for n, _ in VARIANTS)}; default all but 'No gain')",
+    )
+    parser.add_argument(
+        "--first-seed", type=int, default=FIRST_SEED, help=f"the first synthetic seed (default {FIRST_SEED})"
+    )
     known = [v.name for v in SYNTHETIC] + list(TUM_SEGMENTS)
     parser.add_argument("--only", default="", help=f"comma-separated scene names to run ({', '.join(known)})")
     parser.add_argument(
@@ -927,6 +964,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     if unknown:
         parser.error(f"--only: unknown scene(s) {', '.join(unknown)} (expected some of {', '.join(known)})")
     args.only = only
+    args.rows = [s.strip() for s in args.rows.split(",") if s.strip()]
+    bad_rows = [r for r in args.rows if r not in {n for n, _ in VARIANTS}]
+    if bad_rows:
+        parser.error(f"--rows: unknown row(s) {', '.join(bad_rows)}")
     return args
 
 
@@ -955,8 +996,10 @@ def _print_scene(res: SceneResult, markdown: bool) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     n_seeds = 1 if args.quick else args.seeds
-    seeds = tuple(range(FIRST_SEED, FIRST_SEED + n_seeds))
-    rows = QUICK_ROWS if args.quick else tuple(name for name, _ in VARIANTS)
+    seeds = tuple(range(args.first_seed, args.first_seed + n_seeds))
+    rows = QUICK_ROWS if args.quick else DEFAULT_ROWS
+    if args.rows:
+        rows = tuple(args.rows)
     wanted = _wanted_scenes(args)
     run_scaling_table = args.scaling or not (args.quick or args.only or args.motion)
     run_motion_table = args.motion or not (args.quick or args.only or args.scaling)

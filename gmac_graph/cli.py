@@ -51,6 +51,7 @@ def _options(args: argparse.Namespace) -> SolveOptions:
         use_cycle=not args.no_mc,
         use_keypoints=not args.no_kp,
         use_photo=not args.no_photo,
+        depth_gain=not args.no_depth_gain,
         schedule=args.schedule,
         seed=args.seed,
     )
@@ -281,6 +282,11 @@ def build_parser(extend: Callable[[Any], None] | None = None) -> argparse.Argume
     c.add_argument("--no-mc", action="store_true", help="drop the multi-view cycle factors")
     c.add_argument("--no-kp", action="store_true", help="drop the keypoint factors")
     c.add_argument("--no-photo", action="store_true", help="drop the photometric factors")
+    c.add_argument(
+        "--no-depth-gain",
+        action="store_true",
+        help="hold every camera's depth gain at 1 and offset at 0 (default: estimated, the reference's held)",
+    )
     c.add_argument(
         "--lambda", dest="lambda_", type=float, default=None, help="weight of the cycle term (eq. 12)"
     )

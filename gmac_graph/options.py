@@ -33,6 +33,8 @@ class NoiseOptions:
     prior_trans_sigma_m: float = 0.25
     gauge_sigma: float = 1e-6
     systematic_relative: float = 0.001  # covariance floor: unmodelled depth error, share of the range
+    depth_gain_sigma: float = 0.01  # weak prior on each camera's depth gain (at 1) ...
+    depth_offset_sigma_m: float = 0.01  # ... and offset (at 0); the reference's gain is the gauge
 
     def depth_sigma(self, z: FloatArray) -> FloatArray:
         """Per-pixel depth noise (metres) at depth ``z`` (metres)."""
@@ -109,6 +111,11 @@ class SolveOptions:
     use_cycle: bool = True
     use_keypoints: bool = True
     use_photo: bool = True
+    depth_gain: bool = True  # each camera's depth gain estimated (factors/depth_gain.py) ...
+    depth_offset: bool = False  # ... and its offset (off: on rigs whose cameras look the same way it
+    # trades with the translation along the axis; measured in docs/benchmarks.md, issue 20)
+    depth_gain_hold: float = 0.002  # a gain within this of 1 after the second-to-last level is held
+    # at 1 for the rest (the data do not show it): free gains on clean rigs cost 0.2-0.8 mm
     photo_weight: float = 2.0  # photometric rows count this much of a depth row
     variance_components: bool = False  # depth rows whitened by each pair's measured spread too
     cycle_points_per_triplet: int = 200

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from gmac_graph.factors.depth_gain import gain_sigmas
 from gmac_graph.io.scene import Calibration, CameraEstimate, Scene
 from gmac_graph.options import NoiseOptions, SolveOptions
 from gmac_graph.priors import PRIOR_KINDS, PriorEstimate, make_prior, to_metric
@@ -70,11 +71,26 @@ def prior_stats(scene: Scene, prior: str, est: PriorEstimate) -> dict[str, Any]:
     return out
 
 
+def camera_estimate(
+    T: np.ndarray, cov: np.ndarray, gain: np.ndarray | None = None, gain_cov: np.ndarray | None = None
+) -> CameraEstimate:
+    """A camera's calibration entry: its pose with sigmas and, where estimated, its depth gain and
+    offset with theirs (:mod:`gmac_graph.factors.depth_gain`)."""
+    rot, trans = sigmas_from_cov(cov)
+    est = CameraEstimate(T_ref_cam=T, sigma_rot_deg=rot, sigma_trans_m=trans, cov=cov)
+    if gain is not None:
+        s_g, s_o = gain_sigmas(gain_cov if gain_cov is not None else np.full((2, 2), np.nan))
+        est.depth_gain, est.depth_offset_m = float(gain[0]), float(gain[1])
+        est.sigma_depth_gain, est.sigma_depth_offset_m = s_g, s_o
+    return est
+
+
 def calibration_from_result(scene: Scene, result: SolveResult, prior_source: str) -> Calibration:
     cams = {}
-    for cid, T, cov in zip(scene.camera_ids, result.T_ref_cam, result.cov, strict=True):
-        rot, trans = sigmas_from_cov(cov)
-        cams[cid] = CameraEstimate(T_ref_cam=T, sigma_rot_deg=rot, sigma_trans_m=trans, cov=cov)
+    for c, (cid, T, cov) in enumerate(zip(scene.camera_ids, result.T_ref_cam, result.cov, strict=True)):
+        gain = result.depth_gain[c] if result.depth_gain else None
+        gain_cov = result.depth_gain_cov[c] if result.depth_gain_cov else None
+        cams[cid] = camera_estimate(T, cov, gain, gain_cov)
     return Calibration(reference=scene.reference, cameras=cams, prior_source=prior_source, stats=result.stats)
 
 
@@ -125,10 +141,10 @@ def calibrate_stream(
     assert est is not None
     cams = {}
     for c, cid in enumerate(ids):
-        rot, trans = est.sigmas(c)
-        cams[cid] = CameraEstimate(
-            T_ref_cam=est.T_ref_cam[c], sigma_rot_deg=rot, sigma_trans_m=trans, cov=est.cov[c]
-        )
+        has_depth = any(cid in fr.depths for fr in scene.frames)
+        gain = est.depth_gain[c] if est.depth_gain and has_depth else None
+        gain_cov = est.depth_gain_cov[c] if est.depth_gain_cov and has_depth else None
+        cams[cid] = camera_estimate(est.T_ref_cam[c], est.cov[c], gain, gain_cov)
     stats = {
         "batches": len(records),
         "frames": len(scene.frames),

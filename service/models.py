@@ -15,6 +15,17 @@ class CameraIn(BaseModel):
     width: int = Field(description="pixels")
     height: int = Field(description="pixels")
     K: list[list[float]] = Field(description="3x3 pinhole intrinsics [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+    dist: list[float] | None = Field(
+        default=None,
+        description="lens distortion of dist_model: radtan [k1, k2, p1, p2, k3, ...] (4, 5, 8, 12 or 14) "
+        "or fisheye [k1, k2, k3, k4]; 422 when not finite or not one to one over the image",
+    )
+    dist_model: Literal["radtan", "fisheye"] | None = Field(default=None, description="default radtan")
+    depth: dict[str, Any] | None = Field(
+        default=None,
+        description="a depth sensor not registered to colour: {width, height, K, dist?, dist_model?, "
+        "T_color_depth (4x4, depth to colour)}; depth images are then of its size",
+    )
 
 
 class RigCreate(BaseModel):
@@ -74,6 +85,10 @@ class CameraCalibration(BaseModel):
     sigma_rot_deg: float | None
     sigma_trans_m: float | None
     cov: list[list[float | None]]
+    depth_gain: float | None = Field(default=None, description="measured depth = gain x true + offset")
+    depth_offset_m: float | None = None
+    sigma_depth_gain: float | None = None
+    sigma_depth_offset_m: float | None = None
 
 
 class Calibration(BaseModel):

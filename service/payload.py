@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gmac_graph.geometry import check_intrinsics, check_pose_matrix
+from gmac_graph.measure.lens import DepthSensor, Lens, LensError, PinholeView, camera_lens, make_view
 from gmac_graph.rig import RigBatch, rig_batch
 from service.models import RigCreate
 
@@ -44,10 +45,24 @@ class InputError(Exception):
 
 @dataclass(frozen=True)
 class CameraSpec:
+    """A camera of a rig: its colour image's size and ``K``, its lens and, where depth is not
+    registered to colour, its depth sensor (:mod:`gmac_graph.measure.lens`)."""
+
     id: str
     width: int
     height: int
     K: FloatArray
+    lens: Lens | None = None
+    depth: DepthSensor | None = None
+
+    @property
+    def depth_size(self) -> tuple[int, int]:
+        return (self.depth.width, self.depth.height) if self.depth is not None else (self.width, self.height)
+
+    @property
+    def view(self) -> PinholeView:
+        """The pinhole view the engine works in (lens undone, depth registered)."""
+        return make_view(self.K, self.width, self.height, self.lens, self.depth)
 
 
 def _number(value: Any, where: str) -> float:
@@ -88,7 +103,31 @@ def check_rig(body: RigCreate, max_cameras: int, max_pixels: int) -> dict[str, A
                 f"{where}: {cam.width}x{cam.height} exceeds the limit of {max_pixels} pixels per image"
             )
         K = check_K(cam.K, f"{where}.K", cam.width, cam.height)
-        out.append({"id": cam.id, "width": cam.width, "height": cam.height, "K": K.tolist()})
+        entry: dict[str, Any] = {"id": cam.id, "width": cam.width, "height": cam.height, "K": K.tolist()}
+        lens_fields = {"dist": cam.dist, "dist_model": cam.dist_model, "depth": cam.depth}
+        try:  # the lens and an unregistered depth sensor (gmac-scene/1's optional camera fields)
+            lens, sensor = camera_lens(lens_fields, where, cam.id, K, cam.width, cam.height)
+        except LensError as exc:
+            raise InputError(str(exc)) from exc
+        if lens is not None:
+            entry["dist"], entry["dist_model"] = list(lens.coeffs), lens.model
+        if sensor is not None:
+            if sensor.width * sensor.height > max_pixels:
+                raise InputError(
+                    f"{where}.depth: {sensor.width}x{sensor.height} exceeds the limit of {max_pixels} pixels"
+                )
+            entry["depth"] = {
+                "width": sensor.width,
+                "height": sensor.height,
+                "K": sensor.K.tolist(),
+                "T_color_depth": sensor.T_color_depth.tolist(),
+            }
+            if sensor.lens is not None:
+                entry["depth"]["dist"], entry["depth"]["dist_model"] = (
+                    list(sensor.lens.coeffs),
+                    sensor.lens.model,
+                )
+        out.append(entry)
     if body.reference not in seen:
         raise InputError(
             f"reference: expected one of the camera ids {sorted(seen)}, got {body.reference!r:.40}"
@@ -117,10 +156,12 @@ def check_K(value: Any, where: str, width: int, height: int) -> FloatArray:
 
 
 def cameras_of(config: dict[str, Any]) -> list[CameraSpec]:
-    return [
-        CameraSpec(id=c["id"], width=c["width"], height=c["height"], K=np.asarray(c["K"], dtype=np.float64))
-        for c in config["cameras"]
-    ]
+    out = []
+    for n, c in enumerate(config["cameras"]):
+        K = np.asarray(c["K"], dtype=np.float64)
+        lens, sensor = camera_lens(c, f"cameras[{n}]", c["id"], K, c["width"], c["height"])
+        out.append(CameraSpec(id=c["id"], width=c["width"], height=c["height"], K=K, lens=lens, depth=sensor))
+    return out
 
 
 def parse_meta(text: str | None, config: dict[str, Any], first_batch: bool) -> dict[str, Any]:
@@ -271,8 +312,9 @@ def check_depth(data: bytes, where: str, cam: CameraSpec, scale: float) -> None:
             raise InputError(
                 f"{where}: expected a 16-bit single-channel PNG, got {depth}-bit with {channels} channel(s)"
             )
-        if (w, h) != (cam.width, cam.height):
-            raise InputError(f"{where}: expected {cam.width}x{cam.height} for camera {cam.id}, got {w}x{h}")
+        if (w, h) != cam.depth_size:
+            dw, dh = cam.depth_size
+            raise InputError(f"{where}: expected {dw}x{dh} for camera {cam.id}, got {w}x{h}")
     else:
         decode_depth(data, where, cam, scale)
 
@@ -320,9 +362,10 @@ def decode_depth(data: bytes, where: str, cam: CameraSpec, scale: float) -> Floa
         depth = img.astype(np.float64) / scale
     else:
         raise InputError(f"{where}: expected a 16-bit PNG or a float32 .npy array")
-    if (depth.shape[1], depth.shape[0]) != (cam.width, cam.height):
+    if (depth.shape[1], depth.shape[0]) != cam.depth_size:
         got = f"{depth.shape[1]}x{depth.shape[0]}"
-        raise InputError(f"{where}: expected {cam.width}x{cam.height} for camera {cam.id}, got {got}")
+        dw, dh = cam.depth_size
+        raise InputError(f"{where}: expected {dw}x{dh} for camera {cam.id}, got {got}")
     return depth
 
 
@@ -374,10 +417,11 @@ def load_batch(payload: dict[str, bytes], config: dict[str, Any], meta: dict[str
     images: list[NDArray[np.uint8] | None] = []
     depths: list[FloatArray | None] = []
     for cam in cams:
+        view = cam.view  # each camera resampled into its pinhole view (lens undone, depth registered)
         name = next(n for n in (f"image.{cam.id}.png", f"image.{cam.id}.jpg") if n in payload)
-        images.append(decode_image(payload[name], name, cam))
+        images.append(view.image(decode_image(payload[name], name, cam)))
         dnames = [n for n in (f"depth.{cam.id}.npy", f"depth.{cam.id}.png") if n in payload]
         scale = meta["depth_scale"].get(cam.id, 1000.0)
-        depths.append(decode_depth(payload[dnames[0]], dnames[0], cam, scale) if dnames else None)
+        depths.append(view.depth(decode_depth(payload[dnames[0]], dnames[0], cam, scale)) if dnames else None)
     ids = [c.id for c in cams]
-    return rig_batch(ids, [c.K for c in cams], ids.index(config["reference"]), depths, images)
+    return rig_batch(ids, [c.view.K for c in cams], ids.index(config["reference"]), depths, images)

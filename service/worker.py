@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from gmac_graph.io.scene import CALIBRATION_FORMAT, json_safe
+from gmac_graph.pipeline import camera_estimate
 from gmac_graph.priors import PriorEstimate, make_prior
 from gmac_graph.solve.engine import Engine, EngineOptions
 from gmac_graph.solve.records import BatchRecord
@@ -56,7 +57,7 @@ class RigWorker:
         self.config = config
         cams = cameras_of(config)
         self.ids = [c.id for c in cams]
-        self.K = [c.K for c in cams]
+        self.K = [c.view.K for c in cams]  # the pinhole views' (see gmac_graph.measure.lens)
         self.reference = self.ids.index(config["reference"])
         self.engine = self.rebuild()
 
@@ -165,13 +166,9 @@ class RigWorker:
         assert est is not None
         cams = {}
         for c, cid in enumerate(self.ids):
-            rot, trans = est.sigmas(c)
-            cams[cid] = {
-                "T_ref_cam": est.T_ref_cam[c].tolist(),
-                "sigma_rot_deg": rot,
-                "sigma_trans_m": trans,
-                "cov": est.cov[c].tolist(),
-            }
+            gain = est.depth_gain[c] if est.depth_gain else None
+            gain_cov = est.depth_gain_cov[c] if est.depth_gain_cov else None
+            cams[cid] = camera_estimate(est.T_ref_cam[c], est.cov[c], gain, gain_cov).to_json()
         doc = {
             "format": CALIBRATION_FORMAT,
             "reference": self.config["reference"],

@@ -156,6 +156,33 @@ RIG_CASES: list[tuple[str, Any, int, str]] = [
         422,
         "pixels",
     ),
+    (
+        "lens folding over inside the image",
+        {"cameras": [CAMS[0], {**CAMS[1], "dist": [-0.9, 0, 0, 0, 0]}], "reference": "c0"},
+        422,
+        "not monotonic over the image",
+    ),
+    (
+        "fisheye with 5 coefficients",
+        {
+            "cameras": [{**CAMS[0], "dist": [0, 0, 0, 0, 0], "dist_model": "fisheye"}, CAMS[1]],
+            "reference": "c0",
+        },
+        422,
+        "(camera c0)",
+    ),
+    (
+        "unknown lens model",
+        {"cameras": [{**CAMS[0], "dist": [0, 0, 0, 0], "dist_model": "kb9"}, CAMS[1]], "reference": "c0"},
+        422,
+        "dist_model",
+    ),
+    (
+        "depth sensor without T_color_depth",
+        {"cameras": [{**CAMS[0], "depth": {"width": W, "height": H, "K": K}}, CAMS[1]], "reference": "c0"},
+        422,
+        "cameras[0].depth.T_color_depth",
+    ),
     ("unknown reference", {"cameras": CAMS, "reference": "c9"}, 422, "reference"),
     ("unknown prior", {"cameras": CAMS, "reference": "c0", "prior": "colmap"}, 422, "prior"),
     ("unknown field", {"cameras": CAMS, "reference": "c0", "colour": "red"}, 422, "colour"),
@@ -171,6 +198,35 @@ def test_bad_rig_definitions(
     assert r.status_code == status, r.text
     assert expected in r.json()["detail"], r.json()
     assert state(server) == before
+
+
+def test_a_lens_coefficient_beyond_the_float_range_is_refused(server: Server) -> None:
+    before = state(server)
+    body = json.dumps({"cameras": [CAMS[0], {**CAMS[1], "dist": [0.1, 0, 0, 0, 0]}], "reference": "c0"})
+    body = body.replace("[0.1, 0, 0, 0, 0]", "[0.1, 1e999, 0, 0, 0]")  # JSON reads it as inf
+    r = httpx.post(server.url + "/rigs", content=body, headers={"content-type": "application/json"})
+    assert r.status_code == 422, r.text
+    assert (
+        "cameras[1].dist: expected finite numbers" in r.json()["detail"]
+        and "(camera c1)" in r.json()["detail"]
+    )
+    assert state(server) == before
+
+
+def test_a_rig_keeps_its_lenses(server: Server) -> None:
+    lens = {"dist": [0.02, -0.006, 0.001, -0.0002], "dist_model": "fisheye"}
+    depth = {
+        "width": 32,
+        "height": 24,
+        "K": [[30.0, 0, 15.5], [0, 30.0, 11.5], [0, 0, 1]],
+        "T_color_depth": np.eye(4).tolist(),
+    }
+    body = {"cameras": [{**CAMS[0], **lens}, {**CAMS[1], "depth": depth}], "reference": "c0"}
+    r = httpx.post(server.url + "/rigs", json=body)
+    assert r.status_code == 201, r.text
+    cams = r.json()["cameras"]
+    assert cams[0]["dist"] == lens["dist"] and cams[0]["dist_model"] == "fisheye"
+    assert cams[1]["depth"]["width"] == 32 and cams[1].get("dist") is None
 
 
 def test_a_second_meta_part_is_refused(server: Server, rig: dict[str, Any]) -> None:

@@ -23,8 +23,7 @@ from gmac_graph.measure.lens import (
     Lens,
     LensError,
     PinholeView,
-    check_lens,
-    lens_from_json,
+    camera_lens,
     make_view,
 )
 
@@ -150,37 +149,10 @@ def _pose_dict(obj: Any, where: str, cam_ids: set[str]) -> dict[str, FloatArray]
 def _camera_lens(
     c: dict[str, Any], where: str, cid: str, K: FloatArray, width: int, height: int
 ) -> tuple[Lens | None, DepthSensor | None]:
-    """A camera entry's lens (``dist``, ``dist_model``) and depth sensor (``depth``), checked."""
     try:
-        lens = lens_from_json(c.get("dist"), c.get("dist_model"), where)
-        if lens is not None:
-            check_lens(lens, K, width, height, where)
+        return camera_lens(c, where, cid, K, width, height)
     except LensError as exc:
-        raise SceneError(f"{exc} (camera {cid})") from exc
-    d = c.get("depth")
-    if d is None:
-        return lens, None
-    w = f"{where}.depth"
-    if not isinstance(d, dict):
-        raise SceneError(
-            f"{w}: expected an object {{width, height, K, dist?, dist_model?, T_color_depth}} (camera {cid})"
-        )
-    dw, dh = _field(d, "width", w), _field(d, "height", w)
-    for name, val in (("width", dw), ("height", dh)):
-        if not isinstance(val, int) or isinstance(val, bool) or val < 2:
-            raise SceneError(f"{w}.{name}: expected a positive integer, got {val!r} (camera {cid})")
-    try:
-        K_d = check_intrinsics(_field(d, "K", w), f"{w}.K (camera {cid})")
-        T = check_pose_matrix(_field(d, "T_color_depth", w), f"{w}.T_color_depth (camera {cid})")
-    except ValueError as exc:
         raise SceneError(str(exc)) from exc
-    try:
-        lens_d = lens_from_json(d.get("dist"), d.get("dist_model"), w)
-        if lens_d is not None:
-            check_lens(lens_d, K_d, dw, dh, w)
-    except LensError as exc:
-        raise SceneError(f"{exc} (camera {cid})") from exc
-    return lens, DepthSensor(width=dw, height=dh, K=K_d, lens=lens_d, T_color_depth=T)
 
 
 def camera_json(c: Camera) -> dict[str, Any]:
@@ -387,6 +359,32 @@ class CameraEstimate:
     sigma_rot_deg: float
     sigma_trans_m: float
     cov: FloatArray  # (6, 6), [rotation, translation]
+    # the depth sensor's model, measured = gain * true + offset (None: not estimated)
+    depth_gain: float | None = None
+    depth_offset_m: float | None = None
+    sigma_depth_gain: float | None = None
+    sigma_depth_offset_m: float | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        """The camera's entry of a ``gmac-calibration/1`` document."""
+        return {
+            "T_ref_cam": self.T_ref_cam.tolist(),
+            "sigma_rot_deg": self.sigma_rot_deg,
+            "sigma_trans_m": self.sigma_trans_m,
+            "cov": self.cov.tolist(),
+            **self.depth_json(),
+        }
+
+    def depth_json(self) -> dict[str, Any]:
+        """The depth-gain fields of the camera's calibration entry (none when not estimated)."""
+        if self.depth_gain is None:
+            return {}
+        return {
+            "depth_gain": self.depth_gain,
+            "depth_offset_m": self.depth_offset_m,
+            "sigma_depth_gain": self.sigma_depth_gain,
+            "sigma_depth_offset_m": self.sigma_depth_offset_m,
+        }
 
 
 @dataclass
@@ -400,15 +398,7 @@ class Calibration:
         return {
             "format": CALIBRATION_FORMAT,
             "reference": self.reference,
-            "cameras": {
-                cid: {
-                    "T_ref_cam": est.T_ref_cam.tolist(),
-                    "sigma_rot_deg": est.sigma_rot_deg,
-                    "sigma_trans_m": est.sigma_trans_m,
-                    "cov": est.cov.tolist(),
-                }
-                for cid, est in self.cameras.items()
-            },
+            "cameras": {cid: est.to_json() for cid, est in self.cameras.items()},
             "prior_source": self.prior_source,
             "stats": self.stats,
         }
@@ -447,11 +437,16 @@ def calibration_from_json(doc: Any, where: str = "calibration") -> Calibration:
             raise SceneError(f"{w}.cov: expected a 6x6 numeric matrix") from exc
         if cov.shape != (6, 6):
             raise SceneError(f"{w}.cov: expected a 6x6 matrix, got shape {cov.shape}")
+        depth = {
+            k: _number(c[k], f"{w}.{k}") if c.get(k) is not None else None
+            for k in ("depth_gain", "depth_offset_m", "sigma_depth_gain", "sigma_depth_offset_m")
+        }
         out[cid] = CameraEstimate(
             T_ref_cam=T,
             sigma_rot_deg=_number(c.get("sigma_rot_deg", 0.0), f"{w}.sigma_rot_deg"),
             sigma_trans_m=_number(c.get("sigma_trans_m", 0.0), f"{w}.sigma_trans_m"),
             cov=cov,
+            **depth,
         )
     stats = doc.get("stats", {})
     if not isinstance(stats, dict):

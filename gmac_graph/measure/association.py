@@ -12,13 +12,14 @@ batch solve and the engine (which stores the rows per batch and replays them).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
 from gmac_graph.factors.common import robust_unit
+from gmac_graph.factors.depth_gain import correct_points, gained_factor
 from gmac_graph.factors.photo import PhotoMeasurement, photo_factor
 from gmac_graph.factors.plane import PlaneMeasurement, plane_factor
 from gmac_graph.geometry import invert, project
@@ -268,6 +269,18 @@ Bind = Callable[
 ]
 
 
+def corrected_rows(rows: Rows, gains: FloatArray | None) -> Rows:
+    """``rows`` with each source point moved along its ray to the depth its camera's gain and
+    offset (``gains`` (n, 2), None: as measured) give it: how the terms without gain variables
+    (photometric, keypoints) read depth. With gain variables on the photometric rows, the gains
+    fitted the images' own view-dependent residuals (measured: 1.4 mm off on noise-free depth)."""
+    if gains is None or not len(rows):
+        return rows
+    g = gains[rows.source.astype(np.int64)]
+    X = correct_points(np.asarray(rows.X, dtype=np.float64), g[:, 0], g[:, 1])
+    return replace(rows, X=X)
+
+
 def row_factors(
     rows: Rows,
     key_of: Callable[[int], int],
@@ -276,11 +289,15 @@ def row_factors(
     k: float,
     weight: float = 1.0,
     bind: Bind | None = None,
+    gain_of: Callable[[int], int | None] | None = None,
 ) -> gtsam.NonlinearFactorGraph:
     """One grouped factor per target camera over ``rows`` (plane factors for depth rows,
     photometric factors for photo rows), rows whitened by ``inv_sigma * weight`` under a per-row
     robust kernel of threshold ``k`` (in sigmas); ``bind``, when given, makes each factor instead
-    of the pose-per-camera plane and photometric factors."""
+    of the pose-per-camera plane and photometric factors. With ``gain_of`` (camera -> its
+    depth-gain key, None where held) the depth rows read every camera's depth through its gain and
+    offset (:mod:`gmac_graph.factors.depth_gain`); photometric rows never do (their points come
+    corrected at the estimate's gains: :func:`corrected_rows`)."""
     g = gtsam.NonlinearFactorGraph()
     for j in np.unique(rows.target):
         sel = rows.target == j
@@ -304,6 +321,10 @@ def row_factors(
                 else PhotoMeasurement(d0=level, **args)
             )
             g.add(bind(rows.kind, int(j), [int(i) for i in src_cams], m, noise))
+        elif gain_of is not None and rows.kind == "depth":
+            gains = [gain_of(int(i)) for i in src_cams]
+            m_d = PlaneMeasurement(z0=level, **args)
+            g.add(gained_factor(key_of(int(j)), keys, gains, gain_of(int(j)), m_d, noise))
         elif rows.kind == "depth":
             g.add(plane_factor(key_of(int(j)), keys, PlaneMeasurement(z0=level, **args), noise))
         else:

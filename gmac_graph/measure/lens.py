@@ -29,12 +29,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+
+from gmac_graph.geometry import check_intrinsics, check_pose_matrix
 
 FloatArray = NDArray[np.float64]
 
@@ -96,6 +98,53 @@ def lens_from_json(dist: Any, dist_model: Any, where: str) -> Lens | None:
     if model == "radtan" and len(coeffs) == 14 and (coeffs[12] or coeffs[13]):
         raise LensError(f"{where}.dist: a tilted sensor (tau_x, tau_y not zero) is not supported")
     return Lens(model=model, coeffs=coeffs)
+
+
+def camera_lens(
+    entry: dict[str, Any], where: str, cam_id: str, K: FloatArray, width: int, height: int
+) -> tuple[Lens | None, DepthSensor | None]:
+    """A camera entry's lens (``dist``, ``dist_model``) and depth sensor (``depth``: ``{width,
+    height, K, dist?, dist_model?, T_color_depth}``), checked (:func:`check_lens`); raises
+    :class:`LensError` naming the field and the camera."""
+    try:
+        lens = lens_from_json(entry.get("dist"), entry.get("dist_model"), where)
+        if lens is not None:
+            check_lens(lens, K, width, height, where)
+    except LensError as exc:
+        raise LensError(f"{exc} (camera {cam_id})") from exc
+    d = entry.get("depth")
+    if d is None:
+        return lens, None
+    w = f"{where}.depth"
+    if not isinstance(d, dict):
+        raise LensError(
+            f"{w}: expected an object {{width, height, K, dist?, dist_model?, T_color_depth}} "
+            f"(camera {cam_id})"
+        )
+    size = []
+    for name in ("width", "height"):
+        val = d.get(name)
+        if not isinstance(val, int) or isinstance(val, bool) or val < 2:
+            raise LensError(f"{w}.{name}: expected a positive integer, got {val!r:.40} (camera {cam_id})")
+        size.append(val)
+    try:
+        K_d = check_intrinsics(d.get("K"), f"{w}.K (camera {cam_id})")
+        T = check_pose_matrix(d.get("T_color_depth"), f"{w}.T_color_depth (camera {cam_id})")
+        lens_d = lens_from_json(d.get("dist"), d.get("dist_model"), w)
+        if lens_d is not None:
+            check_lens(lens_d, K_d, size[0], size[1], w)
+    except LensError as exc:
+        raise LensError(f"{exc} (camera {cam_id})") from exc
+    except ValueError as exc:
+        raise LensError(str(exc)) from exc
+    return lens, DepthSensor(width=size[0], height=size[1], K=K_d, lens=lens_d, T_color_depth=T)
+
+
+def lens_name(dist: Any, dist_model: Any) -> str:
+    """How a report names a camera's lens: ``pinhole``, ``radtan (5)``, ``fisheye (4)``, ..."""
+    if not dist:
+        return "pinhole"
+    return f"{dist_model or 'radtan'} ({len(dist)})"
 
 
 # --------------------------------------------------------------------------------------------
@@ -255,13 +304,23 @@ def pixel_rays(lens: Lens | None, K: FloatArray, width: int, height: int) -> Flo
 @dataclass(frozen=True, eq=False)
 class DepthSensor:
     """A depth camera that is not registered to colour: its own size, intrinsics, lens and
-    ``T_color_depth`` (4x4, maps points of the depth camera into the colour camera)."""
+    ``T_color_depth`` (4x4, maps points of the depth camera into the colour camera). Equal (and
+    hashed) by value, so the views built from it are cached across loads."""
 
     width: int
     height: int
     K: FloatArray
     lens: Lens | None
     T_color_depth: FloatArray
+
+    def _identity(self) -> tuple[Any, ...]:
+        return (self.width, self.height, _key(self.K), self.lens, _key(self.T_color_depth))
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, DepthSensor) and self._identity() == other._identity()
+
+    def __hash__(self) -> int:
+        return hash(self._identity())
 
 
 @dataclass(frozen=True, eq=False)
@@ -278,6 +337,7 @@ class PinholeView:
     map_y: NDArray[np.float32] | None
     depth_sensor: DepthSensor | None = None
     lens: Lens | None = None
+    source_size: tuple[int, int] = (0, 0)  # (height, width) of the images the maps read
 
     def image(self, img: NDArray[np.uint8]) -> NDArray[np.uint8]:
         """A colour (or grey) image of the camera resampled bilinearly into the view."""
@@ -293,7 +353,60 @@ class PinholeView:
             return register_depth(depth_m, self.depth_sensor, self.K, self.width, self.height)
         if self.map_x is None or self.map_y is None:
             return depth_m
-        return resample_depth(depth_m, self.map_x, self.map_y)
+        if depth_m.shape != self._lut.shape:
+            return resample_depth(depth_m, self.map_x, self.map_y)
+        return self._lut.resample(depth_m)
+
+    @cached_property
+    def _lut(self) -> _DepthLookup:
+        assert self.map_x is not None and self.map_y is not None
+        return _DepthLookup.of(self.map_x, self.map_y, self.source_size)
+
+
+@dataclass(frozen=True)
+class _DepthLookup:
+    """:func:`resample_depth`'s gathers for fixed maps, computed once per view: the flat indices of
+    every view pixel's nearest source pixel and of its cell's four corners, and the bilinear
+    weights (the maps do not change, so each depth map is four gathers and a blend)."""
+
+    shape: tuple[int, int]  # the source's (H, W)
+    out_shape: tuple[int, int]  # the view's
+    inside: NDArray[np.bool_]
+    nearest: NDArray[np.int64]
+    corner: NDArray[np.int64]  # (4, N): d00, d01, d10, d11
+    a: FloatArray
+    b: FloatArray
+    in_cell: NDArray[np.bool_]
+
+    @staticmethod
+    def of(map_x: NDArray[np.float32], map_y: NDArray[np.float32], shape: tuple[int, int]) -> _DepthLookup:
+        H, W = shape
+        u = map_x.astype(np.float64).ravel()
+        v = map_y.astype(np.float64).ravel()
+        inside = (u > -0.5) & (u < W - 0.5) & (v > -0.5) & (v < H - 0.5)
+        nearest = np.clip(np.rint(v), 0, H - 1).astype(np.int64) * W + np.clip(np.rint(u), 0, W - 1).astype(
+            np.int64
+        )
+        c0 = np.clip(np.floor(u), 0, W - 2).astype(np.int64)
+        r0 = np.clip(np.floor(v), 0, H - 2).astype(np.int64)
+        f = r0 * W + c0
+        corner = np.stack([f, f + 1, f + W, f + W + 1])
+        in_cell = inside & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+        a = np.clip(u - c0, 0.0, 1.0)
+        b = np.clip(v - r0, 0.0, 1.0)
+        return _DepthLookup(shape, (map_x.shape[0], map_x.shape[1]), inside, nearest, corner, a, b, in_cell)
+
+    def resample(self, depth_m: FloatArray) -> FloatArray:
+        flat = depth_m.ravel()
+        d00, d01, d10, d11 = flat[self.corner]
+        lo = np.minimum(np.minimum(d00, d01), np.minimum(d10, d11))
+        hi = np.maximum(np.maximum(d00, d01), np.maximum(d10, d11))
+        clean = self.in_cell & (lo > 0) & (hi - lo <= _JUMP_ABS + _JUMP_REL * lo)
+        a, b = self.a, self.b
+        bil = (1 - b) * ((1 - a) * d00 + a * d01) + b * ((1 - a) * d10 + a * d11)
+        out = np.where(clean, bil, np.where(self.inside, flat[self.nearest], 0.0))
+        result: FloatArray = out.reshape(self.out_shape)
+        return result
 
 
 def resample_depth(depth_m: FloatArray, map_x: NDArray[np.float32], map_y: NDArray[np.float32]) -> FloatArray:
@@ -423,5 +536,12 @@ def _view_cached(
     map_x = src_u.reshape(h_out, w_out).astype(np.float32)
     map_y = src_v.reshape(h_out, w_out).astype(np.float32)
     return PinholeView(
-        K=K_out, width=w_out, height=h_out, map_x=map_x, map_y=map_y, depth_sensor=depth_sensor, lens=lens
+        K=K_out,
+        width=w_out,
+        height=h_out,
+        map_x=map_x,
+        map_y=map_y,
+        depth_sensor=depth_sensor,
+        lens=lens,
+        source_size=(height, width),
     )

@@ -13,6 +13,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from gmac_graph.io.scene import Calibration, Scene, SceneError, calibration_from_json, json_safe
+from gmac_graph.measure.lens import lens_name
 from gmac_graph.measure.metrics import pose_errors
 from gmac_graph.report import depth, rig
 from gmac_graph.report import history as history_plots
@@ -60,13 +61,23 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return "<table><tr><th>" + "</th><th>".join(header) + f"</th></tr>{cells}</table>"
 
 
-def _cameras(calib: Calibration, poses: dict[str, Any], gt: dict[str, Any] | None) -> str:
-    """A row per camera: position, sigmas, errors against a ground truth, status."""
+def _cameras(
+    calib: Calibration, poses: dict[str, Any], gt: dict[str, Any] | None, scene: Scene | None = None
+) -> str:
+    """A row per camera: position, sigmas, errors against a ground truth, status, its lens (with a
+    scene) and its depth gain and offset (where estimated)."""
     errs = pose_errors({c: T for c, T in gt.items() if c in poses}, poses, calib.reference) if gt else None
     status = camera_status(calib)
     header = ["camera", "x (mm)", "y (mm)", "z (mm)", "sigma_rot (deg)", "sigma_trans (mm)"]
     header += ["rot error (deg)", "trans error (mm)"] * bool(errs)
     header += ["status", "weakest (axis in the rig)", "1-sigma there", "points", "pairs"] * bool(status)
+    lenses = (
+        {c.id: lens_name(None if c.dist is None else c.dist.tolist(), c.dist_model) for c in scene.cameras}
+        if scene
+        else {}
+    )
+    gains = any(est.depth_gain is not None for est in calib.cameras.values())
+    header += ["lens"] * bool(lenses) + ["depth gain", "depth offset (mm)"] * gains
     rows = []
     for cid, T in poses.items():
         est, st = calib.cameras[cid], (status or {}).get(cid, {})
@@ -86,6 +97,21 @@ def _cameras(calib: Calibration, poses: dict[str, Any], gt: dict[str, Any] | Non
                 _fmt(st.get("sigma")) + unit,
             ]
             row += [_fmt(st.get("points")), html.escape(", ".join(st.get("pairs", [])))]
+        if lenses:
+            row.append(html.escape(lenses.get(cid, "-")))
+        if gains:
+            g, sg, o, so = est.depth_gain, est.sigma_depth_gain, est.depth_offset_m, est.sigma_depth_offset_m
+            row.append(
+                "-"
+                if g is None
+                else f"{g:.4f}" + (f" +- {sg:.4f}" if sg is not None and math.isfinite(sg) else " (held)")
+            )
+            row.append(
+                "-"
+                if o is None
+                else f"{1000 * o:.1f}"
+                + (f" +- {1000 * so:.1f}" if so is not None and math.isfinite(so) else "")
+            )
         rows.append(row)
     return _table(header, rows)
 
@@ -169,7 +195,7 @@ def write_report(
         prior=_fmt(calib.prior_source or "-"),
         batches=_fmt(calib.stats.get("batches")),
         vs_gt=", errors against the scene's ground truth" * bool(gt),
-        camera_table=_cameras(calib, poses, gt),
+        camera_table=_cameras(calib, poses, gt, scene),
         figures="\n".join(figures),
         events=_table(["event", "camera", "batch"], [[_fmt(e[k]) for k in e] for e in evs]),
         stats=_table(["stat", "value"], stats),

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 
 from gmac_graph.factors.common import robust_unit
 from gmac_graph.factors.cycle import CycleMeasurement, cycle_factor, cycle_residual
+from gmac_graph.factors.depth_gain import correct_points, gain_key, gain_prior_factor, is_gain_key
 from gmac_graph.factors.keypoints import KeypointMeasurement, keypoint_factor, keypoint_residual
 from gmac_graph.factors.prior import gauge_prior_factor, pose_prior_factor
 from gmac_graph.geometry import (
@@ -39,6 +40,7 @@ from gmac_graph.measure.association import (
     Association,
     Measured,
     associate,
+    corrected_rows,
     covisibility,
     prepare,
     row_factors,
@@ -55,9 +57,14 @@ FloatArray = NDArray[np.float64]
 
 @dataclass
 class SolveResult:
+    """Poses and covariances; with depth gains on, each camera's ``[gain, offset_m]`` and its 2x2
+    covariance (None for a camera without depth, or with the gains off)."""
+
     T_ref_cam: list[FloatArray]
     cov: list[FloatArray]
     stats: dict[str, Any] = field(default_factory=dict)
+    depth_gain: list[FloatArray | None] = field(default_factory=list)
+    depth_gain_cov: list[FloatArray | None] = field(default_factory=list)
 
 
 def _parts(T: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -81,6 +88,11 @@ class _Problem:
         self.T_prior = T_prior
         self.prior_scale = prior_scale or [1.0] * self.n
         self.assoc_opt = options.effective_association
+        # each camera's [gain, offset] (factors/depth_gain.py): variables for the cameras with depth
+        self.gained = [options.depth_gain and d is not None for d in batch.depths]
+        self.gains = np.tile([1.0, 0.0], (self.n, 1))
+        self.held: list[int] = []  # cameras whose gain the data did not show (held at 1)
+        self.gains_active = False  # the gains are variables only in the last two levels
         self.measured: Measured = prepare(
             batch, self.assoc_opt, options.noise, np.random.default_rng(options.seed)
         )
@@ -110,6 +122,33 @@ class _Problem:
                 chosen.add((min(i, j), max(i, j)))
         return sorted(chosen)
 
+    def corrected(self, c: int, X: FloatArray) -> FloatArray:
+        """Points measured by camera ``c`` (N, 3) under its current depth gain (the terms that
+        carry no gain variable, keypoints and cycles, read depth at the estimate's gains)."""
+        if not self.gained[c]:
+            return X
+        g, o = self.gains[c]
+        return correct_points(X, np.full(len(X), g), np.full(len(X), o))
+
+    def live(self, c: int) -> bool:
+        """Whether camera ``c``'s gain is a variable of the graph now."""
+        return self.gains_active and self.gained[c]
+
+    def hold_gains(self, limit: float | None = None) -> bool:
+        """Hold at 1 (and offset 0) every gain still within ``depth_gain_hold`` of 1: the data do not
+        show it, and a free gain there only trades with the translations; with ``limit``, instead
+        every gain further than that from 1 (no sensor is off by so much: a runaway). Whether any was."""
+        held = False
+        for c in range(self.n):
+            if self.gained[c] and c != self.batch.reference:
+                off = abs(self.gains[c, 0] - 1.0)
+                if (off > limit) if limit is not None else (off < self.opt.depth_gain_hold):
+                    self.gained[c] = False
+                    self.held.append(c)
+                    self.gains[c] = [1.0, 0.0]
+                    held = True
+        return held
+
     def median_depth(self, c: int) -> float:
         """The median depth of camera ``c``'s sampled points (2 m without any)."""
         s = self.measured.sources[c]
@@ -125,7 +164,8 @@ class _Problem:
         out: dict[tuple[int, int], KeypointMeasurement] = {}
         half = self.opt.min_keypoint_matches // 2
         for (i, j), kp in self.keypoints.items():
-            probe = KeypointMeasurement(X_i=kp.X_i, uv_j=kp.uv_j, K_j=self.batch.K[j], inv_sigma_px=1.0)
+            X_i = self.corrected(i, kp.X_i)
+            probe = KeypointMeasurement(X_i=X_i, uv_j=kp.uv_j, K_j=self.batch.K[j], inv_sigma_px=1.0)
             err = np.linalg.norm(keypoint_residual(*_parts(T[i]), *_parts(T[j]), probe, False).raw_px, axis=1)
             cand = err < gate_px
             if cand.sum() < half:
@@ -135,7 +175,7 @@ class _Problem:
             ok = cand & (err < 3.0 * sigma_px * 1.1774 + 1.0)
             if ok.sum() >= half:
                 out[(i, j)] = KeypointMeasurement(
-                    X_i=kp.X_i[ok], uv_j=kp.uv_j[ok], K_j=self.batch.K[j], inv_sigma_px=1.0 / sigma_px
+                    X_i=X_i[ok], uv_j=kp.uv_j[ok], K_j=self.batch.K[j], inv_sigma_px=1.0 / sigma_px
                 )
         return out
 
@@ -223,12 +263,12 @@ class _Problem:
             k = noise.huber_k * (
                 1.0 if self.opt.variance_components or not scales else float(np.median(scales))
             )
-            g.push_back(row_factors(rows, pose_key, self.batch.K, stage.kernel, k))
+            g.push_back(row_factors(rows, pose_key, self.batch.K, stage.kernel, k, gain_of=self._gains_of()))
             info["depth"] = len(np.unique(rows.target))
             info["points"] = len(rows)
             links |= {p for p, c in assoc.depth.items() if c.points is not None}
         if stage.use_depth and stage.photo != "off" and assoc.photo:
-            rows = rows_of(assoc, "photo")
+            rows = corrected_rows(rows_of(assoc, "photo"), self.gains if any(self.gained) else None)
             g.push_back(
                 row_factors(
                     rows,
@@ -262,10 +302,20 @@ class _Problem:
         info["links"] = sorted(links)
         return g, info
 
+    def _gains_of(self) -> Callable[[int], int | None] | None:
+        """Camera -> its gain variable (None: held at 1) while any gain is live, else None."""
+        if not any(self.live(c) for c in range(self.n)):
+            return None
+        return lambda c: gain_key(c) if self.live(c) else None
+
     def prior_graph(self) -> gtsam.NonlinearFactorGraph:
         g = gtsam.NonlinearFactorGraph()
         noise = self.opt.noise
         g.add(gauge_prior_factor(pose_key(self.batch.reference), noise))
+        for c in range(self.n):
+            if self.live(c):
+                ref = c == self.batch.reference
+                g.add(gain_prior_factor(gain_key(c), noise, not ref, self.opt.depth_offset and not ref))
         for c in range(self.n):
             if c != self.batch.reference:
                 g.add(
@@ -318,10 +368,15 @@ def calibrated_association(problem: _Problem, assoc: Association) -> tuple[Assoc
     return Association(depth=depth, photo=photo, pairs=assoc.pairs, overlap=assoc.overlap), stats
 
 
-def _values_of(T: list[FloatArray]) -> gtsam.Values:
+def _values_of(T: list[FloatArray], problem: _Problem | None = None) -> gtsam.Values:
+    """The poses (and, with ``problem``, the depth gains of its cameras with depth) as values."""
     values = gtsam.Values()
     for c, T_ref_cam in enumerate(T):
         values.insert(pose_key(c), pose_from_matrix(T_ref_cam))
+    if problem is not None:
+        for c in range(problem.n):
+            if problem.live(c):
+                values.insert(gain_key(c), problem.gains[c].copy())
     return values
 
 
@@ -339,6 +394,7 @@ def _lm(
 
 
 NO_ASSOCIATION = Association(depth={}, photo={}, pairs=[])
+MAX_GAIN_ERROR = 0.05  # a depth gain estimated further than this from 1 is a runaway: held at 1
 WIDE = Stage(gate_m=0.5, kernel="huber", photo="off", outer_iterations=1)  # probes, never solved on
 
 
@@ -387,15 +443,23 @@ def _agreeing_points(
     return int(np.sum(np.abs(_depth_raw(rows, T)) < tol_m)) if len(rows) else 0
 
 
-def _depth_raw(rows: Any, T: list[FloatArray]) -> FloatArray:
-    """Depth residuals (metres) of plane rows at ``T`` (unwhitened)."""
+def _depth_raw(rows: Any, T: list[FloatArray], gains: FloatArray | None = None) -> FloatArray:
+    """Depth residuals (metres) of plane rows at ``T`` (unwhitened), under ``gains`` ((n, 2) per
+    camera [gain, offset], default none) at the plane's association point."""
     out = np.zeros(len(rows))
     for n_src in np.unique(rows.source):
         for n_tgt in np.unique(rows.target[rows.source == n_src]):
             sel = (rows.source == n_src) & (rows.target == n_tgt)
             T_j_i = invert(T[int(n_tgt)]) @ T[int(n_src)]
-            p = np.asarray(rows.X[sel], dtype=np.float64) @ T_j_i[:3, :3].T + T_j_i[:3, 3]
-            out[sel] = p[:, 2] - np.asarray(rows.level[sel])
+            X = np.asarray(rows.X[sel], dtype=np.float64)
+            level = np.asarray(rows.level[sel], dtype=np.float64)
+            if gains is not None:
+                g_i, o_i = gains[int(n_src)]
+                g_j, o_j = gains[int(n_tgt)]
+                X = correct_points(X, np.full(len(X), g_i), np.full(len(X), o_i))
+                level = (level - o_j) / g_j
+            p = X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
+            out[sel] = p[:, 2] - level
     return out
 
 
@@ -404,7 +468,7 @@ def term_medians(problem: _Problem, T: list[FloatArray], assoc: Association) -> 
     out: dict[str, float | None] = {"depth_m": None, "photo": None, "cycle_px": None, "keypoint_px": None}
     rows = rows_of(assoc, "depth")
     if len(rows):
-        out["depth_m"] = float(np.median(np.abs(_depth_raw(rows, T))))
+        out["depth_m"] = float(np.median(np.abs(_depth_raw(rows, T, problem.gains))))
     if assoc.photo:
         out["photo"] = float(np.median(np.abs(np.concatenate([p.d0 for p in assoc.photo.values()]))))
     cyc = problem.cycles(T, assoc, gate_px=20.0)
@@ -430,11 +494,19 @@ def data_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n:
     if graph.size() == 0:
         return H
     lin = graph.linearize(values)
-    present = sorted({int(k) for f in range(graph.size()) for k in graph.at(f).keys()})  # noqa: SIM118
+    every = sorted({int(k) for f in range(graph.size()) for k in graph.at(f).keys()})  # noqa: SIM118
+    present = [k for k in every if not is_gain_key(k)]
+    gains = [k for k in every if is_gain_key(k)]
     ordering = gtsam.Ordering()
-    for key in present:
+    for key in present + gains:
         ordering.push_back(key)
     Hp, _eta = lin.hessian(ordering)
+    if gains:  # the depth gains are free: the poses' information is their Schur complement
+        m = 6 * len(present)
+        Hgg = Hp[m:, m:] + 1e-12 * max(float(np.max(np.abs(np.diag(Hp[m:, m:])))), 1e-300) * np.eye(
+            len(Hp) - m
+        )
+        Hp = Hp[:m, :m] - Hp[:m, m:] @ np.linalg.solve(Hgg, Hp[m:, :m])
     index = {pose_key(c): c for c in range(n)}
     cams = [index[k] for k in present]
     for a, ca in enumerate(cams):
@@ -540,12 +612,19 @@ def camera_status(
     return out
 
 
-def marginal_covariances(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int) -> list[FloatArray]:
+def marginal_covariances(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n: int, gained: list[bool] | None = None
+) -> tuple[list[FloatArray], list[FloatArray | None]]:
+    """Each camera's 6x6 pose marginal and, for the cameras in ``gained``, its gain's 2x2."""
+    gained = gained or [False] * n
     try:
         marg = gtsam.Marginals(graph, values)
-        return [np.asarray(marg.marginalCovariance(pose_key(c))) for c in range(n)]
+        poses = [np.asarray(marg.marginalCovariance(pose_key(c))) for c in range(n)]
+        gains = [np.asarray(marg.marginalCovariance(gain_key(c))) if gained[c] else None for c in range(n)]
+        return poses, gains
     except RuntimeError:
-        return [np.full((6, 6), np.nan) for _ in range(n)]
+        nan2 = [np.full((2, 2), np.nan) if gained[c] else None for c in range(n)]
+        return [np.full((6, 6), np.nan) for _ in range(n)], nan2
 
 
 def _step_px(T_a: FloatArray, T_b: FloatArray) -> tuple[float, float]:
@@ -592,8 +671,13 @@ def solve_batch(
     notes: list[str] = []
     cycles_used = 0
     priors = problem.prior_graph()
+    depth_stages = [s for s in stages if s.use_depth]
     for stage in stages:
         T_before = list(T)
+        active = stage.use_depth and stage in depth_stages[-2:]
+        if active != problem.gains_active:  # the gains join once the poses are near (last 2 levels)
+            problem.gains_active = active
+            priors = problem.prior_graph()
         for _ in range(stage.outer_iterations):
             outer += 1
             t_a, c_a = time.perf_counter(), time.process_time()
@@ -605,7 +689,7 @@ def solve_batch(
             timing["associate"] += time.perf_counter() - t_a
             cpu["associate"] += time.process_time() - c_a
             t_o, c_o = time.perf_counter(), time.process_time()
-            optimizer = _lm(graph, _values_of(T), opt, stage.lm_iterations)
+            optimizer = _lm(graph, _values_of(T, problem), opt, stage.lm_iterations)
             try:
                 result = optimizer.optimize()
             except RuntimeError as exc:  # an indeterminate system: keep the estimate we had
@@ -615,6 +699,12 @@ def solve_batch(
             cpu["optimize"] += time.process_time() - c_o
             iterations += optimizer.iterations()
             T_new = [matrix_from_pose(result.atPose3(pose_key(c))) for c in range(n)]
+            for c in range(n):
+                if problem.live(c):
+                    problem.gains[c] = np.asarray(result.atVector(gain_key(c)))
+            if problem.gains_active and problem.hold_gains(limit=MAX_GAIN_ERROR):
+                priors = problem.prior_graph()
+                notes.append("a depth gain ran beyond 5 %: held at 1")
             if stage.max_step_deg > 0:
                 T_new = [
                     _limit_step(a, b, stage.max_step_deg, stage.max_step_m)
@@ -630,6 +720,8 @@ def solve_batch(
                 and max(s[1] for s in steps) < tol * opt.convergence_trans_m
             ):
                 break
+        if problem.gains_active and stage is not last and problem.hold_gains():
+            priors = problem.prior_graph()  # the held cameras' gains leave the graph
         start = wide if all(a is b for a, b in zip(T_before, T_start, strict=True)) else None
         if not stage.use_depth and _agreeing_points(problem, T) < _agreeing_points(
             problem, T_before, wide=start
@@ -639,10 +731,13 @@ def solve_batch(
             T = T_before
             notes.append("keypoint pre-alignment reverted: the depth agreed less after it")
     t_m, c_m = time.perf_counter(), time.process_time()
+    if not problem.gains_active and any(problem.gained):
+        problem.gains_active = True
+        priors = problem.prior_graph()
     assoc = problem.associate(T, last)
     data, info = problem.data_graph(T, last, assoc, with_cycle=False)
     info["cycle"] = cycles_used  # in the last solve; left out of the covariance and the status
-    values = _values_of(T)
+    values = _values_of(T, problem)
     H = data_information(data, values, n)
     points: dict[int, int] = {}
     for (i, j), chk in assoc.depth.items():
@@ -655,7 +750,7 @@ def solve_batch(
     cov_assoc, cov_stats = calibrated_association(problem, assoc)
     cov_graph, _ = problem.data_graph(T, last, cov_assoc, with_cycle=False)
     cov_graph.push_back(priors)
-    covs = marginal_covariances(cov_graph, values, n)
+    covs, gain_covs = marginal_covariances(cov_graph, values, n, problem.gained)
     floor_rel = opt.noise.systematic_relative
     for c in range(n):
         if c != batch.reference and np.all(np.isfinite(covs[c])):
@@ -697,4 +792,22 @@ def solve_batch(
         "failures": failures,
         "notes": notes,
     }
-    return SolveResult(T_ref_cam=T, cov=covs, stats=stats)
+    if any(problem.gained) or problem.held:
+        stats["depth_gain"] = {
+            batch.camera_ids[c]: {
+                "gain": float(problem.gains[c, 0]),
+                "offset_m": float(problem.gains[c, 1]),
+                "estimated": bool(problem.gained[c] and c != batch.reference),
+            }
+            for c in range(n)
+            if problem.gained[c] or c in problem.held
+        }
+    return SolveResult(
+        T_ref_cam=T,
+        cov=covs,
+        stats=stats,
+        depth_gain=[
+            problem.gains[c].copy() if problem.gained[c] or c in problem.held else None for c in range(n)
+        ],
+        depth_gain_cov=[cv if problem.gained[c] else None for c, cv in enumerate(gain_covs)],
+    )

@@ -50,6 +50,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gmac_graph.alignment import align_poses, apply_similarity
+from gmac_graph.factors.depth_gain import gain_key, gain_prior_factor, is_gain_key
 from gmac_graph.factors.prior import gauge_prior_factor, pose_prior_factor
 from gmac_graph.geometry import (
     check_intrinsics,
@@ -65,6 +66,7 @@ from gmac_graph.measure.association import (
     Measured,
     Rows,
     associate,
+    corrected_rows,
     prepare,
     row_factors,
     rows_of,
@@ -142,12 +144,15 @@ class EngineOptions:
 @dataclass(frozen=True)
 class Estimate:
     """The published calibration: ``T_ref_cam`` per camera (the reference at the identity), 6x6
-    marginal covariances ([rot, trans]) and each camera's epoch."""
+    marginal covariances ([rot, trans]), each camera's epoch and, with depth gains on, each
+    camera's ``[gain, offset_m]`` with its 2x2 marginal covariance."""
 
     version: int
     T_ref_cam: list[FloatArray]
     cov: list[FloatArray]
     epochs: list[int]
+    depth_gain: list[FloatArray] = field(default_factory=list)
+    depth_gain_cov: list[FloatArray] = field(default_factory=list)
 
     def sigmas(self, c: int) -> tuple[float, float]:
         return sigmas_from_cov(self.cov[c])
@@ -210,6 +215,7 @@ class Engine:
         self._overlaps: dict[tuple[int, int], deque[float]] = {}  # ... and covisibility
         self._batch_prior_count = 0
         self._theta: list[FloatArray] = list(self.T_prior)
+        self._gains: list[FloatArray] = []  # each camera's [gain, offset] at the last publish
         self.estimate: Estimate | None = None
 
     # ----- live path -----------------------------------------------------------------------------
@@ -241,6 +247,13 @@ class Engine:
             new_values = [(c, 0, T[c]) for c in range(self.n)]
             priors = [("gauge", self.reference, 0, np.eye(4), 1.0)]
             priors += [("prior", c, 0, self.T_prior[c], 1.0) for c in range(self.n) if c != self.reference]
+            if self.opt.solve.depth_gain:
+                # the bootstrap's gains start the stream's: [gain, offset, estimated] (a gain the
+                # bootstrap held, or a camera without depth, stays held at 1)
+                stats["depth_gain_start"] = [
+                    [1.0, 0.0, 0.0] if gc is None else [float(gc[0]), float(gc[1]), float(cv is not None)]
+                    for gc, cv in zip(boot.depth_gain, boot.depth_gain_cov, strict=True)
+                ] or [[1.0, 0.0, 0.0]] * self.n
             stats["bootstrap"] = {
                 "seconds": boot.stats["seconds"],
                 "iterations": boot.stats["iterations"],
@@ -829,15 +842,27 @@ class Engine:
             return camera_key(c, rec.epochs[c])
 
         # the depth rows' robust spread is the batch's variance factor: rows whitened by it (the
-        # Huber threshold in the same units), or only the threshold widened (variance_factor off)
+        # Huber threshold in the same units), or only the threshold widened (variance_factor off);
+        # each camera's depth read through its gain variable (one per camera, across epochs)
+        gains = gain_key if self.opt.solve.depth_gain else None
         if self.opt.variance_factor:
             spread = max(1.0, rec.kernel_scale)
-            g = row_factors(rec.depth_rows(), key_of, self.K, "huber", noise.huber_k, 1.0 / spread)
+            g = row_factors(
+                rec.depth_rows(), key_of, self.K, "huber", noise.huber_k, 1.0 / spread, gain_of=gains
+            )
         else:
-            g = row_factors(rec.depth_rows(), key_of, self.K, "huber", noise.huber_k * rec.kernel_scale)
+            g = row_factors(
+                rec.depth_rows(), key_of, self.K, "huber", noise.huber_k * rec.kernel_scale, gain_of=gains
+            )
         if rec.photo is not None and len(rec.photo) and self.opt.solve.use_photo:
+            # the photometric points at the estimate's gains when the batch is folded in
+            start = self._gains or [
+                np.asarray(g[:2], dtype=np.float64) for g in rec.stats.get("depth_gain_start", [])
+            ]
+            at = np.stack(start) if gains is not None and start else None
+            photo = corrected_rows(rec.photo, at)
             g.push_back(
-                row_factors(rec.photo, key_of, self.K, "huber", noise.huber_k, self.opt.solve.photo_weight)
+                row_factors(photo, key_of, self.K, "huber", noise.huber_k, self.opt.solve.photo_weight)
             )
         return g
 
@@ -874,6 +899,15 @@ class Engine:
         values = gtsam.Values()
         for c, e, T in rec.new_values:
             values.insert(camera_key(c, e), pose_from_matrix(T))
+        if rec.index == 0 and self.opt.solve.depth_gain:
+            # every camera's depth gain and offset, once, with its weak prior (the reference's held:
+            # the gauge, see factors/depth_gain.py; so are gains the bootstrap did not see)
+            start = rec.stats.get("depth_gain_start") or [[1.0, 0.0, 0.0]] * self.n
+            for c in range(self.n):
+                values.insert(gain_key(c), np.asarray(start[c][:2], dtype=np.float64))
+                free = c != self.reference and bool(start[c][2] if len(start[c]) > 2 else 1.0)
+                offset = free and self.opt.solve.depth_offset
+                new.add(gain_prior_factor(gain_key(c), self.opt.solve.noise, free, offset))
         remove: list[int] = []
         summary: gtsam.LinearContainerFactor | None = None
         if self.opt.summarize and len(self._window) >= self.opt.window:
@@ -952,7 +986,10 @@ class Engine:
         hessian = gtsam.HessianFactor(lin)
         point = gtsam.Values()
         for key in list(hessian.keys()):
-            point.insert(key, theta.atPose3(key))
+            if is_gain_key(key):
+                point.insert(key, theta.atVector(key))
+            else:
+                point.insert(key, theta.atPose3(key))
         return gtsam.LinearContainerFactor(hessian, point), remove
 
     def _publish(self) -> None:
@@ -974,8 +1011,23 @@ class Engine:
             else cv + systematic_floor(self._depth[c], px / self.K[c][0, 0])
             for c, cv in enumerate(covs)
         ]
+        gains: list[FloatArray] = []
+        gain_covs: list[FloatArray] = []
+        self._gains = gains
+        if self.opt.solve.depth_gain:
+            for c in range(self.n):
+                gains.append(np.asarray(theta.atVector(gain_key(c)), dtype=np.float64))
+                try:
+                    gain_covs.append(np.asarray(self.isam.marginalCovariance(gain_key(c))))
+                except RuntimeError:
+                    gain_covs.append(np.full((2, 2), np.nan))
         self.estimate = Estimate(
-            version=self.version, T_ref_cam=[T_ref @ Tc for Tc in T], cov=covs, epochs=list(self.epochs)
+            version=self.version,
+            T_ref_cam=[T_ref @ Tc for Tc in T],
+            cov=covs,
+            epochs=list(self.epochs),
+            depth_gain=gains,
+            depth_gain_cov=gain_covs,
         )
 
     @property

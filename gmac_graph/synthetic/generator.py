@@ -951,6 +951,10 @@ def _scene(rig: _RigSetup, frames: list[Frame], ground_truth: dict[str, FloatArr
     noise_text = "with structured-light depth noise" if opts.depth_noise else "noise-free depth"
     if rig.artefacts:
         noise_text += ", sensor artefacts: " + ", ".join(rig.artefacts)
+    truth: dict[str, object] = {}
+    if opts.depth_gains or opts.depth_offsets_m:  # for evaluation only, like the ground truth
+        truth["depth_gains_truth"] = list(opts.depth_gains or (1.0,) * len(rig.ids))
+        truth["depth_offsets_truth_m"] = list(opts.depth_offsets_m or (0.0,) * len(rig.ids))
     return Scene(
         reference=rig.ids[0],
         depth_scale=float(opts.depth_scale),
@@ -973,7 +977,8 @@ def _scene(rig: _RigSetup, frames: list[Frame], ground_truth: dict[str, FloatArr
             "description": (
                 f"synthetic {rig.layout.description}; {len(frames)} frame(s) at {opts.width}x{opts.height}, "
                 f"fx={opts.focal:g}, {noise_text}, seed {opts.seed}"
-            )
+            ),
+            **truth,
         },
     )
 

@@ -30,6 +30,7 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from gmac_graph.io.scene import SceneError, calibration_from_json, json_safe
+from gmac_graph.measure.lens import lens_name
 from gmac_graph.report.history import (
     convergence_series,
     draw_convergence,
@@ -67,7 +68,8 @@ RIG_BODY = """<header><a href="/">rigs</a> / <h1>{name}</h1> <span id="summary">
 <section id="rig-3d"><h2>The rig in 3-D</h2><canvas id="rig" width="720" height="520"></canvas>
 <p class="note" id="rig-note">Drag to turn, wheel to zoom.</p></section>
 <section><h2>Cameras</h2><table id="cameras"><thead><tr><th>camera</th><th>status</th><th>weakest</th>
-<th>1-sigma there</th><th>sigma rot (deg)</th><th>sigma trans (mm)</th><th>points</th></tr></thead>
+<th>1-sigma there</th><th>sigma rot (deg)</th><th>sigma trans (mm)</th><th>points</th><th>lens</th>
+<th>depth gain</th></tr></thead>
 <tbody></tbody></table></section>
 <section><h2>Convergence</h2><img id="convergence" alt="convergence over the calibration versions">
 <img id="timeline" alt="versions and events over the batches"></section>
@@ -212,6 +214,8 @@ def rig_state(
                 "sigma_rot_deg": est.sigma_rot_deg if math.isfinite(est.sigma_rot_deg) else None,
                 "sigma_trans_mm": sigma_trans if math.isfinite(sigma_trans) else None,
                 "status": status.get(cid),
+                "lens": lens_name(cam.get("dist"), cam.get("dist_model")),
+                "depth_gain": est.depth_gain,
             }
         )
     return out | {"cameras": cams, "exaggeration": gain, "size": size, "has_status": bool(status)}

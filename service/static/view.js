@@ -97,7 +97,8 @@ function render() {
                     st.status ? st.status + (st.reason ? ` (${st.reason})` : "") : (c.frustum ? "n/a" : "waiting"),
                     st.kind ? `${st.kind} [${(st.axis || []).map((v) => v.toFixed(2)).join(", ")}]` : "-",
                     st.sigma === undefined || st.sigma === null ? "-" : fmt(st.sigma, 3) + (st.kind === "rotation" ? " deg" : " mm"),
-                    fmt(c.sigma_rot_deg, 4), fmt(c.sigma_trans_mm, 2), st.points], st.status);
+                    fmt(c.sigma_rot_deg, 4), fmt(c.sigma_trans_mm, 2), st.points, c.lens || "pinhole",
+                    c.depth_gain === undefined || c.depth_gain === null ? "-" : fmt(c.depth_gain, 4)], st.status);
     tr.dataset.camera = c.id;
     return tr;
   }));
