@@ -97,9 +97,21 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     errors.install(app, cfg)
     app.include_router(api_router(cfg))
     # added innermost first: BodyLimit, Auth, AccessLog, and outermost the pages' BrowserKey
-    app.add_middleware(BodyLimit, max_bytes=cfg.max_request_bytes, timeout_s=cfg.request_timeout_s)
     app.add_middleware(
-        Auth, runtime=runtime, bootstrap_key=cfg.api_key, timeout_s=cfg.request_timeout_s, router=app.router
+        BodyLimit,
+        max_bytes=cfg.max_request_bytes,
+        timeout_s=cfg.request_timeout_s,
+        deadline_s=cfg.body_deadline_s,
+        metrics=app.state.metrics,
+    )
+    app.add_middleware(
+        Auth,
+        runtime=runtime,
+        bootstrap_key=cfg.api_key,
+        timeout_s=cfg.request_timeout_s,
+        deadline_s=cfg.body_deadline_s,
+        insecure_open=cfg.insecure_open,
+        router=app.router,
     )
     app.add_middleware(AccessLog, metrics=app.state.metrics)
     app.add_middleware(BrowserKey)

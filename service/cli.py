@@ -47,6 +47,13 @@ def _add_serve(sub: Any) -> None:
     s.add_argument(
         "--ray-address", default=None, help="the Ray cluster (default: a local one; $GMAC_RAY_ADDRESS)"
     )
+    s.add_argument(
+        "--insecure-open",
+        action="store_true",
+        default=None,
+        help="serve a non-loopback --host without any key (every caller an admin; logged as a warning). "
+        "Without it, a service with no key serves loopback only ($GMAC_INSECURE_OPEN)",
+    )
     s.add_argument("--no-access-log", action="store_true", help="no JSON access log line per request")
     s.add_argument(
         "--log-level", default="warning", choices=("critical", "error", "warning", "info", "debug")
@@ -59,7 +66,10 @@ def _add_serve(sub: Any) -> None:
     kc = ks.add_parser("create", help="a new key, printed once")
     kc.add_argument("--role", choices=("admin", "write", "read"), default="write")
     kc.add_argument(
-        "--tenant", default=None, help="whose rigs the key sees (default: a new tenant named after the key)"
+        "--tenant",
+        default=None,
+        help="whose rigs a write or read key sees (default: a new tenant named after the key); "
+        "not for admin keys, which see every tenant's rigs",
     )
     kc.add_argument("--like", default=None, help="rotate: same tenant and role as this key id")
     kc.add_argument("--name", default=None, help="a label for the listing")
@@ -121,6 +131,11 @@ def cmd_keys(args: argparse.Namespace) -> int:
     store = open_store(settings.store_url, settings.blobs, data_dir=settings.data_dir)
     try:
         if args.keys_command == "create":
+            if args.role == "admin" and args.tenant is not None:
+                raise library_cli.UsageError(
+                    f"--tenant: an admin key sees every tenant's rigs, so it takes no tenant; for one "
+                    f"scoped to {args.tenant!r} make a write key (--role write --tenant {args.tenant})"
+                )
             tenant, role = args.tenant, args.role
             if args.like is not None:
                 like = [k for k in store.list_keys() if k.id == args.like and k.revoked is None]
@@ -156,9 +171,8 @@ def cmd_keys(args: argparse.Namespace) -> int:
 def cmd_serve(args: argparse.Namespace) -> int:
     import logging
 
-    import uvicorn
-
     from service.app import create_app
+    from service.serve import is_loopback, run
     from service.store import DataDirLock, DataDirLockedError
 
     if not 0 < args.port < 65536:
@@ -173,8 +187,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
         blobs=args.blobs,
         workers=args.workers,
         ray_address=args.ray_address,
+        insecure_open=args.insecure_open,
     )
-    from service.stores import sqlite_dir
+    from service.stores import open_store, sqlite_dir
 
     folder = sqlite_dir(settings.store_url) or settings.data_dir
     try:
@@ -193,6 +208,19 @@ def cmd_serve(args: argparse.Namespace) -> int:
             import ray  # noqa: F401
         except ImportError as exc:
             raise library_cli.UsageError("--workers ray: needs Ray (pip install 'gmac[cluster]')") from exc
+    if not is_loopback(args.host) and settings.api_key is None:
+        store = open_store(settings.store_url, settings.blobs_url, data_dir=settings.data_dir)
+        try:
+            keys = store.active_keys()
+        finally:
+            store.close()
+        if keys == 0 and not settings.insecure_open:
+            raise library_cli.UsageError(
+                f"--host {args.host}: the service would be open to the network with no key (every "
+                "caller an admin). Make a key first: `gmac keys create --role admin --data-dir "
+                f"{settings.data_dir}` (or pass --api-key-file), or pass --insecure-open to serve "
+                "without keys anyway"
+            )
     handler = logging.StreamHandler()
     handler.setFormatter(logging.Formatter("%(message)s"))
     access = logging.getLogger("gmac.access")
@@ -200,7 +228,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
     access.propagate = False
     access.setLevel(logging.WARNING if args.no_access_log else logging.INFO)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
+    if not is_loopback(args.host) and settings.insecure_open:
+        logging.getLogger("gmac.service").warning(
+            "insecure open mode: serving %s without a key; while no key exists every caller is an admin",
+            args.host,
+        )
+    run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
     return 0
 
 

@@ -34,6 +34,9 @@ class BodyTimeoutError(Exception):
         self.reason = reason  # body_stalled or body_deadline (the metric's label)
 
 
+CLOSE = {"Connection": "close"}  # a 408's body is still coming: the connection is closed after the answer
+
+
 def error_response(status: int, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
     return JSONResponse(status_code=status, content={"detail": message}, headers=headers)
 
@@ -79,7 +82,7 @@ def install(app: FastAPI, cfg: Settings) -> None:
             return error_response(413, too_large)
         timeout = caused_by(exc, BodyTimeoutError)
         if isinstance(timeout, BodyTimeoutError):
-            return error_response(408, timeout.message)
+            return error_response(408, timeout.message, CLOSE)
         headers = dict(exc.headers or {})
         if exc.status_code == 405:
             headers["Allow"] = allowed_methods(request.app.router.routes, request.scope)
@@ -95,7 +98,7 @@ def install(app: FastAPI, cfg: Settings) -> None:
 
     @app.exception_handler(BodyTimeoutError)
     async def _stalled(request: Request, exc: BodyTimeoutError) -> JSONResponse:
-        return error_response(408, exc.message)
+        return error_response(408, exc.message, CLOSE)
 
     async def _storage(request: Request, exc: Exception) -> JSONResponse:
         rid = request.scope.get("gmac.request_id")

@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import ipaddress
 import json
 import logging
+import math
 import re
 import time
 import uuid
@@ -35,12 +37,48 @@ REQUEST_ID = re.compile(r"[A-Za-z0-9._-]{1,64}")
 OPEN_RECHECK_S = 1.0
 
 
-async def drain(receive: Receive, timeout: float) -> None:
+SECURITY_HEADERS = [
+    (b"x-content-type-options", b"nosniff"),
+    (b"x-frame-options", b"DENY"),
+    (b"referrer-policy", b"no-referrer"),
+]
+# the pages: their own script, style and images only, never framed
+PAGE_CSP = (
+    b"default-src 'self'; script-src 'self'; style-src 'self' 'unsafe-inline'; img-src 'self' data:; "
+    b"connect-src 'self'; object-src 'none'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'"
+)
+# FastAPI's /docs and /redoc load their viewer from a CDN and start it with an inline script
+DOCS_PATHS = {"/docs", "/redoc", "/docs/oauth2-redirect"}
+DOCS_CSP = (
+    b"default-src 'self'; script-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net; "
+    b"style-src 'self' 'unsafe-inline' https://cdn.jsdelivr.net https://fonts.googleapis.com; "
+    b"font-src 'self' https://fonts.gstatic.com; img-src 'self' data: https://fastapi.tiangolo.com "
+    b"https://cdn.redoc.ly; worker-src 'self' blob:; object-src 'none'; base-uri 'none'; "
+    b"frame-ancestors 'none'"
+)
+OPEN_WARN_EVERY_S = 60.0
+
+
+def is_loopback_client(scope: Scope) -> bool:
+    """Whether the caller is on this machine (its address is loopback)."""
+    host = (scope.get("client") or ("", 0))[0]
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+async def drain(receive: Receive, timeout: float, deadline_s: float) -> None:
     """Read and discard the rest of a body (nothing kept), so a refused upload's client reads the
-    answer instead of a reset connection."""
+    answer instead of a reset connection; a body that stalls for ``timeout`` or is still coming
+    after ``deadline_s`` is left unread."""
+    end = time.monotonic() + deadline_s
     while True:
+        left = end - time.monotonic()
+        if left <= 0:
+            return
         try:
-            msg = await asyncio.wait_for(receive(), timeout)
+            msg = await asyncio.wait_for(receive(), min(timeout, left))
         except (TimeoutError, BodyTooLargeError, BodyTimeoutError):
             return
         if msg["type"] != "http.request" or not msg.get("more_body", False):
@@ -49,12 +87,17 @@ async def drain(receive: Receive, timeout: float) -> None:
 
 class BodyLimit:
     """413 for bodies over the limit (by ``Content-Length`` up front, and by counting otherwise);
-    a body that sends nothing for ``timeout_s`` raises :class:`BodyTimeoutError` (408)."""
+    a body that sends nothing for ``timeout_s``, or is not in full ``deadline_s`` after the request
+    began, raises :class:`BodyTimeoutError` (408, counted in ``gmac_slow_clients_total``)."""
 
-    def __init__(self, app: ASGIApp, max_bytes: int, timeout_s: float) -> None:
+    def __init__(
+        self, app: ASGIApp, max_bytes: int, timeout_s: float, deadline_s: float, metrics: Metrics
+    ) -> None:
         self.app = app
         self.max_bytes = max_bytes
         self.timeout_s = timeout_s
+        self.deadline_s = deadline_s
+        self.metrics = metrics
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -71,19 +114,35 @@ class BodyLimit:
                 )
                 return
         seen = 0
+        end = time.monotonic() + self.deadline_s
+        late: BodyTimeoutError | None = None
+        done = False
 
         async def counted() -> Message:
-            nonlocal seen
+            nonlocal seen, late, done
+            if late is not None:
+                raise late
+            if done:  # the body is in: what comes next is the disconnect, whenever it comes
+                return await receive()
+            left = end - time.monotonic()
             try:
-                msg = await asyncio.wait_for(receive(), self.timeout_s)
+                msg = await asyncio.wait_for(receive(), max(0.0, min(self.timeout_s, left)))
             except TimeoutError as exc:
-                raise BodyTimeoutError(
-                    f"body: the upload stalled (nothing received for {self.timeout_s:g} s)", "body_stalled"
-                ) from exc
+                if left <= self.timeout_s:
+                    late = BodyTimeoutError(
+                        f"body: not received in full within the deadline of {self.deadline_s:g} s",
+                        "body_deadline",
+                    )
+                else:
+                    stalled = f"body: the upload stalled (nothing received for {self.timeout_s:g} s)"
+                    late = BodyTimeoutError(stalled, "body_stalled")
+                self.metrics.slow.labels(late.reason).inc()
+                raise late from exc
             if msg["type"] == "http.request":
                 seen += len(msg.get("body", b""))
                 if seen > self.max_bytes:
                     raise BodyTooLargeError()
+                done = not msg.get("more_body", False)
             return msg
 
         await self.app(scope, counted, send)
@@ -98,14 +157,24 @@ class Auth:
     request is logged and counted under its route."""
 
     def __init__(
-        self, app: ASGIApp, runtime: Runtime, bootstrap_key: str | None, timeout_s: float, router: Any
+        self,
+        app: ASGIApp,
+        runtime: Runtime,
+        bootstrap_key: str | None,
+        timeout_s: float,
+        deadline_s: float,
+        insecure_open: bool,
+        router: Any,
     ) -> None:
         self.app = app
         self.runtime = runtime
         self.router = router
         self.bootstrap_hash = hash_key(bootstrap_key) if bootstrap_key else None
         self.timeout_s = timeout_s
+        self.deadline_s = deadline_s
+        self.insecure_open = insecure_open
         self._open_until = 0.0  # monotonic time until which "no keys anywhere" is taken as known
+        self._warned = -math.inf
 
     def resolve(self, given: str | None) -> Principal | None:
         if given:
@@ -138,15 +207,30 @@ class Auth:
             OPEN if given is None and self.open_known() else await run_in_threadpool(self.resolve, given)
         )
         denied: tuple[int, str] | None = None
-        if principal is None:
+        if principal is OPEN and not is_loopback_client(scope):
+            if not self.insecure_open:
+                denied = (
+                    401,
+                    "X-API-Key: this service has no keys, so it serves callers on its own machine "
+                    "(loopback) only; make a key with `gmac keys create --role admin` and send it",
+                )
+            elif time.monotonic() - self._warned > OPEN_WARN_EVERY_S:
+                self._warned = time.monotonic()
+                log.warning(
+                    "insecure open mode: %s %s from %s served without a key as admin (--insecure-open)",
+                    scope["method"],
+                    scope["path"],
+                    (scope.get("client") or ("?", 0))[0],
+                )
+        if denied is None and principal is None:
             denied = (401, "X-API-Key: missing or wrong (this service needs an API key)")
-        else:
+        elif denied is None and principal is not None:
             why = refusal(principal, route_role(route, scope["method"]), scope["path"])
             if why is not None:
                 denied = (403, why)
         if denied is not None:
             if headers.get(b"content-length", b"0") != b"0" or b"transfer-encoding" in headers:
-                await drain(receive, self.timeout_s)
+                await drain(receive, self.timeout_s, self.deadline_s)
             await error_response(*denied)(scope, receive, send)
             return
         scope["gmac.principal"] = principal
@@ -179,7 +263,10 @@ class AccessLog:
             if msg["type"] == "http.response.start":
                 started = True
                 status = int(msg["status"])
-                msg = {**msg, "headers": [*msg.get("headers", []), (b"x-request-id", rid.encode())]}
+                extra = [(b"x-request-id", rid.encode()), *SECURITY_HEADERS]
+                if scope["path"] in DOCS_PATHS:
+                    extra.append((b"content-security-policy", DOCS_CSP))
+                msg = {**msg, "headers": [*msg.get("headers", []), *extra]}
             elif msg["type"] == "http.response.body":
                 sent += len(msg.get("body", b""))
             await send(msg)

@@ -264,7 +264,7 @@ def png_header(data: bytes, where: str) -> tuple[int, int, int, int]:
 
 
 def jpeg_size(data: bytes, where: str) -> tuple[int, int]:
-    """(width, height) from a JPEG's SOF marker, after checking that it decodes and ends properly."""
+    """(width, height) from a JPEG's SOF marker, after checking that it ends properly."""
     if not data.rstrip(b"\x00").endswith(b"\xff\xd9"):
         raise InputError(f"{where}: truncated JPEG (no end-of-image marker)")
     pos = 2
@@ -281,17 +281,15 @@ def jpeg_size(data: bytes, where: str) -> tuple[int, int]:
                 break
             height = int.from_bytes(data[pos + 5 : pos + 7], "big")
             width = int.from_bytes(data[pos + 7 : pos + 9], "big")
-            # a quick decode at 1/8 scale proves the entropy-coded data is readable
-            small = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_8)
-            if small is None:
-                raise InputError(f"{where}: could not decode the JPEG (corrupt)")
             return width, height
         pos += 2 + seg
     raise InputError(f"{where}: corrupt JPEG (no frame header)")
 
 
 def check_image(data: bytes, where: str, cam: CameraSpec) -> None:
-    """Accept a PNG or JPEG of the camera's size without decoding every pixel (the worker does)."""
+    """Accept a PNG or JPEG of the camera's size: its structure (chunk CRCs, markers) and size
+    checked, then every pixel decoded by the worker's own decoder, so that what is acknowledged can
+    be applied (a PNG with valid CRCs but garbage pixel data is refused here)."""
     if data.startswith(PNG_MAGIC):
         w, h, depth, _channels = png_header(data, where)
         if depth not in (8, 16):
@@ -302,10 +300,12 @@ def check_image(data: bytes, where: str, cam: CameraSpec) -> None:
         raise InputError(f"{where}: expected a PNG or JPEG image")
     if (w, h) != (cam.width, cam.height):
         raise InputError(f"{where}: expected {cam.width}x{cam.height} for camera {cam.id}, got {w}x{h}")
+    decode_image(data, where, cam)
 
 
 def check_depth(data: bytes, where: str, cam: CameraSpec, scale: float) -> None:
-    """Accept a 16-bit single-channel PNG (structure checked) or a float .npy (values checked)."""
+    """Accept a 16-bit single-channel PNG (structure checked, then decoded) or a float .npy
+    (values checked), with the worker's own decoder."""
     if data.startswith(PNG_MAGIC):
         w, h, depth, channels = png_header(data, where)
         if depth != 16 or channels != 1:
@@ -315,8 +315,7 @@ def check_depth(data: bytes, where: str, cam: CameraSpec, scale: float) -> None:
         if (w, h) != cam.depth_size:
             dw, dh = cam.depth_size
             raise InputError(f"{where}: expected {dw}x{dh} for camera {cam.id}, got {w}x{h}")
-    else:
-        decode_depth(data, where, cam, scale)
+    decode_depth(data, where, cam, scale)
 
 
 def decode_image(data: bytes, where: str, cam: CameraSpec) -> NDArray[np.uint8]:
@@ -378,7 +377,8 @@ def depth_name(cid: str, data: bytes) -> str:
 
 
 def check_files(files: dict[str, bytes], config: dict[str, Any], meta: dict[str, Any]) -> dict[str, bytes]:
-    """Every upload decoded once to check it; returns the files to store, by stored name."""
+    """Every upload decoded once to check it (as the worker will decode it); returns the files to
+    store, by stored name."""
     cams = {c.id: c for c in cameras_of(config)}
     stored: dict[str, bytes] = {}
     for field in files:
@@ -392,7 +392,7 @@ def check_files(files: dict[str, bytes], config: dict[str, Any], meta: dict[str,
     missing = [cid for cid in cams if f"image.{cid}" not in files]
     if missing:
         raise InputError(f"image.{missing[0]}: missing (every camera of the rig needs an image)")
-    # checks run in threads (the .npy value checks and JPEG decodes release the GIL)
+    # checks run in threads (the decodes and the .npy value checks release the GIL)
     checks: list[tuple[Callable[..., Any], tuple[Any, ...]]] = []
     for cid, cam in cams.items():
         checks.append((check_image, (files[f"image.{cid}"], f"image.{cid}", cam)))

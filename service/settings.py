@@ -13,8 +13,10 @@ class Settings(BaseSettings):
     """``GMAC_DATA_DIR``, ``GMAC_API_KEY`` / ``GMAC_API_KEY_FILE``, ``GMAC_MAX_REQUEST_BYTES``,
     ``GMAC_MAX_CAMERAS``, ``GMAC_MAX_PIXELS``, ``GMAC_QUEUE_LENGTH``, ``GMAC_WORKER_POLL_S``,
     ``GMAC_WORKER_IDLE_S``, ``GMAC_MAX_ATTEMPTS``, ``GMAC_ORPHAN_AGE_S``,
-    ``GMAC_PAYLOAD_RETENTION_S``, ``GMAC_REQUEST_TIMEOUT_S``, and for cluster mode ``GMAC_STORE``,
-    ``GMAC_BLOBS``, ``GMAC_WORKERS``, ``GMAC_RAY_ADDRESS``, ``GMAC_RAY_NAMESPACE``, ``GMAC_RAY_CPUS``;
+    ``GMAC_PAYLOAD_RETENTION_S``, ``GMAC_REQUEST_TIMEOUT_S``, ``GMAC_BODY_DEADLINE_S``,
+    ``GMAC_HEADER_TIMEOUT_S``, ``GMAC_MAX_CONNECTIONS``, ``GMAC_INSECURE_OPEN``, and for cluster
+    mode ``GMAC_STORE``, ``GMAC_BLOBS``, ``GMAC_WORKERS``, ``GMAC_RAY_ADDRESS``,
+    ``GMAC_RAY_NAMESPACE``, ``GMAC_RAY_CPUS``;
     command-line flags of ``gmac serve`` override them."""
 
     model_config = SettingsConfigDict(env_prefix="GMAC_", extra="ignore")
@@ -43,6 +45,23 @@ class Settings(BaseSettings):
     )
     request_timeout_s: float = Field(
         default=30.0, gt=0, description="an upload that sends nothing for this long is answered 408"
+    )
+    body_deadline_s: float = Field(
+        default=600.0,
+        gt=0,
+        description="a request body not received in full within this long is answered 408 (600 s: "
+        "30 MB at 0.4 Mbit/s)",
+    )
+    header_timeout_s: float = Field(
+        default=10.0, gt=0, description="a request whose headers have not all arrived by then: 408, closed"
+    )
+    max_connections: int = Field(
+        default=512, ge=1, description="open connections; one more is answered 503 and closed at once"
+    )
+    insecure_open: bool = Field(
+        default=False,
+        description="serve without keys on a non-loopback address (every caller an admin; a warning "
+        "is logged): without it, open mode serves loopback callers only",
     )
     store: str | None = Field(
         default=None,

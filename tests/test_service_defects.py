@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 from gmac_client import BatchFailedError, Client
 
+from tests.faults import held_worker, rot_payload
 from tests.servers import GMAC, Server
 
 pytestmark = pytest.mark.skipif(not GMAC.is_file(), reason=f"console script {GMAC} not installed")
@@ -46,8 +47,8 @@ def noise(seed: int, w: int = W, h: int = H) -> np.ndarray:
 
 
 def garbage_png(w: int, h: int, seed: int) -> bytes:
-    """A PNG whose every chunk has a valid CRC (so it is acknowledged) but whose pixel data is not
-    zlib: it only fails when the worker decodes it."""
+    """A PNG whose every chunk has a valid CRC but whose pixel data is not zlib (refused before 202:
+    every image is decoded)."""
 
     def chunk(kind: bytes, body: bytes) -> bytes:
         return len(body).to_bytes(4, "big") + kind + body + zlib.crc32(kind + body).to_bytes(4, "big")
@@ -55,6 +56,10 @@ def garbage_png(w: int, h: int, seed: int) -> bytes:
     ihdr = w.to_bytes(4, "big") + h.to_bytes(4, "big") + bytes([8, 2, 0, 0, 0])
     idat = np.random.default_rng(seed).bytes(200)
     return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+
+
+def garbage_images() -> dict[str, bytes]:
+    return {c["id"]: garbage_png(W, H, k) for k, c in enumerate(CAMS)}
 
 
 def files_of(images: dict[str, bytes]) -> list[Any]:
@@ -131,10 +136,13 @@ def synthetic(seed: int = 3, n: int = 2) -> tuple[list[dict[str, Any]], list[dic
 def test_d1_scene_rig_whose_prior_batch_failed_is_not_solved_from_identity(server: Server) -> None:
     rig = httpx.post(server.url + "/rigs", json={"cameras": CAMS, "reference": "c0", "prior": "scene"}).json()
     priors = {c["id"]: np.eye(4).tolist() for c in CAMS}
-    bad = {c["id"]: garbage_png(W, H, k) for k, c in enumerate(CAMS)}
     good = {c["id"]: png(noise(k)) for k, c in enumerate(CAMS)}
-    first = post(server.url, rig["id"], {"t": 0.0, "priors": priors}, bad)
-    assert first.status_code == 202, first.text
+    # a garbage PNG is refused before 202 (issue 23), so batch 0 fails by rotting on disk after it
+    with held_worker(server.data_dir, rig["id"]):
+        assert post(server.url, rig["id"], {"t": 0.0, "priors": priors}, garbage_images()).status_code == 422
+        first = post(server.url, rig["id"], {"t": 0.0, "priors": priors}, good)
+        assert first.status_code == 202, first.text
+        rot_payload(server.data_dir, rig["id"], first.json()["batch_id"], "image.c0.png")
     with Client(server.url) as client:  # accepted without priors: batch 0 may yet succeed
         ack = client.submit_frames(rig["id"], images=good, t=1.0)
         # the SDK's wait reports the failure of the batch it sent as soon as it happens

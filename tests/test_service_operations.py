@@ -9,17 +9,18 @@ import json
 import socket
 import sqlite3
 import time
-import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import cv2
 import httpx
 import numpy as np
 import pytest
 
 from service.store import RECORD_MAGIC, frame_record, unframe_record
 from service.store.schema import head_revision
+from tests.faults import held_worker, rot_payload
 from tests.servers import GMAC, Server
 
 pytestmark = pytest.mark.skipif(not GMAC.is_file(), reason=f"console script {GMAC} not installed")
@@ -47,22 +48,27 @@ K = [[60.0, 0.0, 31.5], [0.0, 60.0, 23.5], [0.0, 0.0, 1.0]]
 RIG = {"cameras": [{"id": f"c{k}", "width": W, "height": H, "K": K} for k in range(2)], "reference": "c0"}
 
 
-def garbage_png(seed: int) -> bytes:
-    """Valid chunk CRCs (acknowledged), undecodable pixels (the worker fails it at once)."""
-
-    def chunk(kind: bytes, body: bytes) -> bytes:
-        return len(body).to_bytes(4, "big") + kind + body + zlib.crc32(kind + body).to_bytes(4, "big")
-
-    ihdr = W.to_bytes(4, "big") + H.to_bytes(4, "big") + bytes([8, 2, 0, 0, 0])
-    idat = np.random.default_rng(seed).bytes(100)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+def noise_png(seed: int) -> bytes:
+    ok, buf = cv2.imencode(".png", np.random.default_rng(seed).integers(0, 255, (H, W, 3), dtype=np.uint8))
+    assert ok
+    return bytes(buf.tobytes())
 
 
 def post(url: str, rig_id: str, meta: dict[str, Any], seed: int) -> httpx.Response:
-    files = [(f"image.c{k}", (f"c{k}.png", garbage_png(seed + k), "image/png")) for k in range(2)]
+    files = [(f"image.c{k}", (f"c{k}.png", noise_png(seed + k), "image/png")) for k in range(2)]
     return httpx.post(
         f"{url}/rigs/{rig_id}/batches", data={"meta": json.dumps(meta)}, files=files, timeout=120
     )
+
+
+def post_failing(srv: Server, rig_id: str, meta: dict[str, Any], seed: int) -> httpx.Response:
+    """A batch acknowledged, then rotted on disk before its worker reads it: the worker fails it at
+    once (every image is decoded before 202, so bad pixels cannot be sent)."""
+    with held_worker(srv.data_dir, rig_id):
+        r = post(srv.url, rig_id, meta, seed)
+        if r.status_code == 202 and r.json()["status"] == "queued":
+            rot_payload(srv.data_dir, rig_id, r.json()["batch_id"], "image.c0.png", seed)
+    return r
 
 
 def until(what: Callable[[], Any], timeout: float, message: str) -> Any:
@@ -139,7 +145,7 @@ def test_replays_retention_pagination_idle_workers_and_access_logs(tmp_path: Pat
     try:
         rig_id = httpx.post(srv.url + "/rigs", json=RIG).json()["id"]
         payloads = srv.data_dir / "rigs" / rig_id / "batches"
-        first = post(srv.url, rig_id, {"t": 0.0, "idempotency_key": "k1"}, 10)
+        first = post_failing(srv, rig_id, {"t": 0.0, "idempotency_key": "k1"}, 10)
         assert first.status_code == 202 and first.json()["status"] == "queued"
         bid = first.json()["batch_id"]
         until(lambda: httpx.get(f"{srv.url}/rigs/{rig_id}").json()["failed"] == 1, 600, "batch 0 failed")
@@ -155,7 +161,7 @@ def test_replays_retention_pagination_idle_workers_and_access_logs(tmp_path: Pat
         # the idle worker exits, and comes back for the next batches
         until(lambda: metric(srv.url, "gmac_workers") == 0, 300, "the idle worker exited")
         for k in (1, 2):
-            assert post(srv.url, rig_id, {"t": float(k)}, 10 + 2 * k).status_code == 202
+            assert post_failing(srv, rig_id, {"t": float(k)}, 10 + 2 * k).status_code == 202
         until(lambda: httpx.get(f"{srv.url}/rigs/{rig_id}").json()["failed"] == 3, 600, "batches 1-2 failed")
         # pages
         page = httpx.get(f"{srv.url}/rigs/{rig_id}/events?limit=2").json()

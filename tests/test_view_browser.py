@@ -6,6 +6,7 @@ its temporary folder."""
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -83,16 +84,29 @@ def page(browser: Any, tmp_path: Path) -> Iterator[Any]:
     """A fresh browser context (no cookie); its screenshot goes to the test's folder at the end."""
     context = browser.new_context(viewport={"width": 1280, "height": 1000})
     pg = context.new_page()
+    refused: list[str] = []  # what the pages' Content-Security-Policy blocked (nothing may be)
+    pg.on("console", lambda m: refused.append(m.text) if "Content Security Policy" in m.text else None)
     yield pg
     pg.screenshot(path=str(tmp_path / "page.png"), full_page=True)
     assert (tmp_path / "page.png").stat().st_size > 5000
     context.close()
+    assert not refused, refused
+
+
+def wait_js(page: Any, expression: str, timeout: float) -> None:
+    """Poll a JavaScript expression until it is true (``page.wait_for_function`` compiles its
+    predicate with eval, which the pages' CSP forbids; ``evaluate`` is not subject to it)."""
+    deadline = time.monotonic() + timeout
+    while not page.evaluate(expression):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"{expression}: not true within {timeout:.0f} s")
+        time.sleep(0.1)
 
 
 def open_view(page: Any, rig: dict[str, Any], version: int) -> Any:
     response = page.goto(f"{rig['server'].url}/rigs/{rig['id']}/view?key={quote(KEY, safe='')}")
     assert response.status == 200
-    page.wait_for_function(f"document.body.dataset.version === '{version}'", timeout=300_000)
+    wait_js(page, f"document.body.dataset.version === '{version}'", 300)
     return response
 
 
@@ -129,7 +143,7 @@ def test_page_loads_with_the_key_and_shows_every_camera(page: Any, rig: dict[str
         assert canvas_pixels(page, COLORS[n]) > 50, n
     assert canvas_pixels(page, "#9467bd") == 0
     # the convergence plot came from the service and decoded
-    page.wait_for_function("document.getElementById('convergence').naturalWidth > 300", timeout=300_000)
+    wait_js(page, "document.getElementById('convergence').naturalWidth > 300", 300)
     # the canvas turns when dragged (the drawing changes)
     before = page.evaluate("document.getElementById('rig').toDataURL()")
     box = page.locator("#rig").bounding_box()
@@ -145,12 +159,12 @@ def test_page_updates_after_a_new_batch(page: Any, rig: dict[str, Any]) -> None:
     first = page.evaluate("document.getElementById('convergence').src")
     rig["client"].submit_frames(rig["id"], **frames(rig["scene"], 1))
     # no reload: the page's polling picks up the new version
-    page.wait_for_function("document.body.dataset.version === '2'", timeout=600_000)
+    wait_js(page, "document.body.dataset.version === '2'", 600)
     assert "version 2" in page.inner_text("#summary") and "2 of 2 batches applied" in page.inner_text(
         "#summary"
     )
     assert page.evaluate("document.getElementById('convergence').src") != first
-    page.wait_for_function("document.getElementById('convergence').complete", timeout=300_000)
+    wait_js(page, "document.getElementById('convergence').complete", 300)
     assert page.locator("#cameras tbody tr").count() == 4
 
 
@@ -167,7 +181,7 @@ def test_page_refuses_without_the_key(page: Any, rig: dict[str, Any]) -> None:
     page.fill("input[name=key]", KEY)
     with page.expect_navigation():
         page.click("button[type=submit]")
-    page.wait_for_function("Number(document.body.dataset.version) >= 1", timeout=300_000)
+    wait_js(page, "Number(document.body.dataset.version) >= 1", 300)
     assert page.locator("#cameras tbody tr").count() == 4
 
 
@@ -177,5 +191,5 @@ def test_index_lists_the_rig_and_links_its_page(page: Any, rig: dict[str, Any]) 
     link = page.locator(f"a[href='/rigs/{rig['id']}/view']")
     assert link.inner_text() == "bar rig"
     link.click()  # the cookie set by the index carries the key on
-    page.wait_for_function("Number(document.body.dataset.version) >= 1", timeout=300_000)
+    wait_js(page, "Number(document.body.dataset.version) >= 1", 300)
     assert page.locator("#cameras tbody tr").count() == 4

@@ -95,7 +95,7 @@ async def submit_batch(
     if not ctype.startswith("multipart/form-data"):
         raise ApiError(415, f"body: expected multipart/form-data, got {ctype or 'no content type'}")
     if rig["queued"] >= cfg.queue_length:  # refused before the upload is read, let alone written
-        await drain(request.receive, cfg.request_timeout_s)
+        await drain(request.receive, cfg.request_timeout_s, cfg.body_deadline_s)
         raise await run_in_threadpool(queue_full, store, rig_id, cfg)
     try:
         parts = await read_multipart(ctype, request.stream(), max_parts=2 * cfg.max_cameras + 4)

@@ -48,6 +48,7 @@ from gmac_graph.report.rig import (
     rig_size,
 )
 from gmac_graph.report.status import camera_status
+from service.middleware import PAGE_CSP, SECURITY_HEADERS
 from service.settings import Settings
 
 STATIC = Path(__file__).resolve().parents[1] / "static"  # service/static
@@ -103,7 +104,8 @@ def _key_from(scope: Scope) -> tuple[str | None, bool]:
 class BrowserKey:
     """On the pages' paths: a key from ``?key=`` or the cookie becomes the ``X-API-Key`` header
     (when the request has none); a page that answers 401 answers the key form instead; a page
-    opened with ``?key=`` that answers 200 sets the cookie."""
+    opened with ``?key=`` that answers 200 sets the cookie. Every answer on these paths (pages,
+    their data, static files, the key form) carries the security headers and the pages' CSP."""
 
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
@@ -112,6 +114,18 @@ class BrowserKey:
         if scope["type"] != "http" or not VIEW_PATH.match(scope["path"]):
             await self.app(scope, receive, send)
             return
+        raw_send = send
+
+        async def secured(message: Message) -> None:  # the security headers the answer lacks
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers", []))
+                names = {name.lower() for name, _ in headers}
+                wanted = [(b"content-security-policy", PAGE_CSP), *SECURITY_HEADERS]
+                headers += [(name, value) for name, value in wanted if name not in names]
+                message = {**message, "headers": headers}
+            await raw_send(message)
+
+        send = secured
         key, in_query = _key_from(scope)
         if key and not any(name == b"x-api-key" for name, _ in scope["headers"]):
             scope = {**scope, "headers": [*scope["headers"], (b"x-api-key", key.encode("latin-1"))]}
