@@ -71,7 +71,7 @@ class MotionSolveOptions:
     source_points: int = 400  # sampled points per view
     unobserved_rot_deg: float = 5.0  # a direction whose data-only 1-sigma exceeds this is unobserved
     unobserved_trans_m: float = 0.2
-    max_outer_per_stage: int = 3  # associations per level of the schedule (each LM runs longer)
+    max_outer_per_stage: int = 4  # associations per level of the schedule (each LM runs longer)
     lm_iterations: int = 4  # LM iterations per association (0: the stage's)
     init_pnp_pairs: int = 4  # initialization: cross-time view pairs registered by keypoints per camera
 
@@ -538,9 +538,10 @@ def solve_motion(
                 ]
             steps_px = [_step_px(a, b) for a, b in zip(X + E, X_new + E_new, strict=True)]
             X, E = X_new, E_new
+            tol = stage.tolerance_scale  # the coarse levels end at a multiple of the bounds
             if (
-                max(s[0] for s in steps_px) < so.convergence_rot_deg
-                and max(s[1] for s in steps_px) < so.convergence_trans_m
+                max(s[0] for s in steps_px) < tol * so.convergence_rot_deg
+                and max(s[1] for s in steps_px) < tol * so.convergence_trans_m
             ):
                 break
     t_s = time.perf_counter()
@@ -729,7 +730,12 @@ def initialize_motion(
                 )
                 score = float(scored[0][0]) if scored else 0.0
                 if best is None or score > best[1]:
-                    best = (c, score, [p for sc, p in scored[: 3 * opt.init_pnp_pairs] if sc > 0])
+                    k = opt.init_pnp_pairs
+                    # the pairs that agree most, then those that look the same way from nearby
+                    # (a rotation is usually better known than a translation)
+                    cand = [p for sc, p in scored[:k] if sc > 0]
+                    cand += [p for p in _facing_pairs(W, pairs) if p not in cand][:k]
+                    best = (c, score, cand)
                 if c in axes:
                     E[c] = rotate_axis(E[c], axes[c], h)  # type: ignore[arg-type]
                     handeye[batch0.camera_ids[c]]["along_axis_m"] = h
@@ -768,12 +774,14 @@ def _place_across_time(
     across the candidate pairs; the best one is kept, averaged with those that agree with it
     (2 deg, 5 cm). A wrong match set (repeated texture, a far pair) scores low and is left out."""
     found: list[tuple[FloatArray, int]] = []
-    for a, b in candidates[: opt.init_pnp_pairs]:
+    source: dict[int, tuple[int, int]] = {}
+    for a, b in candidates:
         d, u, t = views.cam(a), views.step(a), views.step(b)
         out = pnp_views(steps[u], d, steps[t], c, opt.solve.noise)
         if out is not None:
             T_a_b, inliers = out
             found.append((invert(X[t]) @ X[u] @ E[d] @ T_a_b, inliers))
+            source[id(found[-1][0])] = (a, b)
     both = candidates + [(b, a) for a, b in candidates]
 
     def score(Ec: FloatArray) -> int:
@@ -787,9 +795,14 @@ def _place_across_time(
     info["hand_eye_agreeing_points"] = own
     if not scored or scored[0][0] <= own:
         info["placed_by"] = "hand-eye"
+        if candidates:
+            refined = _refine_pair(steps, views, X, E, c, candidates[0], E[c], opt)
+            if refined is not None and score(refined) > own:
+                info["placed_by"] = "hand-eye, refined by the depth + photometric alignment"
+                return refined
         return E[c]
     top = scored[0][2]
-    refined = _refine_pair(steps, views, X, E, c, candidates, found, top, opt)
+    refined = _refine_pair(steps, views, X, E, c, source[id(top)], top, opt)
     if refined is not None and score(refined) >= scored[0][0]:
         info["placed_by"] = "keypoints across time, refined by the depth + photometric alignment"
         return refined
@@ -817,16 +830,13 @@ def _refine_pair(
     X: list[FloatArray],
     E: list[FloatArray],
     c: int,
-    candidates: list[tuple[int, int]],
-    found: list[tuple[FloatArray, int]],
+    pair_ab: tuple[int, int],
     top: FloatArray,
     opt: MotionSolveOptions,
 ) -> FloatArray | None:
-    """``top`` (camera c's extrinsics from one cross-time view pair) refined by the batch solve on
-    the best-overlapping view pair alone (the other camera's view held as the reference)."""
-    if not candidates:
-        return None
-    a, b = candidates[0]
+    """``top`` (camera c's extrinsics from the cross-time view pair ``pair_ab``) refined by the
+    batch solve on that view pair alone (the other camera's view held as the reference)."""
+    a, b = pair_ab
     d, u, t = views.cam(a), views.step(a), views.step(b)
     pair = RigBatch(
         camera_ids=["a", "b"],
@@ -845,6 +855,18 @@ def _refine_pair(
         return None
     out: FloatArray = invert(X[t]) @ X[u] @ E[d] @ res.T_ref_cam[1]
     return out
+
+
+def _facing_pairs(W: list[FloatArray], pairs: list[tuple[int, int]]) -> list[tuple[int, int]]:
+    """``pairs`` of views ranked by how alike they look: the angle between their optical axes
+    plus 10 deg per metre between them."""
+
+    def cost(p: tuple[int, int]) -> float:
+        a, b = W[p[0]], W[p[1]]
+        ang = float(np.degrees(np.arccos(np.clip(a[:3, 2] @ b[:3, 2], -1.0, 1.0))))
+        return ang + 10.0 * float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
+
+    return sorted(pairs, key=cost)
 
 
 def _rotvec(R: FloatArray) -> FloatArray:
