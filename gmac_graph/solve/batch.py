@@ -45,6 +45,7 @@ from gmac_graph.measure.association import (
     prepare,
     row_factors,
     rows_of,
+    select_pairs,
 )
 from gmac_graph.measure.features import KeypointPair, match_keypoints
 from gmac_graph.measure.planes import clean_surface, fit_planes
@@ -81,10 +82,14 @@ class _Problem:
         T_prior: list[FloatArray],
         prior_scale: list[float] | None,
         T_start: list[FloatArray] | None = None,
+        moving: list[int] | None = None,
     ) -> None:
         self.batch = batch
         self.opt = options
         self.n = len(batch.camera_ids)
+        # with ``moving``, only the pairs with a moving camera are associated and matched: the
+        # others are held by their priors, and their rows among themselves would hold them there
+        self.moving = None if moving is None else set(moving)
         self.T_prior = T_prior
         self.prior_scale = prior_scale or [1.0] * self.n
         self.assoc_opt = options.effective_association
@@ -111,7 +116,9 @@ class _Problem:
         pairs that share some depth at the start (a loose overlap test, as a rough start may hide
         part of an overlap), so that matching grows with the cameras and not with their pairs."""
         if self.n <= 8:
-            return None
+            if self.moving is None:
+                return None
+            return [(a, b) for a in range(self.n) for b in range(a + 1, self.n) if {a, b} & self.moving]
         loose = replace(self.assoc_opt, gate_m=0.5)
         cov = covisibility(self.batch, self.measured, T, loose)
         per_cam = 2 * self.assoc_opt.max_pairs_per_camera
@@ -120,7 +127,7 @@ class _Problem:
             ranked = sorted(((c, j) for (a, j), c in cov.items() if a == i and c > 0.01), reverse=True)
             for _c, j in ranked[:per_cam]:
                 chosen.add((min(i, j), max(i, j)))
-        return sorted(chosen)
+        return sorted(p for p in chosen if self.moving is None or set(p) & self.moving)
 
     def corrected(self, c: int, X: FloatArray) -> FloatArray:
         """Points measured by camera ``c`` (N, 3) under its current depth gain (the terms that
@@ -156,7 +163,14 @@ class _Problem:
 
     def associate(self, T: list[FloatArray], stage: Stage) -> Association:
         photo = stage.photo if self.assoc_opt.photo else "off"
-        return associate(self.batch, self.measured, T, self.assoc_opt, self.opt.noise, stage.gate_m, photo)
+        a, noise = self.assoc_opt, self.opt.noise
+        if self.moving is None:
+            return associate(self.batch, self.measured, T, a, noise, stage.gate_m, photo)
+        cov = covisibility(self.batch, self.measured, T, a)
+        pairs = [p for p in select_pairs(cov, self.n, a) if set(p) & self.moving]
+        out = associate(self.batch, self.measured, T, a, noise, stage.gate_m, photo, pairs=pairs)
+        out.overlap = cov
+        return out
 
     def keypoint_rows(
         self, T: list[FloatArray], gate_px: float
@@ -638,12 +652,14 @@ def solve_batch(
     T_prior: list[FloatArray] | None = None,
     on_iteration: Callable[[int, Stage, list[FloatArray]], None] | None = None,
     prior_scale: list[float] | None = None,
+    moving: list[int] | None = None,
 ) -> SolveResult:
     """Refine every camera's ``T_ref_cam`` (4x4, camera-to-reference) from ``T_init``.
 
     ``T_prior`` (default ``T_init``) anchors the weak prior factors; the reference camera is held
     at the identity; ``prior_scale`` (per camera, default 1) scales their sigmas: the stream engine
-    re-solves a moved camera with the others held. ``on_iteration(outer, stage, T)`` is called
+    re-solves a moved camera with the others held, and with ``moving`` (those cameras) associates
+    and matches only the pairs with one of them. ``on_iteration(outer, stage, T)`` is called
     after every outer iteration. Returns poses, 6x6 marginal covariances ([rot, trans]) and stats,
     among them ``camera_status`` per camera and ``failures`` (empty when the solve succeeded).
     """
@@ -660,7 +676,7 @@ def solve_batch(
     prior = [T_ref @ Tp for Tp in (T_prior or T_init)]
     timing = {"setup": 0.0, "associate": 0.0, "optimize": 0.0, "marginals": 0.0}
     cpu = dict(timing)  # the same phases in CPU seconds (time.process_time: the machine may be shared)
-    problem = _Problem(batch, opt, prior, prior_scale, T)
+    problem = _Problem(batch, opt, prior, prior_scale, T, moving)
     wide = problem.associate(T, WIDE)
     stages, start_median = choose_stages(problem, T, opt, wide)
     last = stages[-1]

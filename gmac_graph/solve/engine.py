@@ -734,7 +734,7 @@ class Engine:
             scale = [self.opt.held_prior_scale] * self.n
             for c in flagged:
                 scale[c] = 1.0
-            res = solve_batch(rb, T0, opt, T_prior=T0, prior_scale=scale)
+            res = solve_batch(rb, T0, opt, T_prior=T0, prior_scale=scale, moving=flagged)
             for c in flagged:
                 T_new[c] = T[self.reference] @ res.T_ref_cam[c]
             return T_new
