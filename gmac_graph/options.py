@@ -116,6 +116,7 @@ class SolveOptions:
     # trades with the translation along the axis; measured in docs/benchmarks.md, issue 20)
     depth_gain_hold: float = 0.002  # a gain within this of 1 after the second-to-last level is held
     # at 1 for the rest (the data do not show it): free gains on clean rigs cost 0.2-0.8 mm
+    depth_gain_max_sigma: float = 0.001  # ... as is one whose marginal sigma there exceeds this
     photo_weight: float = 2.0  # photometric rows count this much of a depth row
     variance_components: bool = False  # depth rows whitened by each pair's measured spread too
     cycle_points_per_triplet: int = 200

@@ -121,24 +121,26 @@ def test_unit_gain_is_the_plain_factor_and_a_gain_moves_points_along_rays() -> N
     assert np.abs(r3 - r0).min() > 0
 
 
-GAINS = (1.0, 1.01, 0.99)
+GAINS = (1.0, 1.01, 0.99, 1.0)
 
 
 @pytest.mark.parametrize("seed", [100, 101])
 def test_solve_recovers_each_cameras_depth_gain(seed: int) -> None:
     """A forward rig whose cameras read depth 1 % long and short: the poses within the issue's
     target, each gain within 0.002 of the truth (relative to the reference's) and covered by 3
-    sigma; holding the gains at 1 (``depth_gain=False``) leaves the poses worse."""
-    scene = make_rig(SyntheticOptions(kind="bar", n_cameras=3, n_frames=1, seed=seed, depth_gains=GAINS))
+    sigma (a camera whose gain is 1 may be held there, sigma None); holding the gains at 1
+    (``depth_gain=False``) leaves the poses worse."""
+    scene = make_rig(SyntheticOptions(kind="bar", n_cameras=4, n_frames=2, seed=seed, depth_gains=GAINS))
     assert scene.ground_truth is not None
     calib = calibrate_scene(scene, SolveOptions(seed=seed), prior="scene")
     err = pose_errors(scene.ground_truth, calib.poses(), scene.reference)
     assert err.mean_rot_deg < 0.05 and err.mean_trans_mm < 2.0, err
     for cid, truth in zip(scene.camera_ids, GAINS, strict=True):
         est = calib.cameras[cid]
-        assert est.depth_gain is not None and est.sigma_depth_gain is not None
+        assert est.depth_gain is not None
         assert abs(est.depth_gain - truth) < 0.002, (cid, est.depth_gain)
-        if cid != scene.reference:
+        if cid != scene.reference and truth != 1.0:
+            assert est.sigma_depth_gain is not None and np.isfinite(est.sigma_depth_gain), (cid, est)
             assert 0 < est.sigma_depth_gain < 0.005
             assert abs(est.depth_gain - truth) < 3 * est.sigma_depth_gain + 1e-4, (cid, est)
     doc = calibration_from_json(calib.to_json())  # the fields survive the document
@@ -151,7 +153,7 @@ def test_solve_recovers_each_cameras_depth_gain(seed: int) -> None:
 
 
 def test_stream_reports_depth_gains() -> None:
-    scene = make_rig(SyntheticOptions(kind="bar", n_cameras=3, n_frames=3, seed=102, depth_gains=GAINS))
+    scene = make_rig(SyntheticOptions(kind="bar", n_cameras=4, n_frames=3, seed=102, depth_gains=GAINS))
     assert scene.ground_truth is not None
     calib = calibrate_stream(scene, EngineOptions(), prior="scene")
     err = pose_errors(scene.ground_truth, calib.poses(), scene.reference)

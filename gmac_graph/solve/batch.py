@@ -14,6 +14,7 @@ while the data disagrees with its start is reported as a failure, never as a res
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -141,15 +142,23 @@ class _Problem:
         """Whether camera ``c``'s gain is a variable of the graph now."""
         return self.gains_active and self.gained[c]
 
-    def hold_gains(self, limit: float | None = None) -> bool:
-        """Hold at 1 (and offset 0) every gain still within ``depth_gain_hold`` of 1: the data do not
-        show it, and a free gain there only trades with the translations; with ``limit``, instead
-        every gain further than that from 1 (no sensor is off by so much: a runaway). Whether any was."""
+    def hold_gains(self, limit: float | None = None, sigma: FloatArray | None = None) -> bool:
+        """Hold at 1 (and offset 0) every gain the data do not show: within ``depth_gain_hold`` of 1
+        or of 3 sigmas (``sigma`` per camera, the gain's marginal at this level), or with a sigma
+        above ``depth_gain_max_sigma`` (a free gain there only trades with the translations and
+        the scene's planes); with ``limit``, instead every gain further than that from 1 (no sensor
+        is off by so much: a runaway). Whether any was held."""
         held = False
         for c in range(self.n):
             if self.gained[c] and c != self.batch.reference:
                 off = abs(self.gains[c, 0] - 1.0)
-                if (off > limit) if limit is not None else (off < self.opt.depth_gain_hold):
+                s_c = float(sigma[c]) if sigma is not None else 0.0
+                weak = not s_c <= self.opt.depth_gain_max_sigma  # NaN: not shown either
+                if (
+                    (off > limit)
+                    if limit is not None
+                    else (weak or off < max(self.opt.depth_gain_hold, 3 * s_c))
+                ):
                     self.gained[c] = False
                     self.held.append(c)
                     self.gains[c] = [1.0, 0.0]
@@ -436,6 +445,26 @@ def choose_stages(
     return align + levels, med
 
 
+def _gain_sigmas(
+    problem: _Problem, T: list[FloatArray], stage: Stage, priors: gtsam.NonlinearFactorGraph
+) -> FloatArray:
+    """Each live gain's marginal 1-sigma at ``T`` on the depth rows of ``stage`` (NaN elsewhere)."""
+    out = np.full(problem.n, np.nan)
+    assoc = problem.associate(T, replace(stage, photo="off"))
+    g, _ = problem.data_graph(T, replace(stage, photo="off"), assoc, with_cycle=False)
+    g.push_back(priors)
+    values = _values_of(T, problem)
+    try:
+        marg = gtsam.Marginals(g, values)
+    except RuntimeError:
+        return out
+    for c in range(problem.n):
+        if problem.live(c) and c != problem.batch.reference:
+            with contextlib.suppress(RuntimeError):
+                out[c] = float(np.sqrt(max(marg.marginalCovariance(gain_key(c))[0, 0], 0.0)))
+    return out
+
+
 def _limit_step(T_old: FloatArray, T_new: FloatArray, max_deg: float, max_m: float) -> FloatArray:
     """``T_new`` pulled back along the geodesic from ``T_old`` so that the step stays within
     ``max_deg`` and ``max_m``: on a wide gate one association's step can carry a camera with
@@ -688,13 +717,19 @@ def solve_batch(
     cycles_used = 0
     priors = problem.prior_graph()
     depth_stages = [s for s in stages if s.use_depth]
+    gains_tested = False
     for stage in stages:
         T_before = list(T)
-        active = stage.use_depth and stage in depth_stages[-2:]
+        active = stage.use_depth and stage is depth_stages[-1]
         if active != problem.gains_active:  # the gains join once the poses are near (last 2 levels)
             problem.gains_active = active
             priors = problem.prior_graph()
-        for _ in range(stage.outer_iterations):
+        for it in range(stage.outer_iterations):
+            if it == 1 and problem.gains_active and not gains_tested:
+                # after one pass at the last level, each gain's marginal says whether the data show it
+                gains_tested = True
+                if problem.hold_gains(sigma=_gain_sigmas(problem, T, stage, priors)):
+                    priors = problem.prior_graph()  # the held cameras' gains leave the graph
             outer += 1
             t_a, c_a = time.perf_counter(), time.process_time()
             # a keypoint-only stage uses no association (its matches do not depend on the pose)
@@ -734,10 +769,9 @@ def solve_batch(
             if (
                 max(s[0] for s in steps) < tol * opt.convergence_rot_deg
                 and max(s[1] for s in steps) < tol * opt.convergence_trans_m
+                and (gains_tested or not problem.gains_active or stage.outer_iterations < 2)
             ):
                 break
-        if problem.gains_active and stage is not last and problem.hold_gains():
-            priors = problem.prior_graph()  # the held cameras' gains leave the graph
         start = wide if all(a is b for a, b in zip(T_before, T_start, strict=True)) else None
         if not stage.use_depth and _agreeing_points(problem, T) < _agreeing_points(
             problem, T_before, wide=start
@@ -750,6 +784,12 @@ def solve_batch(
     if not problem.gains_active and any(problem.gained):
         problem.gains_active = True
         priors = problem.prior_graph()
+    if (
+        problem.gains_active
+        and not gains_tested
+        and problem.hold_gains(sigma=_gain_sigmas(problem, T, last, priors))
+    ):
+        priors = problem.prior_graph()  # converged in one pass: the test still decides what is held
     assoc = problem.associate(T, last)
     data, info = problem.data_graph(T, last, assoc, with_cycle=False)
     info["cycle"] = cycles_used  # in the last solve; left out of the covariance and the status
