@@ -112,20 +112,27 @@ def _report_unplaced(stats: dict[str, Any]) -> int:
 
 
 def _report_status(stats: dict[str, Any]) -> int:
-    """One warning line per weak or unconstrained camera and per failed stage; 3 when a camera is
-    unconstrained or a stage failed (the calibration is still written), else 0."""
+    """One line per camera that is not ``ok`` (its status, the reason and what would help) and per
+    failed stage; 3 when a camera is ``inconsistent`` or ``unconstrained`` or a stage failed (the
+    calibration is still written), else 0. A reference camera that shares data with nobody is
+    named first."""
     incomplete = False
     for cid, st in (stats.get("camera_status") or {}).items():
-        if st.get("status") == "unconstrained":
+        status, reason, help_ = st.get("status"), st.get("reason"), st.get("help")
+        tail = f"; would help: {help_}" if help_ else ""
+        if status == "reference" and reason:
+            sys.stderr.write(f"gmac: camera {cid}: reference: {reason}{tail}\n")
+        elif status in ("unconstrained", "inconsistent"):
             incomplete = True
-            sys.stderr.write(f"gmac: camera {cid}: unconstrained ({st.get('reason', 'no data')})\n")
-        elif st.get("status") == "weak":
+            sys.stderr.write(f"gmac: camera {cid}: {status}: {reason or 'no data links it'}{tail}\n")
+        elif status == "weak":
             w = st.get("weakest", {})
             unit = "deg" if w.get("kind") == "rotation" else "m"
             axis = ", ".join(f"{a:+.2f}" for a in w.get("axis", []))
             sys.stderr.write(
                 f"gmac: camera {cid}: weak: {w.get('kind')} about/along [{axis}] has 1-sigma "
-                f"{w.get('sigma', float('nan')):.4g} {unit} (information {w.get('eigenvalue', 0.0):.3g})\n"
+                f"{w.get('sigma', float('nan')):.4g} {unit} "
+                f"(information {w.get('eigenvalue', 0.0):.3g}){tail}\n"
             )
     for failure in stats.get("failures") or []:
         incomplete = True

@@ -101,11 +101,24 @@ def calibrate_scene(
     checkpoint: Path | None = None,
     device: str = "cpu",
 ) -> Calibration:
-    """Batch-solve all of a scene's frames from the chosen prior (see :mod:`gmac_graph.priors`)."""
+    """Batch-solve all of a scene's frames from the chosen prior (see :mod:`gmac_graph.priors`); a
+    camera found inconsistent is re-solved from the features prior's placement too."""
     opt = options or SolveOptions()
     batch = batch_from_scene(scene, opt)
     est = initial_estimate(scene, batch, prior, checkpoint, device, opt.noise)
-    result = solve_batch(batch, est.T_ref_cam, opt)
+
+    def alternatives() -> list[list[np.ndarray]]:
+        """Where a camera ends inconsistent: the features prior's placement (unless it was the
+        start), for the solve's escape (gmac_graph.solve.batch)."""
+        if prior == "features":
+            return []
+        feat = make_prior("features").estimate(batch)
+        # a camera the features prior could not place keeps the chosen prior's pose
+        return [
+            [T if ok else T0 for T, T0, ok in zip(feat.T_ref_cam, est.T_ref_cam, feat.placed, strict=True)]
+        ]
+
+    result = solve_batch(batch, est.T_ref_cam, opt, alternatives=alternatives)
     result.stats["prior"] = prior_stats(scene, prior, est)
     return calibration_from_result(scene, result, prior)
 
@@ -154,6 +167,7 @@ def calibrate_stream(
         "epochs": {cid: est.epochs[c] for c, cid in enumerate(ids)},
         "points": [r.stats["points"] for r in records],
         "unconstrained": [r.stats["unconstrained"] for r in records],
+        "camera_status": engine.camera_status,
         "seconds": float(sum(engine.batch_seconds)),
         "prior": prior_stats(scene, prior, start),
     }

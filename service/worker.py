@@ -180,6 +180,8 @@ class RigWorker:
                 "events": [{k: e[k] for k in ("type", "camera", "batch")} for e in self.events],
                 "epochs": dict(zip(self.ids, est.epochs, strict=True)),
                 "prior": self.prior_info,
+                # each camera's verdict on this version (gmac_graph.solve.status)
+                "camera_status": self.engine.camera_status,
                 "last_batch": {"index": row.index, **stats},
             },
             "version": est.version,

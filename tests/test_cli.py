@@ -551,7 +551,8 @@ def test_e2e_never_reads_ground_truth(
     assert load_scene(copy, load_images=False).ground_truth is None
     out = tmp_path / "cal.json"
     code, stdout, err = run_main(capsys, "calibrate", copy, "--prior", "scene", "--out", out)  # in-process
-    assert (code, stdout, err) == (0, "", "")
+    # the same result and the same warnings (the verdict's, gmac_graph.solve.status) as with it
+    assert (code, stdout, err) == (0, "", seg_a_run["stderr"])
     doc = json.loads(out.read_text())
     ref = seg_a_run["doc"]
     assert list(doc["cameras"]) == list(ref["cameras"])

@@ -522,6 +522,7 @@ def test_camera_status_reads_what_is_there() -> None:
     assert st["c0"] == {
         "status": "ok",
         "reason": None,
+        "help": None,
         "kind": "rotation",
         "axis": [0.0, 1.0, 0.0],
         "sigma": 0.01,

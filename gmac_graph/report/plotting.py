@@ -9,7 +9,12 @@ from pathlib import Path
 from matplotlib import colormaps
 from matplotlib.figure import Figure
 
-STATUS_COLORS = {"ok": "tab:green", "weak": "tab:orange", "unconstrained": "tab:red"}
+STATUS_COLORS = {
+    "ok": "tab:green",
+    "weak": "tab:orange",
+    "inconsistent": "tab:purple",
+    "unconstrained": "tab:red",
+}
 
 
 def figure(width_in: float, height_in: float) -> Figure:

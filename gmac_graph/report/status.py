@@ -1,6 +1,7 @@
 """Per-camera status from the stats' ``camera_status`` ({camera: {"status": "ok" | "weak" |
-"unconstrained", "weakest": {"kind": "rotation" | "translation", "axis": [x, y, z] in the rig
-frame, "sigma": deg or m}, "points", "pairs"}}) and a chart of each camera's weakest direction."""
+"inconsistent" | "unconstrained" | "reference", "reason", "help", "weakest": {"kind": "rotation" |
+"translation", "axis": [x, y, z] in the rig frame, "sigma": deg or m}, "points", "pairs"}}) and
+a chart of each camera's weakest direction."""
 
 from __future__ import annotations
 
@@ -39,6 +40,7 @@ def camera_status(calib: Calibration | dict[str, Any]) -> dict[str, dict[str, An
         out[str(cid)] = {
             "status": str(st.get("status", "unknown")),
             "reason": st["reason"] if isinstance(st.get("reason"), str) else None,
+            "help": st["help"] if isinstance(st.get("help"), str) else None,
             "kind": kind,
             "axis": [x / norm for x in axis] if norm > 0 else None,
             "sigma": sigma * 1000.0 if sigma is not None and kind == "translation" else sigma,

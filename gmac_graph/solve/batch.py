@@ -24,6 +24,7 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
+from gmac_graph.alignment import align_poses, apply_similarity
 from gmac_graph.factors.common import robust_unit
 from gmac_graph.factors.cycle import CycleMeasurement, cycle_factor, cycle_residual
 from gmac_graph.factors.depth_gain import correct_points, gain_key, gain_prior_factor, is_gain_key
@@ -52,9 +53,26 @@ from gmac_graph.measure.features import KeypointPair, match_keypoints
 from gmac_graph.measure.planes import clean_surface, fit_planes
 from gmac_graph.options import KEYPOINT_ALIGN, SolveOptions, Stage
 from gmac_graph.rig import RigBatch, pose_key
-from gmac_graph.solve.uncertainty import design_effect, systematic_floor, variance_factor
+from gmac_graph.solve.status import (
+    camera_evidence,
+    direction_status,
+    is_inconsistent,
+    pair_evidence,
+    reachable,
+    verdict,
+)
+from gmac_graph.solve.uncertainty import (
+    design_effect,
+    sandwich,
+    systematic_floor,
+    tile_of,
+    two_way_meat,
+    variance_factor,
+)
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+TILES = 7  # the sandwich's clusters: tiles across an image's longer side (the error's correlation length)
 
 
 @dataclass
@@ -391,6 +409,103 @@ def calibrated_association(problem: _Problem, assoc: Association) -> tuple[Assoc
     return Association(depth=depth, photo=photo, pairs=assoc.pairs, overlap=assoc.overlap), stats
 
 
+def sandwich_covariances(
+    problem: _Problem,
+    T: list[FloatArray],
+    stage: Stage,
+    assoc: Association,
+    priors: gtsam.NonlinearFactorGraph,
+    tiles: int = TILES,
+) -> tuple[list[FloatArray], dict[str, Any]]:
+    """Per camera the cluster-robust (sandwich) 6x6 covariance ``H^-1 M H^-1`` of the solve's own
+    estimator at ``T`` (see :mod:`gmac_graph.solve.uncertainty`): ``H`` the information of the
+    data factors as solved (depth, photometric with its weight, keypoints; no cycle rows) and the
+    priors, ``M`` the scatter of the data's scores summed over image tiles (``tiles`` across the
+    longer side, pooled over frames) of the source and of the target camera, plus the priors'
+    information. Whatever the weights, a row counts as much as its residuals scatter, and rows that
+    move together (the same pixels' fixed pattern, a keypoint match in both directions) count once."""
+    batch, opt, n = problem.batch, problem.opt, problem.n
+    noise = opt.noise
+    values = _values_of(T)
+    index = {pose_key(c): c for c in range(n)}
+    size = {c: max(d.raw.shape[1:]) / tiles for c, d in enumerate(batch.depths) if d is not None}
+    default = max(size.values()) if size else 640.0 / tiles
+    H = np.zeros((6 * n, 6 * n))
+    scores: list[FloatArray] = []
+    ca: list[IntArray] = []
+    cb: list[IntArray] = []
+
+    def add(factor: Any, a: IntArray, b: IntArray) -> None:
+        lin = factor.linearize(values)
+        A, r = lin.jacobian()
+        cams = [index[int(k)] for k in lin.keys()]  # noqa: SIM118
+        full = np.zeros((A.shape[0], 6 * n))
+        for k, c in enumerate(cams):
+            full[:, 6 * c : 6 * c + 6] += A[:, 6 * k : 6 * k + 6]
+        H[:] += full.T @ full
+        scores.append(full * r[:, None])
+        ca.append(a)
+        cb.append(b)
+
+    def pair_rows(rows: Any, kernel: str, k: float, weight: float) -> None:
+        for i, j in sorted(_pairs_of(rows)):
+            sel = (rows.source == i) & (rows.target == j)
+            sub = replace(
+                rows,
+                **{
+                    f: getattr(rows, f)[sel]
+                    for f in ("source", "target", "X", "uv0", "level", "grad", "inv_sigma")
+                },
+            )
+            X = np.asarray(sub.X, dtype=np.float64)
+            uv_i = project(batch.K[i], np.where(X[:, 2:] > 1e-6, X, 1.0))
+            a = tile_of(uv_i, i, size.get(i, default))
+            b = tile_of(np.asarray(sub.uv0, dtype=np.float64), j, size.get(j, default))
+            for f in range((g := row_factors(sub, pose_key, batch.K, kernel, k, weight)).size()):
+                add(g.at(f), a, b)
+
+    if opt.use_reprojection and stage.use_depth:
+        rows = rows_of(assoc, "depth", normalize=opt.variance_components)
+        scales = [c.scale for c in assoc.depth.values() if c.points is not None]
+        k = noise.huber_k * (1.0 if opt.variance_components or not scales else float(np.median(scales)))
+        pair_rows(rows, stage.kernel, k, 1.0)
+    if stage.use_depth and stage.photo != "off" and assoc.photo:
+        pair_rows(rows_of(assoc, "photo"), "huber", noise.huber_k, opt.photo_weight * stage.photo_scale)
+    if opt.use_keypoints:
+        for (i, j), km in problem.keypoint_rows(T, stage.keypoint_gate_px).items():
+            lo = min(i, j)
+            # both directions of a match in one cluster: by its pixel in the lower camera
+            uv = project(batch.K[i], km.X_i) if lo == i else km.uv_j
+            t = np.repeat(tile_of(uv, lo, size.get(lo, default)), 2)
+            add(
+                keypoint_factor(
+                    pose_key(i), pose_key(j), km, robust_unit(2 * len(km.X_i), stage.kernel, noise.huber_k)
+                ),
+                t,
+                t,
+            )
+    H_prior = data_information(priors, values, n)
+    meat = H_prior.copy()
+    if scores:
+        meat += two_way_meat(np.concatenate(scores), np.concatenate(ca), np.concatenate(cb))
+    covs = sandwich(H + H_prior, meat, list(range(n)))
+    G = len(np.unique(np.concatenate(ca))) if ca else 0
+    return covs, {
+        "model": "cluster-robust sandwich",
+        "tiles": tiles,
+        "clusters": G,
+        "rows": int(sum(len(x) for x in scores)),
+    }
+
+
+def _pairs_of(rows: Any) -> set[tuple[int, int]]:
+    """The (source, target) camera pairs that ``rows`` link."""
+    if not len(rows):
+        return set()
+    both = np.unique(np.stack([rows.source, rows.target], axis=1).astype(np.int64), axis=0)
+    return {(int(a), int(b)) for a, b in both}
+
+
 def _values_of(T: list[FloatArray], problem: _Problem | None = None) -> gtsam.Values:
     """The poses (and, with ``problem``, the depth gains of its cameras with depth) as values."""
     values = gtsam.Values()
@@ -558,21 +673,6 @@ def data_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n:
     return H
 
 
-def _reachable(links: list[tuple[int, int]], reference: int, n: int) -> set[int]:
-    adj: dict[int, set[int]] = {c: set() for c in range(n)}
-    for a, b in links:
-        adj[a].add(b)
-        adj[b].add(a)
-    seen = {reference}
-    todo = [reference]
-    while todo:
-        c = todo.pop()
-        for d in adj[c] - seen:
-            seen.add(d)
-            todo.append(d)
-    return seen
-
-
 def camera_status(
     H: FloatArray,
     T: list[FloatArray],
@@ -586,7 +686,7 @@ def camera_status(
     rotation axis and translation direction in the rig frame with their 1-sigma and information
     eigenvalue, the points and the cameras that constrain it."""
     n = len(ids)
-    reach = _reachable(links, reference, n)
+    reach = reachable(links, reference, n)
     free = [c for c in range(n) if c != reference and c in reach]
     cov = np.full((6 * n, 6 * n), np.nan)
     if free:
@@ -614,43 +714,7 @@ def camera_status(
             )
             out[cid] = entry
             continue
-        R = T[c][:3, :3]
-        w_r, v_r = np.linalg.eigh(0.5 * (C[:3, :3] + C[:3, :3].T))
-        w_t, v_t = np.linalg.eigh(0.5 * (C[3:, 3:] + C[3:, 3:].T))
-        rot = {
-            "axis": (R @ v_r[:, -1]).tolist(),
-            "sigma_deg": float(np.degrees(np.sqrt(max(w_r[-1], 0.0)))),
-            "eigenvalue": float(1.0 / max(w_r[-1], 1e-300)),
-        }
-        tra = {
-            "direction": (R @ v_t[:, -1]).tolist(),
-            "sigma_m": float(np.sqrt(max(w_t[-1], 0.0))),
-            "eigenvalue": float(1.0 / max(w_t[-1], 1e-300)),
-        }
-        ratio_r = rot["sigma_deg"] / options.weak_rot_deg
-        ratio_t = tra["sigma_m"] / options.weak_trans_m
-        if ratio_r >= ratio_t:
-            weakest = {
-                "kind": "rotation",
-                "axis": rot["axis"],
-                "sigma": rot["sigma_deg"],
-                "eigenvalue": rot["eigenvalue"],
-            }
-        else:
-            weakest = {
-                "kind": "translation",
-                "axis": tra["direction"],
-                "sigma": tra["sigma_m"],
-                "eigenvalue": tra["eigenvalue"],
-            }
-        entry.update(
-            {
-                "status": "weak" if max(ratio_r, ratio_t) > 1.0 else "ok",
-                "weakest": weakest,
-                "rotation": rot,
-                "translation": tra,
-            }
-        )
+        entry.update(direction_status(C, T[c][:3, :3], options.weak_rot_deg, options.weak_trans_m))
         out[cid] = entry
     return out
 
@@ -674,6 +738,122 @@ def _step_px(T_a: FloatArray, T_b: FloatArray) -> tuple[float, float]:
     return rotation_error_deg(T_a, T_b), translation_error_mm(T_a, T_b) / 1000.0
 
 
+@dataclass
+class _Final:
+    """What the solve publishes at its final poses (see :func:`_final_state`)."""
+
+    assoc: Association
+    data: gtsam.NonlinearFactorGraph
+    info: dict[str, Any]
+    values: gtsam.Values
+    status: dict[str, dict[str, Any]]
+    covs: list[FloatArray]
+    cov_stats: dict[str, float]
+    evidence: dict[int, dict[str, Any]] | None
+    seconds_verdict: float
+    gain_covs: list[FloatArray | None]
+
+
+def _final_state(
+    problem: _Problem, T: list[FloatArray], last: Stage, priors: gtsam.NonlinearFactorGraph, cycles_used: int
+) -> _Final:
+    """The association, the data graph, each camera's status (information and, with
+    ``options.verdict``, the images' evidence) and the covariances at ``T``."""
+    batch, opt, n = problem.batch, problem.opt, problem.n
+    assoc = problem.associate(T, last)
+    data, info = problem.data_graph(T, last, assoc, with_cycle=False)
+    info["cycle"] = cycles_used  # in the last solve; left out of the covariance and the status
+    values = _values_of(T, problem)
+    H = data_information(data, values, n)
+    points: dict[int, int] = {}
+    for (i, j), chk in assoc.depth.items():
+        if chk.points is not None:
+            points[i] = points.get(i, 0) + len(chk.points.X)
+            points[j] = points.get(j, 0) + len(chk.points.X)
+    status = camera_status(H, T, info["links"], batch.reference, batch.camera_ids, opt, points)
+    t_v = time.perf_counter()
+    evidence = None
+    if opt.verdict:
+        evidence = camera_evidence(
+            pair_evidence(batch.K, batch.depths, batch.images, T), n, batch.camera_ids, batch.reference
+        )
+    status = verdict(status, evidence, batch.camera_ids, batch.reference, info["links"])
+    seconds_verdict = time.perf_counter() - t_v
+    # the covariance (gmac_graph.solve.uncertainty): rows re-weighted by their kind's variance factor
+    # and their pair's design effect, the cycle rows left out, a systematic floor added
+    cov_assoc, cov_stats = calibrated_association(problem, assoc)
+    cov_graph, _ = problem.data_graph(T, last, cov_assoc, with_cycle=False)
+    cov_graph.push_back(priors)
+    covs, gain_covs = marginal_covariances(cov_graph, values, n, problem.gained)
+    floor_rel = opt.noise.systematic_relative
+    for c in range(n):
+        if c != batch.reference and np.all(np.isfinite(covs[c])):
+            covs[c] = covs[c] + systematic_floor(problem.median_depth(c), floor_rel)
+    return _Final(assoc, data, info, values, status, covs, cov_stats, evidence, seconds_verdict, gain_covs)
+
+
+HELD_PRIOR_SCALE = 0.01  # prior sigma scale of the cameras held at their solution in an escape
+
+
+def _escape(
+    batch: RigBatch,
+    T: list[FloatArray],
+    bad: list[int],
+    opt: SolveOptions,
+    prior: list[FloatArray],
+    prior_scale: list[float] | None,
+    evidence: dict[int, dict[str, Any]] | None,
+    alternatives: Callable[[], list[list[FloatArray]]] | None,
+) -> tuple[list[FloatArray], list[dict[str, Any]]]:
+    """Re-solve the ``bad`` (inconsistent) cameras with the others held at ``T``, from each
+    alternative start in turn (the prior's placement, then ``alternatives()``' pose lists aligned
+    to ``T`` on the held cameras); the first result the images agree with everywhere is returned,
+    else ``T`` itself (the same object). Also returns what each try gave."""
+    n, ids = len(T), batch.camera_ids
+    held = [c for c in range(n) if c not in bad]
+    starts: list[tuple[str, list[FloatArray]]] = [("prior", prior)]
+    if alternatives is not None:
+        try:
+            alts = alternatives()
+        except Exception as exc:  # a failed alternative leaves the others standing
+            alts = []
+            starts.append((f"alternatives failed: {type(exc).__name__}: {exc}", []))
+        for k, A in enumerate(alts):
+            if len(A) == n:
+                scale_a, S_a = align_poses([A[c] for c in held], [T[c] for c in held], False)
+                starts.append((f"alternative {k + 1}", apply_similarity(scale_a, S_a, A)))
+    inner = replace(opt, verdict=False)
+    T_hold = [prior[c] if c in bad else T[c] for c in range(n)]
+    scale = [(prior_scale[c] if prior_scale else 1.0) if c in bad else HELD_PRIOR_SCALE for c in range(n)]
+    tries: list[dict[str, Any]] = []
+    for name, T_alt in starts:
+        if not T_alt:
+            tries.append({"start": name})
+            continue
+        T0 = [T_alt[c] if c in bad else T[c] for c in range(n)]
+        if all(max(_step_px(T0[c], T[c])) < 1e-3 for c in bad):
+            tries.append({"start": name, "skipped": "the same as the solution"})
+            continue
+        res = solve_batch(batch, T0, inner, T_prior=T_hold, prior_scale=scale)
+        ev = camera_evidence(
+            pair_evidence(batch.K, batch.depths, batch.images, res.T_ref_cam), n, ids, batch.reference
+        )
+        ok = not any(is_inconsistent(ev[c]) for c in range(n) if c != batch.reference)
+        tries.append(
+            {
+                "start": name,
+                "consistent": ok,
+                "agreement": {ids[c]: ev[c]["agreement"] for c in bad},
+                "agreement_before": {ids[c]: (evidence or {}).get(c, {}).get("agreement") for c in bad},
+                "shift_deg": {ids[c]: rotation_error_deg(T[c], res.T_ref_cam[c]) for c in bad},
+                "shift_mm": {ids[c]: translation_error_mm(T[c], res.T_ref_cam[c]) for c in bad},
+            }
+        )
+        if ok:
+            return list(res.T_ref_cam), tries
+    return T, tries
+
+
 def solve_batch(
     batch: RigBatch,
     T_init: list[FloatArray],
@@ -682,6 +862,7 @@ def solve_batch(
     on_iteration: Callable[[int, Stage, list[FloatArray]], None] | None = None,
     prior_scale: list[float] | None = None,
     moving: list[int] | None = None,
+    alternatives: Callable[[], list[list[FloatArray]]] | None = None,
 ) -> SolveResult:
     """Refine every camera's ``T_ref_cam`` (4x4, camera-to-reference) from ``T_init``.
 
@@ -691,6 +872,12 @@ def solve_batch(
     and matches only the pairs with one of them. ``on_iteration(outer, stage, T)`` is called
     after every outer iteration. Returns poses, 6x6 marginal covariances ([rot, trans]) and stats,
     among them ``camera_status`` per camera and ``failures`` (empty when the solve succeeded).
+
+    With ``options.verdict`` each camera's status also weighs the images' evidence
+    (:mod:`gmac_graph.solve.status`); a camera found ``inconsistent`` is re-solved, the others
+    held, from alternative starts: its prior's placement and each pose list ``alternatives()``
+    returns (e.g. the features prior's, called only when needed), and the first start whose
+    result the images agree with wins (``stats["escape"]`` lists the tries).
     """
     opt = options or SolveOptions()
     t0, c0 = time.perf_counter(), time.process_time()
@@ -790,27 +977,19 @@ def solve_batch(
         and problem.hold_gains(sigma=_gain_sigmas(problem, T, last, priors))
     ):
         priors = problem.prior_graph()  # converged in one pass: the test still decides what is held
-    assoc = problem.associate(T, last)
-    data, info = problem.data_graph(T, last, assoc, with_cycle=False)
-    info["cycle"] = cycles_used  # in the last solve; left out of the covariance and the status
-    values = _values_of(T, problem)
-    H = data_information(data, values, n)
-    points: dict[int, int] = {}
-    for (i, j), chk in assoc.depth.items():
-        if chk.points is not None:
-            points[i] = points.get(i, 0) + len(chk.points.X)
-            points[j] = points.get(j, 0) + len(chk.points.X)
-    status = camera_status(H, T, info["links"], batch.reference, batch.camera_ids, opt, points)
-    # the covariance (gmac_graph.solve.uncertainty): rows re-weighted by their kind's variance factor
-    # and their pair's design effect, the cycle rows left out, a systematic floor added
-    cov_assoc, cov_stats = calibrated_association(problem, assoc)
-    cov_graph, _ = problem.data_graph(T, last, cov_assoc, with_cycle=False)
-    cov_graph.push_back(priors)
-    covs, gain_covs = marginal_covariances(cov_graph, values, n, problem.gained)
-    floor_rel = opt.noise.systematic_relative
-    for c in range(n):
-        if c != batch.reference and np.all(np.isfinite(covs[c])):
-            covs[c] = covs[c] + systematic_floor(problem.median_depth(c), floor_rel)
+    final = _final_state(problem, T, last, priors, cycles_used)
+    escape: list[dict[str, Any]] = []
+    if opt.verdict:
+        bad = [c for c, cid in enumerate(batch.camera_ids) if final.status[cid]["status"] == "inconsistent"]
+        if bad:
+            T_esc, escape = _escape(batch, T, bad, opt, prior, prior_scale, final.evidence, alternatives)
+            if T_esc is not T:
+                T = T_esc
+                final = _final_state(problem, T, last, priors, cycles_used)
+    assoc, data, info, values, status = final.assoc, final.data, final.info, final.values, final.status
+    covs, cov_stats = final.covs, final.cov_stats
+    timing["verdict"] = final.seconds_verdict
+    gain_covs = final.gain_covs
     vf_depth = cov_stats["variance_factor_depth"]
     rows = rows_of(assoc, "depth")
     after = term_medians(problem, T, assoc)
@@ -848,6 +1027,8 @@ def solve_batch(
         "failures": failures,
         "notes": notes,
     }
+    if escape:
+        stats["escape"] = escape
     if any(problem.gained) or problem.held:
         stats["depth_gain"] = {
             batch.camera_ids[c]: {

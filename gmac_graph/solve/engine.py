@@ -74,8 +74,10 @@ from gmac_graph.measure.association import (
 from gmac_graph.measure.planes import NormalEquations, PairCheck, StepTerm, pair_normal_equations, solve_step
 from gmac_graph.options import KEYPOINT_ALIGN, AssociationOptions, SolveOptions
 from gmac_graph.rig import PriorEstimate, RigBatch, concat_batches, sigmas_from_cov
+from gmac_graph.solve import status as camera_verdict
 from gmac_graph.solve.batch import solve_batch
 from gmac_graph.solve.records import BatchRecord, EngineError, camera_key
+from gmac_graph.solve.status import camera_evidence, covariance_status, pair_evidence
 from gmac_graph.solve.summary import forget
 from gmac_graph.solve.uncertainty import systematic_floor
 
@@ -217,6 +219,9 @@ class Engine:
         self._theta: list[FloatArray] = list(self.T_prior)
         self._gains: list[FloatArray] = []  # each camera's [gain, offset] at the last publish
         self.estimate: Estimate | None = None
+        self._linked: set[tuple[int, int]] = set()  # camera pairs that any batch's data linked
+        # per camera its status on the published estimate (gmac_graph.solve.status)
+        self.camera_status: dict[str, dict[str, Any]] = {}
 
     # ----- live path -----------------------------------------------------------------------------
 
@@ -242,7 +247,9 @@ class Engine:
         priors: list[tuple[str, int, int, FloatArray, float]] = []
         epochs = list(self.epochs)
         if self.version == 0:
-            boot = solve_batch(batch, self.T_prior, self.opt.solve)
+            relocalise = self.relocalise
+            alternatives = None if relocalise is None else (lambda: [relocalise(batch).T_ref_cam])
+            boot = solve_batch(batch, self.T_prior, self.opt.solve, alternatives=alternatives)
             T = [np.asarray(x) for x in boot.T_ref_cam]
             new_values = [(c, 0, T[c]) for c in range(self.n)]
             priors = [("gauge", self.reference, 0, np.eye(4), 1.0)]
@@ -314,6 +321,10 @@ class Engine:
         record = self._record(batch, t, assoc, epochs, new_values, priors, suspect, events, stats)
         t_apply = time.perf_counter()
         self.apply(record)
+        if self.opt.solve.verdict:
+            t_v = time.perf_counter()
+            self.camera_status = record.stats["camera_status"] = self._verdict(batch, assoc)
+            record.stats["seconds_verdict"] = time.perf_counter() - t_v
         seconds = time.perf_counter() - t0
         record.stats["seconds"] = seconds
         record.stats["seconds_update"] = time.perf_counter() - t_apply  # iSAM2, summary, marginals
@@ -723,12 +734,12 @@ class Engine:
         T0 = T if start is None else start
         if fine:
             # the last level, from where the camera was (no keypoints: they are for rough starts)
-            opt = replace(self.opt.solve, association=a, schedule="fine", use_keypoints=False)
+            opt = replace(self.opt.solve, association=a, schedule="fine", use_keypoints=False, verdict=False)
         else:
             # a keypoint pre-alignment (its association does not depend on the pose: a camera
             # knocked by degrees is outside the depth term's gates), then the finer levels
             stages = (KEYPOINT_ALIGN, *self.opt.solve.stages[1:])
-            opt = replace(self.opt.solve, association=a, schedule="coarse", stages=stages)
+            opt = replace(self.opt.solve, association=a, schedule="coarse", stages=stages, verdict=False)
         T_new = list(T)
         if self.reference not in flagged:
             scale = [self.opt.held_prior_scale] * self.n
@@ -942,8 +953,46 @@ class Engine:
         self.events.extend(rec.stats.get("events", []))
         if rec.stats.get("batch_prior"):
             self._batch_prior_count += 1
+        if len(rec.source):
+            both = np.unique(np.stack([rec.source, rec.target], axis=1).astype(np.int64), axis=0)
+            self._linked |= {(int(min(a, b)), int(max(a, b))) for a, b in both if a != b}
         self._publish()
+        # the status from the published covariance; add_batch adds the images' verdict (and a
+        # replayed record brings the one it had)
+        self.camera_status = rec.stats.get("camera_status") or self._covariance_status()
         self.batch_seconds.append(float(rec.stats.get("seconds", time.perf_counter() - t0)))
+
+    def _covariance_status(self) -> dict[str, dict[str, Any]]:
+        est = self.estimate
+        assert est is not None
+        solve = self.opt.solve
+        return covariance_status(
+            est.cov,
+            est.T_ref_cam,
+            sorted(self._linked),
+            self.reference,
+            self.camera_ids,
+            solve.weak_rot_deg,
+            solve.weak_trans_m,
+        )
+
+    def _verdict(self, batch: RigBatch, assoc: Association) -> dict[str, dict[str, Any]]:
+        """Each camera's status on the published estimate: its covariance's, with this batch's
+        images as evidence (gmac_graph.solve.status, as in the batch solve)."""
+        est = self.estimate
+        assert est is not None
+        # the pairs this batch was associated on (the stream's bounded pairs per camera), sparser
+        # pixels than the batch solve's: a batch's cost stays small
+        pairs = {(min(i, j), max(i, j)) for (i, j), chk in assoc.depth.items() if chk.points is not None}
+        evidence = camera_evidence(
+            pair_evidence(batch.K, batch.depths, batch.images, est.T_ref_cam, 8, only=pairs, max_pixels=500),
+            self.n,
+            self.camera_ids,
+            self.reference,
+        )
+        return camera_verdict.verdict(
+            self._covariance_status(), evidence, self.camera_ids, self.reference, sorted(self._linked)
+        )
 
     def _remember_pairs(self, stats: dict[str, Any]) -> None:
         """Each pair's inlier share and covisibility in this batch, for the collapse test."""

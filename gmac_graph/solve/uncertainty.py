@@ -70,3 +70,53 @@ def systematic_floor(median_depth_m: float, relative: float) -> FloatArray:
     every axis and ``relative`` radians in rotation."""
     t = relative * median_depth_m
     return np.diag([relative**2] * 3 + [t * t] * 3)
+
+
+def tile_of(uv: FloatArray, camera: int, size_px: float) -> IntArray:
+    """A cluster id per pixel ``uv`` (N, 2) of ``camera``: its tile of ``size_px``, the same in
+    every frame (a fixed-pattern error repeats in every frame at the same pixels)."""
+    t = np.floor(np.clip(uv, 0.0, 1e5) / size_px).astype(np.int64)
+    return np.asarray((camera * 1000 + t[:, 1]) * 1000 + t[:, 0], dtype=np.int64)
+
+
+def cluster_meat(scores: FloatArray, clusters: IntArray) -> FloatArray:
+    """``sum_g s_g s_g^T`` over the clusters, ``s_g`` the sum of the rows' scores ``scores`` (N, d)
+    with cluster id ``clusters`` (N,), times ``G / (G - 1)`` for ``G`` clusters."""
+    if len(scores) == 0:
+        return np.zeros((scores.shape[1], scores.shape[1]))
+    _, inv = np.unique(clusters, return_inverse=True)
+    G = int(inv.max()) + 1
+    S = np.zeros((G, scores.shape[1]))
+    np.add.at(S, inv, scores)
+    out: FloatArray = S.T @ S * (G / max(G - 1, 1))
+    return out
+
+
+def two_way_meat(scores: FloatArray, a: IntArray, b: IntArray) -> FloatArray:
+    """The cluster-robust meat of rows clustered two ways (Cameron, Gelbach and Miller): by ``a``
+    and by ``b``, less by both, made positive semi-definite. A depth row is correlated with the rows
+    that share its source camera's pixels and with those that share its target's."""
+    both = a * 1_000_003 + b
+    M = cluster_meat(scores, a) + cluster_meat(scores, b) - cluster_meat(scores, both)
+    w, V = np.linalg.eigh(0.5 * (M + M.T))
+    out: FloatArray = (V * np.clip(w, 0.0, None)) @ V.T
+    return out
+
+
+def sandwich(H: FloatArray, meat: FloatArray, free: list[int]) -> list[FloatArray]:
+    """Per camera the 6x6 block of ``H^-1 meat H^-1`` over the ``free`` cameras' blocks of the
+    (6n, 6n) bread ``H`` (data and priors) and meat; NaN for the others."""
+    n = H.shape[0] // 6
+    out = [np.full((6, 6), np.nan) for _ in range(n)]
+    if not free:
+        return out
+    idx = np.concatenate([np.arange(6 * c, 6 * c + 6) for c in free])
+    Hf = H[np.ix_(idx, idx)]
+    try:
+        Hi = np.linalg.inv(Hf)
+    except np.linalg.LinAlgError:
+        return out
+    C = Hi @ meat[np.ix_(idx, idx)] @ Hi
+    for k, c in enumerate(free):
+        out[c] = 0.5 * (C[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] + C[6 * k : 6 * k + 6, 6 * k : 6 * k + 6].T)
+    return out

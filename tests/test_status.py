@@ -1,0 +1,176 @@
+"""The verdict per camera without ground truth (gmac_graph.solve.status): the images' evidence tells
+a camera in a wrong basin from the right ones; the batch solve escapes a wrong basin from an
+alternative start, and reports ``inconsistent`` (``gmac calibrate`` exits 3) where none helps; a
+reference that sees nobody is named."""
+
+from __future__ import annotations
+
+import io
+import sys
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from gmac_graph.cli import _report_status, main
+from gmac_graph.geometry import perturb
+from gmac_graph.io.scene import Frame, Scene, write_scene
+from gmac_graph.measure.metrics import pose_errors
+from gmac_graph.options import SolveOptions
+from gmac_graph.rig import batch_from_scene, rig_batch
+from gmac_graph.solve.batch import solve_batch
+from gmac_graph.solve.engine import Engine, EngineOptions
+from gmac_graph.solve.status import (
+    camera_evidence,
+    is_inconsistent,
+    isolated_reference,
+    pair_evidence,
+    verdict,
+)
+from gmac_graph.synthetic.generator import Knock, SyntheticOptions, SyntheticStream, make_rig
+
+
+def small_rig(seed: int, n: int = 4, **kw: Any) -> Scene:
+    return make_rig(SyntheticOptions(n_cameras=n, width=320, height=240, fx=262.5, seed=seed, **kw))
+
+
+def truth(scene: Scene) -> list[np.ndarray]:
+    assert scene.ground_truth is not None
+    inv = np.linalg.inv(scene.ground_truth[scene.reference])
+    return [inv @ scene.ground_truth[c] for c in scene.camera_ids]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_evidence_tells_a_knocked_camera_from_the_right_ones(seed: int) -> None:
+    """At the truth no camera is inconsistent; with one camera 1.5 deg / 60 mm off (a wrong basin)
+    that camera is, and no other."""
+    scene = small_rig(seed, n=5, artefacts=("speckle",))
+    b = batch_from_scene(scene)
+    ids = scene.camera_ids
+    T = truth(scene)
+    at_truth = camera_evidence(pair_evidence(b.K, b.depths, b.images, T), len(ids), ids, 0)
+    assert not any(is_inconsistent(e) for e in at_truth.values()), at_truth
+    k = 1 + seed % (len(ids) - 1)
+    rng = np.random.default_rng(seed)
+    T_bad = list(T)
+    T_bad[k] = perturb(T[k], 1.5, 0.06, rng)
+    knocked = camera_evidence(pair_evidence(b.K, b.depths, b.images, T_bad), len(ids), ids, 0)
+    assert [c for c, e in knocked.items() if is_inconsistent(e)] == [k], knocked
+    assert knocked[k]["agreement"] < 0.5 * at_truth[k]["agreement"]
+
+
+def test_the_batch_solve_escapes_a_wrong_basin() -> None:
+    """A camera started 1.5 deg / 60 mm off with the fine schedule alone ends in a wrong basin
+    (0.57 deg / 37 mm off, its information sharp) that the depth accepts: without the verdict it is
+    ``ok``. With it, its pairs' images correlate best pixels off, it is ``inconsistent``, the re-solve
+    from its prior (its start) lands there again, and the one from the alternative start wins."""
+    scene = small_rig(5, n=4)
+    b = batch_from_scene(scene)
+    T = truth(scene)
+    start = list(T)
+    start[2] = perturb(T[2], 1.5, 0.06, np.random.default_rng(9))
+    alternative = [perturb(Tc, 0.3, 0.01, np.random.default_rng(c)) if c else Tc for c, Tc in enumerate(T)]
+    gt = dict(zip(scene.camera_ids, T, strict=True))
+
+    def errors(res: Any) -> tuple[float, float]:
+        e = pose_errors(gt, dict(zip(scene.camera_ids, res.T_ref_cam, strict=True)), scene.reference)
+        return e.rot_deg["c2"], e.trans_mm["c2"]
+
+    plain = solve_batch(b, start, SolveOptions(schedule="fine", verdict=False))
+    assert errors(plain)[0] > 0.5 and plain.stats["camera_status"]["c2"]["status"] == "ok"
+    stuck = solve_batch(b, start, SolveOptions(schedule="fine"))
+    st = stuck.stats["camera_status"]["c2"]
+    assert st["status"] == "inconsistent", st
+    assert "misregistered" in st["reason"] and st["evidence"]["misregistered_share"] > 0.5
+    assert [s["status"] for c, s in stuck.stats["camera_status"].items() if c != "c2"] == [
+        "reference",
+        "ok",
+        "ok",
+    ]
+    res = solve_batch(b, start, SolveOptions(schedule="fine"), alternatives=lambda: [alternative])
+    rot, trans = errors(res)
+    assert rot < 0.2 and trans < 8.0, (rot, trans, res.stats.get("escape"))
+    tries = res.stats["escape"]
+    assert [t["start"] for t in tries] == ["prior", "alternative 1"]
+    assert not tries[0]["consistent"] and tries[1]["consistent"]
+    assert res.stats["camera_status"]["c2"]["status"] == "ok"
+
+
+def _mirrored(scene: Scene, cid: str) -> Scene:
+    """``scene`` with camera ``cid``'s images mirrored left-right: its depth still agrees with the
+    others', its texture nowhere does (a swapped or miswired colour stream)."""
+    frames = [
+        Frame(
+            t=f.t,
+            depths=f.depths,
+            images={c: (im[:, ::-1].copy() if c == cid else im) for c, im in f.images.items()},
+        )
+        for f in scene.frames
+    ]
+    return replace(scene, frames=frames)
+
+
+def test_calibrate_exits_3_naming_an_inconsistent_camera(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    scene = _mirrored(small_rig(2, n=4, n_frames=1), "c2")
+    write_scene(scene, tmp_path / "scene")
+    code = main(["calibrate", str(tmp_path / "scene"), "--prior", "scene", "--out", str(tmp_path / "c.json")])
+    err = capsys.readouterr().err
+    assert code == 3, err
+    assert "camera c2: inconsistent" in err and "would help" in err, err
+    assert "camera c1: inconsistent" not in err and "camera c3: inconsistent" not in err, err
+    assert (tmp_path / "c.json").is_file()  # the calibration is still written
+
+
+def test_isolated_reference_is_named() -> None:
+    ids = ["a", "b", "c", "d"]
+    links = [(1, 2), (2, 3), (3, 1), (2, 1)]
+    assert isolated_reference(links, 0, 4) in (1, 2, 3)
+    assert isolated_reference([(0, 1), *links], 0, 4) is None
+    assert isolated_reference([], 0, 4) is None  # nobody linked: no reference would do
+    status = {"a": {"status": "reference"}, **{c: {"status": "unconstrained"} for c in ids[1:]}}
+    out = verdict(status, None, ids, 0, links)
+    assert "shares data with no other camera" in out["a"]["reason"]
+    assert "choose camera" in out["a"]["help"]
+    assert all("the reference camera a" in out[c]["reason"] for c in ids[1:])
+    old = sys.stderr
+    sys.stderr = buf = io.StringIO()
+    try:
+        code = _report_status({"camera_status": out, "failures": []})
+    finally:
+        sys.stderr = old
+    assert code == 3
+    text = buf.getvalue()
+    assert "camera a: reference: the reference camera shares data with no other camera" in text
+    assert text.count("unconstrained") == 3
+
+
+def test_the_stream_publishes_a_verdict_on_every_version() -> None:
+    """Every batch's record and the engine carry ``camera_status``; on a still rig no camera is
+    inconsistent; a camera knocked 2 deg with change detection off (so the estimate keeps it where
+    it was: a wrong pose for the new data) is ``inconsistent`` on that batch, and no other camera."""
+    opts = SyntheticOptions(n_cameras=4, n_frames=1, width=320, height=240, fx=262.5, seed=11)
+    stream = SyntheticStream(opts, (Knock("c2", 2, rot_deg=2.0, trans_m=0.03, seed=1),))
+    scene = stream.scene()
+    ids = scene.camera_ids
+    K = [c.K for c in scene.cameras]
+    assert scene.priors is not None
+    engine = Engine(ids, K, 0, [scene.priors[c] for c in ids], EngineOptions(detect=False))
+    statuses = []
+    try:
+        for k in range(3):
+            frame, _gt = stream.batch(k)
+            batch = rig_batch(ids, K, 0, [frame.depths[c] for c in ids], [frame.images[c] for c in ids])
+            rec = engine.add_batch(batch)
+            assert set(rec.stats["camera_status"]) == set(ids)
+            assert engine.camera_status == rec.stats["camera_status"]
+            statuses.append({c: s["status"] for c, s in rec.stats["camera_status"].items()})
+    finally:
+        stream.close()
+    for st in statuses[:2]:
+        assert st["c0"] == "reference" and all(st[c] in ("ok", "weak") for c in ids[1:]), statuses
+    assert statuses[2]["c2"] == "inconsistent", statuses
+    assert [c for c in ids if statuses[2][c] == "inconsistent"] == ["c2"], statuses
