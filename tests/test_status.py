@@ -64,8 +64,9 @@ def test_evidence_tells_a_knocked_camera_from_the_right_ones(seed: int) -> None:
 def test_the_batch_solve_escapes_a_wrong_basin() -> None:
     """A camera started 1.5 deg / 60 mm off with the fine schedule alone ends in a wrong basin
     (0.57 deg / 37 mm off, its information sharp) that the depth accepts: without the verdict it is
-    ``ok``. With it, its pairs' images correlate best pixels off, it is ``inconsistent``, the re-solve
-    from its prior (its start) lands there again, and the one from the alternative start wins."""
+    ``ok`` (depth gains held: the scenario as measured). With it, its pairs' images correlate best
+    pixels off, it is ``inconsistent``, the re-solve from its prior (its start) lands there again,
+    and the one from the alternative start wins."""
     scene = small_rig(5, n=4)
     b = batch_from_scene(scene)
     T = truth(scene)
@@ -78,9 +79,9 @@ def test_the_batch_solve_escapes_a_wrong_basin() -> None:
         e = pose_errors(gt, dict(zip(scene.camera_ids, res.T_ref_cam, strict=True)), scene.reference)
         return e.rot_deg["c2"], e.trans_mm["c2"]
 
-    plain = solve_batch(b, start, SolveOptions(schedule="fine", verdict=False))
+    plain = solve_batch(b, start, SolveOptions(schedule="fine", verdict=False, depth_gain=False))
     assert errors(plain)[0] > 0.5 and plain.stats["camera_status"]["c2"]["status"] == "ok"
-    stuck = solve_batch(b, start, SolveOptions(schedule="fine"))
+    stuck = solve_batch(b, start, SolveOptions(schedule="fine", depth_gain=False))
     st = stuck.stats["camera_status"]["c2"]
     assert st["status"] == "inconsistent", st
     assert "misregistered" in st["reason"] and st["evidence"]["misregistered_share"] > 0.5
@@ -89,7 +90,9 @@ def test_the_batch_solve_escapes_a_wrong_basin() -> None:
         "ok",
         "ok",
     ]
-    res = solve_batch(b, start, SolveOptions(schedule="fine"), alternatives=lambda: [alternative])
+    res = solve_batch(
+        b, start, SolveOptions(schedule="fine", depth_gain=False), alternatives=lambda: [alternative]
+    )
     rot, trans = errors(res)
     assert rot < 0.2 and trans < 8.0, (rot, trans, res.stats.get("escape"))
     tries = res.stats["escape"]
