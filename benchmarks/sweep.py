@@ -60,9 +60,9 @@ ARTEFACTS: tuple[tuple[str, tuple[str, ...]], ...] = (
 )
 # (name, generator kind, camera counts, extra SyntheticOptions)
 KINDS: tuple[tuple[str, str, tuple[int, ...], dict[str, Any]], ...] = (
-    ("inward", "inward", (4, 6, 8, 10, 12), {}),
+    ("inward", "inward", (4, 6, 8, 12), {}),
     ("inward60", "inward", (4, 5, 6), {"spacing_deg": 60.0}),
-    ("bar", "bar", (4, 6, 8, 10), {}),
+    ("bar", "bar", (4, 6, 8), {}),
     ("outward", "outward", (4, 6, 8), {}),
     ("outward100", "outward", (4, 6, 8), {"fov_deg": 100.0}),
 )
@@ -310,6 +310,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rigs", type=int, default=120)
     ap.add_argument("--first-seed", type=int, default=2000)
+    ap.add_argument("--skip", type=int, default=0, help="start at this run of the plan (to split a sweep)")
+    ap.add_argument("--stop", type=int, default=None, help="stop before this run of the plan")
     ap.add_argument("--log", type=Path, default=None, help="append each rig's record here (JSON lines)")
     ap.add_argument("--table", type=Path, default=None, help="only print the tables of this log")
     ap.add_argument("--markdown", action="store_true")
@@ -324,6 +326,8 @@ def main(argv: list[str] | None = None) -> int:
         file=sys.stderr,
     )
     for k, spec in enumerate(plan(args.rigs, args.first_seed)):
+        if k < args.skip or (args.stop is not None and k >= args.stop):
+            continue
         rec = run_rig(spec)
         records.append(rec)
         if args.log is not None:

@@ -35,6 +35,9 @@ class NoiseOptions:
     systematic_relative: float = 0.001  # covariance floor: unmodelled depth error, share of the range
     depth_gain_sigma: float = 0.01  # weak prior on each camera's depth gain (at 1) ...
     depth_offset_sigma_m: float = 0.01  # ... and offset (at 0); the reference's gain is the gauge
+    # the batch solve's covariance floor (gmac_graph.solve.uncertainty): what no residual shows, this
+    # many pixels of a camera's angular resolution (rad: px / fx; times its median depth in metres)
+    systematic_px: float = 0.25
 
     def depth_sigma(self, z: FloatArray) -> FloatArray:
         """Per-pixel depth noise (metres) at depth ``z`` (metres)."""

@@ -105,6 +105,10 @@ def test_synthetic_stream_through_the_sdk(server: Server) -> None:
     assert doc["version"] == n and doc["stats"]["batches"] == n
     rot, trans = worst(gt, {c: np.array(v["T_ref_cam"]) for c, v in doc["cameras"].items()})
     assert rot <= 0.1 and trans <= 5.0
+    # the verdict per camera on this version (issue 18): the right cameras of a still rig are ok or weak
+    status = doc["stats"]["camera_status"]
+    assert set(status) == set(scene.camera_ids) and status[scene.reference]["status"] == "reference"
+    assert all(s["status"] in ("ok", "weak") for c, s in status.items() if c != scene.reference), status
     # the uncertainty is published with every version and is not over-optimistic: the final
     # error of c3 lies within 4 sigma of it
     first, last = history[0].cameras["c3"].sigma_trans_m, history[-1].cameras["c3"].sigma_trans_m

@@ -18,6 +18,7 @@ from gmac_graph.cli import _report_status, main
 from gmac_graph.geometry import perturb
 from gmac_graph.io.scene import Frame, Scene, write_scene
 from gmac_graph.measure.metrics import pose_errors
+from gmac_graph.measure.pair_graph import reinforce, weakest_cut
 from gmac_graph.options import SolveOptions
 from gmac_graph.rig import batch_from_scene, rig_batch
 from gmac_graph.solve.batch import solve_batch
@@ -177,3 +178,27 @@ def test_the_stream_publishes_a_verdict_on_every_version() -> None:
         assert st["c0"] == "reference" and all(st[c] in ("ok", "weak") for c in ids[1:]), statuses
     assert statuses[2]["c2"] == "inconsistent", statuses
     assert [c for c in ids if statuses[2][c] == "inconsistent"] == ["c2"], statuses
+
+
+def test_weakest_cut_and_its_reinforcement() -> None:
+    """Two triangles of cameras tied by one weak pair: the weakest cut is that pair, and the best
+    overlapping pair across it that was not chosen is added (both directions); a camera that
+    overlaps nobody is no cut to reinforce."""
+    tri = [(0, 1), (1, 2), (0, 2), (3, 4), (4, 5), (3, 5)]
+    cov = {}
+    for i, j in tri:
+        cov[(i, j)] = cov[(j, i)] = 0.6
+    cov[(2, 3)] = cov[(3, 2)] = 0.05
+    cov[(1, 4)] = cov[(4, 1)] = 0.3
+    cov[(0, 5)] = 0.02
+    chosen = {p for i, j in tri for p in ((i, j), (j, i))} | {(2, 3), (3, 2)}
+    W = np.zeros((6, 6))
+    for i, j in chosen:
+        W[i, j] = W[j, i] = cov[(i, j)]
+    cut, side = weakest_cut(W)
+    assert cut == pytest.approx(0.05) and side in ({0, 1, 2}, {3, 4, 5})
+    added = reinforce(chosen, cov, 6, min_overlap=0.03)
+    assert sorted(added) == [(1, 4), (4, 1)]
+    assert (0, 5) not in chosen  # below the overlap every pair needs
+    lone = {p for i, j in tri[:3] for p in ((i, j), (j, i))}
+    assert reinforce(lone, {p: 0.6 for p in lone}, 4, 0.03) == []  # camera 3 sees nobody

@@ -11,7 +11,14 @@ import pytest
 from gmac_graph.geometry import pose_from_matrix
 from gmac_graph.rig import batch_from_scene
 from gmac_graph.solve.batch import solve_batch
-from gmac_graph.solve.uncertainty import design_effect, systematic_floor, variance_factor
+from gmac_graph.solve.uncertainty import (
+    design_effect,
+    sandwich,
+    systematic_floor,
+    tile_of,
+    two_way_meat,
+    variance_factor,
+)
 from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 
 CHI2_6_95 = 12.59
@@ -45,6 +52,40 @@ def test_nees_within_the_chi_square_bound(nees):
 def test_sigmas_three_times_too_small_would_fail(nees):
     """... and with every sigma 3x smaller (covariance / 9) they would not: the check has teeth."""
     assert np.mean(9.0 * nees <= CHI2_6_95) < 0.8, nees
+
+
+def test_nees_median_is_two_sided(nees):
+    """The median NEES lies between 2 and 12 (a 6-dof chi-square's is 5.3): sigmas neither too
+    small nor inflated; with every sigma 3x larger (covariance x 9) it would fall below 2."""
+    assert 2.0 <= float(np.median(nees)) <= 12.0, nees
+    assert float(np.median(nees / 9.0)) < 2.0, nees
+
+
+def test_sandwich_counts_what_residuals_scatter():
+    """Independent rows: the meat is their information (the sandwich is then H^-1). Rows of a
+    cluster that share their Jacobian (neighbouring pixels) and their error count as one row of
+    the cluster's weight: about 20x the meat of independent ones. Weighting every row by 2 changes
+    nothing (H x4, M x16)."""
+    rng = np.random.default_rng(3)
+    n_rows, d, m = 20000, 6, 20
+    cl = np.arange(n_rows, dtype=np.int64) // m
+    J = rng.standard_normal((n_rows // m, d))[cl] + 0.1 * rng.standard_normal((n_rows, d))
+    H = J.T @ J
+    independent = rng.standard_normal(n_rows)
+    M = two_way_meat(J * independent[:, None], cl, cl)
+    np.testing.assert_allclose(np.diag(M), np.diag(H), rtol=0.15)
+    shared = rng.standard_normal(n_rows // m)[cl]
+    M_shared = two_way_meat(J * shared[:, None], cl, cl)
+    assert 12.0 < float(np.median(np.diag(M_shared) / np.diag(H))) < 30.0
+    Hb = np.zeros((12, 12))
+    Hb[:6, :6], Hb[6:, 6:] = H, np.eye(6)
+    Mb = np.zeros((12, 12))
+    Mb[:6, :6], Mb[6:, 6:] = M, np.eye(6)
+    C1 = sandwich(Hb, Mb, [0, 1])
+    np.testing.assert_allclose(np.diag(C1[0]), 1.0 / np.diag(H), rtol=0.3)
+    np.testing.assert_allclose(sandwich(4.0 * Hb, 16.0 * Mb, [0, 1])[0], C1[0], rtol=1e-9)
+    t = tile_of(np.array([[0.0, 0.0], [45.0, 10.0], [46.0, 10.0]]), 2, 45.7)
+    assert t[0] == t[1] != t[2]
 
 
 def test_design_effect_sees_correlated_residuals():

@@ -23,6 +23,7 @@ from gmac_graph.factors.depth_gain import correct_points, gained_factor
 from gmac_graph.factors.photo import PhotoMeasurement, photo_factor
 from gmac_graph.factors.plane import PlaneMeasurement, plane_factor
 from gmac_graph.geometry import invert, project
+from gmac_graph.measure.pair_graph import reinforce
 from gmac_graph.measure.photometric import BandImages, PhotoPoints, associate_photo, band_pass
 from gmac_graph.measure.planes import PairCheck, PlaneCache, SourcePoints, associate_pair, sample_sources
 from gmac_graph.options import AssociationOptions, NoiseOptions
@@ -102,7 +103,8 @@ def covisibility(
 
 def select_pairs(cov: dict[Pair, float], n: int, opts: AssociationOptions) -> list[Pair]:
     """Per source camera its best-overlapping targets (at most ``max_pairs_per_camera``), plus the
-    reverse of every chosen pair, so that both cameras of a pair measure each other."""
+    reverse of every chosen pair, so that both cameras of a pair measure each other, plus pairs
+    across any weak cut of the pair graph (:func:`gmac_graph.measure.pair_graph.reinforce`)."""
     chosen: set[Pair] = set()
     for i in range(n):
         ranked = sorted((c, j) for (a, j), c in cov.items() if a == i and c >= opts.min_overlap)
@@ -111,6 +113,7 @@ def select_pairs(cov: dict[Pair, float], n: int, opts: AssociationOptions) -> li
     for i, j in list(chosen):
         if cov.get((j, i), 0.0) >= opts.min_overlap:
             chosen.add((j, i))
+    reinforce(chosen, cov, n, opts.min_overlap)  # no cluster tied to the rest by a weak cut
     return sorted(chosen)
 
 

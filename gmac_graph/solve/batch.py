@@ -62,8 +62,6 @@ from gmac_graph.solve.status import (
     verdict,
 )
 from gmac_graph.solve.uncertainty import (
-    design_effect,
-    sandwich,
     systematic_floor,
     tile_of,
     two_way_meat,
@@ -367,48 +365,6 @@ class _Problem:
         return g
 
 
-def calibrated_association(problem: _Problem, assoc: Association) -> tuple[Association, dict[str, Any]]:
-    """``assoc`` with every pair's rows whitened for the covariance: divided by the square root of
-    their kind's variance factor times the pair's design effect (see :mod:`gmac_graph.solve.uncertainty`)."""
-    srcs = problem.measured.sources
-    deff_depth: dict[tuple[int, int], float] = {}
-    deff_photo: dict[tuple[int, int], float] = {}
-    r_depth, r_photo = [], []
-    for (i, j), chk in assoc.depth.items():
-        pts, src = chk.points, srcs[i]
-        if pts is None or src is None:
-            continue
-        r = pts.raw_m * pts.inv_sigma
-        r_depth.append(r)
-        uv, frame = src.uv[pts.index], src.frame[pts.index]
-        deff_depth[(i, j)] = design_effect(r, uv, frame)
-        q = assoc.photo.get((i, j))
-        if q is not None:
-            rp = q.d0 * q.inv_sigma
-            r_photo.append(rp)
-            deff_photo[(i, j)] = design_effect(rp, uv, frame)
-    vf_d = variance_factor(np.concatenate(r_depth)) if r_depth else 1.0
-    vf_p = variance_factor(np.concatenate(r_photo)) if r_photo else 1.0
-    depth = {}
-    for p, chk in assoc.depth.items():
-        if chk.points is not None and p in deff_depth:
-            w = 1.0 / np.sqrt(vf_d * deff_depth[p])
-            depth[p] = replace(chk, points=replace(chk.points, inv_sigma=chk.points.inv_sigma * w))
-        else:
-            depth[p] = chk
-    photo = {
-        p: replace(q, inv_sigma=q.inv_sigma / np.sqrt(vf_p * deff_photo.get(p, 1.0)))
-        for p, q in assoc.photo.items()
-    }
-    stats = {
-        "variance_factor_depth": vf_d,
-        "variance_factor_photo": vf_p,
-        "design_effect_depth": float(np.median(list(deff_depth.values()))) if deff_depth else 1.0,
-        "design_effect_photo": float(np.median(list(deff_photo.values()))) if deff_photo else 1.0,
-    }
-    return Association(depth=depth, photo=photo, pairs=assoc.pairs, overlap=assoc.overlap), stats
-
-
 def sandwich_covariances(
     problem: _Problem,
     T: list[FloatArray],
@@ -416,94 +372,110 @@ def sandwich_covariances(
     assoc: Association,
     priors: gtsam.NonlinearFactorGraph,
     tiles: int = TILES,
-) -> tuple[list[FloatArray], dict[str, Any]]:
+) -> tuple[list[FloatArray], list[FloatArray | None], dict[str, Any]]:
     """Per camera the cluster-robust (sandwich) 6x6 covariance ``H^-1 M H^-1`` of the solve's own
-    estimator at ``T`` (see :mod:`gmac_graph.solve.uncertainty`): ``H`` the information of the
-    data factors as solved (depth, photometric with its weight, keypoints; no cycle rows) and the
-    priors, ``M`` the scatter of the data's scores summed over image tiles (``tiles`` across the
-    longer side, pooled over frames) of the source and of the target camera, plus the priors'
-    information. Whatever the weights, a row counts as much as its residuals scatter, and rows that
-    move together (the same pixels' fixed pattern, a keypoint match in both directions) count once."""
+    estimator at ``T`` (see :mod:`gmac_graph.solve.uncertainty`), and the 2x2 of each live depth
+    gain: ``H`` the information of the data factors as solved (depth, photometric with its weight,
+    keypoints; no cycle rows) and the priors, ``M`` the scatter of the data's scores summed over
+    image tiles (``tiles`` across the longer side, pooled over frames) of the source and of the
+    target camera, plus the priors' information. Whatever the weights, a row counts as much as its
+    residuals scatter, and rows that move together (the same pixels' fixed pattern, a keypoint
+    match in both directions) count once."""
     batch, opt, n = problem.batch, problem.opt, problem.n
     noise = opt.noise
-    values = _values_of(T)
-    index = {pose_key(c): c for c in range(n)}
+    values = _values_of(T, problem)
+    col: dict[int, tuple[int, int]] = {pose_key(c): (6 * c, 6) for c in range(n)}
+    for c in range(n):
+        if problem.live(c):
+            col[gain_key(c)] = (6 * n + 2 * c, 2)
+    D = 6 * n + 2 * n
     size = {c: max(d.raw.shape[1:]) / tiles for c, d in enumerate(batch.depths) if d is not None}
     default = max(size.values()) if size else 640.0 / tiles
-    H = np.zeros((6 * n, 6 * n))
+    H = np.zeros((D, D))
+    H_prior = np.zeros((D, D))
     scores: list[FloatArray] = []
     ca: list[IntArray] = []
     cb: list[IntArray] = []
 
-    def add(factor: Any, a: IntArray, b: IntArray) -> None:
+    def dense(factor: Any) -> tuple[FloatArray, FloatArray]:
         lin = factor.linearize(values)
         A, r = lin.jacobian()
-        cams = [index[int(k)] for k in lin.keys()]  # noqa: SIM118
-        full = np.zeros((A.shape[0], 6 * n))
-        for k, c in enumerate(cams):
-            full[:, 6 * c : 6 * c + 6] += A[:, 6 * k : 6 * k + 6]
+        full = np.zeros((A.shape[0], D))
+        at = 0
+        for k in lin.keys():  # noqa: SIM118
+            start, dim = col[int(k)]
+            full[:, start : start + dim] += A[:, at : at + dim]
+            at += dim
+        return full, r
+
+    def add(factor: Any, a: IntArray, b: IntArray) -> None:
+        full, r = dense(factor)
         H[:] += full.T @ full
         scores.append(full * r[:, None])
         ca.append(a)
         cb.append(b)
 
-    def pair_rows(rows: Any, kernel: str, k: float, weight: float) -> None:
-        for i, j in sorted(_pairs_of(rows)):
+    def pair_rows(rows: Any, kernel: str, k: float, weight: float, gain_of: Any) -> None:
+        if not len(rows):
+            return
+        both = np.unique(np.stack([rows.source, rows.target], axis=1).astype(np.int64), axis=0)
+        for i, j in ((int(x), int(y)) for x, y in both):
             sel = (rows.source == i) & (rows.target == j)
-            sub = replace(
-                rows,
-                **{
-                    f: getattr(rows, f)[sel]
-                    for f in ("source", "target", "X", "uv0", "level", "grad", "inv_sigma")
-                },
-            )
+            fields = ("source", "target", "X", "uv0", "level", "grad", "inv_sigma")
+            sub = replace(rows, **{f: getattr(rows, f)[sel] for f in fields})
             X = np.asarray(sub.X, dtype=np.float64)
             uv_i = project(batch.K[i], np.where(X[:, 2:] > 1e-6, X, 1.0))
             a = tile_of(uv_i, i, size.get(i, default))
             b = tile_of(np.asarray(sub.uv0, dtype=np.float64), j, size.get(j, default))
-            for f in range((g := row_factors(sub, pose_key, batch.K, kernel, k, weight)).size()):
+            g = row_factors(sub, pose_key, batch.K, kernel, k, weight, gain_of=gain_of)
+            for f in range(g.size()):
                 add(g.at(f), a, b)
 
     if opt.use_reprojection and stage.use_depth:
         rows = rows_of(assoc, "depth", normalize=opt.variance_components)
         scales = [c.scale for c in assoc.depth.values() if c.points is not None]
         k = noise.huber_k * (1.0 if opt.variance_components or not scales else float(np.median(scales)))
-        pair_rows(rows, stage.kernel, k, 1.0)
+        pair_rows(rows, stage.kernel, k, 1.0, problem._gains_of())
     if stage.use_depth and stage.photo != "off" and assoc.photo:
-        pair_rows(rows_of(assoc, "photo"), "huber", noise.huber_k, opt.photo_weight * stage.photo_scale)
+        photo = corrected_rows(rows_of(assoc, "photo"), problem.gains if any(problem.gained) else None)
+        pair_rows(photo, "huber", noise.huber_k, opt.photo_weight * stage.photo_scale, None)
     if opt.use_keypoints:
         for (i, j), km in problem.keypoint_rows(T, stage.keypoint_gate_px).items():
             lo = min(i, j)
             # both directions of a match in one cluster: by its pixel in the lower camera
             uv = project(batch.K[i], km.X_i) if lo == i else km.uv_j
             t = np.repeat(tile_of(uv, lo, size.get(lo, default)), 2)
-            add(
-                keypoint_factor(
-                    pose_key(i), pose_key(j), km, robust_unit(2 * len(km.X_i), stage.kernel, noise.huber_k)
-                ),
-                t,
-                t,
-            )
-    H_prior = data_information(priors, values, n)
+            unit = robust_unit(2 * len(km.X_i), stage.kernel, noise.huber_k)
+            add(keypoint_factor(pose_key(i), pose_key(j), km, unit), t, t)
+    for f in range(priors.size()):
+        full, _r = dense(priors.at(f))
+        H_prior += full.T @ full
     meat = H_prior.copy()
     if scores:
         meat += two_way_meat(np.concatenate(scores), np.concatenate(ca), np.concatenate(cb))
-    covs = sandwich(H + H_prior, meat, list(range(n)))
+    used = np.flatnonzero(np.diag(H + H_prior) > 0)
+    nan6, covs = np.full((6, 6), np.nan), []
+    gains: list[FloatArray | None] = [None] * n
+    try:
+        Hi = np.linalg.inv((H + H_prior)[np.ix_(used, used)])
+        C = np.full((D, D), np.nan)
+        C[np.ix_(used, used)] = Hi @ meat[np.ix_(used, used)] @ Hi
+        for c in range(n):
+            blk = C[6 * c : 6 * c + 6, 6 * c : 6 * c + 6]
+            covs.append(0.5 * (blk + blk.T))
+            if problem.live(c):
+                g = C[6 * n + 2 * c : 6 * n + 2 * c + 2, 6 * n + 2 * c : 6 * n + 2 * c + 2]
+                gains[c] = 0.5 * (g + g.T)
+    except np.linalg.LinAlgError:
+        covs = [nan6.copy() for _ in range(n)]
     G = len(np.unique(np.concatenate(ca))) if ca else 0
-    return covs, {
+    stats = {
         "model": "cluster-robust sandwich",
         "tiles": tiles,
         "clusters": G,
         "rows": int(sum(len(x) for x in scores)),
     }
-
-
-def _pairs_of(rows: Any) -> set[tuple[int, int]]:
-    """The (source, target) camera pairs that ``rows`` link."""
-    if not len(rows):
-        return set()
-    both = np.unique(np.stack([rows.source, rows.target], axis=1).astype(np.int64), axis=0)
-    return {(int(a), int(b)) for a, b in both}
+    return covs, [gains[c] if problem.gained[c] else None for c in range(n)], stats
 
 
 def _values_of(T: list[FloatArray], problem: _Problem | None = None) -> gtsam.Values:
@@ -748,7 +720,7 @@ class _Final:
     values: gtsam.Values
     status: dict[str, dict[str, Any]]
     covs: list[FloatArray]
-    cov_stats: dict[str, float]
+    cov_stats: dict[str, Any]
     evidence: dict[int, dict[str, Any]] | None
     seconds_verdict: float
     gain_covs: list[FloatArray | None]
@@ -779,16 +751,16 @@ def _final_state(
         )
     status = verdict(status, evidence, batch.camera_ids, batch.reference, info["links"])
     seconds_verdict = time.perf_counter() - t_v
-    # the covariance (gmac_graph.solve.uncertainty): rows re-weighted by their kind's variance factor
-    # and their pair's design effect, the cycle rows left out, a systematic floor added
-    cov_assoc, cov_stats = calibrated_association(problem, assoc)
-    cov_graph, _ = problem.data_graph(T, last, cov_assoc, with_cycle=False)
-    cov_graph.push_back(priors)
-    covs, gain_covs = marginal_covariances(cov_graph, values, n, problem.gained)
-    floor_rel = opt.noise.systematic_relative
+    # the covariance (gmac_graph.solve.uncertainty): the cluster-robust sandwich of the rows as
+    # solved (the cycle rows left out), plus a systematic floor of a fraction of a pixel
+    covs, gain_covs, cov_stats = sandwich_covariances(problem, T, last, assoc, priors)
+    r = [chk.points.raw_m * chk.points.inv_sigma for chk in assoc.depth.values() if chk.points is not None]
+    cov_stats["variance_factor_depth"] = variance_factor(np.concatenate(r)) if r else 1.0
+    px = opt.noise.systematic_px
     for c in range(n):
         if c != batch.reference and np.all(np.isfinite(covs[c])):
-            covs[c] = covs[c] + systematic_floor(problem.median_depth(c), floor_rel)
+            covs[c] = covs[c] + systematic_floor(problem.median_depth(c), px / float(batch.K[c][0, 0]))
+    cov_stats["systematic_px"] = px
     return _Final(assoc, data, info, values, status, covs, cov_stats, evidence, seconds_verdict, gain_covs)
 
 

@@ -2,20 +2,25 @@
 
 Whitening by the sensor's per-pixel noise alone treats every sampled pixel as independent, and the
 marginals then shrink with the number of points while the real error does not (on TUM the 1-sigma
-was 0.03 deg against errors of ~0.9 deg). Three corrections, each measurable without ground truth:
+was 0.03 deg against errors of ~0.9 deg). The batch solve's covariance
+(:func:`gmac_graph.solve.batch.sandwich_covariances`) is instead
 
-- an a-posteriori **variance factor** per kind of row (depth, photometric): the robust spread of
-  the whitened residuals at the solution, squared (>= 1);
-- a **design effect** per camera pair for spatially correlated error: residuals are grouped in
-  image cells; with independent residuals the cell means scatter like ``sigma^2 / n``, with
-  correlated ones more. ``deff = n var(cell means) / sigma^2`` (1 for independent samples, up to
-  the points per cell when a cell moves as one), and the pair's information is divided by it, i.e.
-  it counts ``N / deff`` effective samples;
-- a **systematic floor** per camera for what no residual shows (a depth scale error of the sensor,
-  a lens model error): a fraction of the camera's median depth in translation and its angle in
-  rotation, added to the marginal covariance.
+- the **cluster-robust (sandwich) covariance** ``H^-1 M H^-1`` of the estimator as solved: ``H``
+  the information of the rows with their weights and robust kernel, ``M`` the scatter of the rows'
+  scores ``J^T r`` summed over clusters (:func:`two_way_meat`): image tiles of about the measured
+  correlation length of the depth error (7 across the longer side, :func:`tile_of`), the same
+  tiles in every frame (a fixed pattern repeats there), by the source camera's pixel and by the
+  target's. It needs no noise model to be right: residuals larger than the model, or moving
+  together over a tile, count as what they scatter; a weight (the photometric rows' 2) scales ``H``
+  and ``M`` alike and adds no information; a keypoint match used in both directions is one cluster
+  and counts once;
+- plus a **systematic floor** per camera for what no residual shows (sub-pixel bias of the local
+  planes and of the band-passed images, a lens model error): ``NoiseOptions.systematic_px`` of the
+  camera's angular resolution in rotation, and that angle times its median scene depth in
+  translation (:func:`systematic_floor`).
 
-The cycle rows re-read the depth residuals (docs/method.md) and stay out of the covariance.
+:func:`variance_factor` and :func:`design_effect` (the earlier scalar corrections) stay for the
+stats and the tests. The cycle rows re-read the depth residuals (design.md) and stay out.
 """
 
 from __future__ import annotations
