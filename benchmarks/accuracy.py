@@ -344,7 +344,8 @@ def score(
         ]
         if errs:
             gain_err = max(e for e, _ in errs)
-            gain_z = max(e / s if s and math.isfinite(s) else float("inf") for e, s in errs)
+            z = [e / s for e, s in errs if s is not None and math.isfinite(s) and s > 0]  # the held: none
+            gain_z = max(z) if z else float("nan")
     return Measurement(
         rot_deg=err.mean_rot_deg,
         trans_mm=err.mean_trans_mm,
