@@ -240,7 +240,8 @@ def test_header_blocks_that_never_finish_are_closed_and_the_cap_holds(slow_serve
             s.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")  # never the blank line
             socks.append(s)
         t0 = time.monotonic()
-        answers = [recv_all(s, 30) for s in socks]
+        end = t0 + 30  # one deadline for all: without a header timeout this fails in 30 s, not 25 min
+        answers = [recv_all(s, max(0.1, end - time.monotonic())) for s in socks]
         took = time.monotonic() - t0
     finally:
         for s in socks:
