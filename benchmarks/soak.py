@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import io
 import json
 import math
@@ -62,7 +63,7 @@ import tempfile
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -102,6 +103,13 @@ class SoakConfig:
     races: int = 100  # DELETE racing POST, on rigs of their own
     faults: bool = True  # a failed write, a crashing batch, a second server, a full disk
     worker_idle_s: float = 3.0  # idle workers exit (and come back) during the run
+    storms: int = 0  # restart storms among the kills: 3 kills back to back while workers start
+    slow_clients: int = 0  # raw sockets that trickle a body or never finish their headers
+    slow_cap_s: float = 120.0  # a slow client still held this long counts as never cut off
+    disk_fulls: int = 0  # full-disk episodes mid-stream (the data directory on a tmpfs: needs root)
+    disk_full_s: float = 6.0  # how long each episode keeps the disk full
+    tmpfs_mb: int = 512
+    fault_margin_s: float = 2.0  # acks this close to a kill or a full disk are in its window
 
     @property
     def fx(self) -> float:
@@ -171,6 +179,18 @@ class SoakResult:
     races: collections.Counter[tuple[int, int]] = field(default_factory=collections.Counter)
     faults: list[tuple[str, bool, str]] = field(default_factory=list)  # (fault, as documented, what)
     documented_5xx: collections.Counter[int] = field(default_factory=collections.Counter)
+    acks_at: list[tuple[float, float]] = field(default_factory=list)  # (start, end) of each 202
+    windows: list[tuple[str, float, float]] = field(default_factory=list)  # (fault, start, end)
+    full_refusals: int = 0  # uploads answered 507 inside a full-disk window (then sent again)
+    episodes: list[dict[str, Any]] = field(default_factory=list)  # each full-disk episode
+    slow: list[tuple[str, str, float]] = field(default_factory=list)  # (kind, outcome, seconds)
+
+    def p99_ack_outside_ms(self) -> tuple[float, int]:
+        """The p99 of the acknowledgements that overlap no fault window, and how many there were."""
+        margin = self.config.fault_margin_s
+        spans = [(a - margin, b + margin) for _, a, b in self.windows]
+        calm = [e - s for s, e in self.acks_at if not any(s < b and e > a for a, b in spans)]
+        return (float(np.percentile(calm, 99) * 1000) if calm else math.nan), len(calm)
 
     def p99_ms(self, kind: str) -> float:
         values = self.latencies[kind]
@@ -196,7 +216,8 @@ class SoakResult:
 
     @property
     def five_xx(self) -> int:
-        return sum(n for code, n in self.statuses.items() if code >= 500)
+        """5xx answers, but for the 507s of uploads inside a full-disk window (as documented)."""
+        return sum(n for code, n in self.statuses.items() if code >= 500) - self.full_refusals
 
     @property
     def malformed_4xx(self) -> int:
@@ -227,6 +248,16 @@ class SoakResult:
         for name, ok, what in self.faults:
             if not ok:
                 out.append(f"fault {name}: {what}")
+        if len(self.slow) < cfg.slow_clients:
+            out.append(f"slow clients: {len(self.slow)} sent of {cfg.slow_clients}")
+        held = [k for k, outcome, _ in self.slow if outcome == "held"]
+        if held:
+            out.append(f"slow clients: {len(held)} never cut off within {cfg.slow_cap_s:g} s")
+        if len(self.episodes) < cfg.disk_fulls:
+            out.append(f"full disk: {len(self.episodes)} episodes of {cfg.disk_fulls}")
+        for i, ep in enumerate(self.episodes):
+            if not ep.get("readyz_503"):
+                out.append(f"full disk episode {i}: /readyz never said 503 (saw {ep.get('readyz')})")
         if len(self.rigs) != cfg.rigs:
             out.append(f"rigs: {len(self.rigs)} verified of {cfg.rigs}")
         for r in self.rigs:
@@ -270,6 +301,8 @@ class Hub:
         self._ack_ids: set[str] = set()
         self.swallowed = threading.Event()  # a 202 was swallowed (an ack-lost kill may go on)
         self.restarted = threading.Event()  # the server killed after a swallowed 202 is back
+        self.full = threading.Event()  # a full-disk episode is on (its 507s are documented)
+        self.stream_done = threading.Event()
 
     def set_server(self, server: Server) -> None:
         with self._lock:
@@ -277,9 +310,14 @@ class Hub:
         self.up.set()
 
     def record(self, request: httpx.Request, status: int, seconds: float = 0.0) -> None:
+        now = time.monotonic()
         with self._lock:
-            if request.method == "POST" and request.url.path.endswith("/batches") and status == 202:
+            upload = request.method == "POST" and request.url.path.endswith("/batches")
+            if upload and status == 202:
                 self.result.latencies["ack"].append(seconds)
+                self.result.acks_at.append((now - seconds, now))
+            if upload and status == 507 and self.full.is_set():
+                self.result.full_refusals += 1
             elif request.method == "GET" and status == 200:
                 self.result.latencies["read"].append(seconds)
             self.result.statuses[status] += 1
@@ -609,10 +647,17 @@ def _client_loop(c: int, feeds: list[RigFeed], hub: Hub, cfg: SoakConfig, result
                     mine.remove(feed)
                     continue
                 k, batch = job
-                try:
-                    ack = client.submit_frames(feed.rig_id, **batch)
-                except GmacError as exc:
-                    result.client_errors.append(f"{feed.name} batch {k}: {exc}")
+                ack = None
+                while ack is None:
+                    try:
+                        ack = client.submit_frames(feed.rig_id, **batch)
+                    except GmacError as exc:
+                        if exc.status_code == 507 and hub.full.is_set():
+                            time.sleep(0.5)  # the disk is full: nothing was stored; send it again
+                            continue
+                        result.client_errors.append(f"{feed.name} batch {k}: {exc}")
+                        break
+                if ack is None:
                     continue
                 with feed.lock:
                     feed.acked[ack.batch_id] = ack.index
@@ -634,11 +679,28 @@ def _killer(
 ) -> None:  # fmt: skip
     """SIGKILL the server after a random number of acknowledgements, restart it on the same data
     directory, ``cfg.kills`` times: even kills after a random delay of up to 0.5 s, odd ones right
-    after the next 202 leaves the server (swallowed by the transport until the restart)."""
+    after the next 202 leaves the server (swallowed by the transport until the restart). The first
+    ``cfg.storms`` of the even kills are restart storms: two more kills follow, each 0.2-1.5 s after
+    the restarted server answers (while it starts the workers of the queued rigs)."""
     total = cfg.rigs * cfg.batches
     n = min(cfg.kills, max(0, total - 1))
     thresholds = sorted(rng.choice(np.arange(1, total), size=n, replace=False).tolist()) if n else []
+    storms = 0
+
+    def kill_and_restart() -> None:
+        hub.up.clear()
+        t_kill = time.monotonic()
+        box[0].kill()
+        result.kills += 1
+        t0 = time.perf_counter()
+        box[0] = Server(data, env=env).start(timeout=300)
+        result.restarts_s.append(time.perf_counter() - t0)
+        hub.set_server(box[0])
+        result.windows.append(("kill", t_kill, time.monotonic()))
+
     for i, threshold in enumerate(thresholds):
+        if result.kills >= cfg.kills:
+            return
         while hub.acked < threshold and not done.is_set():
             time.sleep(0.02)
         if done.is_set():
@@ -652,14 +714,13 @@ def _killer(
                     return
         else:
             time.sleep(float(rng.uniform(0.0, 0.5)))
-        hub.up.clear()
-        box[0].kill()
-        result.kills += 1
-        t0 = time.perf_counter()
-        box[0] = Server(data, env=env).start(timeout=300)
-        result.restarts_s.append(time.perf_counter() - t0)
-        hub.set_server(box[0])
+        kill_and_restart()
         hub.restarted.set()
+        if not ack_lost and storms < cfg.storms and result.kills + 2 <= cfg.kills:
+            storms += 1
+            for _ in range(2):
+                time.sleep(float(rng.uniform(0.2, 1.5)))
+                kill_and_restart()
 
 
 def _verify(client: Client, feed: RigFeed, cfg: SoakConfig) -> RigResult:
@@ -712,6 +773,148 @@ def _verify(client: Client, feed: RigFeed, cfg: SoakConfig) -> RigResult:
         rot_deg=float(rot),
         trans_mm=float(trans),
     )
+
+
+# ----- slow clients and full-disk episodes (during the stream) -----------------------------------
+
+
+SLOW_KINDS = ("headers never finished", "body trickled")
+
+
+def _slow_client(hub: Hub, kind: str, rig_id: str, cap_s: float) -> tuple[str, float]:
+    """One raw socket to the live server that never finishes: its headers (one byte a second, no
+    blank line) or its body (full headers, then one byte a second of a 1 MB multipart body).
+    Returns how it ended (``408``, ``closed`` by the server, ``reset`` by a kill, ``held`` past
+    ``cap_s``) and after how many seconds."""
+    import socket
+
+    port = hub.port
+    t0 = time.monotonic()
+    try:
+        sock = socket.create_connection(("127.0.0.1", port), timeout=5)
+    except OSError:
+        return "refused", 0.0
+    sock.settimeout(1.0)
+    head = f"POST /rigs/{rig_id}/batches HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n".encode()
+    if kind == SLOW_KINDS[0]:
+        sock.sendall(head + b"X-Slow: ")
+        drip = b"a"
+    else:
+        sock.sendall(
+            head + b"Content-Type: multipart/form-data; boundary=slow\r\n"
+            b"Content-Length: 1000000\r\n\r\n--slow\r\n"
+        )
+        drip = b"x"
+    try:
+        while time.monotonic() - t0 < cap_s:
+            try:
+                got = sock.recv(4096)
+            except TimeoutError:
+                got = None
+            if got is not None:
+                if got.startswith(b"HTTP/1.1 408") or got.startswith(b"HTTP/1.0 408"):
+                    return "408", time.monotonic() - t0
+                if not got:
+                    return ("reset" if hub.port != port else "closed"), time.monotonic() - t0
+                return got.split(b"\r\n", 1)[0].decode(errors="replace")[9:12], time.monotonic() - t0
+            try:
+                sock.sendall(drip)
+            except OSError:
+                return ("reset" if hub.port != port else "closed"), time.monotonic() - t0
+        return "held", time.monotonic() - t0
+    except ConnectionResetError:
+        return ("reset" if hub.port != port else "closed"), time.monotonic() - t0
+    finally:
+        sock.close()
+
+
+def _slow_clients(hub: Hub, feeds: list[RigFeed], cfg: SoakConfig, result: SoakResult) -> None:
+    """``cfg.slow_clients`` slow clients, 10 at a time, kinds in turn, while the stream runs (and
+    after it, until all were sent)."""
+    sent = 0
+    lock = threading.Lock()
+
+    def one(k: int) -> None:
+        kind = SLOW_KINDS[k % 2]
+        outcome, seconds = _slow_client(hub, kind, feeds[k % len(feeds)].rig_id, cfg.slow_cap_s)
+        with lock:
+            result.slow.append((kind, outcome, seconds))
+
+    while sent < cfg.slow_clients:
+        hub.up.wait(timeout=300)
+        group = [
+            threading.Thread(target=one, args=(sent + j,), daemon=True)
+            for j in range(min(10, cfg.slow_clients - sent))
+        ]
+        sent += len(group)
+        for t in group:
+            t.start()
+        for t in group:
+            t.join()
+
+
+def _fill(folder: Path, leave: int) -> Path:
+    """A ballast file that leaves ``leave`` bytes free on ``folder``'s file system."""
+    import os
+
+    ballast = folder / "ballast"
+    st = os.statvfs(folder)
+    fd = os.open(ballast, os.O_WRONLY | os.O_CREAT, 0o600)
+    try:
+        os.posix_fallocate(fd, 0, max(1, st.f_bavail * st.f_frsize - leave))
+    finally:
+        os.close(fd)
+    return ballast
+
+
+def _disk_fuller(disk: Path, hub: Hub, cfg: SoakConfig, result: SoakResult) -> None:
+    """``cfg.disk_fulls`` episodes spread over the stream: the data directory's tmpfs filled to
+    64 KiB short for ``cfg.disk_full_s`` seconds, /readyz asked every 0.25 s meanwhile (it must say
+    503, naming the disk), then the space given back."""
+    total = cfg.rigs * cfg.batches
+    marks = [int(total * (i + 1) / (cfg.disk_fulls + 1)) for i in range(cfg.disk_fulls)]
+    for mark in marks:
+        while hub.acked < mark and not hub.stream_done.is_set():
+            time.sleep(0.1)
+        hub.up.wait(timeout=300)
+        t0 = time.monotonic()
+        hub.full.set()
+        ballast = _fill(disk, 64 * 1024)
+        episode: dict[str, Any] = {"readyz": collections.Counter(), "readyz_503": False, "detail": ""}
+        while time.monotonic() - t0 < cfg.disk_full_s:
+            try:
+                r = httpx.get(f"http://127.0.0.1:{hub.port}/readyz", timeout=5)
+                episode["readyz"][r.status_code] += 1
+                if r.status_code == 503 and "disk" in r.text:
+                    episode["readyz_503"] = True
+                    episode["detail"] = r.json().get("detail", "")[:160]
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.25)
+        ballast.unlink()
+        time.sleep(1.0)  # an upload answered 507 just now is still in its window
+        hub.full.clear()
+        result.windows.append(("full disk", t0, time.monotonic()))
+        episode["readyz"] = dict(episode["readyz"])
+        result.episodes.append(episode)
+
+
+@contextlib.contextmanager
+def _tmpfs(where: Path, size_mb: int) -> Iterator[Path]:
+    """A tmpfs of ``size_mb`` at ``where`` (root only), unmounted at the end."""
+    import subprocess
+
+    where.mkdir(parents=True, exist_ok=True)
+    got = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size_mb}m", "tmpfs", str(where)],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    if got.returncode != 0:
+        raise RuntimeError(f"full-disk episodes need a tmpfs (root): mount said {got.stderr.strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], check=False)
 
 
 # ----- faults (after the stream, on rigs of their own) ------------------------------------------
@@ -903,7 +1106,7 @@ def run_faults(
         if cfg.faults:
             _second_server(data, env, result)
             _write_then_crash(http, srv, cfg, result)
-            _full_disk(data.parent, cfg, result, rng)
+            _full_disk(data.parent.parent if cfg.disk_fulls else data.parent, cfg, result, rng)
 
 
 def run_soak(
@@ -915,9 +1118,10 @@ def run_soak(
     hub = Hub(result)
     rng = np.random.default_rng(cfg.seed)
     t_start = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="gmac-soak-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="gmac-soak-") as tmp, contextlib.ExitStack() as stack:
         root = workdir or Path(tmp)
-        data = root / "data"
+        disk = stack.enter_context(_tmpfs(root / "disk", cfg.tmpfs_mb)) if cfg.disk_fulls else root
+        data = disk / "data"
         env = {
             "GMAC_MAX_REQUEST_BYTES": str(cfg.max_request_bytes),
             "GMAC_WORKER_IDLE_S": str(cfg.worker_idle_s),
@@ -945,7 +1149,11 @@ def run_soak(
                     ]
                     rig = admin.create_rig(cameras=cams, reference=scene.reference, name=f"soak-{r}-{kind}")
                     feeds.append(RigFeed(f"rig {r} ({kind})", rig.id, stream, cams, cfg.batches))
-                say(f"{cfg.rigs} rigs created; {cfg.clients} clients, {cfg.kills} kills to come")
+                say(
+                    f"{cfg.rigs} rigs created; {cfg.clients} clients, {cfg.kills} kills "
+                    f"({cfg.storms} storms), {cfg.slow_clients} slow clients, "
+                    f"{cfg.disk_fulls} full disks to come"
+                )
                 done = threading.Event()
                 killer = threading.Thread(
                     target=_killer, args=(data, env, box, hub, cfg, result, done, rng), daemon=True
@@ -954,13 +1162,21 @@ def run_soak(
                     threading.Thread(target=_client_loop, args=(c, feeds, hub, cfg, result), daemon=True)
                     for c in range(cfg.clients)
                 ]
+                extras = []
+                if cfg.slow_clients:
+                    extras.append(threading.Thread(target=_slow_clients, args=(hub, feeds, cfg, result)))
+                if cfg.disk_fulls:
+                    extras.append(threading.Thread(target=_disk_fuller, args=(disk, hub, cfg, result)))
                 killer.start()
-                for t in clients:
+                for t in clients + extras:
                     t.start()
                 for t in clients:
                     t.join()
+                hub.stream_done.set()
                 done.set()
                 killer.join()
+                for t in extras:
+                    t.join()
                 say(f"stream done: {hub.acked} acknowledged, {result.kills} kills; waiting for the workers")
                 for feed in feeds:
                     try:
@@ -1015,7 +1231,7 @@ def table(result: SoakResult) -> str:
         ("batches stored (GET /rigs/{id})", str(result.stored), "= acknowledged"),
         ("lost", str(result.lost), "0"),
         ("duplicated", str(result.duplicated), "0"),
-        ("responses 5xx", str(result.five_xx), "0"),
+        ("responses 5xx (507 in full-disk windows apart)", str(result.five_xx), "0"),
         ("responses by status", codes, ""),
         ("connection failures (server down)", str(result.connection_failures), "not responses"),
         (
@@ -1027,6 +1243,40 @@ def table(result: SoakResult) -> str:
         ),
     ]
     races = ", ".join(f"POST {p} / DELETE {d}: {n}" for (p, d), n in sorted(result.races.items()))
+    calm_p99, calm_n = result.p99_ack_outside_ms()
+    rows += [
+        (
+            "ack latency p99 outside fault windows",
+            f"{calm_p99:.1f} ms of {calm_n} (windows: {len(result.windows)}, +-{cfg.fault_margin_s:g} s)",
+            "<= 100 ms",
+        ),
+    ]
+    if cfg.storms:
+        rows.append(("restart storms (3 kills while workers start)", str(cfg.storms), ""))
+    if cfg.slow_clients:
+        outcomes = collections.Counter(o for _, o, _ in result.slow)
+        cut = [t for _, o, t in result.slow if o in ("408", "closed")]
+        rows.append(
+            (
+                "slow clients (raw sockets)",
+                f"{len(result.slow)}: "
+                + ", ".join(f"{o} {n}" for o, n in sorted(outcomes.items()))
+                + (f"; cut off after median {np.median(cut):.1f} s, max {max(cut):.1f} s" if cut else ""),
+                f">= {cfg.slow_clients}, none held",
+            )
+        )
+    if cfg.disk_fulls:
+        ready = sum(1 for ep in result.episodes if ep["readyz_503"])
+        rows.append(
+            (
+                "full-disk episodes (tmpfs)",
+                f"{len(result.episodes)} of {cfg.disk_full_s:g} s; /readyz 503 in {ready}; "
+                f"uploads answered 507 then sent again: {result.full_refusals}",
+                f">= {cfg.disk_fulls}, 503 in each",
+            )
+        )
+        if result.episodes:
+            rows.append(("full-disk /readyz said", str(result.episodes[0]["detail"])[:150], ""))
     rows += [
         ("ack latency p99 (202s)", f"{result.p99_ms('ack'):.1f} ms of {len(result.latencies['ack'])}",
          "< 100 ms"),
@@ -1079,6 +1329,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--height", type=int, default=SoakConfig.height)
     p.add_argument("--seed", type=int, default=SoakConfig.seed)
     p.add_argument("--races", type=int, default=SoakConfig.races, help="DELETE-racing-POST tries")
+    p.add_argument("--storms", type=int, default=0, help="restart storms (3 kills each) among the kills")
+    p.add_argument("--slow-clients", type=int, default=0, help="raw sockets trickling or never finishing")
+    p.add_argument("--disk-fulls", type=int, default=0, help="full-disk episodes (data on a tmpfs; root)")
+    p.add_argument("--disk-full-s", type=float, default=SoakConfig.disk_full_s)
+    p.add_argument("--tmpfs-mb", type=int, default=SoakConfig.tmpfs_mb)
     p.add_argument(
         "--no-faults", action="store_true", help="skip the write failure, crash, 2nd server, full disk"
     )
@@ -1103,6 +1358,11 @@ def main(argv: list[str] | None = None) -> int:
             seed=args.seed,
             races=args.races,
             faults=not args.no_faults,
+            storms=args.storms,
+            slow_clients=args.slow_clients,
+            disk_fulls=args.disk_fulls,
+            disk_full_s=args.disk_full_s,
+            tmpfs_mb=args.tmpfs_mb,
         )
     if args.workdir is not None:
         args.workdir.mkdir(parents=True, exist_ok=True)

@@ -46,6 +46,10 @@ class BlobStore(Protocol):
         """The folder of ``prefix`` on this machine's file system, where there is one (for locks)."""
         ...
 
+    def free_bytes(self) -> int | None:
+        """Bytes free for new blobs, where the backend can tell (None otherwise)."""
+        ...
+
 
 def _fsync_dir(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
@@ -72,12 +76,25 @@ class LocalBlobs:
         self.path(prefix).mkdir(parents=True, exist_ok=True)
 
     def put(self, key: str, data: bytes) -> None:
+        """Write and fsync the file and its folder; a write the disk refused leaves no partial file
+        (its space is given back at once, for the writes that follow)."""
         path = self.path(key)
-        with open(path, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
+        try:
+            with open(path, "wb") as fh:
+                fh.write(data)
+                fh.flush()
+                os.fsync(fh.fileno())
+        except FileNotFoundError:  # no folder: nothing was written
+            raise
+        except OSError:
+            path.unlink(missing_ok=True)
+            raise
         _fsync_dir(path.parent)
+
+    def free_bytes(self) -> int | None:
+        """Bytes free to this process on the file system of ``root``."""
+        st = os.statvfs(self.root)
+        return int(st.f_bavail * st.f_frsize)
 
     def get(self, key: str) -> bytes:
         return self.path(key).read_bytes()
@@ -154,6 +171,10 @@ class FsspecBlobs:
             yield key, float(mtime.timestamp() if hasattr(mtime, "timestamp") else mtime)
 
     def local_dir(self, prefix: str) -> Path | None:
+        return None
+
+    def free_bytes(self) -> int | None:
+        """Unknown for an object store (None)."""
         return None
 
 

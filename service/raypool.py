@@ -48,7 +48,7 @@ class RigActor:
         self, store_url: str, blobs: str | None, data_dir: str, rig_id: str, max_attempts: int, idle_s: float
     ) -> None:
         from service.stores import open_store
-        from service.worker import RigWorker, fail_if_spent
+        from service.worker import RigWorker, fail_if_spent, rebuild_failed
 
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
         self.rig_id = rig_id
@@ -59,7 +59,6 @@ class RigActor:
         self.worker: Any = None
         self.error: str | None = None
         self.applied = 0
-        self.claimed: Any = None
         deadline = time.monotonic() + LEASE_WAIT_S
         self._lease: AbstractContextManager[bool] = self.store.lease(
             rig_id, give_up=lambda: time.monotonic() > deadline
@@ -70,9 +69,6 @@ class RigActor:
         first = self.store.next_queued(rig_id)
         if first is not None and fail_if_spent(self.store, first, max_attempts):
             first = None
-        self.claimed = first
-        if first is not None:
-            self.store.claim(first)  # a rebuild that kills the actor counts as an attempt
         try:
             self.worker = RigWorker(self.store, rig_id, max_attempts)
         except LookupError:
@@ -80,13 +76,8 @@ class RigActor:
         except Exception as exc:  # a corrupt record: the batch that needs the engine shows why
             log.exception("rig %s: cannot rebuild the engine", rig_id)
             self.error = f"engine rebuild failed: {type(exc).__name__}: {exc}"
-            now = self.store.batch(rig_id, first.id) if first is not None else None
-            if now is not None:
-                if now.attempts >= max_attempts:
-                    why = f"after {now.attempts} attempts: {self.error}"
-                    self.store.finish_batch(now, "failed", why, None, None, None, [])
-                else:
-                    self.store.note_error(now, self.error)
+            if first is not None:
+                rebuild_failed(self.store, first, exc, max_attempts)
 
     def where(self) -> dict[str, Any]:
         import ray
@@ -96,31 +87,15 @@ class RigActor:
     def drain(self) -> int:
         """Apply the rig's queued batches in order; returns how many were finished. Exits the actor
         (no restart) when it cannot work or has been idle for ``idle_s``."""
-        from service.worker import fail_if_spent
+        from service.worker import drain
 
         if self.worker is None:
             self._exit(self.error or "no engine")
-        n = 0
-        while True:
-            row = self.store.next_queued(self.rig_id)
-            if row is None:
-                break
-            if self.claimed is not None and self.claimed.id == row.id:
-                before, self.claimed = row.attempts - 1, None
-            else:
-                before = self.store.claim(row)
-                if before < 0:
-                    continue  # deleted, or another transaction holds it: look again
-            if before >= self.max_attempts:
-                fail_if_spent(self.store, row, self.max_attempts)
-                continue
-            done = self.worker.process(row, attempt=before + 1)
+        # until the queue is empty (a claimed batch is always applied; see service.worker.drain)
+        n = drain(self.worker, poll_s=0.05, idle_s=0.0, keep_going=lambda: True)
+        self.applied += n
+        if n:
             self.last_work = time.monotonic()
-            if not done:
-                time.sleep(min(2.0**before, 30.0))
-                continue
-            n += 1
-            self.applied += 1
         if n == 0 and (
             time.monotonic() - self.last_work > self.idle_s or self.store.rig_config(self.rig_id) is None
         ):

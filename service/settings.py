@@ -63,6 +63,11 @@ class Settings(BaseSettings):
         description="serve without keys on a non-loopback address (every caller an admin; a warning "
         "is logged): without it, open mode serves loopback callers only",
     )
+    min_free_bytes: int = Field(
+        default=16 * 1024 * 1024,
+        ge=0,
+        description="/readyz answers 503 when the data directory's (or blobs') disk has less free",
+    )
     store: str | None = Field(
         default=None,
         description="sqlite:///DIR or postgresql://... (default: SQLite in data_dir, one server on it)",

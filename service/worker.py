@@ -7,13 +7,20 @@ engine from the rig's stored measurement records, then loops: take the lowest qu
 decode its payload, ``Engine.add_batch``, write the measurement record (fsynced), and commit the
 batch's status, the new calibration version and its events in one transaction.
 
-Every attempt at a batch is counted in its row *before* it starts, so a batch that kills its
-worker (a crash the worker cannot catch) is failed once it has used ``max_attempts``. A batch whose
+An attempt at a batch is counted in its row just before the worker applies it (once the engine is
+rebuilt), so a batch that kills its worker (a crash the worker cannot catch) is failed once it has
+used ``max_attempts``, and only a worker that really tried spends one: a worker whose server died
+looks for its parent before it claims the next batch, never between a claim and the work, so an
+orphan finishes the batch it claimed and then exits (the next server's worker waits on the lease
+meanwhile). A rebuild that fails counts as an attempt at the batch that needed it. A batch whose
 own data is at fault (it does not decode, the engine refuses it) fails at once; a transient error
-(the disk refused a write) leaves it queued with the error shown and is retried after a backoff,
-up to the same cap. After any failure the engine is rebuilt from the records (it may be
-half-updated). The worker exits when its parent dies, its rig is deleted, or it has been idle for
-``idle_s`` (the API process starts it again when a batch comes).
+(a write refused) leaves it queued with the error shown and is retried after a backoff, up to the
+same cap. A full disk or database (``ENOSPC``, SQLite's "database or disk is full", PostgreSQL's
+``disk_full``) is not the batch's fault and spends nothing: the batch stays queued, with the wait
+shown, and is tried again on the same attempt until the storage takes it. After any failure the
+engine is rebuilt from the records (it may be half-updated). The worker exits when its parent
+dies, its rig is deleted, or it has been idle for ``idle_s`` (the API process starts it again when
+a batch comes).
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -31,7 +39,7 @@ from gmac_graph.priors import PriorEstimate, make_prior
 from gmac_graph.solve.engine import Engine, EngineOptions
 from gmac_graph.solve.records import BatchRecord
 from service.payload import cameras_of, load_batch
-from service.store import BatchRow, Store
+from service.store import BatchRow, Store, is_disk_full
 
 log = logging.getLogger("gmac.worker")
 
@@ -42,6 +50,13 @@ class MissingPriorError(ValueError):
 
 class RecordError(Exception):
     """A stored measurement record cannot be read (truncated, corrupt, unknown format)."""
+
+
+# what one attempt at a batch came to
+DONE = "done"  # applied or failed: the batch is finished
+RETRY = "retry"  # a transient error: try again on a new attempt after a backoff
+WAIT = "wait"  # the storage is full: try again on the same attempt once it takes writes
+FULL_WAIT_MAX_S = 10.0
 
 
 class RigWorker:
@@ -110,28 +125,51 @@ class RigWorker:
             )
         return None
 
-    def process(self, row: BatchRow, attempt: int = 1) -> bool:
-        """One attempt at ``row``; returns False when it should be retried (transient error)."""
+    def process(self, row: BatchRow, attempt: int = 1) -> str:
+        """One attempt at ``row``, up to its committed end: :data:`DONE`, :data:`RETRY` (a transient
+        error) or :data:`WAIT` (the storage is full; the attempt is not spent)."""
         t0 = time.perf_counter()
         try:
             batch = load_batch(self.store.read_payload(self.rig_id, row.id), self.config, row.meta)
             prior = self.prior_for(row, batch)
             rec = self.engine.add_batch(batch, t=row.t, prior=prior)
             self.store.write_record(self.rig_id, rec.index, rec.to_bytes())
-        except OSError as exc:  # the disk, not the batch: retry after a backoff, up to the cap
+            new_events, stats = self._stats(row, rec, prior, t0)
+            doc = self.calibration(row, stats)
+            self.store.finish_batch(row, "applied", None, json_safe(stats), rec.index, doc, new_events)
+        except OSError as exc:  # the storage, not the batch
+            self.engine = self.rebuild()  # it may be half-updated
+            if is_disk_full(exc):
+                error = f"waiting for storage (attempt {attempt} not spent): {type(exc).__name__}: {exc}"
+                log.warning("rig %s: batch %d: %s", self.rig_id, row.index, error)
+                self._note(row, error)
+                return WAIT
             error = f"attempt {attempt} of {self.max_attempts}: {type(exc).__name__}: {exc}"
             log.warning("rig %s: batch %d: %s", self.rig_id, row.index, error)
             if attempt >= self.max_attempts:
                 self.store.finish_batch(row, "failed", error, None, None, None, [])
-            else:
-                self.store.note_error(row, error)
-            self.engine = self.rebuild()
-            return attempt >= self.max_attempts
+                return DONE
+            self._note(row, error)
+            return RETRY
         except Exception as exc:  # the batch's own data is at fault: it fails, the rig goes on
             log.exception("rig %s: batch %d failed", self.rig_id, row.index)
             self.store.finish_batch(row, "failed", f"{type(exc).__name__}: {exc}", None, None, None, [])
             self.engine = self.rebuild()
-            return True
+            return DONE
+        return DONE
+
+    def _note(self, row: BatchRow, error: str) -> None:
+        """The error on the queued batch, where the database takes it (it may be the one full)."""
+        try:
+            self.store.note_error(row, error)
+        except OSError as exc:
+            log.warning("rig %s: batch %d: could not note the error: %s", self.rig_id, row.index, exc)
+
+    def _stats(
+        self, row: BatchRow, rec: BatchRecord, prior: PriorEstimate | None, t0: float
+    ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+        """The batch's new events and stats (and the worker's events and first prior, updated; a
+        failed commit rebuilds both)."""
         new_events = [
             {"type": e["type"], "camera": e["camera"], "batch": row.index, "batch_index": row.index}
             for e in rec.stats["events"]
@@ -157,9 +195,7 @@ class RigWorker:
         if rec.index == 0:
             self.prior_info = stats["prior"]
         self.events = self.events + [{k: e[k] for k in ("type", "camera", "batch")} for e in new_events]
-        doc = self.calibration(row, stats)
-        self.store.finish_batch(row, "applied", None, json_safe(stats), rec.index, doc, new_events)
-        return True
+        return new_events, stats
 
     def calibration(self, row: BatchRow, stats: dict[str, Any]) -> dict[str, Any]:
         est = self.engine.estimate
@@ -219,51 +255,84 @@ def worker_main(
         first = store.next_queued(rig_id)
         if first is not None and fail_if_spent(store, first, max_attempts):
             first = None
-        if first is not None:
-            store.claim(first)  # a rebuild that kills the process counts as an attempt at this batch
         try:
             worker = RigWorker(store, rig_id, max_attempts)
         except LookupError:
             return
         except Exception as exc:  # a corrupt record: the batch that needs the engine shows why
             log.exception("rig %s: cannot rebuild the engine", rig_id)
-            now = store.batch(rig_id, first.id) if first is not None else None
-            if now is not None:
-                error = f"engine rebuild failed: {type(exc).__name__}: {exc}"
-                if now.attempts >= max_attempts:
-                    why = f"after {now.attempts} attempts: {error}"
-                    store.finish_batch(now, "failed", why, None, None, None, [])
-                else:
-                    store.note_error(now, error)
+            if first is not None:
+                rebuild_failed(store, first, exc, max_attempts)
             raise SystemExit(1) from exc
-        claimed = first
-        last_work = time.monotonic()
-        idle = 0
-        while _parent_alive(parent_pid):
+        drain(worker, poll_s, idle_s, lambda: _parent_alive(parent_pid))
+
+
+def rebuild_failed(store: Store, row: BatchRow, exc: Exception, max_attempts: int) -> str:
+    """A rebuild that raised is an attempt at ``row``, the batch that needed the engine: counted,
+    and the batch failed with the error once the attempts are used up; returns the error."""
+    error = f"engine rebuild failed: {type(exc).__name__}: {exc}"
+    before = store.claim(row)
+    if before < 0:
+        return error
+    if before + 1 >= max_attempts:
+        store.finish_batch(row, "failed", f"after {before + 1} attempts: {error}", None, None, None, [])
+    else:
+        store.note_error(row, error)
+    return error
+
+
+def drain(worker: RigWorker, poll_s: float, idle_s: float, keep_going: Callable[[], bool]) -> int:
+    """Apply the rig's queued batches in order until ``keep_going()`` says stop (asked only before
+    a claim: a claimed batch is always applied, a batch waiting on a full disk included), the rig
+    is deleted, or nothing came for ``idle_s``; returns how many batches were finished."""
+    store, rig_id, max_attempts = worker.store, worker.rig_id, worker.max_attempts
+    last_work = time.monotonic()
+    idle = waits = finished = 0
+    waiting: tuple[str, int] | None = None  # a batch on a full disk: (id, attempts before it)
+    while waiting is not None or keep_going():
+        row: BatchRow | None = None
+        before: int | None = None
+        try:
             row = store.next_queued(rig_id)
             if row is None:
+                waiting = None
                 idle += 1
                 if idle % 20 == 0 and store.rig_config(rig_id) is None:
-                    return  # the rig was deleted
+                    return finished  # the rig was deleted
                 if time.monotonic() - last_work > idle_s:
                     log.info("rig %s: idle for %.0f s, exiting", rig_id, idle_s)
-                    return
+                    return finished
                 time.sleep(poll_s)
                 continue
             idle = 0
-            if claimed is not None and claimed.id == row.id:
-                before, claimed = row.attempts - 1, None  # counted before the rebuild
+            if waiting is not None and waiting[0] == row.id:
+                before = waiting[1]  # its attempt is still the one counted
             else:
                 before = store.claim(row)
                 if before < 0:
-                    continue  # deleted meanwhile
+                    continue  # deleted meanwhile, or another transaction holds it
+            waiting = None
             if before >= max_attempts:
                 fail_if_spent(store, row, max_attempts)
                 continue
-            done = worker.process(row, attempt=before + 1)
-            if not done:
-                time.sleep(min(2.0**before, 30.0))
-            last_work = time.monotonic()
+            outcome = worker.process(row, attempt=before + 1)
+        except OSError as exc:  # the database itself (full, gone): nothing is spent; wait
+            if not is_disk_full(exc):
+                log.warning("rig %s: storage error: %s", rig_id, exc)
+            outcome = WAIT
+        last_work = time.monotonic()
+        if outcome == WAIT:
+            waits += 1
+            if row is not None and before is not None:
+                waiting = (row.id, before)
+            time.sleep(min(0.5 * 2.0 ** min(waits, 5), FULL_WAIT_MAX_S))
+            continue
+        waits = 0
+        if outcome == RETRY:
+            time.sleep(min(2.0 ** (before or 0), 30.0))
+            continue
+        finished += 1
+    return finished
 
 
 def fail_if_spent(store: Store, row: BatchRow, max_attempts: int) -> bool:

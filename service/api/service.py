@@ -28,11 +28,8 @@ def healthz() -> dict[str, str]:
 def readyz(runtime: RuntimeDep) -> Any:
     """Readiness: the data directory is this server's, the store takes writes, workers start."""
     checks: dict[str, str] = {}
-    try:
-        runtime.store.writable()
-        checks["store"] = "writable"
-    except Exception as exc:
-        checks["store"] = f"not writable: {type(exc).__name__}: {exc}"
+    problems = runtime.store.health(runtime.settings.min_free_bytes)  # writes, free space, refusals
+    checks["store"] = "; ".join(problems) or "writable"
     if runtime.settings.embedded:
         checks["data_dir_lock"] = "held" if runtime.lock.held else "not held"
     why = runtime.pool.startable()

@@ -19,9 +19,16 @@ database by URL.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import shutil
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
+
+from sqlalchemy import update
 
 from service.store.errors import (
     DataDirLockedError,
@@ -46,6 +53,7 @@ from service.store.keys import KEY_PREFIX, ROLES, KeyRow, Keys, hash_key
 from service.store.locks import DataDirLock, advisory_lease, flock_lease
 from service.store.queue import BatchRow, Queue
 from service.store.rigs import Rigs, rig_folder
+from service.store.schema import alembic_version
 
 __all__ = [
     "KEY_PREFIX",
@@ -80,7 +88,8 @@ class Store(Keys, Rigs, Queue, History):
     def lease(self, rig_id: str, give_up: Any = None) -> Iterator[bool]:
         """Hold the rig's one-worker lease for the block (yields False if ``give_up()`` said stop
         first, or the rig is gone): a ``flock`` on the rig's ``worker.lock`` where its folder is on
-        this machine's file system, a PostgreSQL advisory lock otherwise."""
+        this machine's file system, a PostgreSQL advisory lock otherwise. A lease that ends on a
+        deleted rig removes what its lock file may have left of the rig's folder."""
         if self.dialect == "postgresql":
             with advisory_lease(self.engine, rig_id, give_up) as held:
                 yield held
@@ -89,13 +98,55 @@ class Store(Keys, Rigs, Queue, History):
         if folder is None:
             folder = self.data_dir / rig_folder(rig_id)
             folder.mkdir(parents=True, exist_ok=True)
-        with flock_lease(folder, give_up) as held:
-            yield held
+        try:
+            with flock_lease(folder, give_up) as held:
+                yield held
+        finally:
+            with contextlib.suppress(OSError):
+                if self.rig_config(rig_id) is None:  # deleted meanwhile: no lock file may outlive it
+                    self.blobs.delete_prefix(rig_folder(rig_id))
+                    shutil.rmtree(folder, ignore_errors=True)
 
     def writable(self) -> None:
-        """Raise unless a write transaction and a file write both go through (for /readyz)."""
-        with self.transaction():
-            pass
-        probe = ".ready-probe"
+        """Raise unless a database write and a blob write both go through: a row really written (a
+        no-op update of the schema revision, so SQLite's WAL or PostgreSQL's heap take a page),
+        and a small file."""
+        with self.transaction() as conn:
+            conn.execute(update(alembic_version).values(version_num=alembic_version.c.version_num))
+        # one server per SQLite data directory; API replicas on PostgreSQL share the blobs
+        probe = ".ready-probe" if self.dialect == "sqlite" else f".ready-probe-{time.time_ns()}"
         self.blobs.put(probe, b"ok")
         self.blobs.delete(probe)
+
+    def health(self, min_free_bytes: int = 0) -> list[str]:
+        """What keeps the store from taking a batch now (empty: nothing), for /readyz: the database
+        or the blobs refusing a write, less than ``min_free_bytes`` free on the disk of the data
+        directory or the blobs, or an upload refused by a full disk or database since the last one
+        that was stored."""
+        problems: list[str] = []
+        try:
+            self.writable()
+        except Exception as exc:
+            problems.append(f"not writable: {type(exc).__name__}: {exc}")
+        disks = (
+            [(f"data directory {self.data_dir}", free_bytes(self.data_dir))]
+            if self.dialect == "sqlite"
+            else []
+        )
+        disks.append((f"blobs {self.blobs.url}", self.blobs.free_bytes()))
+        for name, free in disks:
+            if free is not None and free < min_free_bytes:
+                problems.append(f"disk: {name}: {free} bytes free (under {min_free_bytes})")
+                break  # one disk, usually: said once
+        if self.full is not None:
+            when, why = self.full
+            problems.append(f"full: an upload was refused {time.time() - when:.0f} s ago ({why})")
+        return problems
+
+
+def free_bytes(folder: Path) -> int | None:
+    try:
+        st = os.statvfs(folder)
+    except OSError:
+        return None
+    return int(st.f_bavail * st.f_frsize)

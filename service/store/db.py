@@ -85,6 +85,8 @@ class Database:
             self.where = str(self.data_dir / SQLITE_FILE)
             self.engine = sqlite_engine(self.data_dir / SQLITE_FILE)
         self.dialect = self.engine.dialect.name
+        # (when, why) of the last upload refused by a full disk or database, until one is stored
+        self.full: tuple[float, str] | None = None
         self.revision = self.migrate()
 
     def migrate(self) -> str:

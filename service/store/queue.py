@@ -20,11 +20,11 @@ from typing import Any
 from sqlalchemy import Connection, Row, case, func, insert, select, update
 
 from service.store.db import Database
-from service.store.errors import IdempotencyConflictError, QueueFullError, RigGoneError
+from service.store.errors import IdempotencyConflictError, QueueFullError, RigGoneError, is_disk_full
 from service.store.framing import bundle, payload_digest, unbundle
 from service.store.history import add_events, upsert_calibration
 from service.store.keys import write_audit
-from service.store.rigs import rig_exists
+from service.store.rigs import rig_exists, rig_folder
 from service.store.schema import batches, rigs
 
 
@@ -191,9 +191,16 @@ class Queue(Database):
                 )
                 if audit is not None:
                     write_audit(conn, action="batch.submit", rig_id=rig_id, batch_id=batch_id, **audit)
-        except BaseException:
-            self.blobs.delete(key)
+        except RigGoneError:
+            # the DELETE's removal of the rig's folder may have raced this payload: remove what is left
+            self.blobs.delete_prefix(rig_folder(rig_id))
             raise
+        except BaseException as exc:
+            self.blobs.delete(key)
+            if is_disk_full(exc):
+                self.full = (time.time(), f"{type(exc).__name__}: {exc}")
+            raise
+        self.full = None
         return {"batch_id": batch_id, "rig_id": rig_id, "index": int(idx), "status": "queued"}, True
 
     def batch(self, rig_id: str, batch_id: str) -> BatchRow | None:

@@ -117,6 +117,9 @@ audit = Table(
     sqlite_autoincrement=True,
 )
 
+# Alembic's own table (made by the first migration): the health probe's write goes to its one row
+alembic_version = Table("alembic_version", MetaData(), Column("version_num", Text, primary_key=True))
+
 MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
 LEGACY_VERSION = 2  # the last integer schema version, before Alembic
 PG_MIGRATION_LOCK = 7411001  # one migrator at a time on a PostgreSQL database
