@@ -854,14 +854,21 @@ def _slow_clients(hub: Hub, feeds: list[RigFeed], cfg: SoakConfig, result: SoakR
 
 
 def _fill(folder: Path, leave: int) -> Path:
-    """A ballast file that leaves ``leave`` bytes free on ``folder``'s file system."""
+    """A ballast file that leaves about ``leave`` bytes free on ``folder``'s file system (the server
+    writes meanwhile, so a refused size is tried again 1 MiB smaller)."""
     import os
 
     ballast = folder / "ballast"
-    st = os.statvfs(folder)
     fd = os.open(ballast, os.O_WRONLY | os.O_CREAT, 0o600)
     try:
-        os.posix_fallocate(fd, 0, max(1, st.f_bavail * st.f_frsize - leave))
+        st = os.statvfs(folder)
+        size = st.f_bavail * st.f_frsize - leave
+        while size > 0:
+            try:
+                os.posix_fallocate(fd, 0, size)
+                break
+            except OSError:
+                size -= 1024 * 1024
     finally:
         os.close(fd)
     return ballast
@@ -879,24 +886,38 @@ def _disk_fuller(disk: Path, hub: Hub, cfg: SoakConfig, result: SoakResult) -> N
         hub.up.wait(timeout=300)
         t0 = time.monotonic()
         hub.full.set()
-        ballast = _fill(disk, 64 * 1024)
         episode: dict[str, Any] = {"readyz": collections.Counter(), "readyz_503": False, "detail": ""}
-        while time.monotonic() - t0 < cfg.disk_full_s:
-            try:
-                r = httpx.get(f"http://127.0.0.1:{hub.port}/readyz", timeout=5)
-                episode["readyz"][r.status_code] += 1
-                if r.status_code == 503 and "disk" in r.text:
-                    episode["readyz_503"] = True
-                    episode["detail"] = r.json().get("detail", "")[:160]
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.25)
-        ballast.unlink()
-        time.sleep(1.0)  # an upload answered 507 just now is still in its window
-        hub.full.clear()
+        ballast = disk / "ballast"
+        try:
+            ballast = _fill(disk, 64 * 1024)
+            episode["free_bytes"] = _free(disk)
+            # the episode lasts disk_full_s, and until /readyz answered once (a loaded machine)
+            while time.monotonic() - t0 < cfg.disk_full_s or (
+                not episode["readyz"] and time.monotonic() - t0 < 120
+            ):
+                try:
+                    r = httpx.get(f"http://127.0.0.1:{hub.port}/readyz", timeout=60)
+                    episode["readyz"][r.status_code] += 1
+                    if r.status_code == 503 and "disk" in r.text:
+                        episode["readyz_503"] = True
+                        episode["detail"] = r.json().get("detail", "")[:160]
+                except httpx.HTTPError as exc:
+                    episode["readyz"][type(exc).__name__] += 1
+                time.sleep(0.25)
+        finally:
+            ballast.unlink(missing_ok=True)
+            time.sleep(1.0)  # an upload answered 507 just now is still in its window
+            hub.full.clear()
         result.windows.append(("full disk", t0, time.monotonic()))
         episode["readyz"] = dict(episode["readyz"])
         result.episodes.append(episode)
+
+
+def _free(folder: Path) -> int:
+    import os
+
+    st = os.statvfs(folder)
+    return int(st.f_bavail * st.f_frsize)
 
 
 @contextlib.contextmanager

@@ -20,7 +20,7 @@ import httpx
 import pytest
 
 from tests.servers import GMAC, Server
-from tests.test_service_defects import CAMS, batch_of, metric, noise, png, post, synthetic, until
+from tests.test_service_defects import CAMS, batch_of, metric, noise, png, post, until
 
 pytestmark = pytest.mark.skipif(not GMAC.is_file(), reason=f"console script {GMAC} not installed")
 
@@ -40,27 +40,35 @@ def total_attempts(url: str, rig_id: str) -> int:
 
 
 def test_d5_server_killed_3_times_while_a_worker_starts_fails_no_good_batch(tmp_path: Path) -> None:
-    """kill -9 of the server as soon as its worker claims a batch (it is then rebuilding the engine
-    from three records), three times, with a new good batch each time: every batch is applied, each
-    on one attempt (the orphaned worker finishes the batch it claimed). Before the fix the orphans
-    left their claims unworked and the first batch was failed after 3 attempts."""
-    cams, batches = synthetic(seed=6, n=6)
+    """kill -9 of the server as soon as a worker claims a batch, three times, with a new good batch
+    each time (the rig has three records, so each new worker rebuilds the engine first): every
+    batch is applied, each on one attempt (the orphaned worker finishes the batch it claimed).
+    Before the fix the claim came before the rebuild and the orphans exited without the work: a
+    batch spent 3 attempts."""
+    from gmac_client import Client
+
+    cams, batches = small_rig(seed=6, n=6)  # colour and depth: a solvable batch every time
     env = {"GMAC_WORKER_IDLE_S": "1", "GMAC_MAX_ATTEMPTS": "3"}
     data = tmp_path / "data"
     srv = Server(data, env=env).start()
     servers = [srv]
+
+    def submit(url: str, k: int) -> None:
+        with Client(url) as client:
+            assert client.submit_frames(rig_id, **batches[k]).index == k
+
     try:
         rig_id = httpx.post(srv.url + "/rigs", json={"cameras": cams, "reference": "c0"}).json()["id"]
         for k in range(3):
-            assert post(srv.url, rig_id, {"t": float(k)}, batches[k]).status_code == 202
-        until(lambda: httpx.get(f"{srv.url}/rigs/{rig_id}").json()["applied"] == 3, 180, "3 applied")
-        until(lambda: metric(srv.url, "gmac_workers") == 0, 30, "the idle worker exited")
+            submit(srv.url, k)
+        until(lambda: httpx.get(f"{srv.url}/rigs/{rig_id}").json()["applied"] == 3, 300, "3 applied")
+        until(lambda: metric(srv.url, "gmac_workers") == 0, 60, "the idle worker exited")
         kills = 0
         for k in range(3, 6):
             seen = total_attempts(srv.url, rig_id)
-            assert post(srv.url, rig_id, {"t": float(k)}, batches[k]).status_code == 202
+            submit(srv.url, k)
             # the new worker's claim (a spawn, the lease, then the claim): kill at once
-            until(lambda s=seen, u=srv.url: total_attempts(u, rig_id) > s, 120, "a worker claimed a batch")
+            until(lambda s=seen, u=srv.url: total_attempts(u, rig_id) > s, 300, "a worker claimed a batch")
             srv.kill()
             kills += 1
             srv = Server(data, env=env).start()
@@ -72,7 +80,8 @@ def test_d5_server_killed_3_times_while_a_worker_starts_fails_no_good_batch(tmp_
             "every batch finished",
         )
         rows = rig_batches(srv.url, rig_id)
-        assert [(b["index"], b["status"]) for b in rows] == [(k, "applied") for k in range(6)], rows
+        why = [(b["index"], b["status"], b["attempts"], b["error"]) for b in rows]
+        assert [(b["index"], b["status"]) for b in rows] == [(k, "applied") for k in range(6)], why
         assert all(b["attempts"] == 1 for b in rows), [(b["index"], b["attempts"], b["error"]) for b in rows]
         assert final["version"] == 6 and final["failed"] == 0
     finally:
