@@ -158,7 +158,7 @@ def small_rig(seed: int, n: int) -> tuple[list[dict[str, Any]], list[dict[str, A
 
 def test_d6_a_full_disk_keeps_a_good_batch_queued_and_readyz_says_why(tmp_path: Path) -> None:
     """The data directory on a 32 MB tmpfs; right after a batch is acknowledged (and before its
-    worker may start: the test holds the rig's lease meanwhile) the disk is filled to 128 KiB short
+    worker may start: the test holds the rig's lease meanwhile) the disk is filled to 32 KiB short
     (a 2-byte probe and the database's pages still fit, the batch's measurement record does not):
     the batch waits, queued, on its first attempt, and /readyz answers 503 naming the disk; once
     space is back it is applied. Before the fix it was failed after 3 attempts while /readyz
@@ -180,7 +180,7 @@ def test_d6_a_full_disk_keeps_a_good_batch_queued_and_readyz_says_why(tmp_path: 
                 with open(srv.data_dir / "rigs" / rig_id / "worker.lock", "a+") as lock:
                     fcntl.flock(lock.fileno(), fcntl.LOCK_EX)
                     bid = client.submit_frames(rig_id, **batches[1]).batch_id
-                    ballast = fill(disk, 128 * 1024)
+                    ballast = fill(disk, 32 * 1024)
             noted = until(
                 lambda: ((b := batch_of(srv.url, rig_id, bid))["error"] or b["status"] != "queued") and b,
                 120,
