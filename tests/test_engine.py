@@ -201,3 +201,33 @@ def test_end_of_stream_marginals_are_not_optimistic(still, knocked):
     conservative; tests/test_engine_moves.py checks the other side on correlated depth error.)"""
     nees = np.array(end_nees(still) + end_nees(knocked))
     assert np.all(nees <= CHI2_95_6DOF), nees
+
+
+@pytest.mark.parametrize("seed", [6, 11])
+def test_images_without_depth_pass_the_window_and_replay(seed: int) -> None:
+    """Batches of colour images only bind no variable: once they leave the window their summary
+    has no keys, and the engine must go on (it raised on an empty concatenation) and replay."""
+    stream = SyntheticStream(
+        SyntheticOptions(kind="bar", seed=seed, n_frames=1, width=160, height=120, fx=131.25)
+    )
+    try:
+        scene = stream.scene()
+        frames = [stream.batch(k)[0] for k in range(5)]
+    finally:
+        stream.close()
+    ids, K = scene.camera_ids, [c.K for c in scene.cameras]
+    opt = EngineOptions()
+    eng = Engine(ids, K, 0, [np.eye(4)] * len(ids), opt)
+    records = []
+    for k, frame in enumerate(frames):
+        batch = rig_batch(ids, K, 0, [None] * len(ids), [frame.images[c] for c in ids])
+        records.append(eng.add_batch(batch, t=float(k)))
+    assert eng.version == len(frames)
+    assert len(frames) > opt.window + 1  # some batches were summarized
+    again = Engine.replay(
+        ids, K, 0, [np.eye(4)] * len(ids), [BatchRecord.from_bytes(r.to_bytes()) for r in records], opt
+    )
+    assert again.version == eng.version
+    assert again.estimate is not None and eng.estimate is not None
+    for a, b in zip(again.estimate.T_ref_cam, eng.estimate.T_ref_cam, strict=True):
+        assert np.allclose(a, b, atol=1e-9)

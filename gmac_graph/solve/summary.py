@@ -24,6 +24,8 @@ def forget(h: gtsam.HessianFactor, rot_deg: float, trans_m: float) -> gtsam.Gaus
     if not np.all(q > 0):
         return h
     keys = list(h.keys())
+    if not keys:  # a summary of batches that bound no variable (images without depth)
+        return h
     dims = [2 if is_gain_key(k) else 6 for k in keys]
     H = np.asarray(h.information())
     g = np.asarray(h.linearTerm()).reshape(-1)
