@@ -323,7 +323,7 @@ class Engine:
         self.apply(record)
         if self.opt.solve.verdict:
             t_v = time.perf_counter()
-            self.camera_status = record.stats["camera_status"] = self._verdict(batch, assoc)
+            self.camera_status = record.stats["camera_status"] = self._verdict(batch, assoc, measured)
             record.stats["seconds_verdict"] = time.perf_counter() - t_v
         seconds = time.perf_counter() - t0
         record.stats["seconds"] = seconds
@@ -976,7 +976,7 @@ class Engine:
             solve.weak_trans_m,
         )
 
-    def _verdict(self, batch: RigBatch, assoc: Association) -> dict[str, dict[str, Any]]:
+    def _verdict(self, batch: RigBatch, assoc: Association, measured: Measured) -> dict[str, dict[str, Any]]:
         """Each camera's status on the published estimate: its covariance's, with this batch's
         images as evidence (gmac_graph.solve.status, as in the batch solve)."""
         est = self.estimate
@@ -984,8 +984,20 @@ class Engine:
         # the pairs this batch was associated on (the stream's bounded pairs per camera), sparser
         # pixels than the batch solve's: a batch's cost stays small
         pairs = {(min(i, j), max(i, j)) for (i, j), chk in assoc.depth.items() if chk.points is not None}
+        width = max((d.raw.shape[2] for d in batch.depths if d is not None), default=320)
+        stride = max(8, width // 40)  # about 40 x 30 pixels a frame, whatever the resolution
         evidence = camera_evidence(
-            pair_evidence(batch.K, batch.depths, batch.images, est.T_ref_cam, 8, only=pairs, max_pixels=500),
+            pair_evidence(
+                batch.K,
+                batch.depths,
+                batch.images,
+                est.T_ref_cam,
+                stride,
+                bands=[measured.band("fine", c) for c in range(self.n)],  # the association's own
+                only=pairs,
+                max_pixels=300,
+                raw_depth=True,
+            ),
             self.n,
             self.camera_ids,
             self.reference,

@@ -74,9 +74,11 @@ def pair_evidence(
     bands: list[BandImages | None] | None = None,
     only: set[tuple[int, int]] | None = None,
     max_pixels: int = MAX_PIXELS,
+    raw_depth: bool = False,
 ) -> dict[tuple[int, int], PairEvidence]:
     """Every ordered pair with depth in i and images in both (or those of the unordered pairs
-    ``only``), at ``T_ref_cam``."""
+    ``only``), at ``T_ref_cam``; ``raw_depth``: j's depth from its raw map's nearest pixel (the
+    stream's cheaper variant) instead of its smoothed level."""
     n = len(K)
     bands = bands if bands is not None else [None if ims is None else band_pass(ims, BAND) for ims in images]
     out: dict[tuple[int, int], PairEvidence] = {}
@@ -109,9 +111,18 @@ def pair_evidence(
             p_j = X_i @ T_j_i[:3, :3].T + T_j_i[:3, 3]
             front = p_j[:, 2] > 0.05
             uv_j = project(K[j], np.where(front[:, None], p_j, 1.0))
-            s = sample_level(sj.level(0.0), frame, uv_j, False)
-            seen = front & s.valid
-            vis = seen & (np.abs(s.value - p_j[:, 2]) < 0.03 + 0.02 * p_j[:, 2])
+            if raw_depth:  # the nearest pixel of the raw map: no smoothed level to build
+                _, Hj, Wj = sj.raw.shape
+                u = np.rint(uv_j[:, 0]).astype(np.int64)
+                v = np.rint(uv_j[:, 1]).astype(np.int64)
+                inside = front & (u >= 0) & (u < Wj) & (v >= 0) & (v < Hj)
+                z_j = np.zeros(len(u))
+                z_j[inside] = sj.raw[frame[inside], v[inside], u[inside]]
+                seen = inside & (z_j > 0)
+            else:
+                smp = sample_level(sj.level(0.0), frame, uv_j, False)
+                z_j, seen = smp.value, front & smp.valid
+            vis = seen & (np.abs(z_j - p_j[:, 2]) < 0.03 + 0.02 * p_j[:, 2])
             n_seen, n_vis = int(seen.sum()), int(vis.sum())
             ncc, peak, offset = float("nan"), float("nan"), float("nan")
             if n_vis >= MIN_PIXELS:
