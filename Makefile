@@ -8,6 +8,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TEST_STAMP := $(VENV)/.installed-test
+# pytest processes for `make test` (pytest-xdist; each test file runs whole in one of them)
+TEST_WORKERS ?= 2
 
 .PHONY: demo test lint typecheck unit bench clean
 
@@ -37,7 +39,7 @@ typecheck: $(TEST_STAMP)
 	$(BIN)/mypy gmac_graph service clients/gmac_client
 
 unit: $(TEST_STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 test: lint typecheck unit
 
