@@ -117,14 +117,45 @@ def tmpfs(size_mb: int) -> Iterator[Path]:
 def fill(folder: Path, leave: int) -> Path:
     """A ballast file that leaves ``leave`` bytes free on ``folder``'s file system."""
     ballast = folder / "ballast"
-    st = os.statvfs(folder)
-    size = max(0, st.f_bavail * st.f_frsize - leave)
+    top_up(ballast, leave)
+    return ballast
+
+
+def top_up(ballast: Path, leave: int) -> None:
+    """Grow ``ballast`` until ``leave`` bytes are free on its file system (space that the server
+    gives back, a WAL checkpoint say, is taken again)."""
+    st = os.statvfs(ballast.parent)
+    extra = st.f_bavail * st.f_frsize - leave
+    if extra <= 0:
+        return
     fd = os.open(ballast, os.O_WRONLY | os.O_CREAT, 0o600)
     try:
-        os.posix_fallocate(fd, 0, size)
+        os.posix_fallocate(fd, os.fstat(fd).st_size, extra)
+    except OSError:
+        pass  # the server took the space first: the next top-up tries again
     finally:
         os.close(fd)
-    return ballast
+
+
+@contextlib.contextmanager
+def kept_full(folder: Path, leave: int) -> Iterator[Path]:
+    """The file system of ``folder`` kept ``leave`` bytes short of full (topped up every 20 ms)
+    until the block ends, then the ballast removed."""
+    ballast = fill(folder, leave)
+    stop = threading.Event()
+
+    def keep() -> None:
+        while not stop.wait(0.02):
+            top_up(ballast, leave)
+
+    thread = threading.Thread(target=keep, daemon=True)
+    thread.start()
+    try:
+        yield ballast
+    finally:
+        stop.set()
+        thread.join()
+        ballast.unlink()
 
 
 def small_rig(seed: int, n: int) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
@@ -158,15 +189,16 @@ def small_rig(seed: int, n: int) -> tuple[list[dict[str, Any]], list[dict[str, A
 
 def test_d6_a_full_disk_keeps_a_good_batch_queued_and_readyz_says_why(tmp_path: Path) -> None:
     """The data directory on a 32 MB tmpfs; right after a batch is acknowledged (and before its
-    worker may start: the test holds the rig's lease meanwhile) the disk is filled to 32 KiB short
-    (a 2-byte probe and the database's pages still fit, the batch's measurement record does not):
+    worker may start: the test holds the rig's lease meanwhile) the disk is kept 32 KiB short of
+    full (a 2-byte probe and the database's pages still fit, the batch's measurement record of
+    ~170 KB does not; space the server gives back, such as a WAL checkpoint, is taken again):
     the batch waits, queued, on its first attempt, and /readyz answers 503 naming the disk; once
     space is back it is applied. Before the fix it was failed after 3 attempts while /readyz
     stayed 200."""
     from gmac_client import Client
 
     cams, batches = small_rig(seed=7, n=2)
-    with tmpfs(32) as disk:
+    with tmpfs(32) as disk, contextlib.ExitStack() as full:
         env = {"GMAC_MIN_FREE_BYTES": str(4 * 1024 * 1024), "GMAC_WORKER_IDLE_S": "1"}
         srv = Server(disk / "data", env=env).start()
         try:
@@ -180,7 +212,7 @@ def test_d6_a_full_disk_keeps_a_good_batch_queued_and_readyz_says_why(tmp_path: 
                 with open(srv.data_dir / "rigs" / rig_id / "worker.lock", "a+") as lock:
                     fcntl.flock(lock.fileno(), fcntl.LOCK_EX)
                     bid = client.submit_frames(rig_id, **batches[1]).batch_id
-                    ballast = fill(disk, 32 * 1024)
+                    full.enter_context(kept_full(disk, 32 * 1024))
             noted = until(
                 lambda: ((b := batch_of(srv.url, rig_id, bid))["error"] or b["status"] != "queued") and b,
                 120,
@@ -193,7 +225,7 @@ def test_d6_a_full_disk_keeps_a_good_batch_queued_and_readyz_says_why(tmp_path: 
             now = batch_of(srv.url, rig_id, bid)
             assert now["status"] == "queued" and now["attempts"] == 1, now
             assert "waiting for storage" in now["error"], (noted, now)
-            ballast.unlink()
+            full.close()  # the ballast gone
             final = until(
                 lambda: (b := batch_of(srv.url, rig_id, bid))["status"] != "queued" and b, 120, "applied"
             )
