@@ -89,7 +89,7 @@ def until(what: Callable[[], Any], timeout: float, message: str) -> Any:
 
 def metric(url: str, name: str, headers: dict[str, str] | None = None) -> float:
     """The value of the sample named exactly ``name`` (labels included) in /metrics."""
-    text = httpx.get(url + "/metrics", headers=headers).text
+    text = httpx.get(url + "/metrics", headers=headers, timeout=60).text  # a hang guard
     for line in text.splitlines():
         sample, _, value = line.rpartition(" ")
         if sample == name:

@@ -13,16 +13,16 @@ import subprocess
 import sys
 import time
 import zlib
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import cv2
 import httpx
 import numpy as np
 import pytest
 
 from tests.servers import GMAC, Server
+from tests.test_service_defects import metric, png, until
 
 pytestmark = pytest.mark.skipif(not GMAC.is_file(), reason=f"console script {GMAC} not installed")
 
@@ -36,30 +36,6 @@ def gmac(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "service.cli", *args], capture_output=True, text=True, timeout=timeout
     )
-
-
-def until(what: Callable[[], Any], timeout: float, message: str) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        got = what()
-        if got:
-            return got
-        time.sleep(0.1)
-    raise AssertionError(f"{message} (not within {timeout} s)")
-
-
-def metric(url: str, name: str, headers: dict[str, str] | None = None) -> float:
-    for line in httpx.get(url + "/metrics", headers=headers, timeout=60).text.splitlines():
-        sample, _, value = line.rpartition(" ")
-        if sample == name:
-            return float(value)
-    raise AssertionError(f"{name} not in /metrics")
-
-
-def png(img: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", img)
-    assert ok
-    return bytes(buf.tobytes())
 
 
 def garbage_png(w: int, h: int, bit_depth: int, colour: int, seed: int) -> bytes:
