@@ -47,7 +47,10 @@ steps of 0.2 m and 12 deg of yaw on average, at 320x240; from the scene's priors
 off) and from none (the features prior places no camera of an outward rig: odometry, hand-eye and
 keypoints across time do); and on a straight line (degenerate: exit 3, the unobserved directions
 named). ``start``: the initial extrinsics' errors; ``exit``: what ``gmac calibrate`` exits with,
-per seed.
+per seed; the verdict's counts over cameras and seeds: right (within 0.2 deg / 6 mm, the issue's
+worst-camera bound) or wrong, ``ok`` or flagged (``inconsistent`` / ``unconstrained``: exit 3);
+``escapes``: the seeds whose solve found cameras inconsistent, and whether the escape left the
+wrong basin (``left``) or kept the first solve (``kept``). ``--motion-cases`` picks cases by name.
 
 Progress goes to stderr; the tables and the summary go to stdout (``--markdown`` for the README). The
 header names the machine and its load average: timings on a shared machine are noisy.
@@ -700,6 +703,13 @@ class MotionRow:
     solve_cpu_s: list[float] = field(default_factory=list)
     init_cpu_s: list[float] = field(default_factory=list)
     unobserved: list[str] = field(default_factory=list)
+    # per camera: right (within the worst bound of the issue) or wrong, flagged (exit 3) or ok
+    judged: list[str] = field(default_factory=list)
+    escaped: list[str] = field(default_factory=list)  # per seed: what the escape did ("-": none)
+
+
+# a camera's result is "right" within the issue's worst-camera bound
+RIGHT_DEG, RIGHT_MM = 0.2, 6.0
 
 
 def _errors_of(scene: Scene, poses: dict[str, FloatArray]) -> FloatArray:
@@ -739,8 +749,18 @@ def run_motion(seeds: Sequence[int], cases: Sequence[MotionCase] = MOTION_CASES)
             row.start.append(_errors_of(scene, {c: np.array(T) for c, T in init.items()}))
             row.final.append(_errors_of(scene, calib.poses()))
             status = st["camera_status"]
-            incomplete = any(s["status"] == "unconstrained" for s in status.values()) or bool(st["failures"])
-            row.exits.append(3 if incomplete else 0)
+            flagged = {c for c, s in status.items() if s["status"] in ("unconstrained", "inconsistent")}
+            row.exits.append(3 if flagged or st["failures"] else 0)
+            others = [c for c in scene.camera_ids if c != scene.reference]
+            for cid, (rot, trans) in zip(others, row.final[-1], strict=True):
+                right = rot <= RIGHT_DEG and trans <= RIGHT_MM
+                row.judged.append(("right" if right else "wrong") + ("-flagged" if cid in flagged else "-ok"))
+            esc = st.get("escape")
+            row.escaped.append(
+                "-"
+                if esc is None
+                else f"{','.join(esc['inconsistent'])}: {'left' if esc['escaped'] else 'kept'}"
+            )
             row.solve_s.append(float(st["seconds"]))
             row.solve_cpu_s.append(float(st["cpu_seconds"]))
             row.init_cpu_s.append(time.process_time() - t0 - float(st["cpu_seconds"]))
@@ -767,6 +787,8 @@ def motion_table(rows: Sequence[MotionRow], markdown: bool) -> str:
         "worst trans (mm)",
         "exit",
         "unobserved named",
+        "right ok / wrong flagged / wrong ok / right flagged",
+        "escapes",
         "solve s (cpu)",
         "solve s (wall)",
         "init s (cpu)",
@@ -789,6 +811,10 @@ def motion_table(rows: Sequence[MotionRow], markdown: bool) -> str:
                 _num(float(worst[1]), 2),
                 "/".join(str(x) for x in r.exits),
                 f"{n_t} trans, {n_r} rot" if r.unobserved else "-",
+                "/".join(
+                    str(r.judged.count(k)) for k in ("right-ok", "wrong-flagged", "wrong-ok", "right-flagged")
+                ),
+                "; ".join(e for e in r.escaped if e != "-") or "-",
                 _num(float(np.mean(r.solve_cpu_s)), 1),
                 _num(float(np.mean(r.solve_s)), 1),
                 _num(float(np.mean(r.init_cpu_s)), 1),
@@ -940,6 +966,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         action="store_true",
         help="the motion table (issue 22; alone, or with the scenes --only names); the full run includes it",
     )
+    parser.add_argument(
+        "--motion-cases",
+        default="",
+        help=f"comma-separated motion cases ({', '.join(c.name for c in MOTION_CASES)}; default all)",
+    )
     parser.add_argument("--markdown", action="store_true", help="print GitHub-markdown tables")
     parser.add_argument(
         "--rows",
@@ -965,6 +996,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     if unknown:
         parser.error(f"--only: unknown scene(s) {', '.join(unknown)} (expected some of {', '.join(known)})")
     args.only = only
+    args.motion_cases = [s.strip() for s in args.motion_cases.split(",") if s.strip()]
+    bad_cases = [c for c in args.motion_cases if c not in {m.name for m in MOTION_CASES}]
+    if bad_cases:
+        parser.error(f"--motion-cases: unknown case(s) {', '.join(bad_cases)}")
     args.rows = [s.strip() for s in args.rows.split(",") if s.strip()]
     bad_rows = [r for r in args.rows if r not in {n for n, _ in VARIANTS}]
     if bad_rows:
@@ -1073,7 +1108,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(scaling_table(scaling, args.markdown))
 
     if run_motion_table:
-        motion = run_motion(seeds)
+        cases = [m for m in MOTION_CASES if not args.motion_cases or m.name in args.motion_cases]
+        motion = run_motion(seeds, cases)
         w, h = MOTION_SIZE
         print()
         print(

@@ -19,7 +19,7 @@ from gmac_graph.options import SolveOptions
 from gmac_graph.pipeline import calibration_from_result, initial_estimate, prior_stats
 from gmac_graph.rig import batch_from_scene
 from gmac_graph.solve.batch import SolveResult
-from gmac_graph.solve.motion import MotionSolveOptions, initialize_motion, solve_motion
+from gmac_graph.solve.motion import MotionSolveOptions, initialize_motion, solve_motion_checked
 
 RIG_MOTIONS = ("auto", "still", "moving")
 
@@ -63,7 +63,7 @@ def calibrate_moving_scene(
         for c, (T, ok) in enumerate(zip(est.T_ref_cam, est.placed, strict=True))
     ]
     E0, X0, init_stats = initialize_motion(steps, mopt, given)
-    res = solve_motion(steps, E0, X0, mopt)
+    res = solve_motion_checked(steps, E0, X0, mopt)
     res.stats["prior"] = prior_stats(scene, prior, est)
     # cameras the first frame's prior could not place were placed from the motion: not unplaced
     res.stats["prior"]["placed_from_motion"] = res.stats["prior"].get("unplaced", [])

@@ -25,10 +25,12 @@ from gmac_graph.rig import RigBatch, batch_from_scene, pose_key
 from gmac_graph.solve.motion import (
     Views,
     camera_trajectory,
+    motion_evidence,
     motion_kind,
     rig_key,
     rig_row_factor,
     solve_motion,
+    view_batch,
 )
 from gmac_graph.synthetic.generator import SyntheticOptions, depth_noise_sigma, make_rig
 from gmac_graph.synthetic.motion import MotionOptions, MovingRig, _moving_setup, make_moving_rig
@@ -372,3 +374,37 @@ def test_still_rig_with_overlap_calibrates_as_today(tmp_path: Path) -> None:
     again = calibrate_scene(loaded, SolveOptions(), "scene")
     for cid, est in again.cameras.items():
         assert np.array_equal(np.array(doc["cameras"][cid]["T_ref_cam"]), est.T_ref_cam)
+
+
+# --------------------------------------------------------------------------------------------
+# the images' verdict across time (a wrong basin named, and left)
+
+
+def _shifted(T: FloatArray, rot_deg: float, trans_m: FloatArray) -> FloatArray:
+    out = T @ matrix_from_pose(gtsam.Pose3(gtsam.Rot3.Expmap(np.radians([0.0, rot_deg, 0.0])), trans_m))
+    return out
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_motion_evidence_names_the_camera_in_a_wrong_basin(seed: int) -> None:
+    """At the truth every camera's cross-time pairs agree; with one camera slid 30 mm and turned
+    1 deg (what a wrong basin looks like: its depth still lands on the room's planes) its images
+    land pixels off and it alone is ``inconsistent``."""
+    rig = _rig(seed=seed)
+    gt = rig.scene.ground_truth
+    assert gt is not None
+    ids = rig.scene.camera_ids
+    batch, views = view_batch(_steps_of(rig))
+    pairs = {(a, b) for a in range(40) for b in range(40) if a != b and views.cam(a) != views.cam(b)}
+    E = [gt[c] for c in ids]
+    ev, counts = motion_evidence(batch, views, views.poses(rig.T_world_rig, E), pairs, ids)
+    assert not any(ev[c]["inconsistent"] for c in range(4)), ev
+    assert sum(v["view_pairs"] for v in counts.values()) >= 20
+    assert sum(v["misregistered"] for v in counts.values()) <= 0.1 * sum(
+        v["view_pairs"] for v in counts.values()
+    )
+    bad = 1 + seed % 3
+    E[bad] = _shifted(E[bad], 1.0, np.array([0.03, 0.0, 0.0]))
+    ev, _ = motion_evidence(batch, views, views.poses(rig.T_world_rig, E), pairs, ids)
+    assert [c for c in range(4) if ev[c]["inconsistent"]] == [bad], ev
+    assert ev[bad]["agreement"] < 0.6 * ev[bad]["rig_agreement"]

@@ -50,6 +50,14 @@ from gmac_graph.measure.odometry import agreement, hand_eye, pnp_step, pnp_views
 from gmac_graph.options import SolveOptions, Stage
 from gmac_graph.rig import RigBatch, pose_key
 from gmac_graph.solve.batch import WIDE, _limit_step, _lm, _step_px, camera_status, solve_batch
+from gmac_graph.solve.status import (
+    PairEvidence,
+    _offset,
+    camera_evidence,
+    misregistered,
+    pair_evidence,
+    verdict,
+)
 from gmac_graph.solve.uncertainty import systematic_floor
 
 FloatArray = NDArray[np.float64]
@@ -437,6 +445,48 @@ def hold_unobserved(E_start: FloatArray, E_end: FloatArray, unobserved: list[dic
     return matrix_from_pose(pose_from_matrix(E_start).compose(gtsam.Pose3.Expmap(xi)))
 
 
+def camera_pairs_evidence(
+    views: Views, pairs: dict[tuple[int, int], PairEvidence]
+) -> dict[tuple[int, int], PairEvidence]:
+    """The images' evidence of ordered view pairs (:func:`gmac_graph.solve.status.pair_evidence`
+    at the views' poses) folded per ordered pair of different cameras: the median view pair,
+    ranked by (misregistered, peak offset), so that a camera pair is misregistered where most of
+    its scored view pairs are (a camera in a wrong basin misregisters all of them; a right one
+    the odd pair whose depth or texture misleads). Pairs of views of one camera carry the rig's
+    motion, not the extrinsics between cameras: left out."""
+    per: dict[tuple[int, int], list[PairEvidence]] = {}
+    for (a, b), e in pairs.items():
+        ca, cb = views.cam(a), views.cam(b)
+        if ca != cb and np.isfinite(e.peak):
+            per.setdefault((ca, cb), []).append(e)
+    out: dict[tuple[int, int], PairEvidence] = {}
+    for key, es in per.items():
+        ranked = sorted(es, key=lambda e: (misregistered(e), _offset(e), -e.ncc))
+        out[key] = ranked[(len(ranked) - 1) // 2]
+    return out
+
+
+def motion_evidence(
+    batch: RigBatch, views: Views, W: list[FloatArray], view_pairs: set[tuple[int, int]], ids: list[str]
+) -> tuple[dict[int, dict[str, Any]], dict[str, Any]]:
+    """Each camera's evidence from the images, not from the objective the solve minimises: the
+    band-passed correlation of the associated view pairs of different cameras (across time, and
+    within a step where they overlap) at the view poses ``W``, folded per camera pair
+    (:func:`camera_pairs_evidence`) and judged as the batch solve judges its pairs
+    (:func:`gmac_graph.solve.status.camera_evidence`). Also returns the counts per camera pair."""
+    only = {(min(a, b), max(a, b)) for a, b in view_pairs if views.cam(a) != views.cam(b)}
+    pe = pair_evidence(batch.K, batch.depths, batch.images, W, only=only) if only else {}
+    folded = camera_pairs_evidence(views, pe)
+    counts: dict[str, Any] = {}
+    for (a, b), e in pe.items():
+        if np.isfinite(e.peak) and views.cam(a) != views.cam(b):
+            name = f"{ids[views.cam(a)]}>{ids[views.cam(b)]}"
+            scored, bad = counts.get(name, (0, 0))
+            counts[name] = (scored + 1, bad + int(misregistered(e)))
+    summary = {k: {"view_pairs": v[0], "misregistered": v[1]} for k, v in sorted(counts.items())}
+    return camera_evidence(folded, views.n_cameras, ids, views.reference), summary
+
+
 def _describe(u: dict[str, Any]) -> str:
     what = "rotation about" if u["kind"] == "rotation" else "translation along"
     return f"{what} {u['axis']}"
@@ -460,11 +510,13 @@ def solve_motion(
     X_init: list[FloatArray],
     options: MotionSolveOptions | None = None,
     E_prior: list[FloatArray] | None = None,
+    prior_scale: list[float] | None = None,
 ) -> MotionResult:
     """Refine every camera's extrinsics ``T_ref_cam`` and the rig pose of every step from
     ``E_init`` (per camera) and ``X_init`` (``T_rig0_rigt`` per step; the first is the gauge and is
     held at the identity). ``steps``: one single-frame batch per step. ``E_prior`` (default
-    ``E_init``) anchors the weak extrinsic priors. Stats as the batch solve's, with
+    ``E_init``) anchors the weak extrinsic priors; ``prior_scale`` (per camera, default 1) scales
+    their sigmas (below 1 holds a camera whose extrinsics are known). Stats as the batch solve's, with
     ``camera_status`` from the motion's information and ``motion`` (how the rig moved)."""
     opt = options or MotionSolveOptions()
     so = opt.solve
@@ -502,7 +554,8 @@ def solve_motion(
     priors.add(gauge_prior_factor(pose_key(ref), so.noise))
     for c in range(n):
         if c != ref:
-            priors.add(pose_prior_factor(pose_key(c), pose_from_matrix(prior[c]), so.noise))
+            scale = prior_scale[c] if prior_scale is not None else 1.0
+            priors.add(pose_prior_factor(pose_key(c), pose_from_matrix(prior[c]), so.noise, scale))
     iterations = outer = 0
     failures: list[str] = []
     assoc = wide
@@ -563,6 +616,12 @@ def solve_motion(
                 points[views.cam(v)] = points.get(views.cam(v), 0) + len(chk.points.X)
     ids = steps[0].camera_ids
     status = camera_status(H, E, links, ref, ids, so, points)
+    t_v = time.perf_counter()
+    evidence_pairs: dict[str, Any] = {}
+    if so.verdict and n > 1:
+        evidence, evidence_pairs = motion_evidence(batch, views, W, view_pairs, ids)
+        status = verdict(status, evidence, ids, ref, links)
+    timing["verdict"] = time.perf_counter() - t_v
     kind = motion_kind(X)
     unobserved = unobserved_directions(H, E, ref, opt)
     for c, cid in enumerate(ids):
@@ -621,12 +680,111 @@ def solve_motion(
         "camera_status": status,
         "unconstrained": [cid for cid, s in status.items() if s["status"] == "unconstrained"],
         "weak": [cid for cid, s in status.items() if s["status"] == "weak"],
+        "inconsistent": [cid for cid, s in status.items() if s["status"] == "inconsistent"],
+        "evidence_view_pairs": evidence_pairs,
         "motion": kind,
         "rig_path": [Xt.tolist() for Xt in X],
         "failures": failures,
         "notes": [],
     }
     return MotionResult(T_ref_cam=E, T_world_rig=X, cov=covs, stats=stats)
+
+
+# --------------------------------------------------------------------------------------------
+# out of a wrong basin
+
+
+HELD_PRIOR_SCALE = 0.01  # prior sigma scale of the cameras held at their solution in an escape
+
+
+def _cameras(steps: list[RigBatch], keep: list[int]) -> list[RigBatch]:
+    """``steps`` with only the cameras ``keep`` (the reference among them)."""
+    return [
+        RigBatch(
+            camera_ids=[b.camera_ids[c] for c in keep],
+            K=[b.K[c] for c in keep],
+            reference=keep.index(b.reference),
+            depths=[b.depths[c] for c in keep],
+            images=[b.images[c] for c in keep],
+            n_frames=b.n_frames,
+        )
+        for b in steps
+    ]
+
+
+def solve_motion_checked(
+    steps: list[RigBatch],
+    E_init: list[FloatArray],
+    X_init: list[FloatArray],
+    options: MotionSolveOptions | None = None,
+) -> MotionResult:
+    """:func:`solve_motion`, then, where the images find cameras ``inconsistent`` (a wrong basin:
+    one camera's poor start drags the rig, the others' cross-time pairs still agreeing), an
+    escape: the rig solved without them from the start (the others' extrinsics and the rig path),
+    then each of them re-solved with the others held there, from its solved extrinsics and then
+    from its start; the first result whose every camera the images agree with is kept, else the
+    first solve's (its cameras named ``inconsistent``). ``stats.escape`` says what each try gave."""
+    opt = options or MotionSolveOptions()
+    res = solve_motion(steps, E_init, X_init, opt)
+    ids = steps[0].camera_ids
+    ref = steps[0].reference
+    bad = [c for c, cid in enumerate(ids) if res.stats["camera_status"][cid]["status"] == "inconsistent"]
+    if not bad or not opt.solve.verdict:
+        return res
+    c0 = time.process_time()
+    keep = [c for c in range(len(ids)) if c not in bad]
+    tries: list[dict[str, Any]] = []
+    out = res
+    try:
+        rest = solve_motion(_cameras(steps, keep), [E_init[c] for c in keep], X_init, opt)
+    except (RuntimeError, ValueError) as exc:
+        rest = None
+        tries.append({"without": [ids[c] for c in bad], "failed": str(exc).splitlines()[0]})
+    if rest is not None:
+        rest_bad = [cid for cid, st in rest.stats["camera_status"].items() if st["status"] == "inconsistent"]
+        tries.append({"without": [ids[c] for c in bad], "inconsistent": rest_bad})
+        held = {c: rest.T_ref_cam[k] for k, c in enumerate(keep)}
+        if not rest_bad:
+            scale = [HELD_PRIOR_SCALE if c in held and c != ref else 1.0 for c in range(len(ids))]
+            for name, start in (("solved", res.T_ref_cam), ("start", E_init)):
+                E0 = [held[c] if c in held else start[c] for c in range(len(ids))]
+                try:
+                    again = solve_motion(steps, E0, rest.T_world_rig, opt, prior_scale=scale)
+                except (RuntimeError, ValueError) as exc:
+                    tries.append({"start": name, "failed": str(exc).splitlines()[0]})
+                    continue
+                left = again.stats["inconsistent"]
+                tries.append(
+                    {
+                        "start": name,
+                        "inconsistent": left,
+                        "shift_deg": {
+                            ids[c]: rotation_angle_deg(
+                                res.T_ref_cam[c][:3, :3].T @ again.T_ref_cam[c][:3, :3]
+                            )
+                            for c in bad
+                        },
+                        "shift_mm": {
+                            ids[c]: 1e3
+                            * float(np.linalg.norm(res.T_ref_cam[c][:3, 3] - again.T_ref_cam[c][:3, 3]))
+                            for c in bad
+                        },
+                    }
+                )
+                if not left and not again.stats["failures"]:
+                    # the held cameras' covariance from the solve that placed them (the hold's
+                    # prior would shrink it)
+                    for k, c in enumerate(keep):
+                        again.cov[c] = rest.cov[k]
+                    out = again
+                    break
+    out.stats["escape"] = {
+        "inconsistent": [ids[c] for c in bad],
+        "tries": tries,
+        "escaped": out is not res,
+        "cpu_seconds": time.process_time() - c0,
+    }
+    return out
 
 
 # --------------------------------------------------------------------------------------------
