@@ -10,6 +10,7 @@ from gmac_graph.measure.depth import (
     DepthFormatError,
     DepthStack,
     read_depth_png,
+    sample_level,
     smooth_depth,
     write_depth_png,
 )
@@ -46,6 +47,30 @@ def test_bilinear_sampling_values_gradients_and_mask():
     np.testing.assert_allclose(s.grad[0], [0.01, 0.02], atol=1e-6)  # float32 corner table
     assert s.valid.tolist() == [True, False, False, False, True, False]
     assert np.all(s.value[~s.valid] == 0.0) and np.all(s.grad[~s.valid] == 0.0)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_raw_sampling_is_the_level_sampling_without_its_table(seed: int) -> None:
+    """sample_raw (four corners per point) gives exactly the values and validity of the raw level's
+    table lookup, on maps with holes and jumps and at points inside, outside and on the border."""
+    rng = np.random.default_rng(seed)
+    F, H, W = 2, 24, 32
+    vv, uu = np.mgrid[0:H, 0:W]
+    D = np.stack([1.0 + 0.013 * uu + 0.021 * vv + f * 0.3 for f in range(F)])
+    D += rng.normal(0.0, 0.002, D.shape)
+    D[rng.random(D.shape) < 0.05] = 0.0  # holes
+    D[:, :, 20:] += 0.4  # a depth jump
+    st = DepthStack(raw=D)
+    N = 4000
+    uv = np.stack([rng.uniform(-2.0, W + 1.0, N), rng.uniform(-2.0, H + 1.0, N)], axis=1)
+    uv[:50] = np.round(uv[:50])  # on pixel centres, the border among them
+    uv[50:60, 0] = np.nan
+    frame = rng.integers(0, F, N)
+    fast = st.sample_raw(frame, uv)
+    ref = sample_level(st.level(0.0), frame, uv, want_grad=False)
+    assert 0.3 * N < fast.valid.sum() < 0.9 * N  # both kinds of points present
+    np.testing.assert_array_equal(fast.valid, ref.valid)
+    np.testing.assert_array_equal(fast.value, ref.value)
 
 
 def test_edge_preserving_smoothing_keeps_the_jump():

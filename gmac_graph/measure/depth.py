@@ -199,6 +199,33 @@ class DepthStack:
         )
         return out
 
+    def sample_raw(self, frame: NDArray[np.int64], uv: FloatArray) -> DepthSample:
+        """The raw maps sampled bilinearly at ``uv`` (N, 2) of frames ``frame`` (N,), without a
+        gradient: the values and validity of ``sample_level(self.level(0.0), frame, uv, False)``
+        (the corners rounded to float32 as its table stores them, a cell valid where
+        :func:`jump_mask` says so) from the four corners of each point's cell alone, so that a
+        caller with a few thousand points pays for no full-image level."""
+        _, H, W = self.raw.shape
+        u = uv[:, 0]
+        v = uv[:, 1]
+        with np.errstate(invalid="ignore"):
+            inside = (u >= 0) & (u < W - 1) & (v >= 0) & (v < H - 1)  # False for NaN too
+        c0 = np.where(inside, u, 0.0).astype(np.int64)
+        r0 = np.where(inside, v, 0.0).astype(np.int64)
+        a = np.where(inside, u - c0, 0.0)
+        b = np.where(inside, v - r0, 0.0)
+        flat = (frame * H + r0) * W + c0
+        raw = self.raw.reshape(-1)
+        d = np.stack([raw[flat], raw[flat + 1], raw[flat + W], raw[flat + W + 1]], axis=1)
+        lo, hi = d.min(axis=1), d.max(axis=1)
+        cell = (lo > 0) & ((hi - lo) <= self.jump_abs + self.jump_rel * lo)
+        q = np.where(cell[:, None], d.astype(np.float32).astype(np.float64), np.nan)
+        wa, wb = 1.0 - a, 1.0 - b
+        value = wb * (wa * q[:, 0] + a * q[:, 1]) + b * (wa * q[:, 2] + a * q[:, 3])
+        with np.errstate(invalid="ignore"):
+            valid = inside & (value > 0)  # NaN compares False
+        return DepthSample(value=np.where(valid, value, 0.0), grad=np.zeros((len(u), 2)), valid=valid)
+
     def sample(self, frame: NDArray[np.int64], uv: FloatArray, sigma_px: float = 0.0) -> DepthSample:
         """Sample frames ``frame`` (N,) at pixels ``uv`` (N, 2) bilinearly (values smoothed at
         ``sigma_px``)."""

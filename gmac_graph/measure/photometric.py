@@ -43,22 +43,31 @@ class BandImages:
 def band_pass(images: list[NDArray[np.uint8]], band: tuple[float, float] = BAND_FINE) -> BandImages:
     """Difference of Gaussians (sigmas ``band`` in pixels) of each BGR (or grey) image, divided by
     its robust spread (1.4826 MAD), with central-difference gradients."""
-    vals, gus, gvs = [], [], []
-    for im in images:
+    value = band_values(images, band)
+    grad_u = np.zeros_like(value)
+    grad_v = np.zeros_like(value)
+    grad_u[:, :, 1:-1] = 0.5 * (value[:, :, 2:] - value[:, :, :-2])
+    grad_v[:, 1:-1, :] = 0.5 * (value[:, 2:, :] - value[:, :-2, :])
+    return BandImages(value=value, grad_u=grad_u, grad_v=grad_v)
+
+
+def band_values(images: list[NDArray[np.uint8]], band: tuple[float, float] = BAND_FINE) -> F32Array:
+    """The band-passed frames of :func:`band_pass` alone, (F, H, W) float32, without gradients
+    (what a correlation needs)."""
+    out = None
+    for f, im in enumerate(images):
         grey = cv2.cvtColor(im, cv2.COLOR_BGR2GRAY) if im.ndim == 3 else im
         g = grey.astype(np.float32) / 255.0
         dog = _blur(g, band[0]) - _blur(g, band[1])
         sub = dog[::4, ::4]  # the spread from a subsample: a full-image median costs more than the blur
         spread = 1.4826 * float(np.median(np.abs(sub - np.median(sub))))
         dog /= max(spread, 1e-4)
-        gu = np.zeros_like(dog)
-        gv = np.zeros_like(dog)
-        gu[:, 1:-1] = 0.5 * (dog[:, 2:] - dog[:, :-2])
-        gv[1:-1, :] = 0.5 * (dog[2:, :] - dog[:-2, :])
-        vals.append(dog)
-        gus.append(gu)
-        gvs.append(gv)
-    return BandImages(value=np.stack(vals), grad_u=np.stack(gus), grad_v=np.stack(gvs))
+        if out is None:
+            out = np.empty((len(images), *dog.shape), dtype=np.float32)
+        out[f] = dog
+    if out is None:
+        return np.zeros((0, 0, 0), dtype=np.float32)
+    return out
 
 
 def _blur(g: F32Array, sigma: float) -> F32Array:

@@ -34,8 +34,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gmac_graph.geometry import backproject, project, relative
-from gmac_graph.measure.depth import DepthStack, sample_level
-from gmac_graph.measure.photometric import BandImages, band_pass, bilinear
+from gmac_graph.measure.depth import DepthStack
+from gmac_graph.measure.photometric import BandImages, band_values, bilinear
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -80,10 +80,15 @@ def pair_evidence(
     ``only``), at ``T_ref_cam``; ``raw_depth``: j's depth from its raw map's nearest pixel (the
     stream's cheaper variant) instead of its smoothed level."""
     n = len(K)
-    bands = bands if bands is not None else [None if ims is None else band_pass(ims, BAND) for ims in images]
+    # only the band-passed values are correlated: no gradients computed where none are given
+    vals = (
+        [None if b is None else b.value for b in bands]
+        if bands is not None
+        else [None if ims is None else band_values(ims, BAND) for ims in images]
+    )
     out: dict[tuple[int, int], PairEvidence] = {}
     for i in range(n):
-        si, bi = depths[i], bands[i]
+        si, bi = depths[i], vals[i]
         if si is None or bi is None:
             continue
         F, H, W = si.raw.shape
@@ -97,9 +102,9 @@ def pair_evidence(
             uvs.append(uv_all[ok])
             Xs.append(backproject(K[i], uv_all[ok], z[f][ok]))
         frame, uv_i, X_i = np.concatenate(frames), np.concatenate(uvs), np.concatenate(Xs)
-        a_all = bilinear(bi.value, frame, uv_i)
+        a_all = bilinear(bi, frame, uv_i)
         for j in range(n):
-            sj, bj = depths[j], bands[j]
+            sj, bj = depths[j], vals[j]
             if (
                 j == i
                 or sj is None
@@ -120,14 +125,14 @@ def pair_evidence(
                 z_j[inside] = sj.raw[frame[inside], v[inside], u[inside]]
                 seen = inside & (z_j > 0)
             else:
-                smp = sample_level(sj.level(0.0), frame, uv_j, False)
+                smp = sj.sample_raw(frame, uv_j)  # the raw level's values, without building it
                 z_j, seen = smp.value, front & smp.valid
             vis = seen & (np.abs(z_j - p_j[:, 2]) < 0.03 + 0.02 * p_j[:, 2])
             n_seen, n_vis = int(seen.sum()), int(vis.sum())
             ncc, peak, offset = float("nan"), float("nan"), float("nan")
             if n_vis >= MIN_PIXELS:
                 sel = np.flatnonzero(vis)[:: max(1, n_vis // max_pixels)]
-                ncc, peak, offset = _shift_peak(a_all[sel], bj.value, frame[sel], uv_j[sel])
+                ncc, peak, offset = _shift_peak(a_all[sel], bj, frame[sel], uv_j[sel])
             if n_seen:
                 out[(i, j)] = PairEvidence(ncc, n_vis, n_seen, n_vis / n_seen, peak, offset)
     return out
