@@ -210,21 +210,28 @@ class DepthStack:
         v = uv[:, 1]
         with np.errstate(invalid="ignore"):
             inside = (u >= 0) & (u < W - 1) & (v >= 0) & (v < H - 1)  # False for NaN too
-        c0 = np.where(inside, u, 0.0).astype(np.int64)
-        r0 = np.where(inside, v, 0.0).astype(np.int64)
-        a = np.where(inside, u - c0, 0.0)
-        b = np.where(inside, v - r0, 0.0)
-        flat = (frame * H + r0) * W + c0
+        at = np.flatnonzero(inside)  # only the points inside the image are looked up
+        u_in, v_in = u[at], v[at]
+        c0 = u_in.astype(np.int64)
+        r0 = v_in.astype(np.int64)
+        a = u_in - c0
+        b = v_in - r0
+        flat = (frame[at] * H + r0) * W + c0
         raw = self.raw.reshape(-1)
-        d = np.stack([raw[flat], raw[flat + 1], raw[flat + W], raw[flat + W + 1]], axis=1)
-        lo, hi = d.min(axis=1), d.max(axis=1)
-        cell = (lo > 0) & ((hi - lo) <= self.jump_abs + self.jump_rel * lo)
-        q = np.where(cell[:, None], d.astype(np.float32).astype(np.float64), np.nan)
+        d00, d01, d10, d11 = raw[flat], raw[flat + 1], raw[flat + W], raw[flat + W + 1]
+        lo = np.minimum(np.minimum(d00, d01), np.minimum(d10, d11))  # as jump_mask tests the cell
+        hi = np.maximum(np.maximum(d00, d01), np.maximum(d10, d11))
+        bad = ~((lo > 0) & ((hi - lo) <= self.jump_abs + self.jump_rel * lo))
+        q = [np.where(bad, np.nan, x.astype(np.float32).astype(np.float64)) for x in (d00, d01, d10, d11)]
         wa, wb = 1.0 - a, 1.0 - b
-        value = wb * (wa * q[:, 0] + a * q[:, 1]) + b * (wa * q[:, 2] + a * q[:, 3])
+        val = wb * (wa * q[0] + a * q[1]) + b * (wa * q[2] + a * q[3])
         with np.errstate(invalid="ignore"):
-            valid = inside & (value > 0)  # NaN compares False
-        return DepthSample(value=np.where(valid, value, 0.0), grad=np.zeros((len(u), 2)), valid=valid)
+            ok = val > 0  # NaN compares False
+        valid = np.zeros(len(u), dtype=bool)
+        valid[at] = ok
+        value = np.zeros(len(u))
+        value[at[ok]] = val[ok]
+        return DepthSample(value=value, grad=np.zeros((len(u), 2)), valid=valid)
 
     def sample(self, frame: NDArray[np.int64], uv: FloatArray, sigma_px: float = 0.0) -> DepthSample:
         """Sample frames ``frame`` (N,) at pixels ``uv`` (N, 2) bilinearly (values smoothed at

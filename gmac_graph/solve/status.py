@@ -138,10 +138,12 @@ def pair_evidence(
     return out
 
 
-def _ncc(a: FloatArray, b: FloatArray) -> float:
-    """Correlation of ``b`` with ``a`` centred and of unit norm."""
-    b = b - b.mean()
-    return float(a @ b / max(float(np.sqrt(b @ b)), 1e-12))
+def _ncc_rows(a: FloatArray, X: FloatArray) -> FloatArray:
+    """Correlation of each row of ``X`` (k, N) with ``a`` (N,) centred and of unit norm."""
+    B = X - X.mean(axis=1, keepdims=True)
+    norm = np.sqrt(np.einsum("kn,kn->k", B, B))
+    out: FloatArray = (B @ a) / np.maximum(norm, 1e-12)
+    return out
 
 
 def _shift_peak(
@@ -152,7 +154,8 @@ def _shift_peak(
     about the best) and the peak's offset in pixels. Registered images peak at no shift; where the
     pose is off, the texture lands beside where it should and the peak moves off by about as many
     pixels (the band-passed correlation is smooth over a few pixels: the climb finds it). The
-    pixels are kept ``SEARCH_PX`` inside the image, so that every shift samples inside it."""
+    pixels are kept ``SEARCH_PX`` inside the image, so that every shift samples inside it. Each
+    step of the climb samples all its candidate shifts at once (one gather per corner)."""
     _, H, W = img.shape
     pad = SEARCH_PX + 1.0
     a = a - a.mean()
@@ -160,40 +163,47 @@ def _shift_peak(
     flat = img.reshape(-1)
 
     def sampler(shift: FloatArray) -> tuple[IntArray, list[FloatArray]]:
-        u = np.clip(uv[:, 0] + shift[0], pad, W - 1.001 - pad)
-        v = np.clip(uv[:, 1] + shift[1], pad, H - 1.001 - pad)
+        """Shifts (k, 2): the base index (k, N) and bilinear weights (each (k, N)) of each."""
+        u = np.clip(uv[None, :, 0] + shift[:, :1], pad, W - 1.001 - pad)
+        v = np.clip(uv[None, :, 1] + shift[:, 1:], pad, H - 1.001 - pad)
         u0, v0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
         du, dv = u - u0, v - v0
         w = [(1 - du) * (1 - dv), du * (1 - dv), (1 - du) * dv, du * dv]
-        return (frame * H + v0) * W + u0, w
+        return (frame[None, :] * H + v0) * W + u0, w
 
-    def value(base: IntArray, w: list[FloatArray], off: int) -> float:
-        b = base + off
-        x = w[0] * flat[b] + w[1] * flat[b + 1] + w[2] * flat[b + W] + w[3] * flat[b + W + 1]
-        return _ncc(a, x)
+    def values(base: IntArray, w: list[FloatArray], off: IntArray) -> FloatArray:
+        """The correlation at each whole-pixel index offset ``off`` (k,) from ``base``."""
+        b = base + off[:, None]
+        X = w[0] * flat[b] + w[1] * flat[b + 1] + w[2] * flat[b + W] + w[3] * flat[b + W + 1]
+        return _ncc_rows(a, X)
 
     steps = [(du, dv) for du in (-1, 0, 1) for dv in (-1, 0, 1) if du or dv]
-    base, w = sampler(np.zeros(2))
-    at_zero = value(base, w, 0)
+    base, w = sampler(np.zeros((1, 2)))
+    at_zero = float(values(base, w, np.zeros(1, dtype=np.int64))[0])
     best, best_d = at_zero, (0, 0)
     seen = {best_d: best}
     moved = True
     while moved:  # whole pixels: the same bilinear weights, the indices moved
         moved = False
         cu, cv = best_d
-        for du, dv in steps:
-            d = (cu + du, cv + dv)
-            if d in seen or np.hypot(*d) > SEARCH_PX + 0.5:
-                continue
-            seen[d] = x = value(base, w, d[0] + d[1] * W)
+        todo = [
+            d
+            for d in ((cu + du, cv + dv) for du, dv in steps)
+            if d not in seen and np.hypot(*d) <= SEARCH_PX + 0.5
+        ]
+        if not todo:
+            break
+        xs = values(base, w, np.array([d[0] + d[1] * W for d in todo], dtype=np.int64))
+        for d, x in zip(todo, xs.tolist(), strict=True):  # in order: the first best wins ties
+            seen[d] = x
             if x > best:
                 best, best_d, moved = x, d, True
     centre = np.array(best_d, dtype=np.float64)
     fine = centre
-    for du, dv in steps:  # half pixels about the best
-        shift = centre + 0.5 * np.array([du, dv], dtype=np.float64)
-        b_h, w_h = sampler(shift)
-        x = value(b_h, w_h, 0)
+    shifts = centre + 0.5 * np.array(steps, dtype=np.float64)  # half pixels about the best
+    b_h, w_h = sampler(shifts)
+    xs = values(b_h, w_h, np.zeros(len(steps), dtype=np.int64))
+    for shift, x in zip(shifts, xs.tolist(), strict=True):
         if x > best:
             best, fine = x, shift
     return at_zero, best, float(np.hypot(*fine))
