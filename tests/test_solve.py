@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -112,3 +116,41 @@ def test_converges_from_rough_priors(kind: str):
     assert res.stats["stages"][0] == "0 m/off"  # started with the keypoint pre-alignment
     e = errors(scene, res.T_ref_cam)
     assert e.mean_rot_deg <= 0.1 and e.mean_trans_mm <= 5.0, e
+
+
+TUNED_SOLVE = """
+import json
+import numpy as np
+from threadpoolctl import threadpool_info
+import gmac_graph.solve.batch as batch
+from gmac_graph.options import SolveOptions
+from gmac_graph.rig import batch_from_scene
+from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
+
+scene = make_rig(SyntheticOptions(kind="inward", n_cameras=3, n_frames=1, seed=5))
+opt = SolveOptions(schedule="fine")
+b = batch_from_scene(scene, opt)
+T0 = [scene.priors[c] for c in scene.camera_ids]
+tune = batch.tune_process
+batch.tune_process = lambda: None  # the process as it was
+plain = batch.solve_batch(b, T0, opt).T_ref_cam
+untuned = [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+batch.tune_process = tune
+tuned = batch.solve_batch(b, T0, opt).T_ref_cam
+threads = [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+step = max(float(np.abs(a - c).max()) for a, c in zip(plain, tuned))
+print(json.dumps({"untuned": untuned, "threads": threads, "step": step}))
+"""
+
+
+def test_a_solve_runs_blas_on_one_thread_with_the_same_result() -> None:
+    """The solve sets one BLAS thread for its process (gmac_graph/solve/threads.py) and the poses
+    are those of the process as it was, to rounding."""
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    r = subprocess.run(
+        [sys.executable, "-c", TUNED_SOLVE], capture_output=True, text=True, timeout=600, env=env
+    )
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["untuned"] and out["threads"] and all(t == 1 for t in out["threads"]), out
+    assert out["step"] < 1e-9, out

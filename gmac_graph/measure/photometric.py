@@ -44,10 +44,16 @@ def band_pass(images: list[NDArray[np.uint8]], band: tuple[float, float] = BAND_
     """Difference of Gaussians (sigmas ``band`` in pixels) of each BGR (or grey) image, divided by
     its robust spread (1.4826 MAD), with central-difference gradients."""
     value = band_values(images, band)
-    grad_u = np.zeros_like(value)
-    grad_v = np.zeros_like(value)
-    grad_u[:, :, 1:-1] = 0.5 * (value[:, :, 2:] - value[:, :, :-2])
-    grad_v[:, 1:-1, :] = 0.5 * (value[:, 2:, :] - value[:, :-2, :])
+    grad_u = np.empty_like(value)
+    grad_v = np.empty_like(value)
+    # written in place: image-sized temporaries cost more than the arithmetic
+    grad_u[:, :, 0] = grad_u[:, :, -1] = 0.0
+    grad_v[:, 0, :] = grad_v[:, -1, :] = 0.0
+    inner_u, inner_v = grad_u[:, :, 1:-1], grad_v[:, 1:-1, :]
+    np.subtract(value[:, :, 2:], value[:, :, :-2], out=inner_u)
+    np.subtract(value[:, 2:, :], value[:, :-2, :], out=inner_v)
+    inner_u *= 0.5
+    inner_v *= 0.5
     return BandImages(value=value, grad_u=grad_u, grad_v=grad_v)
 
 

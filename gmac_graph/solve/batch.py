@@ -61,7 +61,7 @@ from gmac_graph.solve.status import (
     reachable,
     verdict,
 )
-from gmac_graph.solve.threads import one_blas_thread
+from gmac_graph.solve.threads import tune_process
 from gmac_graph.solve.uncertainty import (
     systematic_floor,
     tile_of,
@@ -853,7 +853,7 @@ def solve_batch(
     result the images agree with wins (``stats["escape"]`` lists the tries).
     """
     opt = options or SolveOptions()
-    one_blas_thread()
+    tune_process()
     t0, c0 = time.perf_counter(), time.process_time()
     n = len(batch.camera_ids)
     if len(T_init) != n:

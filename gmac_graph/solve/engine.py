@@ -79,7 +79,7 @@ from gmac_graph.solve.batch import solve_batch
 from gmac_graph.solve.records import BatchRecord, EngineError, camera_key
 from gmac_graph.solve.status import camera_evidence, covariance_status, pair_evidence
 from gmac_graph.solve.summary import forget
-from gmac_graph.solve.threads import one_blas_thread
+from gmac_graph.solve.threads import tune_process
 from gmac_graph.solve.uncertainty import systematic_floor
 
 FloatArray = NDArray[np.float64]
@@ -236,7 +236,7 @@ class Engine:
         scale is not metric, a rigid motion otherwise) and added as weak prior factors whose
         sigmas grow with the number of batch priors so far (the k-th counts 1/(k+1) of a weak
         prior, so their total information grows only like log k and the data wins)."""
-        one_blas_thread()
+        tune_process()
         t0 = time.perf_counter()
         self._check_batch(batch)
         if prior is not None and len(prior.T_ref_cam) != self.n:
