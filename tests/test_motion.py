@@ -30,6 +30,7 @@ from gmac_graph.solve.motion import (
     rig_key,
     rig_row_factor,
     solve_motion,
+    solve_motion_checked,
     view_batch,
 )
 from gmac_graph.synthetic.generator import SyntheticOptions, depth_noise_sigma, make_rig
@@ -408,3 +409,28 @@ def test_motion_evidence_names_the_camera_in_a_wrong_basin(seed: int) -> None:
     ev, _ = motion_evidence(batch, views, views.poses(rig.T_world_rig, E), pairs, ids)
     assert [c for c in range(4) if ev[c]["inconsistent"]] == [bad], ev
     assert ev[bad]["agreement"] < 0.6 * ev[bad]["rig_agreement"]
+
+
+@pytest.mark.parametrize("seed", (0, 1))
+def test_a_camera_started_far_off_is_named_and_brought_back(seed: int) -> None:
+    """Camera c2 starts 25 cm off (what a poor odometry's hand-eye gives: seed 102 of the
+    benchmark): the first solve ends in a wrong basin that drags its neighbours, whose own
+    cross-time pairs still agree. The images name a camera inconsistent; the escape solves the
+    rig without it (and without any camera found inconsistent then), holds the rest and
+    re-solves it, and keeps that only because its images agree: every camera right and ``ok``."""
+    rig = _rig(seed=seed)
+    steps = _steps_of(rig)
+    gt, priors = rig.scene.ground_truth, rig.scene.priors
+    assert gt is not None and priors is not None
+    ids = rig.scene.camera_ids
+    E0 = [priors[c] for c in ids]
+    E0[2] = _shifted(gt["c2"], 0.4, np.array([0.24, 0.0, 0.08]))
+    assert translation_error_mm(gt["c2"], E0[2]) > 240.0
+    X0, _ = camera_trajectory(steps, 0)
+    res = solve_motion_checked(steps, E0, X0)
+    esc = res.stats["escape"]
+    assert esc["inconsistent"] and esc["escaped"], esc
+    err = _errors(rig, res.T_ref_cam)
+    assert err[:, 0].max() < 0.4 and err[:, 1].max() < 10.0, err
+    assert all(res.stats["camera_status"][c]["status"] == "ok" for c in ids[1:])
+    assert res.stats["inconsistent"] == []

@@ -39,7 +39,6 @@ from gmac_graph.geometry import invert, matrix_from_pose, pose_from_matrix, rota
 from gmac_graph.measure.association import (
     Association,
     Measured,
-    Rows,
     associate,
     covisibility,
     prepare,
@@ -51,6 +50,8 @@ from gmac_graph.options import SolveOptions, Stage
 from gmac_graph.rig import RigBatch, pose_key
 from gmac_graph.solve.batch import WIDE, _limit_step, _lm, _step_px, camera_status, solve_batch
 from gmac_graph.solve.status import (
+    BAND,
+    HELP,
     PairEvidence,
     _offset,
     camera_evidence,
@@ -127,40 +128,46 @@ def view_batch(steps: list[RigBatch]) -> tuple[RigBatch, Views]:
 # factors on (rig pose, extrinsics)
 
 
+@dataclass(frozen=True)
+class _Layout:
+    """Where a rig factor's views sit: per view (the target first, then the sources) its rig pose
+    and extrinsic keys and their places among the factor's keys; per source its rows."""
+
+    rig: list[int]
+    cam: list[int]
+    rig_at: list[int]
+    cam_at: list[int]
+    rows: list[NDArray[np.intp]]
+
+
 def _rig_error(
     residual: Any,
-    views: Views,
-    target: int,
-    sources: list[int],
-    keys: list[int],
+    layout: _Layout,
     m: PlaneMeasurement | PhotoMeasurement,
     this: gtsam.CustomFactor,
     values: gtsam.Values,
     H: list[FloatArray] | None,
 ) -> FloatArray:
-    parts: dict[int, tuple[FloatArray, FloatArray]] = {}
+    parts: list[tuple[FloatArray, FloatArray]] = []
     adj: dict[int, FloatArray] = {}
-    for v in {target, *sources}:
-        X = values.atPose3(rig_key(views.step(v)))
-        E = values.atPose3(pose_key(views.cam(v)))
-        W = X.compose(E)
-        parts[v] = (np.asarray(W.rotation().matrix()), np.asarray(W.translation()))
-        adj[v] = np.asarray(E.inverse().AdjointMap())
-    r, J_s, J_t = residual([parts[s] for s in sources], parts[target], m, H is not None)
+    for rk, ck in zip(layout.rig, layout.cam, strict=True):
+        E = values.atPose3(ck)
+        W = values.atPose3(rk).compose(E)
+        parts.append((np.asarray(W.rotation().matrix()), np.asarray(W.translation())))
+        if H is not None and ck not in adj:
+            adj[ck] = np.asarray(E.inverse().AdjointMap())
+    r, J_s, J_t = residual(parts[1:], parts[0], m, H is not None)
     if H is not None:
         assert J_s is not None and J_t is not None
-        index = {k: a for a, k in enumerate(keys)}
-        blocks = [np.zeros((len(r), 6)) for _ in keys]
-
-        def add(v: int, J: FloatArray) -> None:
-            blocks[index[rig_key(views.step(v))]] += J @ adj[v]
-            blocks[index[pose_key(views.cam(v))]] += J
-
-        add(target, J_t)
-        for n, s in enumerate(sources):
-            add(s, np.where((m.source == n)[:, None], J_s, 0.0))
-        for a in range(len(keys)):
-            H[a] = blocks[a]
+        blocks = [np.zeros((len(r), 6)) for _ in range(len(H))]
+        blocks[layout.rig_at[0]] += J_t @ adj[layout.cam[0]]
+        blocks[layout.cam_at[0]] += J_t
+        for n, sel in enumerate(layout.rows, start=1):
+            J = J_s[sel]
+            blocks[layout.rig_at[n]][sel] += J @ adj[layout.cam[n]]
+            blocks[layout.cam_at[n]][sel] += J
+        for a, b in enumerate(blocks):
+            H[a] = b
     out: FloatArray = r
     return out
 
@@ -175,11 +182,20 @@ def rig_row_factor(
 ) -> gtsam.CustomFactor:
     """The grouped plane (``kind`` ``"depth"``) or photometric factor of rows landing in view
     ``target`` from views ``sources``, on the rig poses and extrinsics of those views."""
-    keys = sorted({k for v in (target, *sources) for k in (rig_key(views.step(v)), pose_key(views.cam(v)))})
-    residual = plane_residual if kind == "depth" else photo_residual
-    return gtsam.CustomFactor(
-        noise, keys, partial(_rig_error, residual, views, target, list(sources), keys, m)
+    order = [target, *sources]
+    rig = [rig_key(views.step(v)) for v in order]
+    cam = [pose_key(views.cam(v)) for v in order]
+    keys = sorted(set(rig) | set(cam))
+    index = {k: a for a, k in enumerate(keys)}
+    layout = _Layout(
+        rig=rig,
+        cam=cam,
+        rig_at=[index[k] for k in rig],
+        cam_at=[index[k] for k in cam],
+        rows=[np.flatnonzero(m.source == n) for n in range(len(sources))],
     )
+    residual = plane_residual if kind == "depth" else photo_residual
+    return gtsam.CustomFactor(noise, keys, partial(_rig_error, residual, layout, m))
 
 
 # --------------------------------------------------------------------------------------------
@@ -246,39 +262,17 @@ class _Problem:
         if len(rows):
             scales = [c.scale for c in assoc.depth.values() if c.points is not None]
             k = so.noise.huber_k * (float(np.median(scales)) if scales else 1.0)
-            for part in _per_source(rows):
-                g.push_back(row_factors(part, pose_key, self.batch.K, stage.kernel, k, bind=bind))
+            g.push_back(row_factors(rows, pose_key, self.batch.K, stage.kernel, k, bind=bind))
             info["depth"], info["points"] = len(np.unique(rows.target)), len(rows)
         photo = rows_of(assoc, "photo")
         if stage.photo != "off" and len(photo):
             weight = so.photo_weight * stage.photo_scale
-            for part in _per_source(photo):
-                g.push_back(
-                    row_factors(part, pose_key, self.batch.K, "huber", so.noise.huber_k, weight, bind=bind)
-                )
+            g.push_back(
+                row_factors(photo, pose_key, self.batch.K, "huber", so.noise.huber_k, weight, bind=bind)
+            )
             info["photo"], info["photo_points"] = len(np.unique(photo.target)), len(photo)
         info["view_pairs"] = _view_pairs(rows)
         return g, info
-
-
-def _per_source(rows: Rows) -> list[Rows]:
-    """``rows`` split by source view."""
-    out = []
-    for v in np.unique(rows.source):
-        sel = rows.source == v
-        out.append(
-            Rows(
-                kind=rows.kind,
-                source=rows.source[sel],
-                target=rows.target[sel],
-                X=rows.X[sel],
-                uv0=rows.uv0[sel],
-                level=rows.level[sel],
-                grad=rows.grad[sel],
-                inv_sigma=rows.inv_sigma[sel],
-            )
-        )
-    return out
 
 
 def _bind(
@@ -467,15 +461,25 @@ def camera_pairs_evidence(
 
 
 def motion_evidence(
-    batch: RigBatch, views: Views, W: list[FloatArray], view_pairs: set[tuple[int, int]], ids: list[str]
+    batch: RigBatch,
+    views: Views,
+    W: list[FloatArray],
+    view_pairs: set[tuple[int, int]],
+    ids: list[str],
+    measured: Measured | None = None,
 ) -> tuple[dict[int, dict[str, Any]], dict[str, Any]]:
     """Each camera's evidence from the images, not from the objective the solve minimises: the
     band-passed correlation of the associated view pairs of different cameras (across time, and
     within a step where they overlap) at the view poses ``W``, folded per camera pair
     (:func:`camera_pairs_evidence`) and judged as the batch solve judges its pairs
-    (:func:`gmac_graph.solve.status.camera_evidence`). Also returns the counts per camera pair."""
+    (:func:`gmac_graph.solve.status.camera_evidence`). Also returns the counts per camera pair.
+    ``measured``: the solve's, whose band-passed images are reused where its band is the
+    evidence's."""
     only = {(min(a, b), max(a, b)) for a, b in view_pairs if views.cam(a) != views.cam(b)}
-    pe = pair_evidence(batch.K, batch.depths, batch.images, W, only=only) if only else {}
+    bands = None
+    if measured is not None and measured.opts.photo and tuple(measured.opts.photo_band) == BAND:
+        bands = [measured.band("fine", v) for v in range(len(batch.K))]
+    pe = pair_evidence(batch.K, batch.depths, batch.images, W, bands=bands, only=only) if only else {}
     folded = camera_pairs_evidence(views, pe)
     counts: dict[str, Any] = {}
     for (a, b), e in pe.items():
@@ -619,7 +623,7 @@ def solve_motion(
     t_v = time.perf_counter()
     evidence_pairs: dict[str, Any] = {}
     if so.verdict and n > 1:
-        evidence, evidence_pairs = motion_evidence(batch, views, W, view_pairs, ids)
+        evidence, evidence_pairs = motion_evidence(batch, views, W, view_pairs, ids, measured)
         status = verdict(status, evidence, ids, ref, links)
     timing["verdict"] = time.perf_counter() - t_v
     kind = motion_kind(X)
@@ -712,6 +716,10 @@ def _cameras(steps: list[RigBatch], keep: list[int]) -> list[RigBatch]:
     ]
 
 
+def _inconsistent(res: MotionResult) -> list[str]:
+    return [cid for cid, st in res.stats["camera_status"].items() if st["status"] == "inconsistent"]
+
+
 def solve_motion_checked(
     steps: list[RigBatch],
     E_init: list[FloatArray],
@@ -720,64 +728,74 @@ def solve_motion_checked(
 ) -> MotionResult:
     """:func:`solve_motion`, then, where the images find cameras ``inconsistent`` (a wrong basin:
     one camera's poor start drags the rig, the others' cross-time pairs still agreeing), an
-    escape: the rig solved without them from the start (the others' extrinsics and the rig path),
-    then each of them re-solved with the others held there, from its solved extrinsics and then
-    from its start; the first result whose every camera the images agree with is kept, else the
-    first solve's (its cameras named ``inconsistent``). ``stats.escape`` says what each try gave."""
+    escape: the rig solved without them from the start (the others' extrinsics and the rig path;
+    a camera found inconsistent there joins them, and the rest is solved again), then they are
+    re-solved with the others held there, from their solved extrinsics and then from their
+    start; the first result whose every camera the images agree with is kept, else the first
+    solve's, with every camera found inconsistent on the way named so. ``stats.escape`` says
+    what each try gave."""
     opt = options or MotionSolveOptions()
     res = solve_motion(steps, E_init, X_init, opt)
     ids = steps[0].camera_ids
-    ref = steps[0].reference
-    bad = [c for c, cid in enumerate(ids) if res.stats["camera_status"][cid]["status"] == "inconsistent"]
-    if not bad or not opt.solve.verdict:
+    n, ref = len(ids), steps[0].reference
+    first = _inconsistent(res)
+    if not first or not opt.solve.verdict:
         return res
     c0 = time.process_time()
-    keep = [c for c in range(len(ids)) if c not in bad]
+    bad = [ids.index(cid) for cid in first]
     tries: list[dict[str, Any]] = []
     out = res
-    try:
-        rest = solve_motion(_cameras(steps, keep), [E_init[c] for c in keep], X_init, opt)
-    except (RuntimeError, ValueError) as exc:
-        rest = None
-        tries.append({"without": [ids[c] for c in bad], "failed": str(exc).splitlines()[0]})
+    rest: MotionResult | None = None
+    while True:
+        keep = [c for c in range(n) if c not in bad]
+        try:
+            rest = solve_motion(_cameras(steps, keep), [E_init[c] for c in keep], X_init, opt)
+        except (RuntimeError, ValueError) as exc:
+            tries.append({"without": [ids[c] for c in bad], "failed": str(exc).splitlines()[0]})
+            rest = None
+            break
+        more = _inconsistent(rest)
+        tries.append({"without": [ids[c] for c in bad], "inconsistent": more})
+        if not more:
+            break
+        bad += [ids.index(cid) for cid in more]
     if rest is not None:
-        rest_bad = [cid for cid, st in rest.stats["camera_status"].items() if st["status"] == "inconsistent"]
-        tries.append({"without": [ids[c] for c in bad], "inconsistent": rest_bad})
         held = {c: rest.T_ref_cam[k] for k, c in enumerate(keep)}
-        if not rest_bad:
-            scale = [HELD_PRIOR_SCALE if c in held and c != ref else 1.0 for c in range(len(ids))]
-            for name, start in (("solved", res.T_ref_cam), ("start", E_init)):
-                E0 = [held[c] if c in held else start[c] for c in range(len(ids))]
-                try:
-                    again = solve_motion(steps, E0, rest.T_world_rig, opt, prior_scale=scale)
-                except (RuntimeError, ValueError) as exc:
-                    tries.append({"start": name, "failed": str(exc).splitlines()[0]})
-                    continue
-                left = again.stats["inconsistent"]
-                tries.append(
-                    {
-                        "start": name,
-                        "inconsistent": left,
-                        "shift_deg": {
-                            ids[c]: rotation_angle_deg(
-                                res.T_ref_cam[c][:3, :3].T @ again.T_ref_cam[c][:3, :3]
-                            )
-                            for c in bad
-                        },
-                        "shift_mm": {
-                            ids[c]: 1e3
-                            * float(np.linalg.norm(res.T_ref_cam[c][:3, 3] - again.T_ref_cam[c][:3, 3]))
-                            for c in bad
-                        },
-                    }
+        scale = [HELD_PRIOR_SCALE if c in held and c != ref else 1.0 for c in range(n)]
+        for name, start in (("solved", res.T_ref_cam), ("start", E_init)):
+            E0 = [held[c] if c in held else start[c] for c in range(n)]
+            try:
+                again = solve_motion(steps, E0, rest.T_world_rig, opt, prior_scale=scale)
+            except (RuntimeError, ValueError) as exc:
+                tries.append({"start": name, "failed": str(exc).splitlines()[0]})
+                continue
+            left = _inconsistent(again)
+            shift = {
+                ids[c]: [
+                    rotation_angle_deg(res.T_ref_cam[c][:3, :3].T @ again.T_ref_cam[c][:3, :3]),
+                    1e3 * float(np.linalg.norm(res.T_ref_cam[c][:3, 3] - again.T_ref_cam[c][:3, 3])),
+                ]
+                for c in bad
+            }
+            tries.append({"start": name, "inconsistent": left, "shift_deg_mm": shift})
+            if not left and not again.stats["failures"]:
+                # the held cameras' covariance from the solve that placed them (the hold's prior
+                # would shrink it)
+                for k, c in enumerate(keep):
+                    again.cov[c] = rest.cov[k]
+                out = again
+                break
+    if out is res:
+        for c in bad:
+            entry = res.stats["camera_status"][ids[c]]
+            if entry["status"] in ("ok", "weak"):
+                entry["status"] = "inconsistent"
+                entry["reason"] = (
+                    f"its images are misregistered with the others' once {', '.join(first)} "
+                    "is solved apart: the solve likely ended in a wrong basin"
                 )
-                if not left and not again.stats["failures"]:
-                    # the held cameras' covariance from the solve that placed them (the hold's
-                    # prior would shrink it)
-                    for k, c in enumerate(keep):
-                        again.cov[c] = rest.cov[k]
-                    out = again
-                    break
+                entry["help"] = HELP["inconsistent"]
+        res.stats["inconsistent"] = _inconsistent(res)
     out.stats["escape"] = {
         "inconsistent": [ids[c] for c in bad],
         "tries": tries,
