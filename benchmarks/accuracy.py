@@ -50,7 +50,8 @@ named). ``start``: the initial extrinsics' errors; ``exit``: what ``gmac calibra
 per seed; the verdict's counts over cameras and seeds: right (within 0.2 deg / 6 mm, the issue's
 worst-camera bound) or wrong, ``ok`` or flagged (``inconsistent`` / ``unconstrained``: exit 3);
 ``escapes``: the seeds whose solve found cameras inconsistent, and whether the escape left the
-wrong basin (``left``) or kept the first solve (``kept``). ``--motion-cases`` picks cases by name.
+wrong basin (``left``) or kept the first solve (``kept``). ``--motion-cases`` picks cases by name
+(separated by ``;``).
 
 Progress goes to stderr; the tables and the summary go to stdout (``--markdown`` for the README). The
 header names the machine and its load average: timings on a shared machine are noisy.
@@ -969,7 +970,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--motion-cases",
         default="",
-        help=f"comma-separated motion cases ({', '.join(c.name for c in MOTION_CASES)}; default all)",
+        help=f"motion cases separated by ';' ({'; '.join(c.name for c in MOTION_CASES)}; default all)",
     )
     parser.add_argument("--markdown", action="store_true", help="print GitHub-markdown tables")
     parser.add_argument(
@@ -996,7 +997,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     if unknown:
         parser.error(f"--only: unknown scene(s) {', '.join(unknown)} (expected some of {', '.join(known)})")
     args.only = only
-    args.motion_cases = [s.strip() for s in args.motion_cases.split(",") if s.strip()]
+    args.motion_cases = [s.strip() for s in args.motion_cases.split(";") if s.strip()]
     bad_cases = [c for c in args.motion_cases if c not in {m.name for m in MOTION_CASES}]
     if bad_cases:
         parser.error(f"--motion-cases: unknown case(s) {', '.join(bad_cases)}")
