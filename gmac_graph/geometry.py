@@ -157,6 +157,21 @@ def project_jacobian(K: FloatArray, p: FloatArray) -> FloatArray:
     return J
 
 
+def project_pullback(K: FloatArray, p: FloatArray, g: FloatArray) -> FloatArray:
+    """``g @ d(pi(p))/dp`` for row vectors ``g`` (N, 2) at points ``p`` (N, 3): (N, 3), the entries
+    of :func:`project_jacobian` without forming the (N, 2, 3) array (the factors' callbacks)."""
+    x, y, z = p[:, 0], p[:, 1], p[:, 2]
+    z = np.where(np.abs(z) < 1e-9, 1e-9, z)
+    fx, s, fy = K[0, 0], K[0, 1], K[1, 1]
+    z2 = z**2
+    g0, g1 = g[:, 0], g[:, 1]
+    out = np.empty((len(p), 3))
+    np.multiply(g0, fx / z, out=out[:, 0])
+    np.add(g0 * (s / z), g1 * (fy / z), out=out[:, 1])
+    np.add(g0 * (-(fx * x + s * y) / z2), g1 * (-fy * y / z2), out=out[:, 2])
+    return out
+
+
 def rays(K: FloatArray, uv: FloatArray) -> FloatArray:
     """``K^-1 [u, v, 1]`` for pixels (..., 2): rays (..., 3) with z = 1."""
     Kinv = np.linalg.inv(K)

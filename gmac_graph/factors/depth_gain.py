@@ -34,7 +34,7 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.factors.common import fill_grouped, grouped_points, pose_parts
+from gmac_graph.factors.common import Blocks, fill_blocks, grouped_points, pose_parts, source_blocks
 from gmac_graph.factors.photo import PhotoMeasurement, photo_residual
 from gmac_graph.factors.plane import PlaneMeasurement, plane_residual
 from gmac_graph.geometry import project
@@ -107,6 +107,7 @@ def _gained_error(
     gain_src_keys: list[int | None],
     gain_tgt_key: int | None,
     m: PlaneMeasurement | PhotoMeasurement,
+    blocks: Blocks,
     this: gtsam.CustomFactor,
     values: gtsam.Values,
     H: list[FloatArray] | None,
@@ -122,12 +123,13 @@ def _gained_error(
     )
     if H is not None:
         assert J_s is not None and J_t is not None and J_gs is not None
-        n = len(source_keys)
-        fill_grouped(H, J_t, J_s, m.source, n)
-        slot = 1 + n
-        for s, k in enumerate(gain_src_keys):
-            if k is not None:
-                H[slot] = np.where((m.source == s)[:, None], J_gs, 0.0)
+        fill_blocks(H, J_t, J_s, blocks)
+        slot = 1 + len(source_keys)
+        for rows, k in zip(blocks, gain_src_keys, strict=True):
+            if k is not None:  # the source's own rows, zeros elsewhere
+                block = np.zeros_like(J_gs)
+                block[rows] = J_gs[rows]
+                H[slot] = block
                 slot += 1
         if gain_tgt_key is not None:
             assert J_gt is not None
@@ -152,7 +154,8 @@ def gained_factor(
     keys = [key_j, *source_keys, *gains] + ([] if gain_tgt_key is None else [gain_tgt_key])
     if len(set(keys)) != len(keys):
         raise ValueError("gained factor: the pose and gain keys must be distinct")
-    fn = partial(_gained_error, key_j, list(source_keys), list(gain_src_keys), gain_tgt_key, m)
+    blocks = source_blocks(np.asarray(m.source), len(source_keys))  # once, not per linearization
+    fn = partial(_gained_error, key_j, list(source_keys), list(gain_src_keys), gain_tgt_key, m, blocks)
     return gtsam.CustomFactor(noise, keys, fn)
 
 

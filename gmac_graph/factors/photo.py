@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gmac_graph.factors.common import grouped_factor, grouped_points, source_jacobian, target_jacobian
-from gmac_graph.geometry import project, project_jacobian
+from gmac_graph.geometry import project, project_pullback
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -49,7 +49,7 @@ def photo_residual(
     r = (m.d0 + np.einsum("nk,nk->n", m.grad, uv - m.uv0)) * m.inv_sigma
     if not want_jacobians:
         return r, None, None
-    g_p = np.einsum("nk,nkl->nl", m.grad, project_jacobian(m.K_j, p_j)) * m.inv_sigma[:, None]
+    g_p = project_pullback(m.K_j, p_j, m.grad) * m.inv_sigma[:, None]
     g_X = np.einsum("na,nab->nb", g_p, Rn)
     return r, source_jacobian(m.X, g_X), target_jacobian(p_j, g_p)
 

@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gmac_graph.factors.common import grouped_factor, grouped_points, source_jacobian, target_jacobian
-from gmac_graph.geometry import project, project_jacobian
+from gmac_graph.geometry import project, project_pullback
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -53,8 +53,7 @@ def plane_residual(
     r = (p_j[:, 2] - plane) * m.inv_sigma
     if not want_jacobians:
         return r, None, None
-    P = project_jacobian(m.K_j, p_j)
-    g_p = -np.einsum("nk,nkl->nl", m.grad, P)
+    g_p = -project_pullback(m.K_j, p_j, m.grad)
     g_p[:, 2] += 1.0
     g_p *= m.inv_sigma[:, None]
     g_X = np.einsum("na,nab->nb", g_p, Rn)
