@@ -17,7 +17,7 @@ import pytest
 from gmac_client import Client, GmacError
 
 from gmac_graph.geometry import rotation_error_deg, translation_error_mm
-from gmac_graph.io.scene import Scene, load_scene
+from gmac_graph.io.scene import Scene, load_scene, write_scene
 from gmac_graph.measure.metrics import depth_disagreement, image_agreement
 from gmac_graph.options import SolveOptions
 from gmac_graph.rig import batch_from_scene
@@ -114,6 +114,37 @@ def test_synthetic_stream_through_the_sdk(server: Server) -> None:
     first, last = history[0].cameras["c3"].sigma_trans_m, history[-1].cameras["c3"].sigma_trans_m
     assert first is not None and last is not None and 0 < last < 3 * first
     assert translation_error_mm(gt["c3"], np.array(doc["cameras"]["c3"]["T_ref_cam"])) <= 4 * 1000 * last
+
+
+LENS_90 = (-0.30, 0.12, 0.0006, -0.0004, -0.01)  # k1 -0.3 on a 90 deg lens (as tests/test_lens.py)
+
+
+def test_lens_rig_through_the_sdk(server: Server, tmp_path: Path) -> None:
+    """Issue 20 through the service: a rig whose lenses are declared (k1 -0.3, 90 deg) is calibrated
+    within the issue's bound from frames rendered through those lenses, the rig keeps the lens, the
+    live page's state names it; a lens that folds back is refused with 422 naming the camera."""
+    scene = make_rig(
+        SyntheticOptions(kind="bar", n_cameras=3, n_frames=1, fov_deg=90.0, dist=LENS_90, seed=100)
+    )
+    path = write_scene(scene, tmp_path / "lens-scene")
+    cams = [{**c, "dist": list(LENS_90), "dist_model": "radtan"} for c in cameras_of(scene)]
+    with Client(server.url) as client:
+        folding = [dict(c) for c in cams]
+        folding[1]["dist"] = [-0.3, 0.0, 0.0, 0.0, 0.0]  # turns back before the corner
+        with pytest.raises(GmacError) as err:
+            client.create_rig(cameras=folding, reference=scene.reference, prior="scene")
+        assert err.value.status_code == 422 and "cameras[1]" in err.value.message, err.value.message
+        assert client.rigs() == []  # the refused request left nothing behind
+        rig = client.create_rig(cameras=cams, reference=scene.reference, prior="scene")
+        assert [c.model_dump().get("dist") for c in client.rig(rig.id).cameras] == [list(LENS_90)] * 3
+        client.submit_scene(rig.id, path)
+        cal = client.wait(rig.id, timeout=900)
+        state = httpx.get(f"{server.url}/rigs/{rig.id}/view/state", timeout=60.0).json()
+    assert scene.ground_truth is not None
+    poses = {c: np.array(v["T_ref_cam"]) for c, v in cal.model_dump()["cameras"].items()}
+    rot, trans = worst(scene.ground_truth, poses)
+    assert rot < 0.1 and trans < 4.0, (rot, trans)
+    assert [c["lens"] for c in state["cameras"]] == ["radtan (5)"] * 3
 
 
 def batches_of(scene: Scene) -> list[dict[str, Any]]:
