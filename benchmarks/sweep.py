@@ -156,6 +156,10 @@ def run_rig(spec: dict[str, Any]) -> dict[str, Any]:
                 "ratio_gt": ev_gt[c]["ratio"],
                 "inlier_share": ev_est[c]["depth_inlier_share"],
                 "evidence": st.get("evidence"),
+                "err6": [float(x) for x in e],
+                "cov": None if cov is None else np.asarray(cov).tolist(),
+                "fx": float(scene.cameras[c].K[0][0]),
+                "parts": ((calib.stats.get("uncertainty") or {}).get("parts") or {}).get(cid),
             }
         )
     failures = calib.stats.get("failures") or []

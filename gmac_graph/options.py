@@ -35,9 +35,16 @@ class NoiseOptions:
     systematic_relative: float = 0.001  # covariance floor: unmodelled depth error, share of the range
     depth_gain_sigma: float = 0.01  # weak prior on each camera's depth gain (at 1) ...
     depth_offset_sigma_m: float = 0.01  # ... and offset (at 0); the reference's gain is the gauge
-    # the batch solve's covariance floor (gmac_graph.solve.uncertainty): what no residual shows, this
-    # many pixels of a camera's angular resolution (rad: px / fx; times its median depth in metres)
-    systematic_px: float = 0.25
+    # the batch solve's covariance (gmac_graph.solve.uncertainty), for what no residual shows: every
+    # pair's registration is off by a systematic relative pose of this angle (and this angle times
+    # the scene depth), independently from pair to pair; plus the pair's own measured image
+    # misregistration beyond what the measurement's noise gives (px) ...
+    pair_bias_deg: float = 0.024
+    shift_noise_px: float = 0.5
+    # ... and the cluster-robust sandwich scaled by this factor in sigma (measured: the sandwich
+    # alone is 2-3x too small in sigma on the sweep's rigs, its tiles fewer than the error's own
+    # degrees of freedom and the fit absorbing part of each tile's error)
+    sandwich_scale: float = 1.8
 
     def depth_sigma(self, z: FloatArray) -> FloatArray:
         """Per-pixel depth noise (metres) at depth ``z`` (metres)."""

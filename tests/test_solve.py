@@ -78,18 +78,18 @@ def test_ablation_switches_drop_their_factors():
 
 def test_more_frames_never_raise_the_uncertainty_and_the_floor_holds():
     """More frames add information, so no sigma grows much (the sandwich's scatter is measured
-    again on each solve, so it may move a little); and the systematic floor
-    (what no residual shows) stays: sigmas do not shrink towards zero as the points pile up."""
+    again on each solve, so it may move a little); and the pairs' systematic error (what no
+    residual shows) stays: sigmas do not shrink with the square root of the frames as independent
+    noise would (to 0.58 of one frame's with three)."""
     one = make_rig(SyntheticOptions(kind="bar", n_frames=1, seed=8))
     three = make_rig(SyntheticOptions(kind="bar", n_frames=3, seed=8))
     s1 = calibrate_scene(one, SolveOptions(use_keypoints=False), prior="scene")
     s3 = calibrate_scene(three, SolveOptions(use_keypoints=False), prior="scene")
-    K = {c.id: c.K for c in one.cameras}
     for cid in one.camera_ids[1:]:
-        floor_deg = np.degrees(SolveOptions().noise.systematic_px / K[cid][0, 0])
         assert s3.cameras[cid].sigma_trans_m <= 1.15 * s1.cameras[cid].sigma_trans_m
         assert s3.cameras[cid].sigma_rot_deg <= 1.15 * s1.cameras[cid].sigma_rot_deg
-        assert s3.cameras[cid].sigma_rot_deg >= floor_deg
+        assert s3.cameras[cid].sigma_rot_deg >= 0.7 * s1.cameras[cid].sigma_rot_deg
+        assert s3.cameras[cid].sigma_rot_deg >= SolveOptions().noise.pair_bias_deg / 3
 
 
 def test_camera_without_depth_or_overlap_stays_at_its_prior():

@@ -63,7 +63,10 @@ from gmac_graph.solve.status import (
 )
 from gmac_graph.solve.threads import tune_process
 from gmac_graph.solve.uncertainty import (
-    systematic_floor,
+    bias_meat,
+    camera_jackknife,
+    pair_bias,
+    psd_max,
     tile_of,
     two_way_meat,
     variance_factor,
@@ -366,6 +369,15 @@ class _Problem:
         return g
 
 
+def _largest(C: FloatArray) -> float:
+    w = np.linalg.eigvalsh(0.5 * (C + C.T)) if np.all(np.isfinite(C)) else np.array([np.nan])
+    return float(np.sqrt(max(float(w.max()), 0.0)))
+
+
+def _largest_deg(C: FloatArray) -> float:
+    return float(np.degrees(_largest(C)))
+
+
 def sandwich_covariances(
     problem: _Problem,
     T: list[FloatArray],
@@ -373,6 +385,7 @@ def sandwich_covariances(
     assoc: Association,
     priors: gtsam.NonlinearFactorGraph,
     tiles: int = TILES,
+    pair_shift: dict[tuple[int, int], float] | None = None,
 ) -> tuple[list[FloatArray], list[FloatArray | None], dict[str, Any]]:
     """Per camera the cluster-robust (sandwich) 6x6 covariance ``H^-1 M H^-1`` of the solve's own
     estimator at ``T`` (see :mod:`gmac_graph.solve.uncertainty`), and the 2x2 of each live depth
@@ -409,12 +422,18 @@ def sandwich_covariances(
             at += dim
         return full, r
 
-    def add(factor: Any, a: IntArray, b: IntArray) -> None:
+    per_pair: dict[tuple[int, int], tuple[FloatArray, FloatArray]] = {}
+
+    def add(factor: Any, a: IntArray, b: IntArray, pair: tuple[int, int]) -> None:
         full, r = dense(factor)
-        H[:] += full.T @ full
+        info = full.T @ full
+        H[:] += info
         scores.append(full * r[:, None])
         ca.append(a)
         cb.append(b)
+        key = (min(pair), max(pair))
+        Hp, gp = per_pair.get(key, (np.zeros((D, D)), np.zeros(D)))
+        per_pair[key] = (Hp + info, gp + full.T @ r)
 
     def pair_rows(rows: Any, kernel: str, k: float, weight: float, gain_of: Any) -> None:
         if not len(rows):
@@ -430,7 +449,7 @@ def sandwich_covariances(
             b = tile_of(np.asarray(sub.uv0, dtype=np.float64), j, size.get(j, default))
             g = row_factors(sub, pose_key, batch.K, kernel, k, weight, gain_of=gain_of)
             for f in range(g.size()):
-                add(g.at(f), a, b)
+                add(g.at(f), a, b, (i, j))
 
     if opt.use_reprojection and stage.use_depth:
         rows = rows_of(assoc, "depth", normalize=opt.variance_components)
@@ -447,23 +466,49 @@ def sandwich_covariances(
             uv = project(batch.K[i], km.X_i) if lo == i else km.uv_j
             t = np.repeat(tile_of(uv, lo, size.get(lo, default)), 2)
             unit = robust_unit(2 * len(km.X_i), stage.kernel, noise.huber_k)
-            add(keypoint_factor(pose_key(i), pose_key(j), km, unit), t, t)
+            add(keypoint_factor(pose_key(i), pose_key(j), km, unit), t, t, (i, j))
+    g_total = sum((gp for _Hp, gp in per_pair.values()), np.zeros(D))
     for f in range(priors.size()):
-        full, _r = dense(priors.at(f))
+        full, r_p = dense(priors.at(f))
         H_prior += full.T @ full
+        g_total = g_total + full.T @ r_p
     meat = H_prior.copy()
     if scores:
         meat += two_way_meat(np.concatenate(scores), np.concatenate(ca), np.concatenate(cb))
     used = np.flatnonzero(np.diag(H + H_prior) > 0)
+    columns = [
+        np.array([*range(6 * c, 6 * c + 6), *((6 * n + 2 * c, 6 * n + 2 * c + 1) if problem.live(c) else ())])
+        for c in range(n)
+    ]
+    jack = camera_jackknife(H + H_prior, g_total, per_pair, columns, used, batch.reference)
+    bias = {
+        (i, j): pair_bias(
+            noise.pair_bias_deg,
+            (pair_shift or {}).get((i, j), 0.0),
+            noise.shift_noise_px,
+            float(batch.K[i if j == batch.reference else j][0, 0]),
+        )
+        for (i, j) in per_pair
+    }
+    meat_bias = bias_meat(per_pair, bias, batch.reference, {c: problem.median_depth(c) for c in range(n)})
     nan6, covs = np.full((6, 6), np.nan), []
+    parts: dict[int, Any] = {}
     gains: list[FloatArray | None] = [None] * n
     try:
         Hi = np.linalg.inv((H + H_prior)[np.ix_(used, used)])
         C = np.full((D, D), np.nan)
         C[np.ix_(used, used)] = Hi @ meat[np.ix_(used, used)] @ Hi
+        Cb = np.full((D, D), np.nan)
+        Cb[np.ix_(used, used)] = Hi @ meat_bias[np.ix_(used, used)] @ Hi
         for c in range(n):
             blk = C[6 * c : 6 * c + 6, 6 * c : 6 * c + 6]
-            covs.append(0.5 * (blk + blk.T))
+            blk = 0.5 * (blk + blk.T)
+            Jc = jack[c]
+            if Jc is not None and np.all(np.isfinite(blk)) and np.all(np.linalg.eigvalsh(blk) > 0):
+                blk = psd_max(blk, Jc)
+            blk_bias = Cb[6 * c : 6 * c + 6, 6 * c : 6 * c + 6]
+            parts[c] = (blk, blk_bias)
+            covs.append(noise.sandwich_scale**2 * blk + 0.5 * (blk_bias + blk_bias.T))
             if problem.live(c):
                 g = C[6 * n + 2 * c : 6 * n + 2 * c + 2, 6 * n + 2 * c : 6 * n + 2 * c + 2]
                 gains[c] = 0.5 * (g + g.T)
@@ -475,6 +520,23 @@ def sandwich_covariances(
         "tiles": tiles,
         "clusters": G,
         "rows": int(sum(len(x) for x in scores)),
+        "sandwich_scale": noise.sandwich_scale,
+        "pair_bias_deg": noise.pair_bias_deg,
+        # per camera the 1-sigma (largest axis) of each part: the data's own scatter (sandwich or
+        # jackknife, before the scale) and the pairs' systematic error
+        "parts": {
+            batch.camera_ids[c]: {
+                "scatter_rot_deg": _largest_deg(S[:3, :3]),
+                "scatter_trans_mm": 1000.0 * _largest(S[3:, 3:]),
+                "pair_bias_rot_deg": _largest_deg(B[:3, :3]),
+                "pair_bias_trans_mm": 1000.0 * _largest(B[3:, 3:]),
+            }
+            for c, (S, B) in parts.items()
+            if c != batch.reference
+        },
+        "pair_bias_deg_per_pair": {
+            f"{batch.camera_ids[i]}-{batch.camera_ids[j]}": float(np.degrees(b)) for (i, j), b in bias.items()
+        },
     }
     return covs, [gains[c] if problem.gained[c] else None for c in range(n)], stats
 
@@ -746,22 +808,21 @@ def _final_state(
     status = camera_status(H, T, info["links"], batch.reference, batch.camera_ids, opt, points)
     t_v = time.perf_counter()
     evidence = None
+    pair_shift: dict[tuple[int, int], float] = {}
     if opt.verdict:
-        evidence = camera_evidence(
-            pair_evidence(batch.K, batch.depths, batch.images, T), n, batch.camera_ids, batch.reference
-        )
+        pairs_ev = pair_evidence(batch.K, batch.depths, batch.images, T)
+        evidence = camera_evidence(pairs_ev, n, batch.camera_ids, batch.reference)
+        for (i, j), e in pairs_ev.items():
+            if np.isfinite(e.shift_px):
+                key = (min(i, j), max(i, j))
+                pair_shift[key] = max(pair_shift.get(key, 0.0), e.shift_px)
     status = verdict(status, evidence, batch.camera_ids, batch.reference, info["links"])
     seconds_verdict = time.perf_counter() - t_v
     # the covariance (gmac_graph.solve.uncertainty): the cluster-robust sandwich of the rows as
-    # solved (the cycle rows left out), plus a systematic floor of a fraction of a pixel
-    covs, gain_covs, cov_stats = sandwich_covariances(problem, T, last, assoc, priors)
+    # solved (the cycle rows left out), scaled, plus the pairs' systematic errors
+    covs, gain_covs, cov_stats = sandwich_covariances(problem, T, last, assoc, priors, pair_shift=pair_shift)
     r = [chk.points.raw_m * chk.points.inv_sigma for chk in assoc.depth.values() if chk.points is not None]
     cov_stats["variance_factor_depth"] = variance_factor(np.concatenate(r)) if r else 1.0
-    px = opt.noise.systematic_px
-    for c in range(n):
-        if c != batch.reference and np.all(np.isfinite(covs[c])):
-            covs[c] = covs[c] + systematic_floor(problem.median_depth(c), px / float(batch.K[c][0, 0]))
-    cov_stats["systematic_px"] = px
     return _Final(assoc, data, info, values, status, covs, cov_stats, evidence, seconds_verdict, gain_covs)
 
 

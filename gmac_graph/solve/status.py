@@ -62,7 +62,8 @@ class PairEvidence:
     seen: int  # carried pixels inside j's image on valid depth
     inlier_share: float  # visible / seen: how much of the overlap the depth agrees on
     peak: float = float("nan")  # the correlation's peak over image shifts (see _shift_peak)
-    offset_px: float = float("nan")  # ... and the shift at which it peaks
+    offset_px: float = float("nan")  # ... and the shift at which it peaks (half-pixel grid)
+    shift_px: float = float("nan")  # ... and that shift to a sub-pixel (the covariance's floor)
 
 
 def pair_evidence(
@@ -129,12 +130,12 @@ def pair_evidence(
                 z_j, seen = smp.value, front & smp.valid
             vis = seen & (np.abs(z_j - p_j[:, 2]) < 0.03 + 0.02 * p_j[:, 2])
             n_seen, n_vis = int(seen.sum()), int(vis.sum())
-            ncc, peak, offset = float("nan"), float("nan"), float("nan")
+            ncc, peak, offset, shift = (float("nan"),) * 4
             if n_vis >= MIN_PIXELS:
                 sel = np.flatnonzero(vis)[:: max(1, n_vis // max_pixels)]
-                ncc, peak, offset = _shift_peak(a_all[sel], bj, frame[sel], uv_j[sel])
+                ncc, peak, offset, shift = _shift_peak(a_all[sel], bj, frame[sel], uv_j[sel])
             if n_seen:
-                out[(i, j)] = PairEvidence(ncc, n_vis, n_seen, n_vis / n_seen, peak, offset)
+                out[(i, j)] = PairEvidence(ncc, n_vis, n_seen, n_vis / n_seen, peak, offset, shift)
     return out
 
 
@@ -148,10 +149,11 @@ def _ncc_rows(a: FloatArray, X: FloatArray) -> FloatArray:
 
 def _shift_peak(
     a: FloatArray, img: NDArray[np.float32], frame: NDArray[np.int64], uv: FloatArray
-) -> tuple[float, float, float]:
+) -> tuple[float, float, float, float]:
     """The correlation of ``a`` with ``img`` sampled at ``uv`` (the pose's registration), its peak
     over image shifts of up to ``SEARCH_PX`` (climbing whole pixels from no shift, then half pixels
-    about the best) and the peak's offset in pixels. Registered images peak at no shift; where the
+    about the best), the peak's offset in pixels on that half-pixel grid and its sub-pixel offset
+    (:func:`_vertex`). Registered images peak at no shift; where the
     pose is off, the texture lands beside where it should and the peak moves off by about as many
     pixels (the band-passed correlation is smooth over a few pixels: the climb finds it). The
     pixels are kept ``SEARCH_PX`` inside the image, so that every shift samples inside it. Each
@@ -203,10 +205,22 @@ def _shift_peak(
     shifts = centre + 0.5 * np.array(steps, dtype=np.float64)  # half pixels about the best
     b_h, w_h = sampler(shifts)
     xs = values(b_h, w_h, np.zeros(len(steps), dtype=np.int64))
+    half: dict[tuple[int, int], float] = {(0, 0): best, **dict(zip(steps, xs.tolist(), strict=True))}
     for shift, x in zip(shifts, xs.tolist(), strict=True):
         if x > best:
             best, fine = x, shift
-    return at_zero, best, float(np.hypot(*fine))
+    return at_zero, best, float(np.hypot(*fine)), float(np.hypot(*(centre + _vertex(half))))
+
+
+def _vertex(f: dict[tuple[int, int], float]) -> FloatArray:
+    """The sub-pixel offset of a peak from the correlation ``f`` at (du, dv) in {-1, 0, 1}^2 half
+    pixels about it: the vertex of a parabola along each axis, within one half pixel."""
+    out = np.zeros(2)
+    for axis, (m, p) in enumerate((((-1, 0), (1, 0)), ((0, -1), (0, 1)))):
+        curv = f[m] + f[p] - 2.0 * f[(0, 0)]
+        if curv < 0:
+            out[axis] = 0.5 * float(np.clip(0.5 * (f[m] - f[p]) / curv, -1.0, 1.0))
+    return out
 
 
 def misregistered(e: PairEvidence, offset_px: float = OFFSET_PX) -> bool:
@@ -272,6 +286,7 @@ def camera_evidence(
         mine = [p for p in links if c in p]
         wrong = [p for p in mine if links[p][0]]
         offsets = [links[p][1] for p in mine]
+        shifts = [e.shift_px for p, e in pairs.items() if c in p and np.isfinite(e.shift_px)]
         out[c] = {
             "agreement": agree,
             "rig_agreement": usual,
@@ -280,6 +295,7 @@ def camera_evidence(
             "pairs_misregistered": [f"{ids[p[0]]}-{ids[p[1]]}" for p in wrong],
             "misregistered_share": len(wrong) / len(mine) if mine else float("nan"),
             "offset_px": float(np.median(offsets)) if offsets else float("nan"),
+            "shift_rms_px": float(np.sqrt(np.mean(np.square(shifts)))) if shifts else float("nan"),
             "worst_pair": min(per[c])[2] if per[c] else None,
             "depth_inlier_share": float(np.median(share[c])) if share[c] else float("nan"),
             "rig_offset_px": rig,

@@ -14,10 +14,20 @@ was 0.03 deg against errors of ~0.9 deg). The batch solve's covariance
   together over a tile, count as what they scatter; a weight (the photometric rows' 2) scales ``H``
   and ``M`` alike and adds no information; a keypoint match used in both directions is one cluster
   and counts once;
-- plus a **systematic floor** per camera for what no residual shows (sub-pixel bias of the local
-  planes and of the band-passed images, a lens model error): ``NoiseOptions.systematic_px`` of the
-  camera's angular resolution in rotation, and that angle times its median scene depth in
-  translation (:func:`systematic_floor`).
+- the sandwich (or, where larger in a direction, the linearized leave-one-camera-out jackknife
+  :func:`camera_jackknife`) times ``NoiseOptions.sandwich_scale`` in sigma: measured on the
+  sweep's rigs (``benchmarks/sweep.py``), the sandwich alone is 2-3x too small in sigma (median
+  NEES 28 where a 6-dof chi-square's is 5.3): its tiles are fewer than the error's own degrees of
+  freedom and the fit absorbs part of each tile's error;
+- plus the **pairs' systematic errors** (:func:`bias_meat`), for what no residual shows (sub-pixel
+  bias of the local planes and of the band-passed images, a lens or sensor model error, real
+  data's depth and colour out of step): each pair is off by a relative pose of
+  ``NoiseOptions.pair_bias_deg`` (and that angle times the scene depth) and by its own measured
+  image misregistration beyond the measurement's noise (:func:`pair_bias`; the correlation peak's
+  sub-pixel offset of :mod:`gmac_graph.solve.status`), independently from pair to pair, carried
+  through the pair's information: a camera tied by one pair inherits that pair's error whole, a
+  chain adds them up. The earlier fixed floor per camera (a quarter pixel in every direction) made
+  the sigmas of a well-tied camera too large and those of a chain's far end too small.
 
 :func:`variance_factor` and :func:`design_effect` (the earlier scalar corrections) stay for the
 stats and the tests. The cycle rows re-read the depth residuals (design.md) and stay out.
@@ -124,4 +134,95 @@ def sandwich(H: FloatArray, meat: FloatArray, free: list[int]) -> list[FloatArra
     C = Hi @ meat[np.ix_(idx, idx)] @ Hi
     for k, c in enumerate(free):
         out[c] = 0.5 * (C[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] + C[6 * k : 6 * k + 6, 6 * k : 6 * k + 6].T)
+    return out
+
+
+def camera_jackknife(
+    H: FloatArray,
+    g: FloatArray,
+    pairs: dict[tuple[int, int], tuple[FloatArray, FloatArray]],
+    columns: list[IntArray],
+    used: IntArray,
+    reference: int,
+) -> list[FloatArray | None]:
+    """Per camera the leave-one-camera-out jackknife covariance (6x6) of its pose, linearized at the
+    solution: deleting camera ``d`` takes the information and the gradient of every pair it is in
+    out of the total (``H``, ``g``: data and priors, over the columns ``used``; ``pairs``: each
+    pair's ``(H_p, g_p)``; ``columns[c]``: camera c's columns, its pose's 6 first) and moves the
+    others by one Gauss-Newton step ``H_(-d)^-1 g_(-d)``. The cameras' estimates over the ``m``
+    deletions of neither the camera nor the reference give ``(m - 1) / m sum (x_d - mean)^2``; None
+    with fewer than 2. Where the pairs disagree among themselves (a systematic error that differs
+    from pair to pair, real data's depth and colour out of step), the estimate moves with the
+    deletion although every pair's residuals look like noise; the sandwich cannot see that."""
+    n = len(columns)
+    moved: dict[int, list[FloatArray]] = {c: [] for c in range(n)}
+    for d in range(n):
+        mine = [p for p in pairs if d in p]
+        if d == reference or not mine:
+            continue
+        Hd, gd = H.copy(), g.copy()
+        for p in mine:
+            Hd -= pairs[p][0]
+            gd -= pairs[p][1]
+        keep = np.setdiff1d(used, columns[d])
+        try:
+            step = np.linalg.solve(Hd[np.ix_(keep, keep)], gd[keep])
+        except np.linalg.LinAlgError:
+            continue
+        full = np.zeros(H.shape[0])
+        full[keep] = step
+        for c in range(n):
+            if c not in (d, reference):
+                moved[c].append(full[columns[c][:6]])
+    out: list[FloatArray | None] = []
+    for c in range(n):
+        m = len(moved[c])
+        if m < 2:
+            out.append(None)
+            continue
+        X = np.array(moved[c])
+        Xc = X - X.mean(axis=0)
+        out.append((m - 1) / m * Xc.T @ Xc)
+    return out
+
+
+def psd_max(S: FloatArray, J: FloatArray) -> FloatArray:
+    """The covariance at least as large as ``S`` and as ``J`` in every direction: in the frame that
+    whitens ``S`` (positive definite), ``J``'s eigenvalues raised to at least 1."""
+    w, V = np.linalg.eigh(0.5 * (S + S.T))
+    root = (V * np.sqrt(np.clip(w, 1e-30, None))) @ V.T
+    inv_root = (V / np.sqrt(np.clip(w, 1e-30, None))) @ V.T
+    lam, U = np.linalg.eigh(inv_root @ (0.5 * (J + J.T)) @ inv_root)
+    out: FloatArray = root @ (U * np.maximum(lam, 1.0)) @ U.T @ root
+    return 0.5 * (out + out.T)
+
+
+def pair_bias(bias_deg: float, shift_px: float, noise_px: float, fx: float) -> float:
+    """A pair's systematic relative-pose error (rad): ``bias_deg`` for what no measurement shows,
+    and the pair's measured image misregistration ``shift_px`` beyond its measurement noise
+    ``noise_px`` (pixels of a camera of focal ``fx``), added in quadrature."""
+    excess = max(0.0, shift_px - noise_px) / fx
+    return float(np.hypot(np.radians(bias_deg), excess))
+
+
+def bias_meat(
+    pairs: dict[tuple[int, int], tuple[FloatArray, FloatArray]],
+    bias_rad: dict[tuple[int, int], float],
+    reference: int,
+    depth_m: dict[int, float],
+) -> FloatArray:
+    """The meat of the pairs' systematic errors: pair (i, j) registers as if j (i where j is the
+    reference) were off by a relative pose of ``bias_rad`` in every rotation axis and ``bias_rad``
+    times that camera's scene depth in every translation axis, independently of the other pairs;
+    through the pair's information ``H_p`` that moves the gradient by ``H_p[:, j] beta``, so the
+    meat is ``sum_p H_p[:, j] Sigma_p H_p[j, :]`` (``pairs[p] = (H_p, g_p)``). A camera tied by
+    one pair inherits that pair's error whole; one tied by many averages theirs; a chain adds
+    them up (an outward ring's far side)."""
+    D = next(iter(pairs.values()))[0].shape[0] if pairs else 0
+    out = np.zeros((D, D))
+    for (i, j), (Hp, _g) in pairs.items():
+        cam = i if j == reference else j
+        b = bias_rad.get((i, j), 0.0)
+        G = Hp[:, 6 * cam : 6 * cam + 6] * np.array([b] * 3 + [b * depth_m[cam]] * 3)
+        out += G @ G.T
     return out
