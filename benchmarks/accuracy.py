@@ -707,6 +707,7 @@ class MotionRow:
     # per camera: right (within the worst bound of the issue) or wrong, flagged (exit 3) or ok
     judged: list[str] = field(default_factory=list)
     escaped: list[str] = field(default_factory=list)  # per seed: what the escape did ("-": none)
+    escape_cpu_s: list[float] = field(default_factory=list)
 
 
 # a camera's result is "right" within the issue's worst-camera bound
@@ -762,9 +763,15 @@ def run_motion(seeds: Sequence[int], cases: Sequence[MotionCase] = MOTION_CASES)
                 if esc is None
                 else f"{','.join(esc['inconsistent'])}: {'left' if esc['escaped'] else 'kept'}"
             )
-            row.solve_s.append(float(st["seconds"]))
-            row.solve_cpu_s.append(float(st["cpu_seconds"]))
-            row.init_cpu_s.append(time.process_time() - t0 - float(st["cpu_seconds"]))
+            # the solve's CPU: the first solve, plus the escape's solves where it ran
+            solve_cpu, solve_wall = float(st["cpu_seconds"]), float(st["seconds"])
+            if esc is not None:
+                solve_cpu = float(esc["first_solve_cpu_seconds"]) + float(esc["cpu_seconds"])
+                solve_wall = float(esc["first_solve_seconds"]) + float(esc["seconds"])
+            row.solve_s.append(solve_wall)
+            row.solve_cpu_s.append(solve_cpu)
+            row.escape_cpu_s.append(0.0 if esc is None else float(esc["cpu_seconds"]))
+            row.init_cpu_s.append(time.process_time() - t0 - solve_cpu)
             for cid, s in status.items():
                 for u in s.get("unobserved", []):
                     row.unobserved.append(f"{cid}:{u['kind'][0]}")
@@ -791,6 +798,7 @@ def motion_table(rows: Sequence[MotionRow], markdown: bool) -> str:
         "right ok / wrong flagged / wrong ok / right flagged",
         "escapes",
         "solve s (cpu)",
+        "of which escape s (cpu, max)",
         "solve s (wall)",
         "init s (cpu)",
     ]
@@ -817,6 +825,7 @@ def motion_table(rows: Sequence[MotionRow], markdown: bool) -> str:
                 ),
                 "; ".join(e for e in r.escaped if e != "-") or "-",
                 _num(float(np.mean(r.solve_cpu_s)), 1),
+                _num(float(np.max(r.escape_cpu_s)), 1),
                 _num(float(np.mean(r.solve_s)), 1),
                 _num(float(np.mean(r.init_cpu_s)), 1),
             ]

@@ -50,7 +50,6 @@ from gmac_graph.options import SolveOptions, Stage
 from gmac_graph.rig import RigBatch, pose_key
 from gmac_graph.solve.batch import WIDE, _limit_step, _lm, _step_px, camera_status, solve_batch
 from gmac_graph.solve.status import (
-    BAND,
     HELP,
     PairEvidence,
     _offset,
@@ -252,8 +251,10 @@ class _Problem:
     def data_graph(
         self, stage: Stage, assoc: Association
     ) -> tuple[gtsam.NonlinearFactorGraph, dict[str, Any]]:
-        """The data factors on ``assoc``: one per ordered view pair (a grouped factor over every
-        source of a target would couple all their rig poses and extrinsics in one dense block)."""
+        """The data factors on ``assoc``: one per target view over the rows of all its source views
+        (each row keeps its own robust kernel, so the objective is that of one factor per view
+        pair; measured: a sixth of the callbacks, and fewer than one per target and source
+        camera, whose sparser blocks save less in the elimination than the extra callbacks cost)."""
         so = self.opt.solve
         g = gtsam.NonlinearFactorGraph()
         bind = partial(_bind, self.views)
@@ -466,20 +467,14 @@ def motion_evidence(
     W: list[FloatArray],
     view_pairs: set[tuple[int, int]],
     ids: list[str],
-    measured: Measured | None = None,
 ) -> tuple[dict[int, dict[str, Any]], dict[str, Any]]:
     """Each camera's evidence from the images, not from the objective the solve minimises: the
     band-passed correlation of the associated view pairs of different cameras (across time, and
     within a step where they overlap) at the view poses ``W``, folded per camera pair
     (:func:`camera_pairs_evidence`) and judged as the batch solve judges its pairs
-    (:func:`gmac_graph.solve.status.camera_evidence`). Also returns the counts per camera pair.
-    ``measured``: the solve's, whose band-passed images are reused where its band is the
-    evidence's."""
+    (:func:`gmac_graph.solve.status.camera_evidence`). Also returns the counts per camera pair."""
     only = {(min(a, b), max(a, b)) for a, b in view_pairs if views.cam(a) != views.cam(b)}
-    bands = None
-    if measured is not None and measured.opts.photo and tuple(measured.opts.photo_band) == BAND:
-        bands = [measured.band("fine", v) for v in range(len(batch.K))]
-    pe = pair_evidence(batch.K, batch.depths, batch.images, W, bands=bands, only=only) if only else {}
+    pe = pair_evidence(batch.K, batch.depths, batch.images, W, only=only) if only else {}
     folded = camera_pairs_evidence(views, pe)
     counts: dict[str, Any] = {}
     for (a, b), e in pe.items():
@@ -623,7 +618,7 @@ def solve_motion(
     t_v = time.perf_counter()
     evidence_pairs: dict[str, Any] = {}
     if so.verdict and n > 1:
-        evidence, evidence_pairs = motion_evidence(batch, views, W, view_pairs, ids, measured)
+        evidence, evidence_pairs = motion_evidence(batch, views, W, view_pairs, ids)
         status = verdict(status, evidence, ids, ref, links)
     timing["verdict"] = time.perf_counter() - t_v
     kind = motion_kind(X)
@@ -741,7 +736,7 @@ def solve_motion_checked(
     first = _inconsistent(res)
     if not first or not opt.solve.verdict:
         return res
-    c0 = time.process_time()
+    t0, c0 = time.perf_counter(), time.process_time()
     bad = [ids.index(cid) for cid in first]
     tries: list[dict[str, Any]] = []
     out = res
@@ -800,6 +795,10 @@ def solve_motion_checked(
         "inconsistent": [ids[c] for c in bad],
         "tries": tries,
         "escaped": out is not res,
+        "first_solve_seconds": res.stats["seconds"],
+        "first_solve_cpu_seconds": res.stats["cpu_seconds"],
+        # the escape's solves, the kept one among them
+        "seconds": time.perf_counter() - t0,
         "cpu_seconds": time.process_time() - c0,
     }
     return out
