@@ -102,7 +102,10 @@ def cluster_meat(scores: FloatArray, clusters: IntArray) -> FloatArray:
     _, inv = np.unique(clusters, return_inverse=True)
     G = int(inv.max()) + 1
     S = np.zeros((G, scores.shape[1]))
-    np.add.at(S, inv, scores)
+    live = np.flatnonzero(np.any(scores != 0.0, axis=0))  # a row touches two cameras' columns
+    cols = np.ascontiguousarray(scores[:, live].T)
+    for k, col in enumerate(live):  # per cluster the sum of its rows' scores, a column at a time
+        S[:, col] = np.bincount(inv, weights=cols[k], minlength=G)
     out: FloatArray = S.T @ S * (G / max(G - 1, 1))
     return out
 
