@@ -76,7 +76,7 @@ import numpy as np
 
 from gmac_graph.geometry import FloatArray
 from gmac_graph.io.scene import Calibration, Scene, SceneError, load_scene
-from gmac_graph.measure.metrics import depth_disagreement, image_agreement, pose_errors
+from gmac_graph.measure.metrics import depth_disagreement, gain_corrected, image_agreement, pose_errors
 from gmac_graph.options import SolveOptions
 from gmac_graph.pipeline import calibrate_scene, initial_poses
 from gmac_graph.rig import RigBatch, batch_from_scene
@@ -224,6 +224,8 @@ class Measurement:
     depth_est_mm: float
     ncc_gt: float
     ncc_est: float
+    depth_est_gain_mm: float = float("nan")  # depth_est_mm with the calibration's gains applied
+    ncc_est_gain: float = float("nan")  # ... and the image agreement carried by that depth
     weak: int = 0
     unconstrained: int = 0
     failed_stages: int = 0
@@ -338,6 +340,15 @@ def score(
     b = truth.batch
     weak, unconstrained, failed_stages = _status_counts(stats)
     gain_err = gain_z = float("nan")
+    depth_gain_mm = ncc_gain = float("nan")
+    if calib is not None:
+        gains = [
+            (est.depth_gain, est.depth_offset_m or 0.0) if (est := calib.cameras[c]).depth_gain else None
+            for c in scene.camera_ids
+        ]
+        corrected = gain_corrected(b.depths, gains)
+        depth_gain_mm = 1000.0 * depth_disagreement(b.K, corrected, T)
+        ncc_gain = image_agreement(b.K, corrected, b.images, T)
     truth_gains = scene.extra.get("depth_gains_truth")
     if calib is not None and truth_gains:
         ref_gain = truth_gains[scene.camera_ids.index(scene.reference)]
@@ -360,6 +371,8 @@ def score(
         depth_est_mm=1000.0 * depth_disagreement(b.K, b.depths, T),
         ncc_gt=truth.ncc_gt,
         ncc_est=image_agreement(b.K, b.depths, b.images, T),
+        depth_est_gain_mm=depth_gain_mm,
+        ncc_est_gain=ncc_gain,
         weak=weak,
         unconstrained=unconstrained,
         failed_stages=failed_stages,
@@ -537,7 +550,14 @@ def format_table(headers: Sequence[str], body: Sequence[Sequence[str]], markdown
 
 
 ERROR_HEADERS = ["rot (deg)", "worst rot (deg)", "trans (mm)", "worst trans (mm)"]
-AGREEMENT_HEADERS = ["depth GT (mm)", "depth est (mm)", "NCC GT", "NCC est"]
+AGREEMENT_HEADERS = [
+    "depth GT (mm)",
+    "depth est (mm)",
+    "NCC GT",
+    "NCC est",
+    "depth est+gain (mm)",
+    "NCC est+gain",
+]
 
 
 def _error_cells(row: RowResult) -> list[str]:
@@ -555,6 +575,8 @@ def _agreement_cells(row: RowResult) -> list[str]:
         _num(row.mean("depth_est_mm"), 2),
         _num(row.mean("ncc_gt"), 3),
         _num(row.mean("ncc_est"), 3),
+        _num(row.mean("depth_est_gain_mm"), 2),
+        _num(row.mean("ncc_est_gain"), 3),
     ]
 
 
@@ -916,7 +938,8 @@ def summary(results: Sequence[SceneResult], scaling: Sequence[ScalingResult]) ->
             lines.append(
                 f"- {res.name}: {_verdict(depth_ok and ncc_ok and trans_ok)} -- depth disagreement "
                 f"{_num(d_est, 2)} mm vs ground truth {_num(d_gt, 2)} mm "
-                f"({'below' if depth_ok else 'not below'}), image NCC {_num(c_est, 3)} vs ground truth "
+                f"({'below' if depth_ok else 'not below'}; with the estimated gains applied "
+                f"{_num(full.mean('depth_est_gain_mm'), 2)} mm), image NCC {_num(c_est, 3)} vs ground truth "
                 f"{_num(c_gt, 3)} ({'above' if ncc_ok else 'not above'}), translation {_num(trans, 2)} mm "
                 f"(<= {TUM_TRANS_MM:g}: {'yes' if trans_ok else 'no'}), worst camera "
                 f"{_num(full.worst('worst_rot_deg'), 3)} deg / {_num(full.worst('worst_trans_mm'), 2)} mm"

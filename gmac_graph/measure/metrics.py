@@ -131,3 +131,19 @@ def image_agreement(
         a, b = a - a.mean(), b - b.mean()
         nccs.append(float(a @ b / max(np.sqrt((a @ a) * (b @ b)), 1e-12)))
     return float(np.median(nccs)) if nccs else float("nan")
+
+
+def gain_corrected(
+    depths: list[DepthStack | None], gains: list[tuple[float, float] | None]
+) -> list[DepthStack | None]:
+    """Each camera's depth with its calibrated sensor model applied: ``(z - offset) / gain`` (the
+    calibration's ``depth_gain``, ``depth_offset_m``; None or a camera without depth: as measured).
+    Where a calibration estimates the gains, its depth agreement is that of the corrected depth:
+    the raw maps disagree by what the gains explain."""
+    out: list[DepthStack | None] = []
+    for d, g in zip(depths, gains, strict=True):
+        if d is None or g is None or (g[0] == 1.0 and g[1] == 0.0):
+            out.append(d)
+        else:
+            out.append(DepthStack(np.where(d.raw > 0, (d.raw - g[1]) / g[0], 0.0)))
+    return out
