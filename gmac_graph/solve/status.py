@@ -114,6 +114,8 @@ def pair_evidence(
             ):
                 continue
             T_j_i = relative(T_ref_cam[i], T_ref_cam[j])
+            if not _may_overlap(K[j], sj.raw.shape, T_j_i, X_i[::PROBE]):
+                continue  # (most pairs of a large rig) too few of i's pixels even inside j's image
             p_j = X_i @ T_j_i[:3, :3].T + T_j_i[:3, 3]
             front = p_j[:, 2] > 0.05
             uv_j = project(K[j], np.where(front[:, None], p_j, 1.0))
@@ -137,6 +139,21 @@ def pair_evidence(
             if n_seen:
                 out[(i, j)] = PairEvidence(ncc, n_vis, n_seen, n_vis / n_seen, peak, offset, shift)
     return out
+
+
+PROBE = 16  # pair_evidence first carries every PROBE-th point into j ...
+
+
+def _may_overlap(K: FloatArray, shape: tuple[int, ...], T_j_i: FloatArray, X: FloatArray) -> bool:
+    """... and scores the pair only where that probe ``X`` (i's points) puts enough of them in
+    front of j and inside its image (``shape`` (F, H, W)) for the pair to reach ``MIN_PIXELS``:
+    a quarter of them, PROBE times over."""
+    _, H, W = shape
+    p = X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
+    front = p[:, 2] > 0.05
+    uv = project(K, np.where(front[:, None], p, 1.0))
+    inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+    return int(inside.sum()) * PROBE * 4 >= MIN_PIXELS
 
 
 def _ncc_rows(a: FloatArray, X: FloatArray) -> FloatArray:
