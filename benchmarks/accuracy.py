@@ -184,8 +184,9 @@ VARIANTS: tuple[tuple[str, Callable[[SolveOptions], SolveOptions] | None], ...] 
     ("No photo", lambda o: replace(o, use_photo=False)),
     ("full", lambda o: o),
     ("No gain", lambda o: replace(o, depth_gain=False)),  # --rows only: depth gains held at 1
+    ("field", lambda o: replace(o, depth_field=True)),  # --rows only: each camera's depth-scale field
 )
-DEFAULT_ROWS = tuple(name for name, _ in VARIANTS if name != "No gain")
+DEFAULT_ROWS = tuple(name for name, _ in VARIANTS if name not in ("No gain", "field"))
 QUICK_ROWS = ("prior", "full")
 
 PRIOR_ROT_DEG = 1.1
@@ -1008,7 +1009,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--rows",
         default="",
-        help=f"comma-separated rows ({', '.join(n for n, _ in VARIANTS)}; default all but 'No gain')",
+        help=f"comma-separated rows ({', '.join(n for n, _ in VARIANTS)}; default all but No gain, field)",
     )
     parser.add_argument(
         "--first-seed", type=int, default=FIRST_SEED, help=f"the first synthetic seed (default {FIRST_SEED})"

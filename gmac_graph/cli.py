@@ -52,6 +52,7 @@ def _options(args: argparse.Namespace) -> SolveOptions:
         use_keypoints=not args.no_kp,
         use_photo=not args.no_photo,
         depth_gain=not args.no_depth_gain,
+        depth_field=args.depth_field,
         schedule=args.schedule,
         seed=args.seed,
     )
@@ -293,6 +294,12 @@ def build_parser(extend: Callable[[Any], None] | None = None) -> argparse.Argume
         "--no-depth-gain",
         action="store_true",
         help="hold every camera's depth gain at 1 and offset at 0 (default: estimated, the reference's held)",
+    )
+    c.add_argument(
+        "--depth-field",
+        action="store_true",
+        help="also estimate each camera's smooth relative depth-scale field (a 5x7 grid beside the gain; "
+        "--no-depth-gain turns it off too)",
     )
     c.add_argument(
         "--lambda", dest="lambda_", type=float, default=None, help="weight of the cycle term (eq. 12)"

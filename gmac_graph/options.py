@@ -35,6 +35,7 @@ class NoiseOptions:
     systematic_relative: float = 0.001  # covariance floor: unmodelled depth error, share of the range
     depth_gain_sigma: float = 0.01  # weak prior on each camera's depth gain (at 1) ...
     depth_offset_sigma_m: float = 0.01  # ... and offset (at 0); the reference's gain is the gauge
+    depth_field_sigma: float = 0.005  # weak prior on each depth-scale field coefficient (at 0)
     # the batch solve's covariance (gmac_graph.solve.uncertainty), for what no residual shows: every
     # pair's registration is off by a systematic relative pose of this angle (and this angle times
     # the scene depth), independently from pair to pair; plus the pair's own measured image
@@ -127,6 +128,16 @@ class SolveOptions:
     depth_gain_hold: float = 0.002  # a gain within this of 1 after the second-to-last level is held
     # at 1 for the rest (the data do not show it): free gains on clean rigs cost 0.2-0.8 mm
     depth_gain_max_sigma: float = 0.001  # ... as is one whose marginal sigma there exceeds this
+    depth_field: bool = False  # with depth_gain: each camera's smooth relative depth-scale field too
+    # (factors/depth_gain.py FieldBasis; off by default: measured in docs/benchmarks.md, issue 20)
+    depth_field_grid: tuple[int, int] = (5, 7)  # its control grid (rows, cols) over the image ...
+    depth_field_interpolation: str = "cubic"  # ... interpolated "cubic" or "bilinear"
+    depth_field_centre: str = "points"  # each field's mean 0 over "points" (its sampled pixels) or "image"
+    depth_field_reference: bool = True  # the reference camera's field estimated too (not a gauge)
+    depth_field_passes: int = 3  # passes (associations) at the last level with the fields as
+    # variables; after them each field is held at its estimate (the cost is in their elimination)
+    depth_field_chi2: float = 1.0  # a field whose chi-square per coefficient (against its marginal
+    # covariance) after the first pass at the last level is below this is held at 0 (not shown)
     photo_weight: float = 2.0  # photometric rows count this much of a depth row
     variance_components: bool = False  # depth rows whitened by each pair's measured spread too
     cycle_points_per_triplet: int = 200

@@ -4,12 +4,22 @@ solve and the stream recovering per-camera gains on several seeds."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import gtsam
 import numpy as np
 import pytest
 
 from gmac_graph.factors.common import robust_unit
-from gmac_graph.factors.depth_gain import correct_points, gain_key, gained_factor, gained_residual
+from gmac_graph.factors.depth_gain import (
+    FieldBasis,
+    FieldRows,
+    correct_points,
+    field_key,
+    gain_key,
+    gained_factor,
+    gained_residual,
+)
 from gmac_graph.factors.plane import PlaneMeasurement, plane_residual
 from gmac_graph.geometry import backproject
 from gmac_graph.io.scene import calibration_from_json
@@ -36,13 +46,21 @@ def plane_measurement(n: int, n_sources: int, seed: int = 1) -> PlaneMeasurement
 
 
 def check_mixed_jacobians(
-    factor: gtsam.CustomFactor, pose_keys: list[int], gain_keys: list[int], seed: int, eps: float = 1e-7
+    factor: gtsam.CustomFactor,
+    pose_keys: list[int],
+    gain_keys: list[int],
+    seed: int,
+    eps: float = 1e-7,
+    field_keys: tuple[list[int], int] = ([], 0),
 ) -> list[np.ndarray]:
-    """Analytic Jacobians (through GTSAM's linearize) of a factor on poses and 2-vectors against
-    central differences: poses perturbed ``T Exp(xi)``, vectors additively."""
+    """Analytic Jacobians (through GTSAM's linearize) of a factor on poses, 2-vectors (gains) and
+    ``field_keys``' k-vectors (fields, after the gains) against central differences: poses
+    perturbed ``T Exp(xi)``, vectors additively."""
     rng = np.random.default_rng(seed)
     ps = poses(len(pose_keys), seed)
     gs = [np.array([1.0 + rng.uniform(-0.02, 0.02), rng.uniform(-0.01, 0.01)]) for _ in gain_keys]
+    gs += [rng.normal(scale=0.003, size=field_keys[1]) for _ in field_keys[0]]
+    gain_keys = [*gain_keys, *field_keys[0]]
 
     def values(ps_: list[gtsam.Pose3], gs_: list[np.ndarray]) -> gtsam.Values:
         v = gtsam.Values()
@@ -68,14 +86,14 @@ def check_mixed_jacobians(
         num.append(np.stack(cols, axis=1))
     for k in range(len(gs)):
         cols = []
-        for d in range(2):
+        for d in range(len(gs[k])):
             plus, minus = [g.copy() for g in gs], [g.copy() for g in gs]
             plus[k][d] += eps
             minus[k][d] -= eps
             cols.append((err(ps, plus) - err(ps, minus)) / (2 * eps))
         num.append(np.stack(cols, axis=1))
     A, _b = factor.linearize(values(ps, gs)).jacobian()
-    dims = [6] * len(ps) + [2] * len(gs)
+    dims = [6] * len(ps) + [len(g) for g in gs]
     starts = np.cumsum([0, *dims])
     ana = [A[:, starts[k] : starts[k + 1]] for k in range(len(dims))]
     for k, (a, n) in enumerate(zip(ana, num, strict=True)):
@@ -95,6 +113,38 @@ def test_gained_plane_factor_jacobians(seed: int) -> None:
     for s, J_g in enumerate(J[3:5]):  # each source's gain moves only its own rows
         assert np.all(J_g[m.source != s] == 0) and np.abs(J_g[m.source == s]).min() > 0
     assert np.abs(J[5]).min() > 0  # the target's gain moves every depth row
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_depth_field_factor_jacobians(seed: int) -> None:
+    """The depth-scale fields' Jacobians (two sources' and the target's, a third source without
+    one) against central differences; each moves only the rows that read it."""
+    m = plane_measurement(80, 3, seed)
+    basis = FieldBasis(640, 480, (3, 4))
+    rng = np.random.default_rng(seed)
+    B_src = basis(rng.uniform([0, 0], [639, 479], (80, 2)))
+    fields = FieldRows([field_key(1), None, field_key(3)], field_key(0), B_src, basis(m.uv0))
+    gain_keys = [gain_key(1), gain_key(2), gain_key(3), gain_key(0)]
+    f = gained_factor(0, [1, 2, 3], gain_keys[:3], gain_keys[3], m, robust_unit(80, "none", 1.0), fields)
+    field_keys = [field_key(1), field_key(3), field_key(0)]
+    J = check_mixed_jacobians(f, [0, 1, 2, 3], gain_keys, seed, field_keys=(field_keys, basis.size))
+    J_f1, J_f3, J_f0 = J[8:11]
+    assert np.all(J_f1[m.source != 0] == 0) and np.abs(J_f1[m.source == 0]).max() > 0
+    assert np.all(J_f3[m.source != 2] == 0) and np.abs(J_f3[m.source == 2]).max() > 0
+    assert np.abs(J_f0).max() > 0
+
+
+def test_field_basis_is_centred_and_spans_the_image() -> None:
+    """Each basis function has mean 0 over the image (the gain carries the mean), the functions
+    sum to 0, and a knot's own function peaks there."""
+    basis = FieldBasis(640, 480, (3, 4))
+    v, u = np.mgrid[0:480, 0:640]
+    B = basis(np.stack([u.ravel(), v.ravel()], axis=1).astype(np.float64))
+    assert B.shape == (640 * 480, 12)
+    np.testing.assert_allclose(B.mean(axis=0), 0.0, atol=2e-3)
+    np.testing.assert_allclose(B.sum(axis=1), 0.0, atol=1e-12)
+    corner = basis(np.array([[0.0, 0.0], [639.0, 479.0]]))
+    assert np.argmax(corner[0]) == 0 and np.argmax(corner[1]) == 11
 
 
 @pytest.mark.parametrize("seed", [6, 7])
@@ -171,3 +221,47 @@ def test_held_gains_are_constants_of_the_factor() -> None:
     assert len(f.keys()) == 5
     J = check_mixed_jacobians(f, [0, 1, 2], gain_keys, 8)
     assert np.all(J[3][m.source == 1] == 0)  # source 1's gain moves only its own rows
+
+
+FIELD_SEEDS = (100, 101, 102, 103)
+
+
+def _field_errors(
+    seed: int, artefacts: tuple[str, ...]
+) -> tuple[tuple[float, float], tuple[float, float], Any]:
+    """(rot deg, trans mm) without and with the depth-scale field on an inward rig of 4, and the
+    field solve's stats."""
+    scene = make_rig(
+        SyntheticOptions(
+            kind="inward", n_cameras=4, n_frames=2, seed=seed, artefacts=artefacts, correlated_noise=False
+        )
+    )
+    assert scene.ground_truth is not None
+    out = []
+    stats = None
+    for on in (False, True):
+        calib = calibrate_scene(scene, SolveOptions(seed=seed, depth_field=on), prior="scene")
+        err = pose_errors(scene.ground_truth, calib.poses(), scene.reference)
+        out.append((err.mean_rot_deg, err.mean_trans_mm))
+        stats = calib.stats
+    return out[0], out[1], stats
+
+
+def test_depth_field_absorbs_a_fixed_pattern_and_leaves_a_clean_rig() -> None:
+    """Rigs whose sensors carry the generator's fixed pattern (a smooth 0.3 % relative depth-scale
+    field per camera, the same every frame; no other artefact): over four seeds the field's solve
+    ends closer to the truth in rotation and translation than the gains alone (each camera's field
+    estimated, none held); on the same rigs without the pattern every field is held (the test
+    finds none) and the poses are those of the solve without the field."""
+    without, with_field = [], []
+    for seed in FIELD_SEEDS:
+        off, on, stats = _field_errors(seed, ("correlated",))
+        without.append(off)
+        with_field.append(on)
+        assert stats is not None and len(stats["depth_field"]["cameras"]) == 4, stats.get("depth_field")
+    w0, w1 = np.mean(without, axis=0), np.mean(with_field, axis=0)
+    assert w1[0] < w0[0] and w1[1] < 0.85 * w0[1], (without, with_field)
+    for seed in FIELD_SEEDS[:2]:
+        off, on, stats = _field_errors(seed, ())
+        assert stats is not None and stats["depth_field"]["cameras"] == {}, stats["depth_field"]
+        assert on[0] <= off[0] + 1e-3 and on[1] <= off[1] + 0.05, (seed, off, on)

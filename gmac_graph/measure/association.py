@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gmac_graph.factors.common import robust_unit
-from gmac_graph.factors.depth_gain import correct_points, gained_factor
+from gmac_graph.factors.depth_gain import FieldBasis, FieldRows, correct_points, gained_factor
 from gmac_graph.factors.photo import PhotoMeasurement, photo_factor
 from gmac_graph.factors.plane import PlaneMeasurement, plane_factor
 from gmac_graph.geometry import invert, project
@@ -284,6 +284,37 @@ def corrected_rows(rows: Rows, gains: FloatArray | None) -> Rows:
     return replace(rows, X=X)
 
 
+FieldOf = Callable[[int], tuple[int | None, FieldBasis, FloatArray] | None]
+
+
+def field_rows(
+    m: PlaneMeasurement, src_cams: list[int], j: int, K: list[FloatArray], field_of: FieldOf
+) -> FieldRows | None:
+    """The fields the plane rows ``m`` (into camera ``j`` from ``src_cams``) read: each source's
+    basis at the row's source pixel, the target's at ``uv0``, with each field's key (None: held
+    at its coefficients); None when no camera has a field."""
+    src = [field_of(i) for i in src_cams]
+    tgt = field_of(j)
+    known = [f for f in [*src, tgt] if f is not None]
+    if not known:
+        return None
+    B_src = np.zeros((len(m.X), known[0][1].size))
+    for s, f in enumerate(src):
+        if f is not None:
+            sel = m.source == s
+            X = m.X[sel]
+            B_src[sel] = f[1](project(K[src_cams[s]], np.where(X[:, 2:] > 1e-6, X, 1.0)))
+    B_tgt = tgt[1](m.uv0) if tgt is not None else np.zeros((len(m.X), known[0][1].size))
+    return FieldRows(
+        src_keys=[None if f is None else f[0] for f in src],
+        tgt_key=None if tgt is None else tgt[0],
+        B_src=B_src,
+        B_tgt=B_tgt,
+        src_values=[None if f is None else f[2] for f in src],
+        tgt_value=None if tgt is None else tgt[2],
+    )
+
+
 def row_factors(
     rows: Rows,
     key_of: Callable[[int], int],
@@ -293,6 +324,7 @@ def row_factors(
     weight: float = 1.0,
     bind: Bind | None = None,
     gain_of: Callable[[int], int | None] | None = None,
+    field_of: FieldOf | None = None,
 ) -> gtsam.NonlinearFactorGraph:
     """One grouped factor per target camera over ``rows`` (plane factors for depth rows,
     photometric factors for photo rows), rows whitened by ``inv_sigma * weight`` under a per-row
@@ -300,7 +332,9 @@ def row_factors(
     of the pose-per-camera plane and photometric factors. With ``gain_of`` (camera -> its
     depth-gain key, None where held) the depth rows read every camera's depth through its gain and
     offset (:mod:`gmac_graph.factors.depth_gain`); photometric rows never do (their points come
-    corrected at the estimate's gains: :func:`corrected_rows`)."""
+    corrected at the estimate's gains: :func:`corrected_rows`). With ``field_of`` (camera -> its
+    depth-scale field's key and basis, None where it has none) the depth rows read depth through
+    each camera's field as well."""
     g = gtsam.NonlinearFactorGraph()
     for j in np.unique(rows.target):
         sel = rows.target == j
@@ -324,6 +358,31 @@ def row_factors(
                 else PhotoMeasurement(d0=level, **args)
             )
             g.add(bind(rows.kind, int(j), [int(i) for i in src_cams], m, noise))
+        elif field_of is not None and rows.kind == "depth":
+            g_t = gain_of(int(j)) if gain_of is not None else None
+            m_d = PlaneMeasurement(z0=level, **args)
+            cams = [int(i) for i in src_cams]
+            every = field_rows(m_d, cams, int(j), K, field_of)
+            if every is None or not every.live:  # the fields held: one grouped factor
+                gains = [gain_of(i) if gain_of is not None else None for i in cams]
+                g.add(gained_factor(key_of(int(j)), keys, gains, g_t, m_d, noise, every))
+                continue
+            # one factor per pair: a grouped factor's Jacobian would carry every source's field
+            for s, i in enumerate(cams):
+                on = source == s
+                m_s = replace(
+                    m_d,
+                    X=m_d.X[on],
+                    source=np.zeros(int(on.sum()), np.int64),
+                    uv0=m_d.uv0[on],
+                    z0=m_d.z0[on],
+                    grad=m_d.grad[on],
+                    inv_sigma=m_d.inv_sigma[on],
+                )
+                g_s = [gain_of(i) if gain_of is not None else None]
+                fields = field_rows(m_s, [i], int(j), K, field_of)
+                unit = robust_unit(int(on.sum()), kernel, k)
+                g.add(gained_factor(key_of(int(j)), [key_of(i)], g_s, g_t, m_s, unit, fields))
         elif gain_of is not None and rows.kind == "depth":
             gains = [gain_of(int(i)) for i in src_cams]
             m_d = PlaneMeasurement(z0=level, **args)

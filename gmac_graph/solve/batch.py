@@ -27,7 +27,16 @@ from numpy.typing import NDArray
 from gmac_graph.alignment import align_poses, apply_similarity
 from gmac_graph.factors.common import robust_unit
 from gmac_graph.factors.cycle import CycleMeasurement, cycle_factor, cycle_residual
-from gmac_graph.factors.depth_gain import correct_points, gain_key, gain_prior_factor, is_gain_key
+from gmac_graph.factors.depth_gain import (
+    FieldBasis,
+    correct_points,
+    field_key,
+    field_prior_factor,
+    gain_key,
+    gain_prior_factor,
+    is_field_key,
+    is_gain_key,
+)
 from gmac_graph.factors.keypoints import KeypointMeasurement, keypoint_factor, keypoint_residual
 from gmac_graph.factors.prior import gauge_prior_factor, pose_prior_factor
 from gmac_graph.geometry import (
@@ -40,9 +49,9 @@ from gmac_graph.geometry import (
 )
 from gmac_graph.measure.association import (
     Association,
+    FieldOf,
     Measured,
     associate,
-    corrected_rows,
     covisibility,
     prepare,
     row_factors,
@@ -119,9 +128,37 @@ class _Problem:
         self.gains = np.tile([1.0, 0.0], (self.n, 1))
         self.held: list[int] = []  # cameras whose gain the data did not show (held at 1)
         self.gains_active = False  # the gains are variables only in the last two levels
+        # each camera's depth-scale field (factors/depth_gain.py FieldBasis), live with the gains
+        self.bases: list[FieldBasis | None] = [
+            FieldBasis(
+                int(d.raw.shape[2]),
+                int(d.raw.shape[1]),
+                options.depth_field_grid,
+                options.depth_field_interpolation,
+            )
+            if d is not None
+            else None
+            for d in batch.depths
+        ]
+        self.fielded = [
+            options.depth_gain
+            and options.depth_field
+            and self.bases[c] is not None
+            and (c != batch.reference or options.depth_field_reference)
+            for c in range(self.n)
+        ]
+        k = options.depth_field_grid[0] * options.depth_field_grid[1]
+        self.fields = np.zeros((self.n, k))
+        self.field_chi2 = np.full(self.n, np.nan)  # per coefficient, at the test (hold_fields)
+        self.fields_frozen = False
         self.measured: Measured = prepare(
             batch, self.assoc_opt, options.noise, np.random.default_rng(options.seed)
         )
+        if any(self.fielded) and options.depth_field_centre == "points":
+            for c, basis in enumerate(self.bases):
+                src = self.measured.sources[c]
+                if basis is not None and src is not None:
+                    self.bases[c] = basis.centred_on(src.uv)
         self.keypoints: dict[tuple[int, int], KeypointPair] = {}
         if options.use_keypoints:
             self.keypoints = match_keypoints(
@@ -153,10 +190,59 @@ class _Problem:
     def corrected(self, c: int, X: FloatArray) -> FloatArray:
         """Points measured by camera ``c`` (N, 3) under its current depth gain (the terms that
         carry no gain variable, keypoints and cycles, read depth at the estimate's gains)."""
-        if not self.gained[c]:
+        if not self.gained[c] and not self.fielded[c]:
             return X
         g, o = self.gains[c]
-        return correct_points(X, np.full(len(X), g), np.full(len(X), o))
+        return correct_points(X, np.full(len(X), g) + self.field_at(c, X), np.full(len(X), o))
+
+    def field_at(self, c: int, X: FloatArray) -> FloatArray:
+        """Camera ``c``'s depth-scale field (its gain's change) at the pixels of its points ``X``."""
+        basis = self.bases[c]
+        if not self.fielded[c] or basis is None or not len(X):
+            return np.zeros(len(X))
+        uv = project(self.batch.K[c], np.where(X[:, 2:] > 1e-6, X, 1.0))
+        out: FloatArray = basis(uv) @ self.fields[c]
+        return out
+
+    def corrected_photo(self, rows: Any) -> Any:
+        """Photometric rows with each source point at its camera's gain and field (no variables)."""
+        if not (any(self.gained) or any(self.fielded)) or not len(rows):
+            return rows
+        X = np.asarray(rows.X, dtype=np.float64)
+        src = rows.source.astype(np.int64)
+        g = self.gains[src]
+        gain = g[:, 0].copy()
+        for c in np.unique(src):
+            sel = src == c
+            gain[sel] += self.field_at(int(c), X[sel])
+        return replace(rows, X=correct_points(X, gain, g[:, 1]))
+
+    def live_field(self, c: int) -> bool:
+        """Whether camera ``c``'s depth-scale field is a variable of the graph now (after
+        ``depth_field_passes`` passes at the last level it is held at its estimate)."""
+        return self.gains_active and self.fielded[c] and not self.fields_frozen
+
+    def hold_fields(self, limit: float | None = None, chi2: FloatArray | None = None) -> bool:
+        """Hold at 0 every field the data do not show: its coefficients' chi-square against their
+        marginal covariance (``chi2`` per camera) below ``depth_field_chi2`` per coefficient (NaN:
+        not shown either); with ``limit``, instead every field with a coefficient beyond it (a
+        runaway). Whether any was held."""
+        held = False
+        k = self.fields.shape[1]
+        if chi2 is not None:
+            self.field_chi2 = chi2 / k
+        for c in range(self.n):
+            if not self.fielded[c]:
+                continue
+            if (
+                float(np.max(np.abs(self.fields[c]))) > limit
+                if limit is not None
+                else not (chi2 is not None and float(chi2[c]) >= self.opt.depth_field_chi2 * k)
+            ):
+                self.fielded[c] = False
+                self.fields[c] = 0.0
+                held = True
+        return held
 
     def live(self, c: int) -> bool:
         """Whether camera ``c``'s gain is a variable of the graph now."""
@@ -306,12 +392,22 @@ class _Problem:
             k = noise.huber_k * (
                 1.0 if self.opt.variance_components or not scales else float(np.median(scales))
             )
-            g.push_back(row_factors(rows, pose_key, self.batch.K, stage.kernel, k, gain_of=self._gains_of()))
+            g.push_back(
+                row_factors(
+                    rows,
+                    pose_key,
+                    self.batch.K,
+                    stage.kernel,
+                    k,
+                    gain_of=self._gains_of(),
+                    field_of=self._fields_of(),
+                )
+            )
             info["depth"] = len(np.unique(rows.target))
             info["points"] = len(rows)
             links |= {p for p, c in assoc.depth.items() if c.points is not None}
         if stage.use_depth and stage.photo != "off" and assoc.photo:
-            rows = corrected_rows(rows_of(assoc, "photo"), self.gains if any(self.gained) else None)
+            rows = self.corrected_photo(rows_of(assoc, "photo"))
             g.push_back(
                 row_factors(
                     rows,
@@ -351,6 +447,20 @@ class _Problem:
             return None
         return lambda c: gain_key(c) if self.live(c) else None
 
+    def _fields_of(self) -> FieldOf | None:
+        """Camera -> its field's key (None: held at its coefficients), basis and coefficients
+        (None: no field) while any field is applied (the gains active), else None."""
+        if not self.gains_active or not any(self.fielded):
+            return None
+
+        def of(c: int) -> tuple[int | None, FieldBasis, FloatArray] | None:
+            basis = self.bases[c]
+            if not self.fielded[c] or basis is None:
+                return None
+            return (field_key(c) if self.live_field(c) else None), basis, self.fields[c].copy()
+
+        return of
+
     def prior_graph(self) -> gtsam.NonlinearFactorGraph:
         g = gtsam.NonlinearFactorGraph()
         noise = self.opt.noise
@@ -359,6 +469,8 @@ class _Problem:
             if self.live(c):
                 ref = c == self.batch.reference
                 g.add(gain_prior_factor(gain_key(c), noise, not ref, self.opt.depth_offset and not ref))
+            if self.live_field(c):
+                g.add(field_prior_factor(field_key(c), self.fields.shape[1], noise.depth_field_sigma))
         for c in range(self.n):
             if c != self.batch.reference:
                 g.add(
@@ -394,7 +506,8 @@ def sandwich_covariances(
     image tiles (``tiles`` across the longer side, pooled over frames) of the source and of the
     target camera, plus the priors' information. Whatever the weights, a row counts as much as its
     residuals scatter, and rows that move together (the same pixels' fixed pattern, a keypoint
-    match in both directions) count once."""
+    match in both directions) count once. Live depth-scale fields count as known at their
+    estimate (their columns are left out: the poses' covariance does not carry their error)."""
     batch, opt, n = problem.batch, problem.opt, problem.n
     noise = opt.noise
     values = _values_of(T, problem)
@@ -417,6 +530,9 @@ def sandwich_covariances(
         full = np.zeros((A.shape[0], D))
         at = 0
         for k in lin.keys():  # noqa: SIM118
+            if is_field_key(int(k)):  # the depth-scale fields count as known (as the gains on photo rows)
+                at += problem.fields.shape[1]
+                continue
             start, dim = col[int(k)]
             full[:, start : start + dim] += A[:, at : at + dim]
             at += dim
@@ -435,7 +551,9 @@ def sandwich_covariances(
         Hp, gp = per_pair.get(key, (np.zeros((D, D)), np.zeros(D)))
         per_pair[key] = (Hp + info, gp + full.T @ r)
 
-    def pair_rows(rows: Any, kernel: str, k: float, weight: float, gain_of: Any) -> None:
+    def pair_rows(
+        rows: Any, kernel: str, k: float, weight: float, gain_of: Any, field_of: Any = None
+    ) -> None:
         if not len(rows):
             return
         both = np.unique(np.stack([rows.source, rows.target], axis=1).astype(np.int64), axis=0)
@@ -447,7 +565,7 @@ def sandwich_covariances(
             uv_i = project(batch.K[i], np.where(X[:, 2:] > 1e-6, X, 1.0))
             a = tile_of(uv_i, i, size.get(i, default))
             b = tile_of(np.asarray(sub.uv0, dtype=np.float64), j, size.get(j, default))
-            g = row_factors(sub, pose_key, batch.K, kernel, k, weight, gain_of=gain_of)
+            g = row_factors(sub, pose_key, batch.K, kernel, k, weight, gain_of=gain_of, field_of=field_of)
             for f in range(g.size()):
                 add(g.at(f), a, b, (i, j))
 
@@ -455,9 +573,9 @@ def sandwich_covariances(
         rows = rows_of(assoc, "depth", normalize=opt.variance_components)
         scales = [c.scale for c in assoc.depth.values() if c.points is not None]
         k = noise.huber_k * (1.0 if opt.variance_components or not scales else float(np.median(scales)))
-        pair_rows(rows, stage.kernel, k, 1.0, problem._gains_of())
+        pair_rows(rows, stage.kernel, k, 1.0, problem._gains_of(), problem._fields_of())
     if stage.use_depth and stage.photo != "off" and assoc.photo:
-        photo = corrected_rows(rows_of(assoc, "photo"), problem.gains if any(problem.gained) else None)
+        photo = problem.corrected_photo(rows_of(assoc, "photo"))
         pair_rows(photo, "huber", noise.huber_k, opt.photo_weight * stage.photo_scale, None)
     if opt.use_keypoints:
         for (i, j), km in problem.keypoint_rows(T, stage.keypoint_gate_px).items():
@@ -550,6 +668,8 @@ def _values_of(T: list[FloatArray], problem: _Problem | None = None) -> gtsam.Va
         for c in range(problem.n):
             if problem.live(c):
                 values.insert(gain_key(c), problem.gains[c].copy())
+            if problem.live_field(c):
+                values.insert(field_key(c), problem.fields[c].copy())
     return values
 
 
@@ -597,9 +717,11 @@ def choose_stages(
 
 def _gain_sigmas(
     problem: _Problem, T: list[FloatArray], stage: Stage, priors: gtsam.NonlinearFactorGraph
-) -> FloatArray:
-    """Each live gain's marginal 1-sigma at ``T`` on the depth rows of ``stage`` (NaN elsewhere)."""
+) -> tuple[FloatArray, FloatArray]:
+    """Each live gain's marginal 1-sigma at ``T`` on the depth rows of ``stage`` and each live
+    field's chi-square ``a^T C^-1 a`` against its marginal covariance (NaN elsewhere)."""
     out = np.full(problem.n, np.nan)
+    chi2 = np.full(problem.n, np.nan)
     assoc = problem.associate(T, replace(stage, photo="off"))
     g, _ = problem.data_graph(T, replace(stage, photo="off"), assoc, with_cycle=False)
     g.push_back(priors)
@@ -607,12 +729,16 @@ def _gain_sigmas(
     try:
         marg = gtsam.Marginals(g, values)
     except RuntimeError:
-        return out
+        return out, chi2
     for c in range(problem.n):
         if problem.live(c) and c != problem.batch.reference:
             with contextlib.suppress(RuntimeError):
                 out[c] = float(np.sqrt(max(marg.marginalCovariance(gain_key(c))[0, 0], 0.0)))
-    return out
+        if problem.live_field(c):
+            with contextlib.suppress(RuntimeError, np.linalg.LinAlgError):
+                a = problem.fields[c]
+                chi2[c] = float(a @ np.linalg.solve(marg.marginalCovariance(field_key(c)), a))
+    return out, chi2
 
 
 def _limit_step(T_old: FloatArray, T_new: FloatArray, max_deg: float, max_m: float) -> FloatArray:
@@ -688,13 +814,13 @@ def data_information(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n:
         return H
     lin = graph.linearize(values)
     every = sorted({int(k) for f in range(graph.size()) for k in graph.at(f).keys()})  # noqa: SIM118
-    present = [k for k in every if not is_gain_key(k)]
-    gains = [k for k in every if is_gain_key(k)]
+    present = [k for k in every if not (is_gain_key(k) or is_field_key(k))]
+    gains = [k for k in every if is_gain_key(k) or is_field_key(k)]
     ordering = gtsam.Ordering()
     for key in present + gains:
         ordering.push_back(key)
     Hp, _eta = lin.hessian(ordering)
-    if gains:  # the depth gains are free: the poses' information is their Schur complement
+    if gains:  # the depth gains (and fields) are free: the poses' information is their Schur complement
         m = 6 * len(present)
         Hgg = Hp[m:, m:] + 1e-12 * max(float(np.max(np.abs(np.diag(Hp[m:, m:])))), 1e-300) * np.eye(
             len(Hp) - m
@@ -950,8 +1076,12 @@ def solve_batch(
             if it == 1 and problem.gains_active and not gains_tested:
                 # after one pass at the last level, each gain's marginal says whether the data show it
                 gains_tested = True
-                if problem.hold_gains(sigma=_gain_sigmas(problem, T, stage, priors)):
+                sigma, chi2 = _gain_sigmas(problem, T, stage, priors)
+                if problem.hold_gains(sigma=sigma) | problem.hold_fields(chi2=chi2):
                     priors = problem.prior_graph()  # the held cameras' gains leave the graph
+            if problem.gains_active and it == opt.depth_field_passes and any(problem.fielded):
+                problem.fields_frozen = True  # the fields held at their estimate from here on
+                priors = problem.prior_graph()
             outer += 1
             t_a, c_a = time.perf_counter(), time.process_time()
             # a keypoint-only stage uses no association (its matches do not depend on the pose)
@@ -975,9 +1105,14 @@ def solve_batch(
             for c in range(n):
                 if problem.live(c):
                     problem.gains[c] = np.asarray(result.atVector(gain_key(c)))
+                if problem.live_field(c):
+                    problem.fields[c] = np.asarray(result.atVector(field_key(c)))
             if problem.gains_active and problem.hold_gains(limit=MAX_GAIN_ERROR):
                 priors = problem.prior_graph()
                 notes.append("a depth gain ran beyond 5 %: held at 1")
+            if problem.gains_active and problem.hold_fields(limit=MAX_GAIN_ERROR):
+                priors = problem.prior_graph()
+                notes.append("a depth-scale field ran beyond 5 %: held at 0")
             if stage.max_step_deg > 0:
                 T_new = [
                     _limit_step(a, b, stage.max_step_deg, stage.max_step_m)
@@ -1003,15 +1138,13 @@ def solve_batch(
             T = T_before
             notes.append("keypoint pre-alignment reverted: the depth agreed less after it")
     t_m, c_m = time.perf_counter(), time.process_time()
-    if not problem.gains_active and any(problem.gained):
+    if not problem.gains_active and (any(problem.gained) or any(problem.fielded)):
         problem.gains_active = True
         priors = problem.prior_graph()
-    if (
-        problem.gains_active
-        and not gains_tested
-        and problem.hold_gains(sigma=_gain_sigmas(problem, T, last, priors))
-    ):
-        priors = problem.prior_graph()  # converged in one pass: the test still decides what is held
+    if problem.gains_active and not gains_tested:
+        sigma, chi2 = _gain_sigmas(problem, T, last, priors)
+        if problem.hold_gains(sigma=sigma) | problem.hold_fields(chi2=chi2):
+            priors = problem.prior_graph()  # converged in one pass: the test still decides what is held
     final = _final_state(problem, T, last, priors, cycles_used)
     escape: list[dict[str, Any]] = []
     if opt.verdict:
@@ -1073,6 +1206,21 @@ def solve_batch(
             }
             for c in range(n)
             if problem.gained[c] or c in problem.held
+        }
+    basis = next((b for b in problem.bases if b is not None), None)
+    if opt.depth_gain and opt.depth_field and basis is not None:
+        stats["depth_field"] = {
+            "grid": list(basis.grid),
+            "chi2_per_coefficient": {
+                batch.camera_ids[c]: float(x) if np.isfinite(x := problem.field_chi2[c]) else None
+                for c in range(n)
+                if problem.bases[c] is not None
+            },
+            "cameras": {
+                batch.camera_ids[c]: [float(a) for a in problem.fields[c]]
+                for c in range(n)
+                if problem.fielded[c]
+            },
         }
     return SolveResult(
         T_ref_cam=T,

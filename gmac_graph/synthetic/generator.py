@@ -98,6 +98,8 @@ class SyntheticOptions:
     artefacts: tuple[str, ...] = ()
     speckle_fraction: float = 0.02  # "speckle": share of pixels dropped
     fixed_pattern: float = 0.003  # "correlated": relative scale error of the per-camera pattern
+    correlated_noise: bool = True  # "correlated": per-frame noise correlated over 3 px (False: the
+    # fixed pattern alone, on independent per-pixel noise)
     fov_deg: float | None = None  # horizontal field of view; overrides fx when given
     spacing_deg: float | None = None  # inward rigs: angle between neighbouring cameras
     # real cameras (issue 20): every camera's lens (rendered through it: each pixel's ray is the
@@ -928,7 +930,8 @@ def _render_frame(
         pattern = rig.patterns[c]
         if pattern is not None:
             z = z * (1.0 + pattern)
-            noise = correlated_noise(z.shape, rig.rng_art)
+            if opts.correlated_noise:
+                noise = correlated_noise(z.shape, rig.rng_art)
         sigma = depth_noise_sigma(z)
         if opts.depth_gains or opts.depth_offsets_m:  # the sensor's own scale and offset
             z = np.where(valid, gains[c] * z + offsets[c], 0.0)
