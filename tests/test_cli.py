@@ -668,3 +668,16 @@ def test_e2e_features_prior_without_priors_or_ground_truth(tmp_path: Path) -> No
     assert dd_est < dd_gt
     ncc_gt = image_agreement(batch.K, batch.depths, batch.images, [scene.ground_truth[c] for c in ids])
     assert image_agreement(batch.K, batch.depths, batch.images, [est[c] for c in ids]) > ncc_gt
+
+
+@pytest.mark.parametrize(
+    ("argv", "field", "gain"),
+    [([], False, True), (["--depth-field"], True, True), (["--depth-field", "--no-depth-gain"], True, False)],
+)
+def test_depth_field_flag(tmp_path: Path, argv: list[str], field: bool, gain: bool) -> None:
+    """``--depth-field`` turns the depth-scale field on (off by default); ``--no-depth-gain`` still
+    holds the gains beside it (the solve then estimates no field: it needs ``depth_gain``)."""
+    from gmac_graph.cli import _options, build_parser
+
+    opt = _options(build_parser().parse_args(["calibrate", str(tmp_path), *argv]))
+    assert opt.depth_field is field and opt.depth_gain is gain
