@@ -608,7 +608,7 @@ def sandwich_covariances(
         )
         for (i, j) in per_pair
     }
-    meat_bias = bias_meat(per_pair, bias, batch.reference, {c: problem.median_depth(c) for c in range(n)})
+    meat_bias = bias_meat(per_pair, bias, batch.reference, {c: problem.median_depth(c) for c in range(n)}, D)
     nan6, covs = np.full((6, 6), np.nan), []
     parts: dict[int, Any] = {}
     gains: list[FloatArray | None] = [None] * n

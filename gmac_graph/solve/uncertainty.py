@@ -213,6 +213,7 @@ def bias_meat(
     bias_rad: dict[tuple[int, int], float],
     reference: int,
     depth_m: dict[int, float],
+    dim: int,
 ) -> FloatArray:
     """The meat of the pairs' systematic errors: pair (i, j) registers as if j (i where j is the
     reference) were off by a relative pose of ``bias_rad`` in every rotation axis and ``bias_rad``
@@ -221,8 +222,7 @@ def bias_meat(
     meat is ``sum_p H_p[:, j] Sigma_p H_p[j, :]`` (``pairs[p] = (H_p, g_p)``). A camera tied by
     one pair inherits that pair's error whole; one tied by many averages theirs; a chain adds
     them up (an outward ring's far side)."""
-    D = next(iter(pairs.values()))[0].shape[0] if pairs else 0
-    out = np.zeros((D, D))
+    out = np.zeros((dim, dim))  # over every column (``dim``), zero without pairs
     for (i, j), (Hp, _g) in pairs.items():
         cam = i if j == reference else j
         b = bias_rad.get((i, j), 0.0)
