@@ -501,7 +501,9 @@ def run_scaling(sizes: Sequence[int], seed: int) -> list[ScalingResult]:
         label = f"scaling {n} cameras"
         t0 = time.perf_counter()
         scene = make_rig(
-            _rig_options(inward, seed, PRIOR_ROT_DEG, PRIOR_TRANS_M, n_cameras=n, n_frames=SCALING_FRAMES)
+            _rig_options(
+                replace(inward, n_cameras=n), seed, PRIOR_ROT_DEG, PRIOR_TRANS_M, n_frames=SCALING_FRAMES
+            )
         )
         _log(f"{label}: {n} cameras x {len(scene.frames)} frames (built in {time.perf_counter() - t0:.1f} s)")
         truth = _truth(scene, label)
