@@ -189,7 +189,10 @@ def run_demo(
         _write_reports(out, results, t0)
         if keep_serving:
             print(f"live pages at {server.url}/ (the service is still running; Ctrl-C stops it)", flush=True)
-            signal.signal(signal.SIGTERM, _interrupt)  # a plain kill stops the service too
+            # Ctrl-C stops the service, and so does a plain kill; set explicitly, since a process
+            # started in the background by a shell without job control inherits SIGINT ignored
+            signal.signal(signal.SIGINT, _interrupt)
+            signal.signal(signal.SIGTERM, _interrupt)
             assert server.proc is not None
             server.proc.wait()
     except KeyboardInterrupt:
