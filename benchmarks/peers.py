@@ -128,7 +128,7 @@ def main() -> None:
     args = ap.parse_args()
     scenes: list[tuple[str, Scene]] = []
     arts = {"all": [("all",)], "none": [()], "both": [(), ("all",)]}[args.artefacts]
-    for kind in args.kinds.split(","):
+    for kind in [k for k in args.kinds.split(",") if k]:  # --kinds "": the TUM scenes alone
         for seed in (int(s) for s in args.seeds.split(",")):
             for a in arts:
                 extra = {"fov_deg": 100.0} if kind == "outward" else {}
