@@ -61,7 +61,7 @@ from gmac_graph.measure.association import (
 from gmac_graph.measure.features import KeypointPair, match_keypoints
 from gmac_graph.measure.planes import clean_surface, fit_planes
 from gmac_graph.options import KEYPOINT_ALIGN, SolveOptions, Stage
-from gmac_graph.rig import RigBatch, pose_key
+from gmac_graph.rig import RigBatch, pose_key, sigmas_from_cov
 from gmac_graph.solve.status import (
     camera_evidence,
     direction_status,
@@ -72,6 +72,7 @@ from gmac_graph.solve.status import (
 )
 from gmac_graph.solve.threads import tune_process
 from gmac_graph.solve.uncertainty import (
+    bias_camera,
     bias_meat,
     camera_jackknife,
     pair_bias,
@@ -481,13 +482,16 @@ class _Problem:
         return g
 
 
-def _largest(C: FloatArray) -> float:
-    w = np.linalg.eigvalsh(0.5 * (C + C.T)) if np.all(np.isfinite(C)) else np.array([np.nan])
-    return float(np.sqrt(max(float(w.max()), 0.0)))
-
-
-def _largest_deg(C: FloatArray) -> float:
-    return float(np.degrees(_largest(C)))
+def _parts_stats(scatter: FloatArray, bias: FloatArray) -> dict[str, float]:
+    """The 1-sigma (largest axis) of a camera's covariance parts, as published."""
+    s_rot, s_trans = sigmas_from_cov(scatter)
+    b_rot, b_trans = sigmas_from_cov(bias)
+    return {
+        "scatter_rot_deg": s_rot,
+        "scatter_trans_mm": 1000.0 * s_trans,
+        "pair_bias_rot_deg": b_rot,
+        "pair_bias_trans_mm": 1000.0 * b_trans,
+    }
 
 
 def sandwich_covariances(
@@ -548,8 +552,11 @@ def sandwich_covariances(
         ca.append(a)
         cb.append(b)
         key = (min(pair), max(pair))
-        Hp, gp = per_pair.get(key, (np.zeros((D, D)), np.zeros(D)))
-        per_pair[key] = (Hp + info, gp + full.T @ r)
+        if key not in per_pair:
+            per_pair[key] = (np.zeros((D, D)), np.zeros(D))
+        Hp, gp = per_pair[key]
+        Hp += info
+        gp += full.T @ r
 
     def pair_rows(
         rows: Any, kernel: str, k: float, weight: float, gain_of: Any, field_of: Any = None
@@ -593,18 +600,19 @@ def sandwich_covariances(
     meat = H_prior.copy()
     if scores:
         meat += two_way_meat(np.concatenate(scores), np.concatenate(ca), np.concatenate(cb))
-    used = np.flatnonzero(np.diag(H + H_prior) > 0)
+    H_all = H + H_prior
+    used = np.flatnonzero(np.diag(H_all) > 0)
     columns = [
         np.array([*range(6 * c, 6 * c + 6), *((6 * n + 2 * c, 6 * n + 2 * c + 1) if problem.live(c) else ())])
         for c in range(n)
     ]
-    jack = camera_jackknife(H + H_prior, g_total, per_pair, columns, used, batch.reference)
+    jack = camera_jackknife(H_all, g_total, per_pair, columns, used, batch.reference)
     bias = {
         (i, j): pair_bias(
             noise.pair_bias_deg,
             (pair_shift or {}).get((i, j), 0.0),
             noise.shift_noise_px,
-            float(batch.K[i if j == batch.reference else j][0, 0]),
+            float(batch.K[bias_camera((i, j), batch.reference)][0, 0]),
         )
         for (i, j) in per_pair
     }
@@ -613,7 +621,7 @@ def sandwich_covariances(
     parts: dict[int, Any] = {}
     gains: list[FloatArray | None] = [None] * n
     try:
-        Hi = np.linalg.inv((H + H_prior)[np.ix_(used, used)])
+        Hi = np.linalg.inv(H_all[np.ix_(used, used)])
         C = np.full((D, D), np.nan)
         C[np.ix_(used, used)] = Hi @ meat[np.ix_(used, used)] @ Hi
         Cb = np.full((D, D), np.nan)
@@ -625,8 +633,9 @@ def sandwich_covariances(
             if Jc is not None and np.all(np.isfinite(blk)) and np.all(np.linalg.eigvalsh(blk) > 0):
                 blk = psd_max(blk, Jc)
             blk_bias = Cb[6 * c : 6 * c + 6, 6 * c : 6 * c + 6]
+            blk_bias = 0.5 * (blk_bias + blk_bias.T)
             parts[c] = (blk, blk_bias)
-            covs.append(noise.sandwich_scale**2 * blk + 0.5 * (blk_bias + blk_bias.T))
+            covs.append(noise.sandwich_scale**2 * blk + blk_bias)
             if problem.live(c):
                 g = C[6 * n + 2 * c : 6 * n + 2 * c + 2, 6 * n + 2 * c : 6 * n + 2 * c + 2]
                 gains[c] = 0.5 * (g + g.T)
@@ -643,14 +652,7 @@ def sandwich_covariances(
         # per camera the 1-sigma (largest axis) of each part: the data's own scatter (sandwich or
         # jackknife, before the scale) and the pairs' systematic error
         "parts": {
-            batch.camera_ids[c]: {
-                "scatter_rot_deg": _largest_deg(S[:3, :3]),
-                "scatter_trans_mm": 1000.0 * _largest(S[3:, 3:]),
-                "pair_bias_rot_deg": _largest_deg(B[:3, :3]),
-                "pair_bias_trans_mm": 1000.0 * _largest(B[3:, 3:]),
-            }
-            for c, (S, B) in parts.items()
-            if c != batch.reference
+            batch.camera_ids[c]: _parts_stats(S, B) for c, (S, B) in parts.items() if c != batch.reference
         },
         "pair_bias_deg_per_pair": {
             f"{batch.camera_ids[i]}-{batch.camera_ids[j]}": float(np.degrees(b)) for (i, j), b in bias.items()

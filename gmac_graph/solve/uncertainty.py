@@ -208,6 +208,13 @@ def pair_bias(bias_deg: float, shift_px: float, noise_px: float, fx: float) -> f
     return float(np.hypot(np.radians(bias_deg), excess))
 
 
+def bias_camera(pair: tuple[int, int], reference: int) -> int:
+    """The camera of ``pair`` (i, j) that carries the pair's systematic error: j, or i where j is
+    the reference (the gauge holds it)."""
+    i, j = pair
+    return i if j == reference else j
+
+
 def bias_meat(
     pairs: dict[tuple[int, int], tuple[FloatArray, FloatArray]],
     bias_rad: dict[tuple[int, int], float],
@@ -219,12 +226,12 @@ def bias_meat(
     reference) were off by a relative pose of ``bias_rad`` in every rotation axis and ``bias_rad``
     times that camera's scene depth in every translation axis, independently of the other pairs;
     through the pair's information ``H_p`` that moves the gradient by ``H_p[:, j] beta``, so the
-    meat is ``sum_p H_p[:, j] Sigma_p H_p[j, :]`` (``pairs[p] = (H_p, g_p)``). A camera tied by
-    one pair inherits that pair's error whole; one tied by many averages theirs; a chain adds
-    them up (an outward ring's far side)."""
+    meat is ``sum_p H_p[:, j] Sigma_p H_p[j, :]`` (``pairs[p] = (H_p, g_p)``; j as
+    :func:`bias_camera` picks it). A camera tied by one pair inherits that pair's error whole; one
+    tied by many averages theirs; a chain adds them up (an outward ring's far side)."""
     out = np.zeros((dim, dim))  # over every column (``dim``), zero without pairs
     for (i, j), (Hp, _g) in pairs.items():
-        cam = i if j == reference else j
+        cam = bias_camera((i, j), reference)
         b = bias_rad.get((i, j), 0.0)
         G = Hp[:, 6 * cam : 6 * cam + 6] * np.array([b] * 3 + [b * depth_m[cam]] * 3)
         out += G @ G.T
