@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gmac_graph.geometry import check_intrinsics, check_pose_matrix
+from gmac_graph.io.scene import Camera, camera_json
 from gmac_graph.measure.lens import DepthSensor, Lens, LensError, PinholeView, camera_lens, make_view
 from gmac_graph.rig import RigBatch, rig_batch
 from service.models import RigCreate
@@ -103,31 +104,25 @@ def check_rig(body: RigCreate, max_cameras: int, max_pixels: int) -> dict[str, A
                 f"{where}: {cam.width}x{cam.height} exceeds the limit of {max_pixels} pixels per image"
             )
         K = check_K(cam.K, f"{where}.K", cam.width, cam.height)
-        entry: dict[str, Any] = {"id": cam.id, "width": cam.width, "height": cam.height, "K": K.tolist()}
         lens_fields = {"dist": cam.dist, "dist_model": cam.dist_model, "depth": cam.depth}
         try:  # the lens and an unregistered depth sensor (gmac-scene/1's optional camera fields)
             lens, sensor = camera_lens(lens_fields, where, cam.id, K, cam.width, cam.height)
         except LensError as exc:
             raise InputError(str(exc)) from exc
-        if lens is not None:
-            entry["dist"], entry["dist_model"] = list(lens.coeffs), lens.model
-        if sensor is not None:
-            if sensor.width * sensor.height > max_pixels:
-                raise InputError(
-                    f"{where}.depth: {sensor.width}x{sensor.height} exceeds the limit of {max_pixels} pixels"
-                )
-            entry["depth"] = {
-                "width": sensor.width,
-                "height": sensor.height,
-                "K": sensor.K.tolist(),
-                "T_color_depth": sensor.T_color_depth.tolist(),
-            }
-            if sensor.lens is not None:
-                entry["depth"]["dist"], entry["depth"]["dist_model"] = (
-                    list(sensor.lens.coeffs),
-                    sensor.lens.model,
-                )
-        out.append(entry)
+        if sensor is not None and sensor.width * sensor.height > max_pixels:
+            raise InputError(
+                f"{where}.depth: {sensor.width}x{sensor.height} exceeds the limit of {max_pixels} pixels"
+            )
+        camera = Camera(
+            cam.id,
+            cam.width,
+            cam.height,
+            K,
+            dist=None if lens is None else np.array(lens.coeffs, dtype=np.float64),
+            dist_model="radtan" if lens is None else lens.model,
+            depth=sensor,
+        )
+        out.append(camera_json(camera))  # the entry as gmac-scene/1 writes it
     if body.reference not in seen:
         raise InputError(
             f"reference: expected one of the camera ids {sorted(seen)}, got {body.reference!r:.40}"
