@@ -72,6 +72,7 @@ from gmac_graph.solve.status import (
 )
 from gmac_graph.solve.threads import tune_process
 from gmac_graph.solve.uncertainty import (
+    ScoreBlocks,
     bias_camera,
     bias_meat,
     camera_jackknife,
@@ -524,39 +525,41 @@ def sandwich_covariances(
     default = max(size.values()) if size else 640.0 / tiles
     H = np.zeros((D, D))
     H_prior = np.zeros((D, D))
-    scores: list[FloatArray] = []
+    scores: ScoreBlocks = []  # each factor's rows' scores over its own columns
     ca: list[IntArray] = []
     cb: list[IntArray] = []
 
-    def dense(factor: Any) -> tuple[FloatArray, FloatArray]:
+    def local(factor: Any) -> tuple[FloatArray, IntArray, FloatArray]:
+        """The factor's whitened Jacobian over its own columns (those of ``col``), the columns, r."""
         lin = factor.linearize(values)
         A, r = lin.jacobian()
-        full = np.zeros((A.shape[0], D))
-        at = 0
+        blocks, cols, at = [], [], 0
         for k in lin.keys():  # noqa: SIM118
             if is_field_key(int(k)):  # the depth-scale fields count as known (as the gains on photo rows)
                 at += problem.fields.shape[1]
                 continue
             start, dim = col[int(k)]
-            full[:, start : start + dim] += A[:, at : at + dim]
+            blocks.append(A[:, at : at + dim])
+            cols.append(np.arange(start, start + dim))
             at += dim
-        return full, r
+        return np.concatenate(blocks, axis=1), np.concatenate(cols), r
 
     per_pair: dict[tuple[int, int], tuple[FloatArray, FloatArray]] = {}
 
     def add(factor: Any, a: IntArray, b: IntArray, pair: tuple[int, int]) -> None:
-        full, r = dense(factor)
-        info = full.T @ full
-        H[:] += info
-        scores.append(full * r[:, None])
+        A, cols, r = local(factor)
+        info = A.T @ A
+        cell = np.ix_(cols, cols)
+        H[cell] += info
+        scores.append((A * r[:, None], cols))
         ca.append(a)
         cb.append(b)
         key = (min(pair), max(pair))
         if key not in per_pair:
             per_pair[key] = (np.zeros((D, D)), np.zeros(D))
         Hp, gp = per_pair[key]
-        Hp += info
-        gp += full.T @ r
+        Hp[cell] += info
+        gp[cols] += A.T @ r
 
     def pair_rows(
         rows: Any, kernel: str, k: float, weight: float, gain_of: Any, field_of: Any = None
@@ -594,12 +597,12 @@ def sandwich_covariances(
             add(keypoint_factor(pose_key(i), pose_key(j), km, unit), t, t, (i, j))
     g_total = sum((gp for _Hp, gp in per_pair.values()), np.zeros(D))
     for f in range(priors.size()):
-        full, r_p = dense(priors.at(f))
-        H_prior += full.T @ full
-        g_total = g_total + full.T @ r_p
+        A_p, cols_p, r_p = local(priors.at(f))
+        H_prior[np.ix_(cols_p, cols_p)] += A_p.T @ A_p
+        g_total[cols_p] += A_p.T @ r_p
     meat = H_prior.copy()
     if scores:
-        meat += two_way_meat(np.concatenate(scores), np.concatenate(ca), np.concatenate(cb))
+        meat += two_way_meat(scores, np.concatenate(ca), np.concatenate(cb), D)
     H_all = H + H_prior
     used = np.flatnonzero(np.diag(H_all) > 0)
     columns = [
@@ -646,7 +649,7 @@ def sandwich_covariances(
         "model": "cluster-robust sandwich",
         "tiles": tiles,
         "clusters": G,
-        "rows": int(sum(len(x) for x in scores)),
+        "rows": int(sum(len(x) for x, _c in scores)),
         "sandwich_scale": noise.sandwich_scale,
         "pair_bias_deg": noise.pair_bias_deg,
         # per camera the 1-sigma (largest axis) of each part: the data's own scatter (sandwich or

@@ -94,28 +94,51 @@ def tile_of(uv: FloatArray, camera: int, size_px: float) -> IntArray:
     return np.asarray((camera * 1000 + t[:, 1]) * 1000 + t[:, 0], dtype=np.int64)
 
 
-def cluster_meat(scores: FloatArray, clusters: IntArray) -> FloatArray:
-    """``sum_g s_g s_g^T`` over the clusters, ``s_g`` the sum of the rows' scores ``scores`` (N, d)
+ScoreBlocks = list[tuple[FloatArray, IntArray]]  # rows' scores by block: (values (m, k), columns (k,))
+
+
+def _blocks(scores: FloatArray | ScoreBlocks) -> tuple[ScoreBlocks, int, int]:
+    """``scores`` as blocks, with their row count and their columns' dimension: a dense (N, d)
+    array is one block over its columns that any row touches."""
+    if isinstance(scores, np.ndarray):
+        live = np.flatnonzero(np.any(scores != 0.0, axis=0))  # a row touches two cameras' columns
+        return [(scores[:, live], live)], len(scores), scores.shape[1]
+    if not scores:
+        return [], 0, 0
+    return scores, sum(len(v) for v, _c in scores), int(max(int(c.max()) + 1 for _v, c in scores if len(c)))
+
+
+def cluster_meat(scores: FloatArray | ScoreBlocks, clusters: IntArray, dim: int | None = None) -> FloatArray:
+    """``sum_g s_g s_g^T`` over the clusters, ``s_g`` the sum of the rows' scores ``scores``
+    ((N, d), or blocks of rows that each touch only their block's columns, ``dim`` columns in all)
     with cluster id ``clusters`` (N,), times ``G / (G - 1)`` for ``G`` clusters."""
-    if len(scores) == 0:
-        return np.zeros((scores.shape[1], scores.shape[1]))
+    blocks, N, d = _blocks(scores)
+    d = d if dim is None else dim
+    if N == 0:
+        return np.zeros((d, d))
     _, inv = np.unique(clusters, return_inverse=True)
     G = int(inv.max()) + 1
-    S = np.zeros((G, scores.shape[1]))
-    live = np.flatnonzero(np.any(scores != 0.0, axis=0))  # a row touches two cameras' columns
-    cols = np.ascontiguousarray(scores[:, live].T)
-    for k, col in enumerate(live):  # per cluster the sum of its rows' scores, a column at a time
-        S[:, col] = np.bincount(inv, weights=cols[k], minlength=G)
+    # per cluster the sum of its rows' scores: one bincount over (cluster, column) cells
+    cells, weights, at = [], [], 0
+    for vals, cols in blocks:
+        g = inv[at : at + len(vals)]
+        at += len(vals)
+        cells.append((g[:, None] * d + cols[None, :]).ravel())
+        weights.append(np.asarray(vals, dtype=np.float64).ravel())
+    S = np.bincount(np.concatenate(cells), weights=np.concatenate(weights), minlength=G * d).reshape(G, d)
     out: FloatArray = S.T @ S * (G / max(G - 1, 1))
     return out
 
 
-def two_way_meat(scores: FloatArray, a: IntArray, b: IntArray) -> FloatArray:
+def two_way_meat(
+    scores: FloatArray | ScoreBlocks, a: IntArray, b: IntArray, dim: int | None = None
+) -> FloatArray:
     """The cluster-robust meat of rows clustered two ways (Cameron, Gelbach and Miller): by ``a``
     and by ``b``, less by both, made positive semi-definite. A depth row is correlated with the rows
-    that share its source camera's pixels and with those that share its target's."""
+    that share its source camera's pixels and with those that share its target's. ``scores`` as
+    :func:`cluster_meat` takes them."""
     both = a * 1_000_003 + b
-    M = cluster_meat(scores, a) + cluster_meat(scores, b) - cluster_meat(scores, both)
+    M = cluster_meat(scores, a, dim) + cluster_meat(scores, b, dim) - cluster_meat(scores, both, dim)
     w, V = np.linalg.eigh(0.5 * (M + M.T))
     out: FloatArray = (V * np.clip(w, 0.0, None)) @ V.T
     return out
