@@ -941,7 +941,10 @@ def _final_state(
     evidence = None
     pair_shift: dict[tuple[int, int], float] = {}
     if opt.verdict:
-        pairs_ev = pair_evidence(batch.K, batch.depths, batch.images, T)
+        # the pairs the solve measured (associated or matched), a bounded number per camera: the
+        # verdict's cost grows with the cameras, not with their pairs (552 ordered at 24 cameras)
+        measured = {(min(i, j), max(i, j)) for i, j in [*info["links"], *assoc.pairs]}
+        pairs_ev = pair_evidence(batch.K, batch.depths, batch.images, T, only=measured)
         evidence = camera_evidence(pairs_ev, n, batch.camera_ids, batch.reference)
         for (i, j), e in pairs_ev.items():
             if np.isfinite(e.shift_px):
