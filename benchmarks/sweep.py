@@ -28,6 +28,7 @@ tabulated while it runs or after it was stopped (``--table``). Progress goes to 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import os
@@ -99,7 +100,26 @@ def _tangent_error(T_est: np.ndarray, T_gt: np.ndarray) -> np.ndarray:
     return np.asarray(gtsam.Pose3.Logmap(d))
 
 
-def run_rig(spec: dict[str, Any]) -> dict[str, Any]:
+def solve_options(pairs: Sequence[str]) -> SolveOptions:
+    """``SolveOptions()`` with ``name=value`` overrides (``--option depth_field=true``), each value
+    read as the field's own type."""
+    base = SolveOptions()
+    changes: dict[str, Any] = {}
+    for pair in pairs:
+        name, sep, text = pair.partition("=")
+        if not sep or not hasattr(base, name):
+            raise SystemExit(f"--option: expected NAME=VALUE with NAME a SolveOptions field, got {pair!r}")
+        old = getattr(base, name)
+        if isinstance(old, bool):
+            if text.lower() not in ("true", "false", "1", "0"):
+                raise SystemExit(f"--option {name}: expected true or false, got {text!r}")
+            changes[name] = text.lower() in ("true", "1")
+        else:
+            changes[name] = type(old)(text)
+    return dataclasses.replace(base, **changes)
+
+
+def run_rig(spec: dict[str, Any], options: SolveOptions | None = None) -> dict[str, Any]:
     opts = SyntheticOptions(
         kind=spec["gen_kind"],
         n_cameras=spec["n"],
@@ -117,7 +137,7 @@ def run_rig(spec: dict[str, Any]) -> dict[str, Any]:
     assert scene.ground_truth is not None
     ids = scene.camera_ids
     t0, c0 = time.perf_counter(), time.process_time()
-    calib = calibrate_scene(scene, SolveOptions(), prior="scene")
+    calib = calibrate_scene(scene, options or SolveOptions(), prior="scene")
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     gt_ref = np.linalg.inv(scene.ground_truth[scene.reference])
     T_gt = [gt_ref @ scene.ground_truth[c] for c in ids]
@@ -319,20 +339,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--log", type=Path, default=None, help="append each rig's record here (JSON lines)")
     ap.add_argument("--table", type=Path, default=None, help="only print the tables of this log")
     ap.add_argument("--markdown", action="store_true")
+    ap.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a SolveOptions field for every solve (repeatable), e.g. depth_field=true",
+    )
     args = ap.parse_args(argv)
+    options = solve_options(args.option)
     if args.table is not None:
         print(tables(_read(args.table), args.markdown))
         return 0
     records = []
     print(
         f"# sweep {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC on {platform.machine()}, "
-        f"{os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}",
+        f"{os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}, options {args.option or 'default'}",
         file=sys.stderr,
     )
     for k, spec in enumerate(plan(args.rigs, args.first_seed)):
         if k < args.skip or (args.stop is not None and k >= args.stop):
             continue
-        rec = run_rig(spec)
+        rec = run_rig(spec, options)
         records.append(rec)
         if args.log is not None:
             with args.log.open("a") as fh:
