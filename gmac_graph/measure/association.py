@@ -11,7 +11,7 @@ batch solve and the engine (which stores the rows per batch and replays them).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 
 import gtsam
@@ -72,32 +72,40 @@ def prepare(
 
 
 def covisibility(
-    batch: RigBatch, m: Measured, T: list[FloatArray], opts: AssociationOptions, probe: int = 96
+    batch: RigBatch,
+    m: Measured,
+    T: list[FloatArray],
+    opts: AssociationOptions,
+    probe: int = 96,
+    candidates: Iterable[Pair] | None = None,
 ) -> dict[Pair, float]:
     """Share of a probe of i's points that land in front of j, inside its image, on valid depth
-    within the gate: a cheap overlap estimate for every ordered pair."""
+    within the gate: a cheap overlap estimate for every ordered pair (or for the ordered pairs
+    ``candidates``)."""
     out: dict[Pair, float] = {}
     n = len(batch.camera_ids)
-    for i in range(n):
+    todo = (
+        [(i, j) for i in range(n) for j in range(n) if i != j]
+        if candidates is None
+        else sorted(set(candidates))
+    )
+    for i, j in todo:
         s = m.sources[i]
-        if s is None:
+        stack = batch.depths[j]
+        if s is None or stack is None or i == j:
             continue
         X = s.X[:probe]
         f = s.frame[:probe]
-        for j in range(n):
-            stack = batch.depths[j]
-            if i == j or stack is None:
-                continue
-            T_j_i = invert(T[j]) @ T[i]
-            p = X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
-            front = p[:, 2] > 0.05
-            uv = np.rint(project(batch.K[j], np.where(front[:, None], p, 1.0))).astype(np.int64)
-            _, H, W = stack.raw.shape
-            inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-            z = np.zeros(len(X))
-            z[inside] = stack.raw[f[inside], uv[inside, 1], uv[inside, 0]]
-            ok = inside & (z > 0) & (np.abs(z - p[:, 2]) < max(opts.gate_m, 0.05) + 0.02 * z)
-            out[(i, j)] = float(ok.sum()) / max(len(X), 1)
+        T_j_i = invert(T[j]) @ T[i]
+        p = X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
+        front = p[:, 2] > 0.05
+        uv = np.rint(project(batch.K[j], np.where(front[:, None], p, 1.0))).astype(np.int64)
+        _, H, W = stack.raw.shape
+        inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+        z = np.zeros(len(X))
+        z[inside] = stack.raw[f[inside], uv[inside, 1], uv[inside, 0]]
+        ok = inside & (z > 0) & (np.abs(z - p[:, 2]) < max(opts.gate_m, 0.05) + 0.02 * z)
+        out[(i, j)] = float(ok.sum()) / max(len(X), 1)
     return out
 
 

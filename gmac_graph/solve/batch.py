@@ -681,6 +681,11 @@ def _values_of(T: list[FloatArray], problem: _Problem | None = None) -> gtsam.Va
 def _lm(
     graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, options: SolveOptions, iterations: int = 0
 ) -> Any:
+    return gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params(options, iterations))
+
+
+def lm_params(options: SolveOptions, iterations: int = 0) -> gtsam.LevenbergMarquardtParams:
+    """The solve's LM settings (``iterations``: 0 for the options' ``lm_max_iterations``)."""
     p = gtsam.LevenbergMarquardtParams()
     p.setMaxIterations(iterations or options.lm_max_iterations)
     p.setDiagonalDamping(True)
@@ -688,7 +693,7 @@ def _lm(
     # each inner solve is on a fixed association: once LM stops gaining, re-associating does more
     p.setRelativeErrorTol(options.lm_relative_tol)
     p.setAbsoluteErrorTol(1e-9)
-    return gtsam.LevenbergMarquardtOptimizer(graph, values, p)
+    return p
 
 
 NO_ASSOCIATION = Association(depth={}, photo={}, pairs=[])

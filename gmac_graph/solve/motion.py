@@ -364,10 +364,14 @@ def _advice(kind: dict[str, Any]) -> str:
 
 
 def extrinsic_information(
-    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, views: Views
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    views: Views,
+    eliminate: list[int] | None = None,
 ) -> FloatArray:
-    """The (6n, 6n) data information of the extrinsics with every rig pose but the gauge ``X_0``
-    eliminated (rows of the reference camera and of ``X_0`` held: the gauge)."""
+    """The (6n, 6n) data information of the extrinsics with the rig poses ``eliminate`` (default
+    every one but the gauge ``X_0``) eliminated (rows of the reference camera held: the gauge, and
+    of any rig pose not eliminated)."""
     n, T = views.n_cameras, views.n_steps
     H = np.zeros((6 * n, 6 * n))
     if graph.size() == 0:
@@ -379,7 +383,8 @@ def extrinsic_information(
     Hp, _ = graph.linearize(values).hessian(ordering)
     pos = {k: a for a, k in enumerate(present)}
     e_idx = [(c, pos[pose_key(c)]) for c in range(n) if c != views.reference and pose_key(c) in pos]
-    x_idx = [pos[rig_key(t)] for t in range(1, T) if rig_key(t) in pos]
+    rig_keys = [rig_key(t) for t in range(1, T)] if eliminate is None else eliminate
+    x_idx = [pos[k] for k in rig_keys if k in pos]
     ie = np.concatenate([np.arange(6 * a, 6 * a + 6) for _, a in e_idx]) if e_idx else np.zeros(0, int)
     ix = np.concatenate([np.arange(6 * a, 6 * a + 6) for a in x_idx]) if x_idx else np.zeros(0, int)
     Hee = Hp[np.ix_(ie, ie)]
@@ -489,6 +494,52 @@ def motion_evidence(
 def _describe(u: dict[str, Any]) -> str:
     what = "rotation about" if u["kind"] == "rotation" else "translation along"
     return f"{what} {u['axis']}"
+
+
+def motion_status(
+    status: dict[str, dict[str, Any]],
+    H: FloatArray,
+    E: list[FloatArray],
+    E_start: list[FloatArray],
+    overlap: set[tuple[int, int]],
+    moving: set[int],
+    kind: dict[str, Any],
+    reference: int,
+    ids: list[str],
+    opt: MotionSolveOptions,
+) -> list[FloatArray]:
+    """``status`` (:func:`gmac_graph.solve.batch.camera_status`, in place) completed with what the
+    motion observes: per camera what links it (``linked_by``: ``overlap`` with another camera at
+    some steps, ``motion only`` where only its own views across time do, or ``nothing``), and
+    the directions the information ``H`` leaves unobserved (:func:`unobserved_directions`), which
+    make it ``unconstrained`` with the motion that would observe them (``advice``). ``overlap``:
+    the camera pairs that share rows; ``moving``: the cameras with rows between their own views.
+    Returns ``E`` with each camera's unobserved directions held at ``E_start``."""
+    unobserved = unobserved_directions(H, E, reference, opt)
+    out = list(E)
+    for c, cid in enumerate(ids):
+        entry = status[cid]
+        if c == reference:
+            continue
+        partners = {d for a, d in overlap if a == c} | {a for a, d in overlap if d == c}
+        entry["linked_by"] = "overlap" if partners else ("motion only" if c in moving else "nothing")
+        if unobserved.get(c) and entry["status"] != "unconstrained":
+            entry["status"] = "unconstrained"
+            entry["reason"] = f"the rig's motion ({kind['kind']}) leaves unobserved: " + "; ".join(
+                _describe(u) for u in unobserved[c]
+            )
+        if entry["linked_by"] == "motion only" and kind["kind"] == "still":
+            entry["status"] = "unconstrained"
+            entry["reason"] = (
+                "it shares no view with another camera: only the rig's motion can link it, and "
+                "the rig has stood still"
+            )
+        if entry["status"] == "unconstrained":
+            entry["unobserved"] = unobserved.get(c, [])
+            entry["advice"] = _advice(kind)
+        if unobserved.get(c):
+            out[c] = hold_unobserved(E_start[c], E[c], unobserved[c])
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -622,23 +673,7 @@ def solve_motion(
         status = verdict(status, evidence, ids, ref, links)
     timing["verdict"] = time.perf_counter() - t_v
     kind = motion_kind(X)
-    unobserved = unobserved_directions(H, E, ref, opt)
-    for c, cid in enumerate(ids):
-        entry = status[cid]
-        if c == ref:
-            continue
-        partners = {d for a, d in overlap if a == c} | {a for a, d in overlap if d == c}
-        entry["linked_by"] = "overlap" if partners else ("motion only" if c in moving else "nothing")
-        if unobserved.get(c) and entry["status"] != "unconstrained":
-            entry["status"] = "unconstrained"
-            entry["reason"] = f"the rig's motion ({kind['kind']}) leaves unobserved: " + "; ".join(
-                _describe(u) for u in unobserved[c]
-            )
-        if entry["status"] == "unconstrained":
-            entry["unobserved"] = unobserved.get(c, [])
-            entry["advice"] = _advice(kind)
-        if unobserved.get(c):
-            E[c] = hold_unobserved(E_start[c], E[c], unobserved[c])
+    E = motion_status(status, H, E, E_start, overlap, moving, kind, ref, ids, opt)
     full = gtsam.NonlinearFactorGraph()
     full.push_back(data)
     full.push_back(priors)
