@@ -19,7 +19,7 @@ from gmac_graph.io.scene import SceneError, json_safe, load_scene, read_calibrat
 from gmac_graph.measure.metrics import depth_disagreement, pose_errors
 from gmac_graph.options import NoiseOptions, SolveOptions
 from gmac_graph.pipeline import PRIOR_SOURCES, calibrate_scene, calibrate_stream
-from gmac_graph.pipeline_motion import RIG_MOTIONS, calibrate_moving_scene, rig_moves
+from gmac_graph.pipeline_motion import RIG_MOTIONS, calibrate_moving_scene, calibrate_moving_stream, rig_moves
 from gmac_graph.priors import PriorError
 from gmac_graph.rig import batch_from_scene
 from gmac_graph.solve.records import EngineError
@@ -74,9 +74,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise UsageError("--backbone-checkpoint: only with --prior vggt or --prior mapanything")
     if args.records and not args.stream:
         raise UsageError("--records: only with --stream")
-    if args.stream and rig_moves(scene, args.motion):
-        raise UsageError("--stream: not for a moving rig (rig_motion 'moving' or --motion moving)")
-    if args.stream:
+    moving = rig_moves(scene, args.motion)
+    if args.records and moving:
+        raise UsageError("--records: not for a moving rig (its stream keeps no batch records)")
+    if args.stream and moving:
+        calib = calibrate_moving_stream(scene, _options(args), args.prior, checkpoint, args.device)
+    elif args.stream:
         from gmac_graph.solve.engine import EngineOptions  # the engine is loaded for --stream only
 
         records = Path(args.records) if args.records else None
@@ -85,7 +88,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         calib = calibrate_stream(
             scene, EngineOptions(solve=_options(args)), args.prior, records, checkpoint, args.device
         )
-    elif rig_moves(scene, args.motion):
+    elif moving:
         calib = calibrate_moving_scene(scene, _options(args), args.prior, checkpoint, args.device)
     else:
         calib = calibrate_scene(scene, _options(args), args.prior, checkpoint, args.device)
@@ -310,7 +313,8 @@ def build_parser(extend: Callable[[Any], None] | None = None) -> argparse.Argume
     c.add_argument(
         "--stream",
         action="store_true",
-        help="feed the frames one batch at a time through the incremental engine (iSAM2)",
+        help="feed the frames one batch at a time through the incremental engine (iSAM2); a moving "
+        "rig one step at a time through its stream (a window of rig poses, older ones marginalised)",
     )
     c.add_argument(
         "--records", default=None, help="with --stream: write each batch's measurements into this folder"

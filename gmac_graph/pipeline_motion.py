@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -20,6 +21,7 @@ from gmac_graph.pipeline import calibration_from_result, initial_estimate, prior
 from gmac_graph.rig import batch_from_scene
 from gmac_graph.solve.batch import SolveResult
 from gmac_graph.solve.motion import MotionSolveOptions, initialize_motion, solve_motion_checked
+from gmac_graph.solve.motion_stream import MotionStream, MotionStreamOptions
 
 RIG_MOTIONS = ("auto", "still", "moving")
 
@@ -34,6 +36,17 @@ def rig_moves(scene: Scene, motion: str = "auto") -> bool:
     return motion == "moving"
 
 
+def _check_moving(scene: Scene, least: int, what: str = "a moving rig") -> None:
+    if len(scene.frames) < least:
+        raise SceneError(f"frames: {what} needs at least {least} frames, got {len(scene.frames)}")
+    for n, fr in enumerate(scene.frames):
+        missing = [cid for cid in scene.camera_ids if cid not in fr.depths]
+        if missing:
+            raise SceneError(
+                f"frames[{n}].depths: a moving rig needs every camera's depth, missing {missing}"
+            )
+
+
 def calibrate_moving_scene(
     scene: Scene,
     options: SolveOptions | None = None,
@@ -43,15 +56,8 @@ def calibrate_moving_scene(
     motion_options: MotionSolveOptions | None = None,
 ) -> Calibration:
     """Calibrate a moving rig: one step per frame (see the module docstring)."""
-    if len(scene.frames) < 2:
-        raise SceneError(f"frames: a moving rig needs at least 2 frames, got {len(scene.frames)}")
+    _check_moving(scene, 2)
     ids = scene.camera_ids
-    for n, fr in enumerate(scene.frames):
-        missing = [cid for cid in ids if cid not in fr.depths]
-        if missing:
-            raise SceneError(
-                f"frames[{n}].depths: a moving rig needs every camera's depth, missing {missing}"
-            )
     mopt = motion_options or MotionSolveOptions()
     if options is not None:
         mopt = replace(mopt, solve=options)
@@ -75,3 +81,48 @@ def calibrate_moving_scene(
     calib = calibration_from_result(scene, result, prior)
     calib.stats["rig_path"] = [np.asarray(T).tolist() for T in res.T_world_rig]
     return calib
+
+
+def calibrate_moving_stream(
+    scene: Scene,
+    options: SolveOptions | None = None,
+    prior: str = "features",
+    checkpoint: Path | None = None,
+    device: str = "cpu",
+    stream_options: MotionStreamOptions | None = None,
+) -> Calibration:
+    """Feed a moving rig's frames one step at a time through the stream
+    (:mod:`gmac_graph.solve.motion_stream`), from the chosen prior on the first frame (cameras it
+    does not place start from the motion at the bootstrap). The calibration is the last step's;
+    ``stats`` holds per step its CPU seconds, points, unconstrained cameras and variables, as the
+    still rig's stream holds per batch."""
+    sopt = stream_options or MotionStreamOptions()
+    if options is not None:
+        sopt = replace(sopt, motion=replace(sopt.motion, solve=options))
+    _check_moving(scene, sopt.bootstrap_steps, "a moving rig's stream (its bootstrap)")
+    ids = scene.camera_ids
+    ref = ids.index(scene.reference)
+    first = batch_from_scene(scene, frames=[0])
+    est = initial_estimate(scene, first, prior, checkpoint, device, sopt.motion.solve.noise)
+    stream = MotionStream(ids, ref, est.T_ref_cam, sopt, placed=list(est.placed))
+    points, unconstrained = [], []
+    for t in range(len(scene.frames)):
+        step = stream.add_step(first if t == 0 else batch_from_scene(scene, frames=[t]))
+        points.append(step.stats.get("points", 0))
+        status = step.camera_status
+        unconstrained.append([cid for cid, st in status.items() if st.get("status") == "unconstrained"])
+    res = stream.result()
+    stats: dict[str, Any] = res.stats | {
+        "batches": len(scene.frames),
+        "batch_seconds": res.stats["step_seconds"],
+        "events": [],
+        "points": points,
+        "unconstrained": unconstrained,
+        "seconds": res.stats["cpu_seconds"],
+        "rig_path": [np.asarray(T).tolist() for T in res.T_world_rig],
+    }
+    stats["prior"] = prior_stats(scene, prior, est)
+    stats["prior"]["placed_from_motion"] = stats["prior"].get("unplaced", [])
+    stats["prior"]["unplaced"] = []
+    result = SolveResult(T_ref_cam=res.T_ref_cam, cov=res.cov, stats=stats)
+    return calibration_from_result(scene, result, prior)

@@ -33,6 +33,7 @@ from gmac_graph.solve.motion import (
     solve_motion_checked,
     view_batch,
 )
+from gmac_graph.solve.motion_stream import MotionStep, MotionStream, MotionStreamOptions
 from gmac_graph.synthetic.generator import SyntheticOptions, depth_noise_sigma, make_rig
 from gmac_graph.synthetic.motion import MotionOptions, MovingRig, _moving_setup, make_moving_rig
 from tests.manifold import check_factor_jacobians
@@ -349,7 +350,8 @@ def test_cli_moving_rig_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str
     rig = _rig(n_steps=3)
     write_scene(rig.scene, tmp_path / "s")
     assert main(["calibrate", str(tmp_path / "s"), "--stream"]) == 2
-    assert "--stream: not for a moving rig" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "frames: a moving rig's stream (its bootstrap) needs at least 6 frames, got 3" in err
     one = tmp_path / "one"
     write_scene(dataclasses.replace(rig.scene, frames=rig.scene.frames[:1], extra={}), one)
     assert main(["calibrate", str(one), "--motion", "moving"]) == 2
@@ -434,3 +436,103 @@ def test_a_camera_started_far_off_is_named_and_brought_back(seed: int) -> None:
     assert err[:, 0].max() < 0.4 and err[:, 1].max() < 10.0, err
     assert all(res.stats["camera_status"][c]["status"] == "ok" for c in ids[1:])
     assert res.stats["inconsistent"] == []
+
+
+# --------------------------------------------------------------------------------------------
+# the stream (a window of rig poses, older ones marginalised)
+
+
+def _stream(rig: MovingRig, options: MotionStreamOptions) -> tuple[MotionStream, list[MotionStep]]:
+    scene = rig.scene
+    assert scene.priors is not None
+    ids = scene.camera_ids
+    stream = MotionStream(ids, 0, [scene.priors[c] for c in ids], options)
+    out = [stream.add_step(batch_from_scene(scene, frames=[t])) for t in range(len(scene.frames))]
+    return stream, out
+
+
+@cache
+def _rig_320(seed: int, n_steps: int, kind: str = "outward", path: str = "arc") -> MovingRig:
+    opts = MotionOptions(kind=kind, path=path, seed=seed, n_steps=n_steps, width=320, height=240)  # type: ignore[arg-type]
+    return make_moving_rig(opts)
+
+
+def test_stream_outward_rig_reaches_the_batch_targets() -> None:
+    """An outward rig of 4 cameras that never share a view at one instant, streamed one step at a
+    time from priors 1.1 deg / 50 mm off (320x240, as the motion benchmark): after its steps the
+    extrinsics meet the batch solve's targets, every camera ``ok`` and linked by overlap across
+    time, the rig poses in the smoother never more than the window."""
+    rig = _rig_320(seed=1, n_steps=18)
+    opts = MotionStreamOptions(bootstrap_steps=6, window_steps=8)
+    stream, out = _stream(rig, opts)
+    assert [s.stats["phase"] for s in out[:6]] == ["waiting"] * 5 + ["bootstrap"]
+    assert all(s.stats["phase"] == "stream" for s in out[6:])
+    prior_err = _errors(rig, [rig.scene.priors[c] for c in rig.scene.camera_ids])  # type: ignore[index]
+    assert np.allclose(prior_err[:, 0], 1.1) and np.allclose(prior_err[:, 1], 50.0)
+    err = _errors(rig, out[-1].T_ref_cam)
+    assert err[:, 0].mean() <= 0.1 and err[:, 1].mean() <= 3.0, err
+    assert err[:, 0].max() <= 0.2 and err[:, 1].max() <= 6.0, err
+    for cid in rig.scene.camera_ids[1:]:
+        st = out[-1].camera_status[cid]
+        assert st["status"] == "ok", st
+        assert st["linked_by"] == "overlap"
+    assert max(s.stats["variables"] for s in out) == opts.window_steps + 4
+    # the rig path of the steps that left the window kept their last estimate
+    res = stream.result()
+    assert len(res.T_world_rig) == 18
+    path_err = max(translation_error_mm(a, b) for a, b in zip(rig.T_world_rig, res.T_world_rig, strict=True))
+    assert path_err < 30.0
+    assert all(np.all(np.isfinite(C)) for C in res.cov)
+
+
+def test_stream_holds_a_bounded_graph() -> None:
+    """After the window fills, every step marginalises the oldest rig pose: the smoother holds
+    the window's rig poses and the extrinsics, and a bounded number of factors, however many
+    steps went by."""
+    rig = _rig(seed=2, n_steps=16)
+    opts = MotionStreamOptions(bootstrap_steps=3, window_steps=3)
+    _, out = _stream(rig, opts)
+    full = [s for s in out if s.step >= opts.window_steps]
+    assert len(full) == 13
+    variables = [s.stats["variables"] for s in full]
+    assert variables == [opts.window_steps + 4] * len(full), variables
+    factors = [s.stats["factors"] for s in full]
+    # per step the factors of its views, one marginal per step that left and the priors: not a
+    # growth with the steps
+    assert max(factors[-5:]) <= 1.5 * max(factors[:5]), factors
+
+
+def test_stream_still_rig_names_the_cameras_linked_only_by_motion() -> None:
+    """A still mixed rig (two pairs that overlap within, never between): the pair with the
+    reference is linked by overlap; the other two cameras only the rig's motion could link, and
+    the status says so, with the motion that would."""
+    rig = _rig(kind="mixed", path="still", seed=0, n_steps=6)
+    _, out = _stream(rig, MotionStreamOptions(bootstrap_steps=3, window_steps=4))
+    st = out[-1].camera_status
+    assert st["c1"]["linked_by"] == "overlap" and st["c1"]["status"] in ("ok", "weak")
+    for cid in ("c2", "c3"):
+        assert st[cid]["status"] == "unconstrained", st[cid]
+        assert st[cid]["linked_by"] == "motion only"
+        assert "stood still" in st[cid]["reason"]
+        assert "rotate it about its vertical axis by 90 deg" in st[cid]["advice"]
+
+
+def test_cli_stream_of_a_moving_rig(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    rig = _rig(n_steps=8)
+    write_scene(rig.scene, tmp_path / "s")
+    out = tmp_path / "calib.json"
+    code = main(["calibrate", str(tmp_path / "s"), "--stream", "--prior", "scene", "--out", str(out)])
+    doc = json.loads(out.read_text())
+    assert code == 0, capsys.readouterr().err
+    assert doc["format"] == "gmac-calibration/1" and set(doc["cameras"]) == set(rig.scene.camera_ids)
+    stats = doc["stats"]
+    assert stats["batches"] == 8 and len(stats["batch_seconds"]) == 8 and len(stats["rig_path"]) == 8
+    assert len(stats["unconstrained"]) == 8 and stats["unconstrained"][0] == ["c1", "c2", "c3"]
+    assert stats["unconstrained"][-1] == []
+    gt = rig.scene.ground_truth
+    assert gt is not None
+    for cid in rig.scene.camera_ids[1:]:
+        T = np.array(doc["cameras"][cid]["T_ref_cam"])
+        assert rotation_error_deg(gt[cid], T) < 0.4 and translation_error_mm(gt[cid], T) < 10.0
+    assert main(["calibrate", str(tmp_path / "s"), "--stream", "--records", str(tmp_path / "r")]) == 2
+    assert "--records: not for a moving rig" in capsys.readouterr().err

@@ -56,6 +56,7 @@ from gmac_graph.solve.status import (
     camera_evidence,
     misregistered,
     pair_evidence,
+    reachable,
     verdict,
 )
 from gmac_graph.solve.uncertainty import systematic_floor
@@ -496,6 +497,14 @@ def _describe(u: dict[str, Any]) -> str:
     return f"{what} {u['axis']}"
 
 
+def camera_links(overlap: set[tuple[int, int]], moving: set[int], reference: int) -> list[tuple[int, int]]:
+    """The camera-level links of a moving rig: the camera pairs that share rows (``overlap``), and
+    every camera with rows between its own views (``moving``) to the reference, when the
+    reference has such rows too (both saw the rig's motion)."""
+    motion = {(c, reference) for c in moving if c != reference} if reference in moving else set()
+    return sorted(overlap | motion)
+
+
 def motion_status(
     status: dict[str, dict[str, Any]],
     H: FloatArray,
@@ -509,20 +518,25 @@ def motion_status(
     opt: MotionSolveOptions,
 ) -> list[FloatArray]:
     """``status`` (:func:`gmac_graph.solve.batch.camera_status`, in place) completed with what the
-    motion observes: per camera what links it (``linked_by``: ``overlap`` with another camera at
-    some steps, ``motion only`` where only its own views across time do, or ``nothing``), and
+    motion observes: per camera what links it (``linked_by``: ``overlap`` where a chain of camera
+    pairs that share views at some steps joins it to the reference, ``motion only`` where only
+    the rig's motion can, or ``nothing``), and
     the directions the information ``H`` leaves unobserved (:func:`unobserved_directions`), which
     make it ``unconstrained`` with the motion that would observe them (``advice``). ``overlap``:
     the camera pairs that share rows; ``moving``: the cameras with rows between their own views.
     Returns ``E`` with each camera's unobserved directions held at ``E_start``."""
     unobserved = unobserved_directions(H, E, reference, opt)
     out = list(E)
+    by_overlap = reachable(sorted(overlap), reference, len(ids))
     for c, cid in enumerate(ids):
         entry = status[cid]
         if c == reference:
             continue
         partners = {d for a, d in overlap if a == c} | {a for a, d in overlap if d == c}
-        entry["linked_by"] = "overlap" if partners else ("motion only" if c in moving else "nothing")
+        if c in by_overlap:
+            entry["linked_by"] = "overlap"
+        else:
+            entry["linked_by"] = "motion only" if partners or c in moving else "nothing"
         if unobserved.get(c) and entry["status"] != "unconstrained":
             entry["status"] = "unconstrained"
             entry["reason"] = f"the rig's motion ({kind['kind']}) leaves unobserved: " + "; ".join(
@@ -531,8 +545,8 @@ def motion_status(
         if entry["linked_by"] == "motion only" and kind["kind"] == "still":
             entry["status"] = "unconstrained"
             entry["reason"] = (
-                "it shares no view with another camera: only the rig's motion can link it, and "
-                "the rig has stood still"
+                "no chain of shared views joins it to the reference camera: only the rig's "
+                "motion can link it, and the rig has stood still"
             )
         if entry["status"] == "unconstrained":
             entry["unobserved"] = unobserved.get(c, [])
@@ -658,7 +672,7 @@ def solve_motion(
     view_pairs = info["view_pairs"]
     overlap = {(views.cam(a), views.cam(b)) for a, b in view_pairs if views.cam(a) != views.cam(b)}
     moving = {views.cam(a) for a, b in view_pairs if views.cam(a) == views.cam(b)}
-    links = sorted(overlap | ({(c, ref) for c in moving if c != ref} if ref in moving else set()))
+    links = camera_links(overlap, moving, ref)
     points: dict[int, int] = {}
     for (i, j), chk in assoc.depth.items():
         if chk.points is not None:

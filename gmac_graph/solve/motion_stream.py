@@ -53,6 +53,7 @@ from gmac_graph.solve.motion import (
     MotionSolveOptions,
     Views,
     _Problem,
+    camera_links,
     camera_pairs_evidence,
     extrinsic_information,
     initialize_motion,
@@ -196,8 +197,9 @@ class MotionStream:
         seconds = time.process_time() - c0
         self.step_seconds.append(seconds)
         n_vars = self.smoother.calculateEstimate().size() if self.X else 0
+        n_factors = self._graph()[0].size() if self.X else 0
         self.variables.append(int(n_vars))
-        info |= {"cpu_seconds": seconds, "variables": int(n_vars)}
+        info |= {"cpu_seconds": seconds, "variables": int(n_vars), "factors": int(n_factors)}
         E_pub = self.published()
         X_t = self.X.get(t, np.eye(4))
         return MotionStep(
@@ -261,7 +263,7 @@ class MotionStream:
                 "initialization": init_stats,
                 "solve": {
                     k: res.stats.get(k)
-                    for k in ("cpu_seconds", "seconds", "outer_iterations", "iterations", "view_pairs", "escape")
+                    for k in ("cpu_seconds", "seconds", "outer_iterations", "view_pairs", "escape")
                 },
             },
             "view_pairs": len(info["view_pairs"]),
@@ -314,12 +316,14 @@ class MotionStream:
             return X_prev @ invert(self.X[prev_t - 1]) @ X_prev, "the last step's motion"
         return X_prev, "none (the last pose)"
 
-    def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, float], t: int) -> None:
+    def _update(
+        self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, float], t: int
+    ) -> None:
         """The smoother updated; the extrinsics stamped with this step so that they never leave."""
-        stamps = dict(stamps)
+        stamps_all: dict[Any, Any] = dict(stamps)  # gtsam's stub wants SupportsInt keys
         for c in range(self.n):
-            stamps[pose_key(c)] = float(t)
-        self.smoother.update(graph, values, stamps)
+            stamps_all[pose_key(c)] = float(t)
+        self.smoother.update(graph, values, stamps_all)
         est = self.smoother.calculateEstimate()
         self.E = [matrix_from_pose(est.atPose3(pose_key(c))) for c in range(self.n)]
         for s, _ in self._window:
@@ -422,7 +426,7 @@ class MotionStream:
         graph, values = self._graph()
         rigs = [rig_key(s) for s, _ in self._window if values.exists(rig_key(s))]
         H = extrinsic_information(graph, values, Views(self.n, 1, self.reference), eliminate=rigs)
-        links = sorted(self._overlap | ({(c, self.reference) for c in self._moving if c != self.reference} if self.reference in self._moving else set()))
+        links = camera_links(self._overlap, self._moving, self.reference)
         status = camera_status(H, self.E, links, self.reference, self.ids, so, self._points)
         if so.verdict and self._evidence:
             folded = camera_pairs_evidence(Views(self.n, 1, self.reference), self._evidence)
