@@ -33,6 +33,7 @@ Usage::
 
     .venv/bin/python benchmarks/accuracy.py [--seeds N] [--rough] [--quick] [--scaling] [--motion]
                                             [--markdown] [--only NAMES]
+    .venv/bin/python benchmarks/accuracy.py --motion-stream [--stream-steps 200] [--seeds N]
 
 Without ``--quick``, ``--only`` or ``--scaling`` every scene and the scaling table run.
 ``--quick``: one seed, the prior and full rows, the clean ``inward``, ``bar`` and ``outward`` rigs and
@@ -52,6 +53,13 @@ worst-camera bound) or wrong, ``ok`` or flagged (``inconsistent`` / ``unconstrai
 ``escapes``: the seeds whose solve found cameras inconsistent, and whether the escape left the
 wrong basin (``left``) or kept the first solve (``kept``). ``--motion-cases`` picks cases by name
 (separated by ``;``).
+
+The stream table (``--motion-stream``, alone; issue 22) feeds an outward moving rig of
+``--stream-steps`` steps (default 200) one step at a time through
+:class:`gmac_graph.solve.motion_stream.MotionStream` from the scene's priors: per seed the
+bootstrap's CPU seconds, each later step's CPU seconds (median, p95, max, and the last 50 steps
+against the first 50: a flat cost is 1), the most variables the smoother held, and the errors at
+steps 10, 25, 50, 100 and 200.
 
 Progress goes to stderr; the tables and the summary go to stdout (``--markdown`` for the README). The
 header names the machine and its load average: timings on a shared machine are noisy.
@@ -858,6 +866,115 @@ def motion_table(rows: Sequence[MotionRow], markdown: bool) -> str:
     return format_table(headers, body, markdown)
 
 
+# --------------------------------------------------------------------------------------------
+# the stream of a moving rig (issue 22): a flat cost per step over a long drive
+
+STREAM_CHECKPOINTS = (10, 25, 50, 100, 200)
+
+
+@dataclass
+class StreamRow:
+    seed: int
+    steps: int
+    bootstrap_cpu_s: float
+    step_cpu_s: list[float]  # the steps after the bootstrap
+    errors: dict[int, FloatArray]  # at each checkpoint step: per non-reference camera (rot, trans)
+    variables: int
+    status: str
+
+
+def run_motion_stream(seeds: Sequence[int], steps: int, window: int, bootstrap: int) -> list[StreamRow]:
+    """Each seed's outward rig (4 cameras 90 deg apart, 60 deg field of view, ``steps`` steps of
+    0.2 m / 12 deg yaw on average, 320x240) fed one step at a time through
+    :class:`gmac_graph.solve.motion_stream.MotionStream` from the scene's priors (1.1 deg / 50 mm
+    off): the CPU seconds of each step and the errors at the checkpoints."""
+    from gmac_graph.geometry import rotation_error_deg, translation_error_mm
+    from gmac_graph.solve.motion_stream import MotionStream, MotionStreamOptions
+    from gmac_graph.synthetic.motion import MotionOptions, make_moving_rig
+
+    out = []
+    for seed in seeds:
+        w, h = MOTION_SIZE
+        rig = make_moving_rig(MotionOptions(seed=seed, n_steps=steps, width=w, height=h))
+        scene = rig.scene
+        assert scene.priors is not None and scene.ground_truth is not None
+        ids, gt = scene.camera_ids, scene.ground_truth
+        stream = MotionStream(
+            ids,
+            0,
+            [scene.priors[c] for c in ids],
+            MotionStreamOptions(window_steps=window, bootstrap_steps=bootstrap),
+        )
+        row = StreamRow(seed, steps, 0.0, [], {}, 0, "")
+        for t in range(steps):
+            step = stream.add_step(batch_from_scene(scene, frames=[t]))
+            if step.stats["phase"] == "bootstrap":
+                row.bootstrap_cpu_s = step.stats["cpu_seconds"]
+            elif step.stats["phase"] == "stream":
+                row.step_cpu_s.append(step.stats["cpu_seconds"])
+            row.variables = max(row.variables, step.stats["variables"])
+            if t + 1 in STREAM_CHECKPOINTS or t + 1 == steps:
+                E = step.T_ref_cam
+                row.errors[t + 1] = np.array(
+                    [
+                        [rotation_error_deg(gt[c], E[k]), translation_error_mm(gt[c], E[k])]
+                        for k, c in enumerate(ids)
+                        if k
+                    ]
+                )
+                e = row.errors[t + 1]
+                cpu = step.stats["cpu_seconds"]
+                print(
+                    f"stream seed {seed} step {t + 1}: mean {e[:, 0].mean():.3f} deg "
+                    f"{e[:, 1].mean():.2f} mm, worst {e[:, 0].max():.3f} deg {e[:, 1].max():.2f} mm; "
+                    f"step cpu {cpu:.2f} s",
+                    file=sys.stderr,
+                    flush=True,
+                )
+        row.status = ", ".join(f"{c}: {st['status']}" for c, st in step.camera_status.items() if c != ids[0])
+        out.append(row)
+    return out
+
+
+def motion_stream_table(rows: Sequence[StreamRow], markdown: bool) -> str:
+    headers = [
+        "seed",
+        "steps",
+        "bootstrap s (cpu)",
+        "step s median",
+        "step s p95",
+        "step s max",
+        "last 50 / first 50 (median)",
+        "last 50 / first 50 (mean)",
+        "max variables",
+    ]
+    headers += [f"step {k}: rot mean / worst (deg), trans mean / worst (mm)" for k in sorted(rows[0].errors)]
+    headers.append("status at the end")
+    body = []
+    for r in rows:
+        s = np.asarray(r.step_cpu_s)
+        first, last = s[:50], s[-50:]
+        line = [
+            str(r.seed),
+            str(r.steps),
+            _num(r.bootstrap_cpu_s, 2),
+            _num(float(np.median(s)), 3),
+            _num(float(np.percentile(s, 95)), 3),
+            _num(float(s.max()), 3),
+            _num(float(np.median(last) / np.median(first)), 2),
+            _num(float(last.mean() / first.mean()), 2),
+            str(r.variables),
+        ]
+        for k in sorted(r.errors):
+            e = r.errors[k]
+            line.append(
+                f"{e[:, 0].mean():.3f} / {e[:, 0].max():.3f}, {e[:, 1].mean():.2f} / {e[:, 1].max():.2f}"
+            )
+        line.append(r.status)
+        body.append(line)
+    return format_table(headers, body, markdown)
+
+
 def _heading(text: str, markdown: bool) -> str:
     return f"### {text}" if markdown else f"== {text} =="
 
@@ -1003,6 +1120,18 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         help="the motion table (issue 22; alone, or with the scenes --only names); the full run includes it",
     )
     parser.add_argument(
+        "--motion-stream",
+        action="store_true",
+        help="alone: a moving rig's stream over --stream-steps steps (issue 22; per-step CPU time, accuracy)",
+    )
+    parser.add_argument("--stream-steps", type=int, default=200, help="steps of the --motion-stream drive")
+    parser.add_argument(
+        "--stream-window", type=int, default=8, help="--motion-stream: rig poses in the window"
+    )
+    parser.add_argument(
+        "--stream-bootstrap", type=int, default=6, help="--motion-stream: steps of the bootstrap"
+    )
+    parser.add_argument(
         "--motion-cases",
         default="",
         help=f"motion cases separated by ';' ({'; '.join(c.name for c in MOTION_CASES)}; default all)",
@@ -1078,6 +1207,24 @@ def main(argv: Sequence[str] | None = None) -> int:
     sizes = QUICK_SCALING_CAMERAS if args.quick else SCALING_CAMERAS
 
     print(header_line(sys.argv[1:] if argv is None else argv))
+    if args.motion_stream:
+        t0 = time.perf_counter()
+        rows_s = run_motion_stream(seeds, args.stream_steps, args.stream_window, args.stream_bootstrap)
+        w, h = MOTION_SIZE
+        print()
+        print(
+            _heading(
+                f"motion stream (issue 22): outward rig, 4 cameras 90 deg apart, 60 deg field of view, "
+                f"{args.stream_steps} steps of 0.2 m / 12 deg yaw, {w}x{h}, priors 1.1 deg / 50 mm, window "
+                f"{args.stream_window} steps, bootstrap {args.stream_bootstrap} steps; step s: CPU seconds "
+                f"of each step after the bootstrap; load average {_load_average()}",
+                args.markdown,
+            )
+        )
+        print()
+        print(motion_stream_table(rows_s, args.markdown))
+        print(f"\ntotal {time.perf_counter() - t0:.0f} s, load average at the end {_load_average()}")
+        return 0
     notes: list[str] = []
     specs = [synthetic_spec(v, seeds, PRIOR_ROT_DEG, PRIOR_TRANS_M) for v in SYNTHETIC if v.name in wanted]
     for seg in TUM_SEGMENTS:
