@@ -66,7 +66,7 @@ def pnp_inliers(
         flags=cv2.SOLVEPNP_EPNP,
     )
     if ok and inl is not None:
-        mask[inl.reshape(-1)] = True
+        mask[np.asarray(inl, dtype=np.intp).reshape(-1)] = True
     return mask
 
 

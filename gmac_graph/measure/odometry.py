@@ -81,7 +81,7 @@ def pnp_views(
     )  # fmt: skip
     if not ok or inl is None or len(inl) < 12:
         return None
-    idx = inl.reshape(-1)
+    idx = np.asarray(inl, dtype=np.intp).reshape(-1)
     ok, rvec, tvec = cv2.solvePnP(
         kp.X_i[idx], kp.uv_j[idx], b.K[cam], None, rvec, tvec, True, cv2.SOLVEPNP_ITERATIVE
     )

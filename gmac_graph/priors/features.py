@@ -199,7 +199,7 @@ class FeaturesPrior:
         n_inl = 0 if inl is None else len(inl)
         if not ok_ or n_inl < self.opt.min_inliers:
             return None
-        idx = inl.ravel()
+        idx = np.asarray(inl, dtype=np.intp).ravel()
         rvec, tvec = cv2.solvePnPRefineLM(X[idx], uv[idx], dst.view.K, None, rvec, tvec)
         T = np.eye(4)
         T[:3, :3] = cv2.Rodrigues(rvec)[0]

@@ -48,7 +48,8 @@ def camera_status(calib: Calibration | dict[str, Any]) -> dict[str, dict[str, An
             "pairs": [p for p in st.get("pairs") or [] if isinstance(p, str)],
         }
         # the solve also gives both the weakest rotation and translation: each panel gets a bar
-        rot, tra = (st[k] if isinstance(st.get(k), dict) else {} for k in ("rotation", "translation"))
+        rot: dict[str, Any] = st["rotation"] if isinstance(st.get("rotation"), dict) else {}
+        tra: dict[str, Any] = st["translation"] if isinstance(st.get("translation"), dict) else {}
         sig_t = _num(tra.get("sigma_m"))
         out[str(cid)]["rotation"] = _num(rot.get("sigma_deg"))
         out[str(cid)]["translation"] = None if sig_t is None else sig_t * 1000.0
