@@ -48,10 +48,9 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.factors.common import Blocks, fill_blocks, grouped_points, pose_parts, source_blocks
+from gmac_graph.factors.common import Blocks, fill_blocks, pose_parts, source_blocks
 from gmac_graph.factors.photo import PhotoMeasurement, photo_residual
-from gmac_graph.factors.plane import PlaneMeasurement, plane_residual
-from gmac_graph.geometry import project
+from gmac_graph.factors.plane import PlaneMeasurement, plane_residual_parts
 from gmac_graph.options import NoiseOptions
 
 FloatArray = NDArray[np.float64]
@@ -214,7 +213,7 @@ def gained_residual(
         g_j: Any = float(gain_tgt[0]) if dg_tgt is None else float(gain_tgt[0]) + dg_tgt
         grad = m.grad / (g_j if dg_tgt is None else g_j[:, None])
         mm: Any = replace(m, X=X_true, z0=(m.z0 - o_j) / g_j, grad=grad)
-        r, J_s, J_t = plane_residual(sources, target, mm, want_jacobians)
+        r, J_s, J_t, plane_true = plane_residual_parts(sources, target, mm, want_jacobians)
     else:
         mm = replace(m, X=X_true)
         r, J_s, J_t = photo_residual(sources, target, mm, want_jacobians)
@@ -228,8 +227,6 @@ def gained_residual(
     )
     J_gt = None
     if isinstance(m, PlaneMeasurement):
-        _Rn, p_j = grouped_points(sources, target, mm)
-        plane_true = mm.z0 + np.einsum("nk,nk->n", mm.grad, project(m.K_j, p_j) - m.uv0)
         J_gt = np.stack(np.broadcast_arrays(plane_true / g_j * m.inv_sigma, m.inv_sigma / g_j), axis=1)
     return r, J_s, J_t, J_gs, J_gt
 

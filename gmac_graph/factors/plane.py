@@ -47,17 +47,29 @@ def plane_residual(
 ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
     """Whitened residuals (N,) and, when asked, (J_source (N, 6) w.r.t. each row's own source,
     J_target (N, 6)); tangents [rot, trans], right perturbation."""
+    r, J_s, J_t, _plane = plane_residual_parts(sources, target, m, want_jacobians)
+    return r, J_s, J_t
+
+
+def plane_residual_parts(
+    sources: list[tuple[FloatArray, FloatArray]],
+    target: tuple[FloatArray, FloatArray],
+    m: PlaneMeasurement,
+    want_jacobians: bool,
+) -> tuple[FloatArray, FloatArray | None, FloatArray | None, FloatArray]:
+    """:func:`plane_residual` and the plane's depth where each point lands, ``z0 + g . (pi_j(p_j)
+    - uv0)`` (N,) (what the depth gains' Jacobian needs too)."""
     Rn, p_j = grouped_points(sources, target, m)
     uv = project(m.K_j, p_j)
     plane = m.z0 + np.einsum("nk,nk->n", m.grad, uv - m.uv0)
     r = (p_j[:, 2] - plane) * m.inv_sigma
     if not want_jacobians:
-        return r, None, None
+        return r, None, None, plane
     g_p = -project_pullback(m.K_j, p_j, m.grad)
     g_p[:, 2] += 1.0
     g_p *= m.inv_sigma[:, None]
     g_X = np.einsum("na,nab->nb", g_p, Rn)
-    return r, source_jacobian(m.X, g_X), target_jacobian(p_j, g_p)
+    return r, source_jacobian(m.X, g_X), target_jacobian(p_j, g_p), plane
 
 
 def plane_factor(
