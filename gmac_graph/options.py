@@ -102,13 +102,17 @@ KEYPOINT_ALIGN = Stage(
 # The two coarse levels end once every step is under 30x the solve's convergence bounds (0.06 deg,
 # 3 mm): what they leave is refined by the next level, and their own optimum at a wide gate is
 # biased anyway (measured on 20 rigs of the accuracy benchmark and 8 from rough priors: the same
-# errors, 30 % fewer outer iterations; 100x lost accuracy on one rig with artefacts).
+# errors, 30 % fewer outer iterations; 100x lost accuracy on one rig with artefacts). The last
+# level ends under 5x (0.01 deg, 0.5 mm): its steps shrink about tenfold per association, so the
+# pass that only confirmed a step under the bounds moved the poses by hundredths of a degree and
+# of a millimetre (measured on the accuracy benchmark's 8 synthetic scenes, seeds 100-102: every
+# mean within 0.001 deg / 0.03 mm, one outer iteration fewer on most rigs).
 COARSE_TO_FINE: tuple[Stage, ...] = (
     Stage(gate_m=0.30, kernel="cauchy", photo="off", outer_iterations=10, keypoint_gate_px=80.0,
           lm_iterations=1, max_step_deg=0.5, max_step_m=0.025, tolerance_scale=30.0),
     Stage(gate_m=0.10, kernel="huber", photo="coarse", outer_iterations=6, keypoint_gate_px=40.0,
           lm_iterations=2, max_step_deg=0.3, max_step_m=0.015, photo_scale=0.25, tolerance_scale=30.0),
-    Stage(gate_m=0.05, kernel="huber", photo="fine", outer_iterations=6, use_cycle=True),
+    Stage(gate_m=0.05, kernel="huber", photo="fine", outer_iterations=6, use_cycle=True, tolerance_scale=5.0),
 )  # fmt: skip
 
 
