@@ -158,6 +158,9 @@ class SolveOptions:
     convergence_trans_m: float = 0.0001
     weak_rot_deg: float = 0.5  # a camera whose data-only 1-sigma exceeds either bound is "weak"
     weak_trans_m: float = 0.02
+    # ... and so is one whose *published* covariance (what the data cannot show included) puts this
+    # many sigmas beyond either bound: its error may well be that large
+    weak_published_sigmas: float = 2.0
     # the images' verdict per camera (gmac_graph.solve.status): "inconsistent" where they disagree
     # at its pose, then a re-solve from alternative starts
     verdict: bool = True

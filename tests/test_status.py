@@ -86,11 +86,10 @@ def test_the_batch_solve_escapes_a_wrong_basin() -> None:
     st = stuck.stats["camera_status"]["c2"]
     assert st["status"] == "inconsistent", st
     assert "misregistered" in st["reason"] and st["evidence"]["misregistered_share"] > 0.5
-    assert [s["status"] for c, s in stuck.stats["camera_status"].items() if c != "c2"] == [
-        "reference",
-        "ok",
-        "ok",
-    ]
+    # only c2 is named inconsistent; a neighbour may be weak by its published uncertainty (its
+    # pairs with the wrong camera disagree with its others)
+    others = [s["status"] for c, s in stuck.stats["camera_status"].items() if c != "c2"]
+    assert others[0] == "reference" and set(others[1:]) <= {"ok", "weak"}, others
     res = solve_batch(
         b, start, SolveOptions(schedule="fine", depth_gain=False), alternatives=lambda: [alternative]
     )

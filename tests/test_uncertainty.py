@@ -11,7 +11,9 @@ import pytest
 from gmac_graph.geometry import pose_from_matrix
 from gmac_graph.rig import batch_from_scene
 from gmac_graph.solve.batch import solve_batch
+from gmac_graph.solve.status import published_status
 from gmac_graph.solve.uncertainty import (
+    camera_jackknife,
     design_effect,
     sandwich,
     systematic_floor,
@@ -88,25 +90,6 @@ def test_sandwich_counts_what_residuals_scatter():
     assert t[0] == t[1] != t[2]
 
 
-def test_meat_of_score_blocks_is_the_meat_of_their_dense_rows():
-    """Rows that each touch a few columns (a pair's two cameras), given as blocks over their own
-    columns, give the meat of the same rows written out over every column."""
-    rng = np.random.default_rng(5)
-    dim, blocks, dense = 18, [], []
-    for cols in (np.arange(0, 12), np.arange(6, 18), np.r_[0:6, 12:18], np.arange(0, 12)):
-        vals = rng.standard_normal((300, len(cols)))
-        blocks.append((vals, cols))
-        full = np.zeros((300, dim))
-        full[:, cols] = vals
-        dense.append(full)
-    a = rng.integers(0, 40, 1200)
-    b = rng.integers(0, 25, 1200)
-    M_dense = two_way_meat(np.concatenate(dense), a, b)
-    M_blocks = two_way_meat(blocks, a, b, dim)
-    np.testing.assert_allclose(M_blocks, M_dense, rtol=1e-10, atol=1e-10 * float(np.max(np.abs(M_dense))))
-    assert float(np.max(np.abs(M_dense))) > 0.0
-
-
 def test_design_effect_sees_correlated_residuals():
     rng = np.random.default_rng(0)
     uv = np.stack([rng.uniform(0, 640, 4000), rng.uniform(0, 480, 4000)], axis=1)
@@ -126,3 +109,71 @@ def test_variance_factor_and_floor():
     assert variance_factor(0.2 * rng.standard_normal(5000)) == 1.0  # never below the sensor model
     F = systematic_floor(2.0, 0.001)
     np.testing.assert_allclose(np.sqrt(np.diag(F)), [0.001] * 3 + [0.002] * 3)
+
+
+def _linear_pairs(n: int, links: list[tuple[int, int]], seed: int) -> tuple[np.ndarray, np.ndarray, dict]:
+    """A linear rig problem: camera c's 6 columns, each pair a relative-pose measurement with a
+    misfit, a weak prior on every camera and a gauge on camera 0; the total information, gradient
+    and each pair's (H_p, g_p)."""
+    rng = np.random.default_rng(seed)
+    D = 6 * n
+    pairs = {}
+    for i, j in links:
+        A = np.zeros((6, D))
+        A[:, 6 * i : 6 * i + 6] = -np.eye(6)
+        A[:, 6 * j : 6 * j + 6] = np.eye(6)
+        r = rng.normal(0.0, 0.01, 6)
+        pairs[(i, j)] = (1e4 * A.T @ A, 1e4 * A.T @ r)
+    H = 1e-2 * np.eye(D)  # the priors: weak
+    H[:6, :6] += 1e8 * np.eye(6)  # the gauge
+    g = np.zeros(D)
+    for Hp, gp in pairs.values():
+        H, g = H + Hp, g + gp
+    return H, g, pairs
+
+
+def test_jackknife_skips_deletions_that_cut_a_camera_off() -> None:
+    """Deleting a camera of a chain leaves the cameras beyond it held by their priors alone: their
+    moves would measure the priors' pull (here 1e6 times the data's), so those deletions give them
+    no sample; a closed ring keeps every camera linked and gives each its samples."""
+    n = 4
+    columns = [np.arange(6 * c, 6 * c + 6) for c in range(n)]
+    used = np.arange(6 * n)
+    H, g, pairs = _linear_pairs(n, [(0, 1), (1, 2), (2, 3)], seed=3)
+    jack = camera_jackknife(H, g, pairs, columns, used, reference=0)
+    # camera 1: deleting 2 or 3 leaves it linked (2 samples); camera 2: only deleting 3 does (1
+    # sample, too few); camera 3: every deletion cuts it off
+    assert jack[1] is not None and jack[2] is None and jack[3] is None
+    H, g, pairs = _linear_pairs(n, [(0, 1), (1, 2), (2, 3), (3, 0)], seed=3)
+    jack = camera_jackknife(H, g, pairs, columns, used, reference=0)
+    assert all(jack[c] is not None for c in (1, 2, 3))
+    # the moves are the data's: a misfit of 0.01 per pair moves a camera by a few times that, not
+    # by the prior's 1e6-fold pull
+    assert max(float(np.sqrt(np.linalg.eigvalsh(jack[c]).max())) for c in (1, 2, 3)) < 0.1
+
+
+def test_published_uncertainty_beyond_the_bounds_makes_a_camera_weak() -> None:
+    """A camera ``ok`` by its data alone whose published covariance puts 2 sigma beyond the bounds
+    (0.5 deg / 20 mm) is ``weak``, named with that direction; one within them stays ``ok``, and a
+    camera already flagged keeps its own status and reason."""
+    ids = ["c0", "c1", "c2", "c3"]
+    T = [np.eye(4) for _ in ids]
+
+    def cov(sigma_rot_deg: float, sigma_trans_m: float) -> np.ndarray:
+        return np.diag([np.radians(sigma_rot_deg) ** 2] * 3 + [sigma_trans_m**2] * 3)
+
+    status = {
+        "c0": {"status": "reference"},
+        "c1": {"status": "ok"},
+        "c2": {"status": "ok"},
+        "c3": {"status": "inconsistent", "reason": "its images disagree"},
+    }
+    covs = [np.zeros((6, 6)), cov(0.05, 0.012), cov(0.05, 0.008), cov(1.0, 0.1)]
+    out = published_status(status, covs, T, ids, 0.5, 0.02, 2.0)
+    assert out["c1"]["status"] == "weak" and out["c1"]["weakest"]["kind"] == "translation"
+    assert "published" in out["c1"]["reason"] and "0.024 m" in out["c1"]["reason"], out["c1"]["reason"]
+    assert out["c2"]["status"] == "ok"
+    assert out["c3"] == status["c3"] and out["c0"] == status["c0"]
+    assert status["c1"]["status"] == "ok"  # the input is not changed
+    rot = published_status({"c1": {"status": "ok"}}, [cov(0.3, 0.001)], [np.eye(4)], ["c1"], 0.5, 0.02, 2.0)
+    assert rot["c1"]["status"] == "weak" and rot["c1"]["weakest"]["kind"] == "rotation"

@@ -98,3 +98,29 @@ def reinforce(chosen: set[Pair], cov: dict[Pair, float], n: int, min_overlap: fl
                 added.append(p)
         W[i, j] = W[j, i] = o
     return added
+
+
+def components(links: list[tuple[int, int]], n: int) -> list[set[int]]:
+    """The connected components of cameras ``0..n-1`` under the pairs ``links``."""
+    adj: dict[int, set[int]] = {c: set() for c in range(n)}
+    for a, b in links:
+        adj[a].add(b)
+        adj[b].add(a)
+    seen: set[int] = set()
+    out = []
+    for c in range(n):
+        if c in seen:
+            continue
+        comp, todo = {c}, [c]
+        while todo:
+            for d in adj[todo.pop()] - comp:
+                comp.add(d)
+                todo.append(d)
+        seen |= comp
+        out.append(comp)
+    return out
+
+
+def reachable(links: list[tuple[int, int]], reference: int, n: int) -> set[int]:
+    """The cameras that data links (pairs ``links``) connect to ``reference``."""
+    return next(g for g in components(links, n) if reference in g)

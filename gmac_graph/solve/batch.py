@@ -44,7 +44,6 @@ from gmac_graph.geometry import (
     matrix_from_pose,
     pose_from_matrix,
     project,
-    relative,
     rotation_error_deg,
     translation_error_mm,
 )
@@ -60,8 +59,7 @@ from gmac_graph.measure.association import (
     select_pairs,
 )
 from gmac_graph.measure.features import KeypointPair, match_keypoints
-from gmac_graph.measure.photometric import PhotoPoints
-from gmac_graph.measure.planes import PairCheck, clean_surface, fit_planes
+from gmac_graph.measure.planes import clean_surface, fit_planes
 from gmac_graph.options import KEYPOINT_ALIGN, SolveOptions, Stage
 from gmac_graph.rig import RigBatch, pose_key, sigmas_from_cov
 from gmac_graph.solve.status import (
@@ -69,6 +67,7 @@ from gmac_graph.solve.status import (
     direction_status,
     is_inconsistent,
     pair_evidence,
+    published_status,
     reachable,
     verdict,
 )
@@ -104,24 +103,6 @@ class SolveResult:
 
 def _parts(T: FloatArray) -> tuple[FloatArray, FloatArray]:
     return T[:3, :3], T[:3, 3]
-
-
-REUSE_PROBE = 64  # source points that test whether a pair's relative pose moved noticeably ...
-REUSE_PX = 0.05  # ... by moving one of them this many pixels in the target ...
-REUSE_M = 5e-5  # ... or this many metres along its axis
-
-
-def _unnoticed(X_i: FloatArray, T_j_i_then: FloatArray, T_j_i_now: FloatArray, K_j: FloatArray) -> bool:
-    """Whether points ``X_i`` of camera i land in camera j at ``T_j_i_now`` within ``REUSE_PX``
-    and ``REUSE_M`` of where they landed at ``T_j_i_then``: a move the association cannot notice
-    (its landing pixels are rounded to whole pixels, its planes fitted over 7x7 windows)."""
-    p0 = X_i @ T_j_i_then[:3, :3].T + T_j_i_then[:3, 3]
-    p1 = X_i @ T_j_i_now[:3, :3].T + T_j_i_now[:3, 3]
-    front = (p0[:, 2] > 0.05) & (p1[:, 2] > 0.05)
-    if not front.any():
-        return bool(np.max(np.abs(p1 - p0)) < REUSE_M)
-    d_uv = project(K_j, p1[front]) - project(K_j, p0[front])
-    return bool(np.max(np.abs(d_uv)) < REUSE_PX and np.max(np.abs(p1[:, 2] - p0[:, 2])) < REUSE_M)
 
 
 class _Problem:
@@ -181,10 +162,6 @@ class _Problem:
                 src = self.measured.sources[c]
                 if basis is not None and src is not None:
                     self.bases[c] = basis.centred_on(src.uv)
-        # per ordered pair: the gate and band, the relative pose and the rows of its last association
-        self._kept: dict[
-            tuple[int, int], tuple[tuple[float, str], FloatArray, PairCheck, PhotoPoints | None]
-        ] = {}
         self.keypoints: dict[tuple[int, int], KeypointPair] = {}
         if options.use_keypoints:
             self.keypoints = match_keypoints(
@@ -198,16 +175,14 @@ class _Problem:
     def _keypoint_pairs(self, T: list[FloatArray]) -> list[tuple[int, int]] | None:
         """Which camera pairs to match images for: all of them on small rigs; on larger ones the
         pairs that share some depth at the start (a loose overlap test, as a rough start may hide
-        part of an overlap), as many per camera as the association takes, so that matching grows
-        with the cameras and not with their pairs (twice as many: the same errors at 12 and 24
-        cameras, 0.4 and 1.8 s more CPU)."""
+        part of an overlap), so that matching grows with the cameras and not with their pairs."""
         if self.n <= 8:
             if self.moving is None:
                 return None
             return [(a, b) for a in range(self.n) for b in range(a + 1, self.n) if {a, b} & self.moving]
         loose = replace(self.assoc_opt, gate_m=0.5)
         cov = covisibility(self.batch, self.measured, T, loose)
-        per_cam = self.assoc_opt.max_pairs_per_camera
+        per_cam = 2 * self.assoc_opt.max_pairs_per_camera
         chosen: set[tuple[int, int]] = set()
         for i in range(self.n):
             ranked = sorted(((c, j) for (a, j), c in cov.items() if a == i and c > 0.01), reverse=True)
@@ -305,38 +280,13 @@ class _Problem:
         return float(np.median(s.X[:, 2])) if s is not None and len(s.X) else 2.0
 
     def associate(self, T: list[FloatArray], stage: Stage) -> Association:
-        """The association at ``T`` for ``stage``'s gate and band. A pair whose relative pose moved
-        less than the association can notice since the pair was last associated at this gate and
-        band (:func:`_unnoticed`) keeps its rows: the outer iterations' last steps and the final
-        state move most pairs by hundredths of a pixel."""
         photo = stage.photo if self.assoc_opt.photo else "off"
         a, noise = self.assoc_opt, self.opt.noise
+        if self.moving is None:
+            return associate(self.batch, self.measured, T, a, noise, stage.gate_m, photo)
         cov = covisibility(self.batch, self.measured, T, a)
-        pairs = [p for p in select_pairs(cov, self.n, a) if self.moving is None or set(p) & self.moving]
-        key = (stage.gate_m, photo)
-        fresh: list[tuple[int, int]] = []
-        kept: dict[tuple[int, int], tuple[PairCheck, PhotoPoints | None]] = {}
-        for i, j in pairs:
-            last = self._kept.get((i, j))
-            src = self.measured.sources[i]
-            if (
-                last is not None
-                and last[0] == key
-                and src is not None
-                and _unnoticed(src.X[:REUSE_PROBE], last[1], relative(T[i], T[j]), self.batch.K[j])
-            ):
-                kept[(i, j)] = (last[2], last[3])
-            else:
-                fresh.append((i, j))
-        out = associate(self.batch, self.measured, T, a, noise, stage.gate_m, photo, pairs=fresh)
-        for i, j in fresh:
-            if (i, j) in out.depth:
-                self._kept[(i, j)] = (key, relative(T[i], T[j]), out.depth[(i, j)], out.photo.get((i, j)))
-        for p, (chk, pp) in kept.items():
-            out.depth[p] = chk
-            if pp is not None:
-                out.photo[p] = pp
-        out.pairs = pairs
+        pairs = [p for p in select_pairs(cov, self.n, a) if set(p) & self.moving]
+        out = associate(self.batch, self.measured, T, a, noise, stage.gate_m, photo, pairs=pairs)
         out.overlap = cov
         return out
 
@@ -777,19 +727,13 @@ def choose_stages(
 
 
 def _gain_sigmas(
-    problem: _Problem,
-    T: list[FloatArray],
-    stage: Stage,
-    priors: gtsam.NonlinearFactorGraph,
-    assoc: Association | None = None,
+    problem: _Problem, T: list[FloatArray], stage: Stage, priors: gtsam.NonlinearFactorGraph
 ) -> tuple[FloatArray, FloatArray]:
-    """Each live gain's marginal 1-sigma at ``T`` on the depth rows of ``stage`` (those of
-    ``assoc``, the association at ``T``, when given) and each live field's chi-square
-    ``a^T C^-1 a`` against its marginal covariance (NaN elsewhere)."""
+    """Each live gain's marginal 1-sigma at ``T`` on the depth rows of ``stage`` and each live
+    field's chi-square ``a^T C^-1 a`` against its marginal covariance (NaN elsewhere)."""
     out = np.full(problem.n, np.nan)
     chi2 = np.full(problem.n, np.nan)
-    if assoc is None:
-        assoc = problem.associate(T, replace(stage, photo="off"))
+    assoc = problem.associate(T, replace(stage, photo="off"))
     g, _ = problem.data_graph(T, replace(stage, photo="off"), assoc, with_cycle=False)
     g.push_back(priors)
     values = _values_of(T, problem)
@@ -1017,6 +961,9 @@ def _final_state(
     # the covariance (gmac_graph.solve.uncertainty): the cluster-robust sandwich of the rows as
     # solved (the cycle rows left out), scaled, plus the pairs' systematic errors
     covs, gain_covs, cov_stats = sandwich_covariances(problem, T, last, assoc, priors, pair_shift=pair_shift)
+    status = published_status(
+        status, covs, T, batch.camera_ids, opt.weak_rot_deg, opt.weak_trans_m, opt.weak_published_sigmas
+    )
     r = [chk.points.raw_m * chk.points.inv_sigma for chk in assoc.depth.values() if chk.points is not None]
     cov_stats["variance_factor_depth"] = variance_factor(np.concatenate(r)) if r else 1.0
     return _Final(assoc, data, info, values, status, covs, cov_stats, evidence, seconds_verdict, gain_covs)
@@ -1143,17 +1090,10 @@ def solve_batch(
             problem.gains_active = active
             priors = problem.prior_graph()
         for it in range(stage.outer_iterations):
-            t_a, c_a = time.perf_counter(), time.process_time()
-            # a keypoint-only stage uses no association (its matches do not depend on the pose);
-            # the association depends on the poses alone (not on the gains), so the gains' test
-            # below reads its depth rows
-            assoc = problem.associate(T, stage) if stage.use_depth else NO_ASSOCIATION
-            timing["associate"] += time.perf_counter() - t_a
-            cpu["associate"] += time.process_time() - c_a
             if it == 1 and problem.gains_active and not gains_tested:
                 # after one pass at the last level, each gain's marginal says whether the data show it
                 gains_tested = True
-                sigma, chi2 = _gain_sigmas(problem, T, stage, priors, assoc)
+                sigma, chi2 = _gain_sigmas(problem, T, stage, priors)
                 if problem.hold_gains(sigma=sigma) | problem.hold_fields(chi2=chi2):
                     priors = problem.prior_graph()  # the held cameras' gains leave the graph
             if problem.gains_active and it == opt.depth_field_passes and any(problem.fielded):
@@ -1161,6 +1101,8 @@ def solve_batch(
                 priors = problem.prior_graph()
             outer += 1
             t_a, c_a = time.perf_counter(), time.process_time()
+            # a keypoint-only stage uses no association (its matches do not depend on the pose)
+            assoc = problem.associate(T, stage) if stage.use_depth else NO_ASSOCIATION
             graph, loop_info = problem.data_graph(T, stage, assoc, with_cycle=True)
             cycles_used = loop_info["cycle"]
             graph.push_back(priors)

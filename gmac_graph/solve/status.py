@@ -18,7 +18,10 @@ the status from the evidence and the information:
 
 - ``unconstrained``: no data links the camera to the reference (or its information is singular);
 - ``inconsistent``: its images disagree with the others' at its pose (a wrong basin);
-- ``weak``: a named direction has a 1-sigma above the bounds;
+- ``weak``: a named direction has a 1-sigma of the data alone above the bounds, or the published
+  covariance (the data's scatter and what they cannot show) puts ``weak_published_sigmas`` of its
+  sigmas beyond them (:func:`published_status`): on a long chain of cameras with little overlap
+  the pairs' systematic errors add up where no residual shows them;
 - ``ok``.
 
 A reference camera that sees nobody makes every other camera ``unconstrained``: the verdict names
@@ -35,6 +38,7 @@ from numpy.typing import NDArray
 
 from gmac_graph.geometry import backproject, project, relative
 from gmac_graph.measure.depth import DepthStack
+from gmac_graph.measure.pair_graph import components, reachable
 from gmac_graph.measure.photometric import BandImages, band_values, bilinear
 
 FloatArray = NDArray[np.float64]
@@ -427,9 +431,37 @@ def direction_status(
     }
 
 
-def reachable(links: list[tuple[int, int]], reference: int, n: int) -> set[int]:
-    """The cameras that data links (pairs ``links``) connect to ``reference``."""
-    return next(g for g in _components(links, n) if reference in g)
+def published_status(
+    status: dict[str, dict[str, Any]],
+    covs: list[FloatArray],
+    T: list[FloatArray],
+    ids: list[str],
+    weak_rot_deg: float,
+    weak_trans_m: float,
+    sigmas: float,
+) -> dict[str, dict[str, Any]]:
+    """``status`` with each ``ok`` camera made ``weak`` where its published covariance ``covs[c]``
+    (the one the user reads) puts ``sigmas`` sigmas about its least constrained rotation axis or
+    along its least constrained translation beyond the bounds, with that direction and why."""
+    out = {cid: dict(st) for cid, st in status.items()}
+    for c, cid in enumerate(ids):
+        entry = out.get(cid)
+        if entry is None or entry.get("status") != "ok" or not np.all(np.isfinite(covs[c])):
+            continue
+        pub = direction_status(covs[c], T[c][:3, :3], weak_rot_deg / sigmas, weak_trans_m / sigmas)
+        if pub["status"] != "weak":
+            continue
+        w = pub["weakest"]
+        unit, bound = ("deg", weak_rot_deg) if w["kind"] == "rotation" else ("m", weak_trans_m)
+        entry["status"] = "weak"
+        entry["weakest"] = w
+        entry["reason"] = (
+            f"its published uncertainty: {sigmas:g} sigma of its {w['kind']} is "
+            f"{sigmas * w['sigma']:.3g} {unit}, beyond {bound:g} {unit} (the pairs that link it "
+            "to the reference carry systematic errors that its residuals do not show)"
+        )
+        entry["help"] = "more overlap with the cameras that link it to the reference, or another frame"
+    return out
 
 
 def covariance_status(
@@ -471,33 +503,13 @@ HELP = {
 }
 
 
-def _components(links: list[tuple[int, int]], n: int) -> list[set[int]]:
-    adj: dict[int, set[int]] = {c: set() for c in range(n)}
-    for a, b in links:
-        adj[a].add(b)
-        adj[b].add(a)
-    seen: set[int] = set()
-    out = []
-    for c in range(n):
-        if c in seen:
-            continue
-        comp, todo = {c}, [c]
-        while todo:
-            for d in adj[todo.pop()] - comp:
-                comp.add(d)
-                todo.append(d)
-        seen |= comp
-        out.append(comp)
-    return out
-
-
 def isolated_reference(links: list[tuple[int, int]], reference: int, n: int) -> int | None:
     """Where the reference camera shares data with no camera while others share data among
     themselves: the camera that would serve as a reference instead (the best linked camera of
     the largest linked group); else None."""
     if any(reference in p for p in links):
         return None
-    groups = [g for g in _components(links, n) if len(g) > 1]
+    groups = [g for g in components(links, n) if len(g) > 1]
     if not groups:
         return None
     best = max(groups, key=len)

@@ -38,6 +38,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from gmac_graph.measure.pair_graph import reachable
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
@@ -197,8 +199,11 @@ def camera_jackknife(
             continue
         full = np.zeros(H.shape[0])
         full[keep] = step
+        # a camera the deletion cuts off from the reference is held by its prior alone: its move
+        # would measure the prior's pull, not the data's spread (a chain of cameras, cut anywhere)
+        linked = reachable([p for p in pairs if d not in p], reference, n)
         for c in range(n):
-            if c not in (d, reference):
+            if c not in (d, reference) and c in linked:
                 moved[c].append(full[columns[c][:6]])
     out: list[FloatArray | None] = []
     for c in range(n):
