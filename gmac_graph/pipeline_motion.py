@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -20,8 +20,10 @@ from gmac_graph.options import SolveOptions
 from gmac_graph.pipeline import calibration_from_result, initial_estimate, prior_stats
 from gmac_graph.rig import batch_from_scene
 from gmac_graph.solve.batch import SolveResult
-from gmac_graph.solve.motion import MotionSolveOptions, initialize_motion, solve_motion_checked
-from gmac_graph.solve.motion_stream import MotionStream, MotionStreamOptions
+
+if TYPE_CHECKING:  # imported where used: `gmac calibrate` of a still rig does not load them
+    from gmac_graph.solve.motion import MotionSolveOptions
+    from gmac_graph.solve.motion_stream import MotionStreamOptions
 
 RIG_MOTIONS = ("auto", "still", "moving")
 
@@ -58,6 +60,8 @@ def calibrate_moving_scene(
     """Calibrate a moving rig: one step per frame (see the module docstring)."""
     _check_moving(scene, 2)
     ids = scene.camera_ids
+    from gmac_graph.solve.motion import MotionSolveOptions, initialize_motion, solve_motion_checked
+
     mopt = motion_options or MotionSolveOptions()
     if options is not None:
         mopt = replace(mopt, solve=options)
@@ -96,6 +100,8 @@ def calibrate_moving_stream(
     does not place start from the motion at the bootstrap). The calibration is the last step's;
     ``stats`` holds per step its CPU seconds, points, unconstrained cameras and variables, as the
     still rig's stream holds per batch."""
+    from gmac_graph.solve.motion_stream import MotionStream, MotionStreamOptions
+
     sopt = stream_options or MotionStreamOptions()
     if options is not None:
         sopt = replace(sopt, motion=replace(sopt.motion, solve=options))

@@ -350,7 +350,13 @@ def test_calibrate_loads_neither_the_engine_nor_the_network_priors_nor_the_repor
     assert rc in (0, 3)  # 3: a camera of the tiny rig may be weak or unconstrained; still written
     assert json.loads(out.read_text())["format"] == CALIBRATION_FORMAT
     assert "gmac_graph.solve.batch" in loaded  # what it did use
-    unwanted = ("gmac_graph.solve.engine", "gmac_graph.priors.vggt", "gmac_graph.priors.mapanything")
+    unwanted = (
+        "gmac_graph.solve.engine",
+        "gmac_graph.solve.motion",  # the moving rig's solve, loaded only for a moving rig
+        "gmac_graph.solve.motion_stream",
+        "gmac_graph.priors.vggt",
+        "gmac_graph.priors.mapanything",
+    )
     assert not [m for m in loaded if m in unwanted or m.startswith("gmac_graph.report")]
 
 
