@@ -883,12 +883,17 @@ class StreamRow:
     status: str
 
 
-def run_motion_stream(seeds: Sequence[int], steps: int, window: int, bootstrap: int) -> list[StreamRow]:
+def run_motion_stream(
+    seeds: Sequence[int], steps: int, window: int, bootstrap: int, prior: str = "scene"
+) -> list[StreamRow]:
     """Each seed's outward rig (4 cameras 90 deg apart, 60 deg field of view, ``steps`` steps of
     0.2 m / 12 deg yaw on average, 320x240) fed one step at a time through
-    :class:`gmac_graph.solve.motion_stream.MotionStream` from the scene's priors (1.1 deg / 50 mm
-    off): the CPU seconds of each step and the errors at the checkpoints."""
+    :class:`gmac_graph.solve.motion_stream.MotionStream` from ``prior`` (``scene``: the scene's
+    priors, 1.1 deg / 50 mm off; ``features``: which places no camera of this rig, so every camera
+    starts from the motion at the bootstrap): the CPU seconds of each step and the errors at the
+    checkpoints."""
     from gmac_graph.geometry import rotation_error_deg, translation_error_mm
+    from gmac_graph.pipeline import initial_estimate
     from gmac_graph.solve.motion_stream import MotionStream, MotionStreamOptions
     from gmac_graph.synthetic.motion import MotionOptions, make_moving_rig
 
@@ -899,11 +904,13 @@ def run_motion_stream(seeds: Sequence[int], steps: int, window: int, bootstrap: 
         scene = rig.scene
         assert scene.priors is not None and scene.ground_truth is not None
         ids, gt = scene.camera_ids, scene.ground_truth
+        est = initial_estimate(scene, batch_from_scene(scene, frames=[0]), prior, None, "cpu")
         stream = MotionStream(
             ids,
             0,
-            [scene.priors[c] for c in ids],
+            est.T_ref_cam,
             MotionStreamOptions(window_steps=window, bootstrap_steps=bootstrap),
+            placed=list(est.placed),
         )
         row = StreamRow(seed, steps, 0.0, [], {}, 0, "")
         for t in range(steps):
@@ -1126,6 +1133,12 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--stream-steps", type=int, default=200, help="steps of the --motion-stream drive")
     parser.add_argument(
+        "--stream-prior",
+        choices=("scene", "features"),
+        default="scene",
+        help="--motion-stream: the start (scene: its priors, 1.1 deg / 50 mm off; features: from the motion)",
+    )
+    parser.add_argument(
         "--stream-window", type=int, default=8, help="--motion-stream: rig poses in the window"
     )
     parser.add_argument(
@@ -1209,15 +1222,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(header_line(sys.argv[1:] if argv is None else argv))
     if args.motion_stream:
         t0 = time.perf_counter()
-        rows_s = run_motion_stream(seeds, args.stream_steps, args.stream_window, args.stream_bootstrap)
+        rows_s = run_motion_stream(
+            seeds, args.stream_steps, args.stream_window, args.stream_bootstrap, args.stream_prior
+        )
         w, h = MOTION_SIZE
         print()
         print(
             _heading(
                 f"motion stream (issue 22): outward rig, 4 cameras 90 deg apart, 60 deg field of view, "
-                f"{args.stream_steps} steps of 0.2 m / 12 deg yaw, {w}x{h}, priors 1.1 deg / 50 mm, window "
-                f"{args.stream_window} steps, bootstrap {args.stream_bootstrap} steps; step s: CPU seconds "
-                f"of each step after the bootstrap; load average {_load_average()}",
+                f"{args.stream_steps} steps of 0.2 m / 12 deg yaw, {w}x{h}, prior {args.stream_prior}, "
+                f"window {args.stream_window} steps, bootstrap {args.stream_bootstrap} steps; step s: CPU "
+                f"seconds of each step after the bootstrap; load average {_load_average()}",
                 args.markdown,
             )
         )

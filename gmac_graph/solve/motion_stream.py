@@ -76,6 +76,7 @@ class MotionStreamOptions:
     bootstrap_steps: int = 6  # steps solved together by the batch motion solve before streaming
     window_steps: int = 8  # rig poses kept as variables; older ones are marginalised
     lm_iterations: int = 6  # the smoother's LM iterations per step
+    place_iterations: int = 4  # LM iterations placing a new rig pose alone on depth rows
     key_poses: int = 16  # rig poses kept to name the motion (the most recent)
     key_rot_deg: float = 5.0  # a step joins the key poses when the rig turned this much ...
     key_trans_m: float = 0.1  # ... or moved this far since the last key pose
@@ -85,6 +86,9 @@ class MotionStreamOptions:
             raise ValueError(f"bootstrap_steps: expected at least 2, got {self.bootstrap_steps}")
         if self.window_steps < 2:
             raise ValueError(f"window_steps: expected at least 2, got {self.window_steps}")
+
+
+HOLD = 1e-3  # prior sigma scale of the keys held while a new rig pose is placed
 
 
 @dataclass
@@ -291,6 +295,9 @@ class MotionStream:
         chosen = select_view_pairs({k: v for k, v in cov.items() if k[0] in new}, views, mo)
         floor = mo.solve.association.min_overlap
         pairs = sorted(set(chosen) | {(b, a) for a, b in chosen if cov.get((b, a), 0.0) >= floor})
+        X_t = self._place(t, problem, views, pairs)
+        self.X[t] = X_t
+        W = self._poses(views)
         assoc = problem.associate(W, self._stage, pairs)
         graph, info = problem.data_graph(self._stage, assoc)
         self._links(views, info["view_pairs"], assoc)
@@ -302,6 +309,34 @@ class MotionStream:
         self._evidence_of(batch_w, views, self._poses(views), info["view_pairs"])
         self._key_pose(self.X[t])
         return {"odometry": odometry, "view_pairs": len(info["view_pairs"]), "points": info["points"]}
+
+    def _place(
+        self, t: int, problem: _Problem, views: _StepViews, pairs: list[tuple[int, int]]
+    ) -> FloatArray:
+        """The new rig pose refined alone (the window and the extrinsics held) on depth rows of
+        its view pairs, so that the rows folded in (the photometric ones linearised on the images
+        at association) are associated at a pose as good as the window's, not the odometry's."""
+        so = self.opt.motion.solve
+        stage = replace(self._stage, photo="off")
+        assoc = problem.associate(self._poses(views), stage, pairs)
+        graph, _ = problem.data_graph(stage, assoc)
+        if graph.size() == 0:
+            return self.X[t]
+        values = gtsam.Values()
+        for s in views.steps:
+            values.insert(rig_key(s), pose_from_matrix(self.X[s]))
+            if s != t:
+                graph.add(pose_prior_factor(rig_key(s), pose_from_matrix(self.X[s]), so.noise, HOLD))
+        for c in range(self.n):
+            values.insert(pose_key(c), pose_from_matrix(self.E[c]))
+            graph.add(pose_prior_factor(pose_key(c), pose_from_matrix(self.E[c]), so.noise, HOLD))
+        try:
+            result = gtsam.LevenbergMarquardtOptimizer(
+                graph, values, lm_params(so, self.opt.place_iterations)
+            ).optimize()
+        except RuntimeError:
+            return self.X[t]
+        return matrix_from_pose(result.atPose3(rig_key(t)))
 
     def _odometry(self, prev_t: int, prev: RigBatch, batch: RigBatch) -> tuple[FloatArray, str]:
         """The new step's rig pose: the previous one moved by a camera's keypoint odometry
