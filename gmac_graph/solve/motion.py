@@ -369,10 +369,11 @@ def extrinsic_information(
     values: gtsam.Values,
     views: Views,
     eliminate: list[int] | None = None,
+    linear: gtsam.GaussianFactorGraph | None = None,
 ) -> FloatArray:
     """The (6n, 6n) data information of the extrinsics with the rig poses ``eliminate`` (default
     every one but the gauge ``X_0``) eliminated (rows of the reference camera held: the gauge, and
-    of any rig pose not eliminated)."""
+    of any rig pose not eliminated); ``linear``: ``graph`` already linearized at ``values``."""
     n, T = views.n_cameras, views.n_steps
     H = np.zeros((6 * n, 6 * n))
     if graph.size() == 0:
@@ -381,7 +382,7 @@ def extrinsic_information(
     ordering = gtsam.Ordering()
     for key in present:
         ordering.push_back(key)
-    Hp, _ = graph.linearize(values).hessian(ordering)
+    Hp, _ = (linear if linear is not None else graph.linearize(values)).hessian(ordering)
     pos = {k: a for a, k in enumerate(present)}
     e_idx = [(c, pos[pose_key(c)]) for c in range(n) if c != views.reference and pose_key(c) in pos]
     rig_keys = [rig_key(t) for t in range(1, T)] if eliminate is None else eliminate
@@ -623,6 +624,7 @@ def solve_motion(
     iterations = outer = 0
     failures: list[str] = []
     assoc = wide
+    built: tuple[Stage, Association, gtsam.NonlinearFactorGraph, dict[str, Any]] | None = None
     for stage in stages:
         chosen: list[tuple[int, int]] | None = None
         for _ in range(min(stage.outer_iterations, opt.max_outer_per_stage)):
@@ -630,7 +632,10 @@ def solve_motion(
             t_a = time.perf_counter()
             assoc = problem.associate(views.poses(X, E), stage, chosen)
             chosen = assoc.pairs
-            graph, _info = problem.data_graph(stage, assoc)
+            data, info = problem.data_graph(stage, assoc)
+            built = (stage, assoc, data, info)
+            graph = gtsam.NonlinearFactorGraph()
+            graph.push_back(data)
             graph.push_back(priors)
             timing["associate"] += time.perf_counter() - t_a
             t_o = time.perf_counter()
@@ -664,9 +669,13 @@ def solve_motion(
     t_s = time.perf_counter()
     # the status on the last association (its rows frozen, as LM saw them) at the final estimate
     W = views.poses(X, E)
-    data, info = problem.data_graph(stages[-1], assoc)
+    if built is not None and built[0] is stages[-1] and built[1] is assoc:
+        data, info = built[2], built[3]  # the graph LM last solved on: the same rows and factors
+    else:
+        data, info = problem.data_graph(stages[-1], assoc)
     values = _values(X, E)
-    H = extrinsic_information(data, values, views)
+    linear = data.linearize(values)  # once, for the status and the marginals
+    H = extrinsic_information(data, values, views, linear=linear)
     # camera-level links: overlap between different cameras (at any steps), and motion (each
     # camera's own views over several steps, as the reference's are)
     view_pairs = info["view_pairs"]
@@ -688,9 +697,9 @@ def solve_motion(
     timing["verdict"] = time.perf_counter() - t_v
     kind = motion_kind(X)
     E = motion_status(status, H, E, E_start, overlap, moving, kind, ref, ids, opt)
-    full = gtsam.NonlinearFactorGraph()
-    full.push_back(data)
-    full.push_back(priors)
+    full = gtsam.GaussianFactorGraph()
+    full.push_back(linear)
+    full.push_back(priors.linearize(values))
     covs = []
     try:
         marg = gtsam.Marginals(full, values)
