@@ -46,6 +46,7 @@ from gmac_graph.measure.association import (
     rows_of,
 )
 from gmac_graph.measure.odometry import agreement, hand_eye, pnp_step, pnp_views, rotate_axis, search_along
+from gmac_graph.measure.pair_graph import reachable
 from gmac_graph.options import SolveOptions, Stage
 from gmac_graph.rig import RigBatch, pose_key
 from gmac_graph.solve.batch import WIDE, _limit_step, _lm, _step_px, camera_status, solve_batch
@@ -56,7 +57,6 @@ from gmac_graph.solve.status import (
     camera_evidence,
     misregistered,
     pair_evidence,
-    reachable,
     verdict,
 )
 from gmac_graph.solve.uncertainty import systematic_floor
