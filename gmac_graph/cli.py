@@ -74,6 +74,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise UsageError("--backbone-checkpoint: only with --prior vggt or --prior mapanything")
     if args.records and not args.stream:
         raise UsageError("--records: only with --stream")
+    if args.jackknife and (args.stream or rig_moves(scene, args.motion)):
+        raise UsageError("--jackknife: only for the batch solve of a still rig (not --stream, not moving)")
     moving = rig_moves(scene, args.motion)
     if args.records and moving:
         raise UsageError("--records: not for a moving rig (its stream keeps no batch records)")
@@ -91,7 +93,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     elif moving:
         calib = calibrate_moving_scene(scene, _options(args), args.prior, checkpoint, args.device)
     else:
-        calib = calibrate_scene(scene, _options(args), args.prior, checkpoint, args.device)
+        calib = calibrate_scene(scene, _options(args), args.prior, checkpoint, args.device, args.jackknife)
     text = json.dumps(json_safe(calib.to_json()), indent=1, default=_json_default)
     if args.out:
         try:
@@ -303,6 +305,12 @@ def build_parser(extend: Callable[[Any], None] | None = None) -> argparse.Argume
         action="store_true",
         help="also estimate each camera's smooth relative depth-scale field (a 5x7 grid beside the gain; "
         "--no-depth-gain turns it off too)",
+    )
+    c.add_argument(
+        "--jackknife",
+        action="store_true",
+        help="solve again without each non-reference camera in turn and raise every covariance to at "
+        "least that jackknife's spread (reported beside each sigma; one solve per camera more)",
     )
     c.add_argument(
         "--lambda", dest="lambda_", type=float, default=None, help="weight of the cycle term (eq. 12)"

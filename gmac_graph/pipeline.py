@@ -3,17 +3,23 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import gtsam
 import numpy as np
 
 from gmac_graph.factors.depth_gain import gain_sigmas
-from gmac_graph.io.scene import Calibration, CameraEstimate, Scene
+from gmac_graph.geometry import pose_from_matrix
+from gmac_graph.io.scene import Calibration, CameraEstimate, Frame, Scene
 from gmac_graph.options import NoiseOptions, SolveOptions
 from gmac_graph.priors import PRIOR_KINDS, PriorEstimate, make_prior, to_metric
 from gmac_graph.rig import RigBatch, batch_from_scene, sigmas_from_cov, view_intrinsics
 from gmac_graph.solve.batch import SolveResult, solve_batch
+from gmac_graph.solve.status import published_status
+from gmac_graph.solve.uncertainty import psd_max
 
 if TYPE_CHECKING:  # the stream engine is loaded only by the stream (gmac calibrate --stream)
     from gmac_graph.solve.engine import EngineOptions
@@ -94,16 +100,106 @@ def calibration_from_result(scene: Scene, result: SolveResult, prior_source: str
     return Calibration(reference=scene.reference, cameras=cams, prior_source=prior_source, stats=result.stats)
 
 
+def without_camera(scene: Scene, cid: str) -> Scene:
+    """``scene`` without camera ``cid`` (its images, depths, prior and ground truth)."""
+    frames = [
+        Frame(
+            t=f.t,
+            images={c: im for c, im in f.images.items() if c != cid},
+            depths={c: d for c, d in f.depths.items() if c != cid},
+        )
+        for f in scene.frames
+    ]
+    priors = {k: v for k, v in (scene.priors or {}).items() if k != cid}
+    gt = None if scene.ground_truth is None else {k: v for k, v in scene.ground_truth.items() if k != cid}
+    return replace(
+        scene,
+        cameras=[c for c in scene.cameras if c.id != cid],
+        frames=frames,
+        priors=priors or None,
+        ground_truth=gt,
+    )
+
+
+def resolve_jackknife(
+    scene: Scene, calib: Calibration, solve: Callable[[Scene], Calibration]
+) -> dict[str, np.ndarray]:
+    """Per non-reference camera the leave-one-camera-out jackknife covariance (6x6, the
+    covariance's [rot, trans] tangent at its estimate) of its pose over full re-solves (``solve``)
+    of ``scene`` without each other non-reference camera in turn: ``(m - 1) / m sum (x_d - mean)
+    (x_d - mean)^T`` over its ``m`` deletions, ``x_d`` the re-solve's pose in the tangent of
+    ``calib``'s. A re-solve that lands elsewhere once a camera is gone shows here whole (the
+    linearized jackknife inside the solve sees one Gauss-Newton step from the solution only)."""
+    ref = scene.reference
+    others = [c for c in scene.camera_ids if c != ref]
+    moved: dict[str, list[np.ndarray]] = {c: [] for c in others}
+    for d in others:
+        sub = solve(without_camera(scene, d))
+        for c in others:
+            if c != d and c in sub.cameras:
+                P0 = pose_from_matrix(calib.cameras[c].T_ref_cam)
+                P1 = pose_from_matrix(sub.cameras[c].T_ref_cam)
+                moved[c].append(np.asarray(gtsam.Pose3.Logmap(P0.between(P1))))
+    out: dict[str, np.ndarray] = {}
+    for c, xs in moved.items():
+        if len(xs) >= 2:
+            X = np.array(xs)
+            Xc = X - X.mean(axis=0)
+            out[c] = (len(xs) - 1) / len(xs) * Xc.T @ Xc
+    return out
+
+
+def apply_jackknife(scene: Scene, calib: Calibration, jack: dict[str, np.ndarray], opt: SolveOptions) -> None:
+    """``calib``'s covariances raised to at least the jackknife's ``jack`` (:func:`resolve_jackknife`)
+    in every direction, its sigmas and statuses again from them, and each camera's jackknife
+    spread beside its sigma in ``stats.uncertainty.jackknife``."""
+    spread: dict[str, dict[str, float]] = {}
+    for cid, J in jack.items():
+        cam = calib.cameras[cid]
+        rot, trans = sigmas_from_cov(J)
+        spread[cid] = {
+            "rot_deg": rot,
+            "trans_mm": 1000.0 * trans,
+            "sigma_rot_deg_before": cam.sigma_rot_deg,
+            "sigma_trans_mm_before": 1000.0 * cam.sigma_trans_m,
+        }
+        if np.all(np.isfinite(cam.cov)) and np.all(np.linalg.eigvalsh(cam.cov) > 0):
+            cam.cov = psd_max(np.asarray(cam.cov), J)
+            cam.sigma_rot_deg, cam.sigma_trans_m = sigmas_from_cov(cam.cov)
+    unc = calib.stats.setdefault("uncertainty", {})
+    unc["jackknife"] = spread
+    unc["jackknife_model"] = "re-solves, each without one non-reference camera"
+    ids = scene.camera_ids
+    status = calib.stats.get("camera_status")
+    if status:
+        covs = [np.asarray(calib.cameras[c].cov) for c in ids]
+        T = [calib.cameras[c].T_ref_cam for c in ids]
+        calib.stats["camera_status"] = published_status(
+            status, covs, T, ids, opt.weak_rot_deg, opt.weak_trans_m, opt.weak_published_sigmas
+        )
+
+
 def calibrate_scene(
     scene: Scene,
     options: SolveOptions | None = None,
     prior: str = "features",
     checkpoint: Path | None = None,
     device: str = "cpu",
+    jackknife: bool = False,
 ) -> Calibration:
     """Batch-solve all of a scene's frames from the chosen prior (see :mod:`gmac_graph.priors`); a
-    camera found inconsistent is re-solved from the features prior's placement too."""
+    camera found inconsistent is re-solved from the features prior's placement too. With
+    ``jackknife``, the scene is solved again without each non-reference camera in turn and every
+    covariance is raised to at least that jackknife's (:func:`apply_jackknife`): one solve per
+    camera more."""
     opt = options or SolveOptions()
+    if jackknife:
+        calib = calibrate_scene(scene, opt, prior, checkpoint, device)
+        jack = resolve_jackknife(
+            scene, calib, lambda sub: calibrate_scene(sub, opt, prior, checkpoint, device)
+        )
+        apply_jackknife(scene, calib, jack, opt)
+        return calib
     batch = batch_from_scene(scene, opt)
     est = initial_estimate(scene, batch, prior, checkpoint, device, opt.noise)
 

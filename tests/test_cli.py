@@ -641,6 +641,41 @@ def test_records_need_stream(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     assert "--records: only with --stream" in capsys.readouterr().err
 
 
+def test_jackknife_only_for_a_batch_solve(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    root = write_valid(tmp_path)
+    assert main(["calibrate", str(root), "--stream", "--jackknife"]) == 2
+    assert "--jackknife: only for the batch solve" in capsys.readouterr().err
+
+
+def test_jackknife_sigmas_cover_the_re_solves_spread(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--jackknife`` solves the scene again without each non-reference camera: every camera's
+    sigma is at least that spread (reported beside it) and at least the plain solve's, its pose
+    the plain solve's."""
+    scene = make_rig(SyntheticOptions(width=160, height=120, fx=130.0, n_cameras=4, n_frames=1, seed=2))
+    root = tmp_path / "scene"
+    write_scene(scene, root)
+    out_plain, out_jk = tmp_path / "plain.json", tmp_path / "jk.json"
+    assert main(["calibrate", str(root), "--prior", "scene", "--out", str(out_plain)]) in (0, 3)
+    assert main(["calibrate", str(root), "--prior", "scene", "--jackknife", "--out", str(out_jk)]) in (0, 3)
+    plain, jk = json.loads(out_plain.read_text()), json.loads(out_jk.read_text())
+    spread = jk["stats"]["uncertainty"]["jackknife"]
+    others = [c for c in scene.camera_ids if c != scene.reference]
+    assert sorted(spread) == sorted(others)  # 3 deletions each leave 2 samples per camera
+    moved = False
+    for c in others:
+        cam, base = jk["cameras"][c], plain["cameras"][c]
+        np.testing.assert_allclose(cam["T_ref_cam"], base["T_ref_cam"], atol=1e-9)
+        assert cam["sigma_rot_deg"] >= spread[c]["rot_deg"] * (1 - 1e-9)
+        assert 1000.0 * cam["sigma_trans_m"] >= spread[c]["trans_mm"] * (1 - 1e-9)
+        assert cam["sigma_rot_deg"] >= base["sigma_rot_deg"] * (1 - 1e-9)
+        assert cam["sigma_trans_m"] >= base["sigma_trans_m"] * (1 - 1e-9)
+        assert spread[c]["sigma_trans_mm_before"] == pytest.approx(1000.0 * base["sigma_trans_m"])
+        moved |= spread[c]["trans_mm"] > 0.0
+    assert moved  # the re-solves do move the cameras: the spread is measured, not zero
+
+
 def test_records_must_be_a_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     root = write_valid(tmp_path)
     (tmp_path / "file").write_text("x")
