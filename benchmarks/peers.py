@@ -9,7 +9,8 @@ preference 2.0, the reference fixed). GMAC: ``calibrate_scene`` from the same pr
     python benchmarks/peers.py [--kinds inward,bar,outward] [--seeds 0,1,2] [--artefacts all|none|both]
                                [--tum]
 
-Needs the ``bench`` extra (open3d-cpu). Prints one table row per scene and method.
+Needs the ``bench`` extra (open3d-cpu; on Debian its wheel also needs the system's
+``libusb-1.0-0``). Prints one table row per scene and method.
 """
 
 from __future__ import annotations
