@@ -536,3 +536,24 @@ def test_cli_stream_of_a_moving_rig(tmp_path: Path, capsys: pytest.CaptureFixtur
         assert rotation_error_deg(gt[cid], T) < 0.4 and translation_error_mm(gt[cid], T) < 10.0
     assert main(["calibrate", str(tmp_path / "s"), "--stream", "--records", str(tmp_path / "r")]) == 2
     assert "--records: not for a moving rig" in capsys.readouterr().err
+
+
+def test_stream_straight_line_names_the_unobserved_directions() -> None:
+    """Straight-line motion through the stream: what the steps so far leave unobserved (each
+    camera's translation and its rotation about the direction of travel) is named, with the
+    motion that would observe it, and stays at the start; the extrinsics' weak priors do not
+    count as data (they would make those directions look observed)."""
+    rig = _rig(path="line", seed=0, n_steps=8)
+    assert rig.scene.priors is not None
+    _, out = _stream(rig, MotionStreamOptions(bootstrap_steps=4, window_steps=4))
+    travel = rig.T_world_rig[-1][:3, 3] / np.linalg.norm(rig.T_world_rig[-1][:3, 3])
+    assert out[-1].stats["phase"] == "stream"
+    for n, cid in enumerate(rig.scene.camera_ids[1:], start=1):
+        st = out[-1].camera_status[cid]
+        assert st["status"] == "unconstrained", st
+        kinds = [u["kind"] for u in st["unobserved"]]
+        assert kinds.count("translation") == 3, st["unobserved"]
+        rot = [np.asarray(u["axis"]) for u in st["unobserved"] if u["kind"] == "rotation"]
+        assert len(rot) == 1 and abs(float(rot[0] @ travel)) > 0.98
+        assert "translation only" in st["reason"] and "turn the rig" in st["advice"]
+        assert translation_error_mm(rig.scene.priors[cid], out[-1].T_ref_cam[n]) < 5.0

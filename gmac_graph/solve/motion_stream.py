@@ -454,13 +454,20 @@ class MotionStream:
         return _valid(self.smoother.getFactors()), self.smoother.calculateEstimate()
 
     def _publish(self) -> None:
-        """Each camera's status from the whole graph's information (the marginals included) with
-        every rig pose eliminated, the images' verdict and what the motion observes."""
+        """Each camera's status from the data's information (the window's rows and the marginals
+        of the steps that left it; not the extrinsics' weak priors) with every rig pose
+        eliminated, the images' verdict and what the motion observes."""
         mo = self.opt.motion
         so = mo.solve
         graph, values = self._graph()
+        cams = {pose_key(c) for c in range(self.n)}
+        data = gtsam.NonlinearFactorGraph()
+        for f in range(graph.size()):
+            keys = list(graph.at(f).keys())
+            if not (len(keys) == 1 and keys[0] in cams):  # a prior on one camera: not data
+                data.add(graph.at(f))
         rigs = [rig_key(s) for s, _ in self._window if values.exists(rig_key(s))]
-        H = extrinsic_information(graph, values, Views(self.n, 1, self.reference), eliminate=rigs)
+        H = extrinsic_information(data, values, Views(self.n, 1, self.reference), eliminate=rigs)
         links = camera_links(self._overlap, self._moving, self.reference)
         status = camera_status(H, self.E, links, self.reference, self.ids, so, self._points)
         if so.verdict and self._evidence:
