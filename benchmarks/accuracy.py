@@ -15,6 +15,10 @@ ground truth:
   seeds) and its failed stages (``stats["failures"]``);
 * on synthetic rigs, the gain over the prior, ``1 - err / prior_err`` (%), from the seed means.
 
+``--rows`` adds ``stream``: the stream engine (``gmac calibrate --stream``, one batch per frame)
+from the scene's priors; with it every row's published translation 1-sigma (median over the
+cameras) and its worst translation error over its camera's sigma are given.
+
 Scenes (``--only`` takes these names):
 
 * synthetic rigs, 6 cameras x 2 frames at 640x480, structured-light depth noise, priors exactly
@@ -86,8 +90,9 @@ from gmac_graph.geometry import FloatArray
 from gmac_graph.io.scene import Calibration, Scene, SceneError, load_scene
 from gmac_graph.measure.metrics import depth_disagreement, gain_corrected, image_agreement, pose_errors
 from gmac_graph.options import SolveOptions
-from gmac_graph.pipeline import calibrate_scene, initial_poses
+from gmac_graph.pipeline import calibrate_scene, calibrate_stream, initial_poses
 from gmac_graph.rig import RigBatch, batch_from_scene
+from gmac_graph.solve.engine import EngineOptions
 from gmac_graph.synthetic.generator import RigKind, SyntheticOptions, make_rig
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -193,8 +198,11 @@ VARIANTS: tuple[tuple[str, Callable[[SolveOptions], SolveOptions] | None], ...] 
     ("full", lambda o: o),
     ("No gain", lambda o: replace(o, depth_gain=False)),  # --rows only: depth gains held at 1
     ("field", lambda o: replace(o, depth_field=True)),  # --rows only: each camera's depth-scale field
+    # --rows only: the stream engine (gmac calibrate --stream) from the scene's priors, one batch per
+    # frame; with it the table gives each row's published translation sigma beside its errors
+    ("stream", lambda o: o),
 )
-DEFAULT_ROWS = tuple(name for name, _ in VARIANTS if name not in ("No gain", "field"))
+DEFAULT_ROWS = tuple(name for name, _ in VARIANTS if name not in ("No gain", "field", "stream"))
 QUICK_ROWS = ("prior", "full")
 
 PRIOR_ROT_DEG = 1.1
@@ -240,6 +248,8 @@ class Measurement:
     failed_stages: int = 0
     gain_err: float = float("nan")  # worst |depth gain - truth| over the cameras (rigs with gains)
     gain_z: float = float("nan")  # ... and the worst |error| / sigma
+    sigma_trans_mm: float = float("nan")  # the published 1-sigma in translation, median over the cameras
+    trans_z: float = float("nan")  # ... and the worst translation error / its camera's sigma
 
 
 def _finite(vals: Sequence[float]) -> list[float]:
@@ -370,6 +380,13 @@ def score(
             gain_err = max(e for e, _ in errs)
             z = [e / s for e, s in errs if s is not None and math.isfinite(s) and s > 0]  # the held: none
             gain_z = max(z) if z else float("nan")
+    sigma_trans_mm = trans_z = float("nan")
+    if calib is not None:
+        sig = {c: 1000.0 * calib.cameras[c].sigma_trans_m for c in err.trans_mm}
+        fin = [v for v in sig.values() if math.isfinite(v) and v > 0]
+        sigma_trans_mm = float(np.median(fin)) if fin else float("nan")
+        z = [err.trans_mm[c] / sig[c] for c in err.trans_mm if math.isfinite(sig[c]) and sig[c] > 0]
+        trans_z = max(z) if z else float("nan")
     return Measurement(
         rot_deg=err.mean_rot_deg,
         trans_mm=err.mean_trans_mm,
@@ -387,11 +404,15 @@ def score(
         failed_stages=failed_stages,
         gain_err=gain_err,
         gain_z=gain_z,
+        sigma_trans_mm=sigma_trans_mm,
+        trans_z=trans_z,
     )
 
 
-def _solve(scene: Scene, options: SolveOptions, label: str) -> Calibration | None:
+def _solve(scene: Scene, options: SolveOptions, label: str, stream: bool = False) -> Calibration | None:
     try:
+        if stream:
+            return calibrate_stream(scene, EngineOptions(solve=options), prior="scene")
         return calibrate_scene(scene, options, prior="scene")
     except Exception as exc:  # a failed solve is a result, not the end of the benchmark
         _log(f"  {label}: solve failed: {type(exc).__name__}: {exc}")
@@ -420,7 +441,7 @@ def measure_scene(scene: Scene, rows: Sequence[str], seed: int, label: str) -> d
             poses = dict(zip(scene.camera_ids, initial_poses(scene, "scene"), strict=True))
             m = score(scene, truth, poses, 0.0, {})
         else:
-            calib = _solve(scene, change(base), f"{label} {name}")
+            calib = _solve(scene, change(base), f"{label} {name}", stream=name == "stream")
             if calib is None:
                 out[name] = None
                 continue
@@ -611,6 +632,9 @@ def scene_table(res: SceneResult, markdown: bool) -> str:
     gains = any(math.isfinite(m.gain_err) for row in res.rows.values() for m in row.runs)
     if gains:
         headers += ["depth gain err (worst)", "err / sigma (worst)"]
+    sigmas = "stream" in res.rows
+    if sigmas:
+        headers += ["sigma trans (mm, median)", "trans err / sigma (worst)"]
     prior = res.rows.get("prior")
     body = []
     for row in res.rows.values():
@@ -625,6 +649,8 @@ def scene_table(res: SceneResult, markdown: bool) -> str:
             cells += _gain_cells(row, prior)
         if gains:
             cells += [_num(row.worst("gain_err"), 4), _num(row.worst("gain_z"), 1)]
+        if sigmas:
+            cells += [_num(row.mean("sigma_trans_mm"), 2), _num(row.worst("trans_z"), 1)]
         body.append(cells)
     return format_table(headers, body, markdown)
 

@@ -23,6 +23,12 @@ Usage::
 
 Each rig's record is appended to ``--log`` (JSON lines) as it finishes, so that a long sweep can be
 tabulated while it runs or after it was stopped (``--table``). Progress goes to stderr.
+
+``--stream B``: the same rigs as a still stream of ``B`` batches of one frame each (fresh objects
+and noise per batch, the artefacts' fixed patterns the same), fed to the default stream engine
+(:class:`gmac_graph.solve.engine.Engine`, as ``gmac calibrate --stream`` does; ``--option`` sets
+its ``solve`` options) from the scene's priors; the error, status and NEES are those of the last
+version, and each record carries the NEES of every version from the third on (``nees_versions``).
 """
 
 from __future__ import annotations
@@ -46,9 +52,11 @@ import numpy as np
 from gmac_graph.geometry import pose_from_matrix
 from gmac_graph.options import SolveOptions
 from gmac_graph.pipeline import calibrate_scene
-from gmac_graph.rig import batch_from_scene
+from gmac_graph.priors.features import FeaturesPrior
+from gmac_graph.rig import batch_from_scene, rig_batch
+from gmac_graph.solve.engine import Engine, EngineOptions
 from gmac_graph.solve.status import camera_evidence, pair_evidence
-from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
+from gmac_graph.synthetic.generator import SyntheticOptions, SyntheticStream, make_rig
 
 RIGHT_DEG, RIGHT_MM = 0.2, 8.0
 WRONG_DEG, WRONG_MM = 0.5, 20.0
@@ -119,11 +127,11 @@ def solve_options(pairs: Sequence[str]) -> SolveOptions:
     return dataclasses.replace(base, **changes)
 
 
-def run_rig(spec: dict[str, Any], options: SolveOptions | None = None) -> dict[str, Any]:
-    opts = SyntheticOptions(
+def _options(spec: dict[str, Any], n_frames: int) -> SyntheticOptions:
+    return SyntheticOptions(
         kind=spec["gen_kind"],
         n_cameras=spec["n"],
-        n_frames=2,
+        n_frames=n_frames,
         width=320,
         height=240,
         fx=262.5,
@@ -133,7 +141,90 @@ def run_rig(spec: dict[str, Any], options: SolveOptions | None = None) -> dict[s
         prior_trans_m=0.05,
         **spec["extra"],
     )
-    scene = make_rig(opts)
+
+
+def _nees(T_est: np.ndarray, T_gt: np.ndarray, cov: np.ndarray | None) -> float:
+    if cov is None or not np.all(np.isfinite(cov)):
+        return float("nan")
+    e = _tangent_error(T_est, T_gt)
+    return float(e @ np.linalg.solve(cov, e))
+
+
+def run_rig_stream(
+    spec: dict[str, Any], batches: int, options: EngineOptions | None = None
+) -> dict[str, Any]:
+    """The rig of ``spec`` as a still stream of ``batches`` one-frame batches through the engine
+    (``options``: the default engine's)."""
+    stream = SyntheticStream(_options(spec, 1))
+    scene = stream.scene()
+    assert scene.priors is not None
+    ids = scene.camera_ids
+    K = [c.K for c in scene.cameras]
+    ref = ids.index(scene.reference)
+    engine = Engine(ids, K, ref, [scene.priors[c] for c in ids], options, FeaturesPrior().estimate)
+    cpu: list[float] = []
+    nees_versions: list[list[float]] = []
+    gt: dict[str, np.ndarray] = {}
+    t0 = time.perf_counter()
+    try:
+        for k in range(batches):
+            frame, gt = stream.batch(k)
+            batch = rig_batch(
+                ids, K, ref, [frame.depths.get(c) for c in ids], [frame.images.get(c) for c in ids]
+            )
+            c0 = time.process_time()
+            engine.add_batch(batch)
+            cpu.append(time.process_time() - c0)
+            est = engine.estimate
+            assert est is not None
+            if k >= 2:
+                nees_versions.append(
+                    [_nees(est.T_ref_cam[c], gt[cid], est.cov[c]) for c, cid in enumerate(ids) if c != ref]
+                )
+    finally:
+        stream.close()
+    seconds = time.perf_counter() - t0
+    est = engine.estimate
+    assert est is not None
+    cams = []
+    for c, cid in enumerate(ids):
+        T_e, T_g = est.T_ref_cam[c], gt[cid]
+        st = engine.camera_status.get(cid) or {}
+        ev = st.get("evidence") or {}
+        s_rot, s_trans = est.sigmas(c)
+        cams.append(
+            {
+                "id": cid,
+                "reference": c == ref,
+                "rot_deg": float(np.degrees(np.linalg.norm(_tangent_error(T_e, T_g)[:3]))),
+                "trans_mm": float(1000.0 * np.linalg.norm(T_e[:3, 3] - T_g[:3, 3])),
+                "status": st.get("status", "unknown"),
+                "reason": st.get("reason"),
+                "nees": float("nan") if c == ref else _nees(T_e, T_g, est.cov[c]),
+                "sigma_rot_deg": s_rot,
+                "sigma_trans_mm": 1000.0 * s_trans,
+                "agreement": ev.get("agreement", float("nan")),
+                "ratio": ev.get("ratio", float("nan")),
+                "err6": [float(x) for x in _tangent_error(T_e, T_g)],
+                "cov": np.asarray(est.cov[c]).tolist(),
+            }
+        )
+    return {
+        **spec,
+        "stream_batches": batches,
+        "seconds": seconds,
+        "cpu_seconds": float(sum(cpu)),
+        "cpu_per_batch": cpu,
+        "cameras": cams,
+        "nees_versions": nees_versions,
+        "events": list(engine.events),
+        "failures": [],
+        "exit3": any(c["status"] in ("inconsistent", "unconstrained") for c in cams),
+    }
+
+
+def run_rig(spec: dict[str, Any], options: SolveOptions | None = None) -> dict[str, Any]:
+    scene = make_rig(_options(spec, 2))
     assert scene.ground_truth is not None
     ids = scene.camera_ids
     t0, c0 = time.perf_counter(), time.process_time()
@@ -346,8 +437,20 @@ def main(argv: list[str] | None = None) -> int:
         metavar="NAME=VALUE",
         help="a SolveOptions field for every solve (repeatable), e.g. depth_field=true",
     )
+    ap.add_argument(
+        "--stream", type=int, default=0, metavar="B", help="run each rig as a still stream of B batches"
+    )
+    ap.add_argument(
+        "--covariance-batches",
+        type=int,
+        default=None,
+        help="with --stream: EngineOptions.covariance_batches (default: the engine's)",
+    )
     args = ap.parse_args(argv)
     options = solve_options(args.option)
+    engine_options = EngineOptions(solve=options)
+    if args.covariance_batches is not None:
+        engine_options = EngineOptions(solve=options, covariance_batches=args.covariance_batches)
     if args.table is not None:
         print(tables(_read(args.table), args.markdown))
         return 0
@@ -360,7 +463,7 @@ def main(argv: list[str] | None = None) -> int:
     for k, spec in enumerate(plan(args.rigs, args.first_seed)):
         if k < args.skip or (args.stop is not None and k >= args.stop):
             continue
-        rec = run_rig(spec, options)
+        rec = run_rig_stream(spec, args.stream, engine_options) if args.stream > 0 else run_rig(spec, options)
         records.append(rec)
         if args.log is not None:
             with args.log.open("a") as fh:

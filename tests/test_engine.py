@@ -197,8 +197,8 @@ def end_nees(run: Run, scale: float = 1.0) -> list[float]:
 
 def test_end_of_stream_marginals_are_not_optimistic(still, knocked):
     """The marginals at the end of a stream cover its errors: every camera's NEES within the 95 %
-    chi-square bound (6 dof). (On these clean full-size frames the systematic floor makes them
-    conservative; tests/test_engine_moves.py checks the other side on correlated depth error.)"""
+    chi-square bound (6 dof). (On these clean full-size frames the pairs' systematic errors make
+    them conservative; tests/test_uncertainty.py checks both sides on correlated depth error.)"""
     nees = np.array(end_nees(still) + end_nees(knocked))
     assert np.all(nees <= CHI2_95_6DOF), nees
 

@@ -192,9 +192,10 @@ def test_end_of_stream_nees_matches_the_errors(still_streams):
     """The 6-dof NEES of most cameras within its 95 % chi-square bound; with the covariances 9x
     smaller (sigmas 3x too small) most would not be: the check has teeth. Inward rigs at 320x240
     with correlated depth error (a per-camera scale pattern and noise correlated over pixels): the
-    end-of-stream error is mostly systematic (0.1-0.2 deg / 4-11 mm), far above what the data's
-    own marginals say (0.01 deg / 0.4 mm); the random walk bounds the summary and the systematic
-    floor carries the rest."""
+    end-of-stream error is mostly systematic (0.1-0.2 deg / 4-11 mm), far above what iSAM2's
+    marginals say (0.01 deg / 0.4 mm); the published covariance is the batch solve's model on
+    the recent batches, whose tiles repeat from batch to batch (tests/test_uncertainty.py checks
+    the other side)."""
     nees = np.concatenate([s.nees() for s in still_streams])
     within = float(np.mean(nees <= CHI2_95_6DOF))
     assert within >= 0.7, nees

@@ -1,6 +1,7 @@
 """Sigmas that match the errors: the batch solve's covariance on rigs with spatially correlated
 depth error (a fixed pattern per camera and per-frame noise correlated over pixels), checked by
-the NEES against the ground truth; and the pieces of gmac_graph.solve.uncertainty on known inputs."""
+the NEES against the ground truth, and the stream's (the same model on its recent batches) both
+ways; and the pieces of gmac_graph.solve.uncertainty on known inputs."""
 
 from __future__ import annotations
 
@@ -9,19 +10,22 @@ import numpy as np
 import pytest
 
 from gmac_graph.geometry import pose_from_matrix
-from gmac_graph.rig import batch_from_scene
+from gmac_graph.rig import batch_from_scene, rig_batch
 from gmac_graph.solve.batch import solve_batch
+from gmac_graph.solve.engine import Engine
 from gmac_graph.solve.status import published_status
 from gmac_graph.solve.uncertainty import (
     camera_jackknife,
+    cluster_scores,
     design_effect,
+    meat_of,
     sandwich,
     systematic_floor,
     tile_of,
     two_way_meat,
     variance_factor,
 )
-from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
+from gmac_graph.synthetic.generator import SyntheticOptions, SyntheticStream, make_rig
 
 CHI2_6_95 = 12.59
 
@@ -61,6 +65,76 @@ def test_nees_median_is_two_sided(nees):
     small nor inflated; with every sigma 3x larger (covariance x 9) it would fall below 2."""
     assert 2.0 <= float(np.median(nees)) <= 12.0, nees
     assert float(np.median(nees / 9.0)) < 2.0, nees
+
+
+def stream_nees_of(kind: str, seed: int, batches: int = 6) -> list[float]:
+    """Every non-reference camera's 6-dof NEES under the stream's published covariance, on every
+    version from the third on: a still rig at 320x240 with correlated depth error, one frame per
+    batch (fresh objects and noise, the sensors' fixed pattern the same), as ``gmac calibrate
+    --stream`` feeds it."""
+    opts = SyntheticOptions(
+        kind=kind, seed=seed, n_frames=1, width=320, height=240, fx=262.5, artefacts=("correlated",)
+    )
+    stream = SyntheticStream(opts)
+    scene = stream.scene()
+    ids, K = scene.camera_ids, [c.K for c in scene.cameras]
+    assert scene.priors is not None
+    engine = Engine(ids, K, 0, [scene.priors[c] for c in ids])
+    out = []
+    try:
+        for k in range(batches):
+            frame, gt = stream.batch(k)
+            engine.add_batch(
+                rig_batch(ids, K, 0, [frame.depths[c] for c in ids], [frame.images[c] for c in ids])
+            )
+            est = engine.estimate
+            assert est is not None
+            if k < 2:
+                continue
+            for c, cid in enumerate(ids[1:], start=1):
+                d = np.asarray(
+                    gtsam.Pose3.Logmap(
+                        pose_from_matrix(est.T_ref_cam[c]).inverse().compose(pose_from_matrix(gt[cid]))
+                    )
+                )
+                out.append(float(d @ np.linalg.solve(est.cov[c], d)))
+    finally:
+        stream.close()
+    return out
+
+
+@pytest.fixture(scope="module")
+def stream_nees() -> np.ndarray:
+    return np.array([x for kind, seed in (("inward", 0), ("bar", 1)) for x in stream_nees_of(kind, seed)])
+
+
+def test_stream_sigmas_are_two_sided(stream_nees):
+    """The stream publishes the batch solve's covariance model on its recent batches: 80 % or more
+    of the cameras' NEES under the 95 % bound, the median between 2 and 12. With every sigma 3x
+    smaller (covariance / 9) fewer than 80 % would be under the bound; 3x larger (covariance x 9),
+    the median would fall below 2: the check fails both ways. (The iSAM2 marginals with a 0.5 px
+    floor that the stream published before gave a median of ... here.)"""
+    assert np.mean(stream_nees <= CHI2_6_95) >= 0.8, stream_nees
+    assert 2.0 <= float(np.median(stream_nees)) <= 12.0, stream_nees
+    assert np.mean(9.0 * stream_nees <= CHI2_6_95) < 0.8, stream_nees
+    assert float(np.median(stream_nees / 9.0)) < 2.0, stream_nees
+
+
+def test_meat_pools_over_reductions():
+    """The meat of rows reduced per cluster in two sets (two batches whose tiles repeat) is the
+    meat of all their rows together: an error that repeats in the same tile counts once."""
+    rng = np.random.default_rng(5)
+    n_rows, d = 3000, 6
+    a = rng.integers(0, 40, n_rows)
+    b = rng.integers(0, 40, n_rows) + 100
+    scores = rng.standard_normal((n_rows, d))
+    whole = two_way_meat(scores, a, b)
+    half = n_rows // 2
+    parts = [
+        cluster_scores(scores[:half], a[:half], b[:half]),
+        cluster_scores(scores[half:], a[half:], b[half:]),
+    ]
+    np.testing.assert_allclose(meat_of(parts, d), whole, rtol=1e-9, atol=1e-9)
 
 
 def test_sandwich_counts_what_residuals_scatter():

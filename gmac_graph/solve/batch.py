@@ -61,7 +61,7 @@ from gmac_graph.measure.association import (
 from gmac_graph.measure.features import KeypointPair, match_keypoints
 from gmac_graph.measure.planes import clean_surface, fit_planes
 from gmac_graph.options import KEYPOINT_ALIGN, SolveOptions, Stage
-from gmac_graph.rig import RigBatch, pose_key, sigmas_from_cov
+from gmac_graph.rig import RigBatch, pose_key
 from gmac_graph.solve.status import (
     camera_evidence,
     direction_status,
@@ -73,14 +73,14 @@ from gmac_graph.solve.status import (
 )
 from gmac_graph.solve.threads import tune_process
 from gmac_graph.solve.uncertainty import (
-    ScoreBlocks,
-    bias_camera,
-    bias_meat,
-    camera_jackknife,
-    pair_bias,
-    psd_max,
+    Term,
+    combine,
+    linearize_terms,
+    pair_code,
+    pair_shifts,
+    parts_stats,
+    row_terms,
     tile_of,
-    two_way_meat,
     variance_factor,
 )
 
@@ -484,18 +484,6 @@ class _Problem:
         return g
 
 
-def _parts_stats(scatter: FloatArray, bias: FloatArray) -> dict[str, float]:
-    """The 1-sigma (largest axis) of a camera's covariance parts, as published."""
-    s_rot, s_trans = sigmas_from_cov(scatter)
-    b_rot, b_trans = sigmas_from_cov(bias)
-    return {
-        "scatter_rot_deg": s_rot,
-        "scatter_trans_mm": 1000.0 * s_trans,
-        "pair_bias_rot_deg": b_rot,
-        "pair_bias_trans_mm": 1000.0 * b_trans,
-    }
-
-
 def sandwich_covariances(
     problem: _Problem,
     T: list[FloatArray],
@@ -505,164 +493,80 @@ def sandwich_covariances(
     tiles: int = TILES,
     pair_shift: dict[tuple[int, int], float] | None = None,
 ) -> tuple[list[FloatArray], list[FloatArray | None], dict[str, Any]]:
-    """Per camera the cluster-robust (sandwich) 6x6 covariance ``H^-1 M H^-1`` of the solve's own
-    estimator at ``T`` (see :mod:`gmac_graph.solve.uncertainty`), and the 2x2 of each live depth
-    gain: ``H`` the information of the data factors as solved (depth, photometric with its weight,
-    keypoints; no cycle rows) and the priors, ``M`` the scatter of the data's scores summed over
-    image tiles (``tiles`` across the longer side, pooled over frames) of the source and of the
-    target camera, plus the priors' information. Whatever the weights, a row counts as much as its
-    residuals scatter, and rows that move together (the same pixels' fixed pattern, a keypoint
-    match in both directions) count once. Live depth-scale fields count as known at their
-    estimate (their columns are left out: the poses' covariance does not carry their error)."""
+    """Per camera the covariance of :mod:`gmac_graph.solve.uncertainty`
+    (:func:`~gmac_graph.solve.uncertainty.combine`) of the solve's own estimator at
+    ``T``, and the 2x2 of each live depth gain: the data factors as solved (depth, photometric with
+    its weight, keypoints; no cycle rows) and the priors, the rows clustered by image tiles
+    (``tiles`` across the longer side, pooled over frames) of the source and of the target camera.
+    Whatever the weights, a row counts as much as its residuals scatter, and rows that move
+    together (the same pixels' fixed pattern, a keypoint match in both directions) count once.
+    Live depth-scale fields count as known at their estimate (their columns are left out: the
+    poses' covariance does not carry their error)."""
     batch, opt, n = problem.batch, problem.opt, problem.n
     noise = opt.noise
-    values = _values_of(T, problem)
-    col: dict[int, tuple[int, int]] = {pose_key(c): (6 * c, 6) for c in range(n)}
-    for c in range(n):
-        if problem.live(c):
-            col[gain_key(c)] = (6 * n + 2 * c, 2)
-    D = 6 * n + 2 * n
     size = {c: max(d.raw.shape[1:]) / tiles for c, d in enumerate(batch.depths) if d is not None}
     default = max(size.values()) if size else 640.0 / tiles
-    H = np.zeros((D, D))
-    H_prior = np.zeros((D, D))
-    scores: ScoreBlocks = []  # each factor's rows' scores over its own columns
-    ca: list[IntArray] = []
-    cb: list[IntArray] = []
 
-    def local(factor: Any) -> tuple[FloatArray, IntArray, FloatArray]:
-        """The factor's whitened Jacobian over its own columns (those of ``col``), the columns, r."""
-        lin = factor.linearize(values)
-        A, r = lin.jacobian()
-        blocks, cols, at = [], [], 0
-        for k in lin.keys():  # noqa: SIM118
-            if is_field_key(int(k)):  # the depth-scale fields count as known (as the gains on photo rows)
-                at += problem.fields.shape[1]
-                continue
-            start, dim = col[int(k)]
-            blocks.append(A[:, at : at + dim])
-            cols.append(np.arange(start, start + dim))
-            at += dim
-        return np.concatenate(blocks, axis=1), np.concatenate(cols), r
+    def tile_px(c: int) -> float:
+        return size.get(c, default)
 
-    per_pair: dict[tuple[int, int], tuple[FloatArray, FloatArray]] = {}
-
-    def add(factor: Any, a: IntArray, b: IntArray, pair: tuple[int, int]) -> None:
-        A, cols, r = local(factor)
-        info = A.T @ A
-        cell = np.ix_(cols, cols)
-        H[cell] += info
-        scores.append((A * r[:, None], cols))
-        ca.append(a)
-        cb.append(b)
-        key = (min(pair), max(pair))
-        if key not in per_pair:
-            per_pair[key] = (np.zeros((D, D)), np.zeros(D))
-        Hp, gp = per_pair[key]
-        Hp[cell] += info
-        gp[cols] += A.T @ r
-
-    def pair_rows(
-        rows: Any, kernel: str, k: float, weight: float, gain_of: Any, field_of: Any = None
-    ) -> None:
-        if not len(rows):
-            return
-        both = np.unique(np.stack([rows.source, rows.target], axis=1).astype(np.int64), axis=0)
-        for i, j in ((int(x), int(y)) for x, y in both):
-            sel = (rows.source == i) & (rows.target == j)
-            fields = ("source", "target", "X", "uv0", "level", "grad", "inv_sigma")
-            sub = replace(rows, **{f: getattr(rows, f)[sel] for f in fields})
-            X = np.asarray(sub.X, dtype=np.float64)
-            uv_i = project(batch.K[i], np.where(X[:, 2:] > 1e-6, X, 1.0))
-            a = tile_of(uv_i, i, size.get(i, default))
-            b = tile_of(np.asarray(sub.uv0, dtype=np.float64), j, size.get(j, default))
-            g = row_factors(sub, pose_key, batch.K, kernel, k, weight, gain_of=gain_of, field_of=field_of)
-            for f in range(g.size()):
-                add(g.at(f), a, b, (i, j))
-
+    terms: list[Term] = []
     if opt.use_reprojection and stage.use_depth:
         rows = rows_of(assoc, "depth", normalize=opt.variance_components)
         scales = [c.scale for c in assoc.depth.values() if c.points is not None]
         k = noise.huber_k * (1.0 if opt.variance_components or not scales else float(np.median(scales)))
-        pair_rows(rows, stage.kernel, k, 1.0, problem._gains_of(), problem._fields_of())
+        terms += row_terms(
+            rows, batch.K, tile_px, pose_key, stage.kernel, k, 1.0, problem._gains_of(), problem._fields_of()
+        )
     if stage.use_depth and stage.photo != "off" and assoc.photo:
         photo = problem.corrected_photo(rows_of(assoc, "photo"))
-        pair_rows(photo, "huber", noise.huber_k, opt.photo_weight * stage.photo_scale, None)
+        terms += row_terms(
+            photo, batch.K, tile_px, pose_key, "huber", noise.huber_k, opt.photo_weight * stage.photo_scale
+        )
     if opt.use_keypoints:
         for (i, j), km in problem.keypoint_rows(T, stage.keypoint_gate_px).items():
             lo = min(i, j)
             # both directions of a match in one cluster: by its pixel in the lower camera
             uv = project(batch.K[i], km.X_i) if lo == i else km.uv_j
-            t = np.repeat(tile_of(uv, lo, size.get(lo, default)), 2)
+            t = np.repeat(tile_of(uv, lo, tile_px(lo)), 2)
             unit = robust_unit(2 * len(km.X_i), stage.kernel, noise.huber_k)
-            add(keypoint_factor(pose_key(i), pose_key(j), km, unit), t, t, (i, j))
-    g_total = sum((gp for _Hp, gp in per_pair.values()), np.zeros(D))
-    for f in range(priors.size()):
-        A_p, cols_p, r_p = local(priors.at(f))
-        H_prior[np.ix_(cols_p, cols_p)] += A_p.T @ A_p
-        g_total[cols_p] += A_p.T @ r_p
-    meat = H_prior.copy()
-    if scores:
-        meat += two_way_meat(scores, np.concatenate(ca), np.concatenate(cb), D)
-    H_all = H + H_prior
-    used = np.flatnonzero(np.diag(H_all) > 0)
-    columns = [
-        np.array([*range(6 * c, 6 * c + 6), *((6 * n + 2 * c, 6 * n + 2 * c + 1) if problem.live(c) else ())])
-        for c in range(n)
-    ]
-    jack = camera_jackknife(H_all, g_total, per_pair, columns, used, batch.reference)
-    bias = {
-        (i, j): pair_bias(
-            noise.pair_bias_deg,
-            (pair_shift or {}).get((i, j), 0.0),
-            noise.shift_noise_px,
-            float(batch.K[bias_camera((i, j), batch.reference)][0, 0]),
-        )
-        for (i, j) in per_pair
-    }
-    meat_bias = bias_meat(per_pair, bias, batch.reference, {c: problem.median_depth(c) for c in range(n)}, D)
-    nan6, covs = np.full((6, 6), np.nan), []
-    parts: dict[int, Any] = {}
-    gains: list[FloatArray | None] = [None] * n
-    try:
-        Hi = np.linalg.inv(H_all[np.ix_(used, used)])
-        C = np.full((D, D), np.nan)
-        C[np.ix_(used, used)] = Hi @ meat[np.ix_(used, used)] @ Hi
-        Cb = np.full((D, D), np.nan)
-        Cb[np.ix_(used, used)] = Hi @ meat_bias[np.ix_(used, used)] @ Hi
-        for c in range(n):
-            blk = C[6 * c : 6 * c + 6, 6 * c : 6 * c + 6]
-            blk = 0.5 * (blk + blk.T)
-            Jc = jack[c]
-            if Jc is not None and np.all(np.isfinite(blk)) and np.all(np.linalg.eigvalsh(blk) > 0):
-                blk = psd_max(blk, Jc)
-            blk_bias = Cb[6 * c : 6 * c + 6, 6 * c : 6 * c + 6]
-            blk_bias = 0.5 * (blk_bias + blk_bias.T)
-            parts[c] = (blk, blk_bias)
-            covs.append(noise.sandwich_scale**2 * blk + blk_bias)
-            if problem.live(c):
-                g = C[6 * n + 2 * c : 6 * n + 2 * c + 2, 6 * n + 2 * c : 6 * n + 2 * c + 2]
-                gains[c] = 0.5 * (g + g.T)
-    except np.linalg.LinAlgError:
-        covs = [nan6.copy() for _ in range(n)]
-    G = len(np.unique(np.concatenate(ca))) if ca else 0
+            codes = np.full(len(t), pair_code(i, j), dtype=np.int64)
+            terms.append(Term(keypoint_factor(pose_key(i), pose_key(j), km, unit), t, t, codes))
+    values = _values_of(T, problem)
+    pose_keys = [pose_key(c) for c in range(n)]
+    gain_keys = [gain_key(c) if problem.live(c) else None for c in range(n)]
+    known = {field_key(c): problem.fields.shape[1] for c in range(n)}
+    res = combine(
+        [linearize_terms(terms, values, pose_keys, gain_keys, known)],
+        priors,
+        values,
+        pose_keys,
+        gain_keys,
+        batch.reference,
+        noise,
+        [float(K[0, 0]) for K in batch.K],
+        [problem.median_depth(c) for c in range(n)],
+        pair_shift,
+        known,
+    )
     stats = {
         "model": "cluster-robust sandwich",
         "tiles": tiles,
-        "clusters": G,
-        "rows": int(sum(len(x) for x, _c in scores)),
+        "clusters": res.clusters,
+        "rows": res.rows,
         "sandwich_scale": noise.sandwich_scale,
         "pair_bias_deg": noise.pair_bias_deg,
         # per camera the 1-sigma (largest axis) of each part: the data's own scatter (sandwich or
         # jackknife, before the scale) and the pairs' systematic error
         "parts": {
-            batch.camera_ids[c]: _parts_stats(S, B) for c, (S, B) in parts.items() if c != batch.reference
+            batch.camera_ids[c]: parts_stats(S, B) for c, (S, B) in res.parts.items() if c != batch.reference
         },
         "pair_bias_deg_per_pair": {
-            f"{batch.camera_ids[i]}-{batch.camera_ids[j]}": float(np.degrees(b)) for (i, j), b in bias.items()
+            f"{batch.camera_ids[i]}-{batch.camera_ids[j]}": float(np.degrees(b))
+            for (i, j), b in res.pair_bias_rad.items()
         },
     }
-    return covs, [gains[c] if problem.gained[c] else None for c in range(n)], stats
+    return res.cov, [res.gain_cov[c] if problem.gained[c] else None for c in range(n)], stats
 
 
 def _values_of(T: list[FloatArray], problem: _Problem | None = None) -> gtsam.Values:
@@ -952,10 +856,7 @@ def _final_state(
         measured = {(min(i, j), max(i, j)) for i, j in [*info["links"], *assoc.pairs]}
         pairs_ev = pair_evidence(batch.K, batch.depths, batch.images, T, only=measured)
         evidence = camera_evidence(pairs_ev, n, batch.camera_ids, batch.reference)
-        for (i, j), e in pairs_ev.items():
-            if np.isfinite(e.shift_px):
-                key = (min(i, j), max(i, j))
-                pair_shift[key] = max(pair_shift.get(key, 0.0), e.shift_px)
+        pair_shift = pair_shifts(pairs_ev)
     status = verdict(status, evidence, batch.camera_ids, batch.reference, info["links"])
     seconds_verdict = time.perf_counter() - t_v
     # the covariance (gmac_graph.solve.uncertainty): the cluster-robust sandwich of the rows as

@@ -28,10 +28,16 @@ One batch is one synchronized capture (one or more frames per camera). For each 
    is followed, and the marginals level off where the data stop adding. The graph holds a
    bounded number of factors whatever the history (batch priors are summarized too), and an
    update's cost stays flat (docs/method.md);
-4. publishes the estimate with a version number and per-camera marginal covariances: the
-   batch's variance factor (its rows' robust spread) in the information, and a systematic floor
-   (a fraction of a pixel, :attr:`EngineOptions.systematic_px`) added, so that the sigmas cover
-   the errors (tests/test_engine_moves.py checks the NEES).
+4. publishes the estimate with a version number and per-camera covariances from the batch
+   solve's model (:func:`gmac_graph.solve.uncertainty.combine`, the same function):
+   the cluster-robust sandwich (or the leave-one-camera-out jackknife, where larger) of the rows of
+   the recent batches (:attr:`EngineOptions.covariance_batches`) at the current estimate, scaled,
+   plus the pairs' systematic errors with each pair's misregistration measured by the verdict on
+   this batch. The iSAM2 marginals treat every batch as new evidence and shrink with their count,
+   while the rig's systematic error (the same sensor pattern, the same scene) repeats in every
+   batch; the model's tiles are the same pixels in every batch, so an error that repeats counts
+   once (tests/test_uncertainty.py and tests/test_engine_moves.py check the NEES both ways). The
+   marginals stay what the move test weighs a batch's step against.
 
 The first batch bootstraps: the core's coarse-to-fine batch solve (:func:`solve_batch`) takes the
 prior into the basin, then its measurements are associated at that solution.
@@ -75,12 +81,20 @@ from gmac_graph.measure.planes import NormalEquations, PairCheck, StepTerm, pair
 from gmac_graph.options import KEYPOINT_ALIGN, AssociationOptions, SolveOptions
 from gmac_graph.rig import PriorEstimate, RigBatch, concat_batches, sigmas_from_cov
 from gmac_graph.solve import status as camera_verdict
-from gmac_graph.solve.batch import solve_batch
+from gmac_graph.solve.batch import TILES, solve_batch
 from gmac_graph.solve.records import BatchRecord, EngineError, camera_key
-from gmac_graph.solve.status import camera_evidence, covariance_status, pair_evidence
+from gmac_graph.solve.status import PairEvidence, camera_evidence, covariance_status, pair_evidence
 from gmac_graph.solve.summary import forget
 from gmac_graph.solve.threads import tune_process
-from gmac_graph.solve.uncertainty import systematic_floor
+from gmac_graph.solve.uncertainty import (
+    Linearized,
+    Term,
+    combine,
+    linearize_terms,
+    pair_shifts,
+    parts_stats,
+    row_terms,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -134,13 +148,13 @@ class EngineOptions:
     # the batch's a-posteriori variance factor (the squared robust spread of its whitened depth
     # residuals, >= 1) scales its information
     variance_factor: bool = True
-    # a systematic floor added to each non-reference camera's published covariance, for what no
-    # number of batches averages away (sub-pixel bias of the local planes and of the images, a
-    # lens model error): this many pixels of the camera's angular resolution in rotation
-    # (systematic_px / fx rad) and that angle times its median scene depth in translation. At
-    # fx = 525 it is the batch solve's floor (0.001 of the depth); on coarser images, whose
-    # errors are measured to grow with the pixel, it grows with it
-    systematic_px: float = 0.5
+    # the published covariance: the batch solve's model (gmac_graph.solve.uncertainty) on the rows
+    # of the last this many batches pooled (the same tiles in every batch: an error that repeats
+    # from batch to batch counts once, one that does not averages down), at the current estimate
+    covariance_batches: int = 4
+    # ... recomputed every this many batches (and on every batch that moved a camera or changed
+    # the cameras with rows); in between a camera keeps its last covariance
+    covariance_every: int = 1
     seed: int = 0
 
 
@@ -159,6 +173,9 @@ class Estimate:
 
     def sigmas(self, c: int) -> tuple[float, float]:
         return sigmas_from_cov(self.cov[c])
+
+
+GainOf = Callable[[int], int | None] | None  # camera -> its depth-gain key (None: no gains)
 
 
 def _pair_name(i: int, j: int) -> str:
@@ -211,7 +228,18 @@ class Engine:
         self._recent: deque[RigBatch] = deque(maxlen=self.opt.max_suspect_batches)
         self._suspect_streak = [0] * self.n
         self._depth: dict[int, float] = {}  # each camera's median scene depth (latest batch)
-        self._marginals: list[FloatArray] = []  # the published marginals before the floor
+        self._marginals: list[FloatArray] = []  # iSAM2's marginals (what the move test weighs against)
+        # the published covariance (uncertainty.combine): the recent records whose rows it pools,
+        # the prior factors that stay in the graph (per variable key), each camera's image size
+        # (px, the longer side: the tiles), the covariances as last computed and on which epochs
+        self._cov_records: deque[BatchRecord] = deque(maxlen=max(1, self.opt.covariance_batches))
+        self._kept_priors: dict[int, Any] = {}
+        self._image_px: dict[int, float] = {}
+        self._cov_parts: dict[int, Linearized] = {}  # per pooled record (index) its rows linearized
+        self._covs: list[FloatArray] = []
+        self._cov_epochs: list[int] = []
+        self._cov_cameras: frozenset[int] = frozenset()
+        self.cov_stats: dict[str, Any] = {}
         self._steps: dict[int, FloatArray] = {}  # a flagged camera's move-test step
         self._schedule = ""  # the last re-solve's schedule (for its stats)
         self._shares: dict[tuple[int, int], deque[float]] = {}  # usual inlier share per pair
@@ -320,13 +348,30 @@ class Engine:
             batch_priors = self._batch_priors(prior, T, epochs)
             priors += batch_priors
             stats["batch_prior"] = len(batch_priors)
+        stats["image_px"] = {
+            self.camera_ids[c]: float(max(d.raw.shape[1:]))
+            for c, d in enumerate(batch.depths)
+            if d is not None
+        }
         record = self._record(batch, t, assoc, epochs, new_values, priors, suspect, events, stats)
         t_apply = time.perf_counter()
-        self.apply(record)
+        evidence: dict[tuple[int, int], PairEvidence] = {}
+        seconds_evidence = 0.0
+
+        def shifts(T_ref_cam: list[FloatArray]) -> dict[str, float]:
+            """The pairs' images at the updated estimate (the verdict's evidence): each unordered
+            pair's sub-pixel misregistration, for the covariance's systematic error."""
+            nonlocal seconds_evidence
+            t_e = time.perf_counter()
+            evidence.update(self._pair_evidence(batch, assoc, measured, T_ref_cam))
+            seconds_evidence = time.perf_counter() - t_e
+            return {_pair_name(i, j): v for (i, j), v in pair_shifts(evidence).items()}
+
+        self.apply(record, shifts if self.opt.solve.verdict else None)
         if self.opt.solve.verdict:
             t_v = time.perf_counter()
-            self.camera_status = record.stats["camera_status"] = self._verdict(batch, assoc, measured)
-            record.stats["seconds_verdict"] = time.perf_counter() - t_v
+            self.camera_status = record.stats["camera_status"] = self._verdict(evidence)
+            record.stats["seconds_verdict"] = seconds_evidence + time.perf_counter() - t_v
         seconds = time.perf_counter() - t0
         record.stats["seconds"] = seconds
         record.stats["seconds_update"] = time.perf_counter() - t_apply  # iSAM2, summary, marginals
@@ -846,37 +891,38 @@ class Engine:
 
     # ----- shared by live and replay ---------------------------------------------------------
 
-    def factors_of(self, rec: BatchRecord) -> gtsam.NonlinearFactorGraph:
-        """The batch's data factors (plane and photometric, one of each per target camera), bound
-        to the record's epochs: the same rows and factors as the batch solve's."""
+    def _row_sets(self, rec: BatchRecord) -> list[tuple[Rows, float, float, GainOf]]:
+        """The record's rows as its factors weigh them: ``(rows, Huber threshold, weight, gain of)``
+        for the depth rows and the photometric rows (shared by its factors and the covariance)."""
         noise = self.opt.solve.noise
-
-        def key_of(c: int) -> int:
-            return camera_key(c, rec.epochs[c])
-
         # the depth rows' robust spread is the batch's variance factor: rows whitened by it (the
         # Huber threshold in the same units), or only the threshold widened (variance_factor off);
         # each camera's depth read through its gain variable (one per camera, across epochs)
-        gains = gain_key if self.opt.solve.depth_gain else None
+        gains: GainOf = gain_key if self.opt.solve.depth_gain else None
+        out: list[tuple[Rows, float, float, GainOf]]
         if self.opt.variance_factor:
-            spread = max(1.0, rec.kernel_scale)
-            g = row_factors(
-                rec.depth_rows(), key_of, self.K, "huber", noise.huber_k, 1.0 / spread, gain_of=gains
-            )
+            out = [(rec.depth_rows(), noise.huber_k, 1.0 / max(1.0, rec.kernel_scale), gains)]
         else:
-            g = row_factors(
-                rec.depth_rows(), key_of, self.K, "huber", noise.huber_k * rec.kernel_scale, gain_of=gains
-            )
+            out = [(rec.depth_rows(), noise.huber_k * rec.kernel_scale, 1.0, gains)]
         if rec.photo is not None and len(rec.photo) and self.opt.solve.use_photo:
-            # the photometric points at the estimate's gains when the batch is folded in
+            # the photometric points at the estimate's gains (when the batch is folded in)
             start = self._gains or [
                 np.asarray(g[:2], dtype=np.float64) for g in rec.stats.get("depth_gain_start", [])
             ]
             at = np.stack(start) if gains is not None and start else None
-            photo = corrected_rows(rec.photo, at)
-            g.push_back(
-                row_factors(photo, key_of, self.K, "huber", noise.huber_k, self.opt.solve.photo_weight)
-            )
+            out.append((corrected_rows(rec.photo, at), noise.huber_k, self.opt.solve.photo_weight, None))
+        return out
+
+    def factors_of(self, rec: BatchRecord) -> gtsam.NonlinearFactorGraph:
+        """The batch's data factors (plane and photometric, one of each per target camera), bound
+        to the record's epochs: the same rows and factors as the batch solve's."""
+
+        def key_of(c: int) -> int:
+            return camera_key(c, rec.epochs[c])
+
+        g = gtsam.NonlinearFactorGraph()
+        for rows, k, weight, gains in self._row_sets(rec):
+            g.push_back(row_factors(rows, key_of, self.K, "huber", k, weight, gain_of=gains))
         return g
 
     def priors_of(self, rec: BatchRecord, which: str = "all") -> gtsam.NonlinearFactorGraph:
@@ -897,8 +943,12 @@ class Engine:
             )
         return g
 
-    def apply(self, rec: BatchRecord) -> None:
-        """Fold one record into iSAM2 (live, or replaying stored records in order)."""
+    def apply(
+        self, rec: BatchRecord, shifts: Callable[[list[FloatArray]], dict[str, float]] | None = None
+    ) -> None:
+        """Fold one record into iSAM2 (live, or replaying stored records in order). ``shifts``
+        (live): the pairs' misregistration at the updated estimate, stored in the record for the
+        covariance (a replayed record brings the one it had)."""
         if rec.index != self.version:
             raise EngineError(f"record.index: expected {self.version}, got {rec.index}")
         if len(rec.epochs) != self.n:
@@ -921,6 +971,9 @@ class Engine:
                 free = c != self.reference and bool(start[c][2] if len(start[c]) > 2 else 1.0)
                 offset = free and self.opt.solve.depth_offset
                 new.add(gain_prior_factor(gain_key(c), self.opt.solve.noise, free, offset))
+        for f in range(new.size()):  # the kept priors, for the covariance
+            factor = new.at(f)
+            self._kept_priors[int(factor.keys()[0])] = factor
         remove: list[int] = []
         summary: gtsam.LinearContainerFactor | None = None
         if self.opt.summarize and len(self._window) >= self.opt.window:
@@ -958,7 +1011,10 @@ class Engine:
         if len(rec.source):
             both = np.unique(np.stack([rec.source, rec.target], axis=1).astype(np.int64), axis=0)
             self._linked |= {(int(min(a, b)), int(max(a, b))) for a, b in both if a != b}
-        self._publish()
+        for cid, px in rec.stats.get("image_px", {}).items():
+            self._image_px[self.camera_ids.index(cid)] = float(px)
+        self._cov_records.append(rec)
+        self._publish(rec, shifts)
         # the status from the published covariance; add_batch adds the images' verdict (and a
         # replayed record brings the one it had)
         self.camera_status = rec.stats.get("camera_status") or self._covariance_status()
@@ -978,32 +1034,31 @@ class Engine:
             solve.weak_trans_m,
         )
 
-    def _verdict(self, batch: RigBatch, assoc: Association, measured: Measured) -> dict[str, dict[str, Any]]:
-        """Each camera's status on the published estimate: its covariance's, with this batch's
-        images as evidence (gmac_graph.solve.status, as in the batch solve)."""
-        est = self.estimate
-        assert est is not None
-        # the pairs this batch was associated on (the stream's bounded pairs per camera), sparser
-        # pixels than the batch solve's: a batch's cost stays small
+    def _pair_evidence(
+        self, batch: RigBatch, assoc: Association, measured: Measured, T_ref_cam: list[FloatArray]
+    ) -> dict[tuple[int, int], PairEvidence]:
+        """This batch's images as evidence at ``T_ref_cam`` (gmac_graph.solve.status, as in the
+        batch solve): the pairs this batch was associated on (the stream's bounded pairs per
+        camera), sparser pixels than the batch solve's, so that a batch's cost stays small."""
         pairs = {(min(i, j), max(i, j)) for (i, j), chk in assoc.depth.items() if chk.points is not None}
         width = max((d.raw.shape[2] for d in batch.depths if d is not None), default=320)
         stride = max(8, width // 40)  # about 40 x 30 pixels a frame, whatever the resolution
-        evidence = camera_evidence(
-            pair_evidence(
-                batch.K,
-                batch.depths,
-                batch.images,
-                est.T_ref_cam,
-                stride,
-                bands=[measured.band("fine", c) for c in range(self.n)],  # the association's own
-                only=pairs,
-                max_pixels=300,
-                raw_depth=True,
-            ),
-            self.n,
-            self.camera_ids,
-            self.reference,
+        return pair_evidence(
+            batch.K,
+            batch.depths,
+            batch.images,
+            T_ref_cam,
+            stride,
+            bands=[measured.band("fine", c) for c in range(self.n)],  # the association's own
+            only=pairs,
+            max_pixels=300,
+            raw_depth=True,
         )
+
+    def _verdict(self, pairs: dict[tuple[int, int], PairEvidence]) -> dict[str, dict[str, Any]]:
+        """Each camera's status on the published estimate: its covariance's, with the pairs'
+        evidence ``pairs`` (at that estimate) folded per camera."""
+        evidence = camera_evidence(pairs, self.n, self.camera_ids, self.reference)
         return camera_verdict.verdict(
             self._covariance_status(), evidence, self.camera_ids, self.reference, sorted(self._linked)
         )
@@ -1055,25 +1110,23 @@ class Engine:
                 point.insert(key, theta.atPose3(key))
         return gtsam.LinearContainerFactor(hessian, point), remove
 
-    def _publish(self) -> None:
+    def _publish(
+        self, rec: BatchRecord, shifts: Callable[[list[FloatArray]], dict[str, float]] | None = None
+    ) -> None:
         theta = self.isam.calculateEstimate()
         T = [matrix_from_pose(theta.atPose3(camera_key(c, self.epochs[c]))) for c in range(self.n)]
         self._theta = T
         T_ref = invert(T[self.reference])
-        covs = []
+        T_ref_cam = [T_ref @ Tc for Tc in T]
+        if shifts is not None:
+            rec.stats["pair_shift"] = shifts(T_ref_cam)
+        marginals = []
         for c in range(self.n):
             try:
-                covs.append(np.asarray(self.isam.marginalCovariance(camera_key(c, self.epochs[c]))))
+                marginals.append(np.asarray(self.isam.marginalCovariance(camera_key(c, self.epochs[c]))))
             except RuntimeError:
-                covs.append(np.full((6, 6), np.nan))
-        self._marginals = covs
-        px = self.opt.systematic_px
-        covs = [
-            cv
-            if c == self.reference or c not in self._depth
-            else cv + systematic_floor(self._depth[c], px / self.K[c][0, 0])
-            for c, cv in enumerate(covs)
-        ]
+                marginals.append(np.full((6, 6), np.nan))
+        self._marginals = marginals
         gains: list[FloatArray] = []
         gain_covs: list[FloatArray] = []
         self._gains = gains
@@ -1084,14 +1137,103 @@ class Engine:
                     gain_covs.append(np.asarray(self.isam.marginalCovariance(gain_key(c))))
                 except RuntimeError:
                     gain_covs.append(np.full((2, 2), np.nan))
+        covs = self._covariances(rec, theta)
         self.estimate = Estimate(
             version=self.version,
-            T_ref_cam=[T_ref @ Tc for Tc in T],
+            T_ref_cam=T_ref_cam,
             cov=covs,
             epochs=list(self.epochs),
             depth_gain=gains,
             depth_gain_cov=gain_covs,
         )
+
+    def _covariances(self, rec: BatchRecord, theta: gtsam.Values) -> list[FloatArray]:
+        """The published covariances: the batch solve's model
+        (:func:`gmac_graph.solve.uncertainty.combine`) on the rows of the recent records bound to
+        the current epochs (``covariance_batches`` of them), the kept priors and each pair's
+        misregistration as measured on this batch (``rec.stats["pair_shift"]``), at ``theta``. Each
+        record's rows are linearized once, when it is folded in (at the estimate it gives; an older
+        record's residuals stay those of the estimate then, first-order the same); what pools them
+        costs a few milliseconds. Recomputed every ``covariance_every`` batches and on every batch
+        that changes an epoch or the cameras with rows; in between, and for a camera without rows
+        in those records (suspect, or without depth), the last ones."""
+        t0 = time.process_time()
+        pool = [r for r in self._cov_records if list(r.epochs) == list(self.epochs)]
+        self._cov_parts = {r.index: part for r in pool if (part := self._cov_parts.get(r.index)) is not None}
+        pose_keys = [camera_key(c, self.epochs[c]) for c in range(self.n)]
+        gain_keys: list[int | None] = [
+            gain_key(c) if self.opt.solve.depth_gain else None for c in range(self.n)
+        ]
+        if rec.index not in self._cov_parts and any(r is rec for r in pool):
+            self._cov_parts[rec.index] = linearize_terms(self._terms_of(rec), theta, pose_keys, gain_keys)
+        every = [np.concatenate([r.source, r.target]).astype(np.int64) for r in pool]
+        every += [np.concatenate([r.photo.source, r.photo.target]).astype(np.int64) for r in pool if r.photo]
+        cams = frozenset(int(c) for c in np.unique(np.concatenate(every))) if every else frozenset()
+        due = (
+            not self._covs
+            or self._cov_epochs != list(self.epochs)
+            or cams != self._cov_cameras
+            or self.version % max(1, self.opt.covariance_every) == 0
+        )
+        if not due:
+            rec.stats["covariance"] = "kept"
+            return list(self._covs)
+        priors = gtsam.NonlinearFactorGraph()
+        for key in [*pose_keys, *gain_keys]:
+            if key is not None and key in self._kept_priors:
+                priors.add(self._kept_priors[key])
+        shift: dict[tuple[int, int], float] = {}
+        for name, v in (rec.stats.get("pair_shift") or {}).items():
+            a, _, b = name.partition("-")
+            shift[(int(a), int(b))] = float(v)
+        res = combine(
+            [self._cov_parts[r.index] for r in pool if r.index in self._cov_parts],
+            priors,
+            theta,
+            pose_keys,
+            gain_keys,
+            self.reference,
+            self.opt.solve.noise,
+            [float(K[0, 0]) for K in self.K],
+            [self._depth.get(c, 2.0) for c in range(self.n)],
+            shift,
+        )
+        covs = list(res.cov)
+        if self._covs and self._cov_epochs:
+            for c in range(self.n):  # a camera without rows now keeps what it had on its epoch
+                if c not in cams and c != self.reference and self._cov_epochs[c] == self.epochs[c]:
+                    covs[c] = self._covs[c]
+        self._covs, self._cov_epochs, self._cov_cameras = covs, list(self.epochs), cams
+        rec.stats["covariance"] = {
+            "batches": len(pool),
+            "rows": res.rows,
+            "clusters": res.clusters,
+            "cpu_seconds": time.process_time() - t0,
+            # per camera the 1-sigma of each part (the data's scatter before the scale, the pairs'
+            # systematic error) and each pair's systematic error (deg), as the batch solve's stats
+            "parts": {
+                self.camera_ids[c]: parts_stats(S, B)
+                for c, (S, B) in res.parts.items()
+                if c != self.reference
+            },
+            "pair_bias_deg": {_pair_name(*p): float(np.degrees(b)) for p, b in res.pair_bias_rad.items()},
+        }
+        return list(covs)
+
+    def _terms_of(self, rec: BatchRecord) -> list[Term]:
+        """The record's rows as the covariance's terms (weighted as its factors), bound to its epochs."""
+
+        def tile_px(c: int) -> float:  # the image's longer side (records before image_px: 2 c_x)
+            K = self.K[c]
+            return self._image_px.get(c, max(2.0 * K[0, 2], 2.0 * K[1, 2])) / TILES
+
+        def key_of(c: int) -> int:
+            return camera_key(c, rec.epochs[c])
+
+        terms: list[Term] = []
+        for rows, k, weight, gains in self._row_sets(rec):
+            terms += row_terms(rows, self.K, tile_px, key_of, "huber", k, weight, gains)
+        return terms
 
     @property
     def factor_count(self) -> int:

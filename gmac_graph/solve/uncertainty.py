@@ -35,10 +35,19 @@ stats and the tests. The cycle rows re-read the depth residuals (design.md) and 
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
+from gmac_graph.geometry import project
+from gmac_graph.measure.association import FieldOf, Rows, row_factors
 from gmac_graph.measure.pair_graph import reachable
+from gmac_graph.options import NoiseOptions
+from gmac_graph.rig import sigmas_from_cov
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -110,17 +119,17 @@ def _blocks(scores: FloatArray | ScoreBlocks) -> tuple[ScoreBlocks, int, int]:
     return scores, sum(len(v) for v, _c in scores), int(max(int(c.max()) + 1 for _v, c in scores if len(c)))
 
 
-def cluster_meat(scores: FloatArray | ScoreBlocks, clusters: IntArray, dim: int | None = None) -> FloatArray:
-    """``sum_g s_g s_g^T`` over the clusters, ``s_g`` the sum of the rows' scores ``scores``
-    ((N, d), or blocks of rows that each touch only their block's columns, ``dim`` columns in all)
-    with cluster id ``clusters`` (N,), times ``G / (G - 1)`` for ``G`` clusters."""
+def _cluster_sums(
+    scores: FloatArray | ScoreBlocks, clusters: IntArray, dim: int | None = None
+) -> tuple[IntArray, FloatArray]:
+    """The cluster ids and per cluster the sum of its rows' scores (G, d): one bincount over
+    (cluster, column) cells."""
     blocks, N, d = _blocks(scores)
     d = d if dim is None else dim
     if N == 0:
-        return np.zeros((d, d))
-    _, inv = np.unique(clusters, return_inverse=True)
-    G = int(inv.max()) + 1
-    # per cluster the sum of its rows' scores: one bincount over (cluster, column) cells
+        return np.zeros(0, dtype=np.int64), np.zeros((0, d))
+    ids, inv = np.unique(clusters, return_inverse=True)
+    G = len(ids)
     cells, weights, at = [], [], 0
     for vals, cols in blocks:
         g = inv[at : at + len(vals)]
@@ -128,22 +137,63 @@ def cluster_meat(scores: FloatArray | ScoreBlocks, clusters: IntArray, dim: int 
         cells.append((g[:, None] * d + cols[None, :]).ravel())
         weights.append(np.asarray(vals, dtype=np.float64).ravel())
     S = np.bincount(np.concatenate(cells), weights=np.concatenate(weights), minlength=G * d).reshape(G, d)
+    return ids.astype(np.int64), S
+
+
+def cluster_meat(scores: FloatArray | ScoreBlocks, clusters: IntArray, dim: int | None = None) -> FloatArray:
+    """``sum_g s_g s_g^T`` over the clusters, ``s_g`` the sum of the rows' scores ``scores``
+    ((N, d), or blocks of rows that each touch only their block's columns, ``dim`` columns in all)
+    with cluster id ``clusters`` (N,), times ``G / (G - 1)`` for ``G`` clusters."""
+    ids, S = _cluster_sums(scores, clusters, dim)
+    G = len(ids)
     out: FloatArray = S.T @ S * (G / max(G - 1, 1))
+    return out
+
+
+@dataclass(frozen=True)
+class ClusterScores:
+    """Rows' scores reduced to one sum per cluster, for each of the two-way meat's clusterings (by
+    ``a``, by ``b``, by both): all the meat needs of them. Reductions of several sets of rows pool
+    into the meat of all their rows (:func:`meat_of`): a cluster seen in several (the same tile in
+    several batches) sums over them."""
+
+    ids: tuple[IntArray, IntArray, IntArray]
+    sums: tuple[FloatArray, FloatArray, FloatArray]
+
+
+def cluster_scores(
+    scores: FloatArray | ScoreBlocks, a: IntArray, b: IntArray, dim: int | None = None
+) -> ClusterScores:
+    """The scores of rows (as :func:`cluster_meat` takes them) clustered by ``a`` and by ``b``
+    (N,), reduced."""
+    both = a * 1_000_003 + b
+    parts = [_cluster_sums(scores, c, dim) for c in (a, b, both)]
+    return ClusterScores((parts[0][0], parts[1][0], parts[2][0]), (parts[0][1], parts[1][1], parts[2][1]))
+
+
+def meat_of(parts: Sequence[ClusterScores], dim: int) -> FloatArray:
+    """The cluster-robust meat of rows clustered two ways (Cameron, Gelbach and Miller): by ``a``
+    and by ``b``, less by both, made positive semi-definite, over every reduction in ``parts``
+    pooled (``dim``: the columns). A depth row is correlated with the rows that share its source
+    camera's pixels and with those that share its target's."""
+    M = np.zeros((dim, dim))
+    for way, sign in ((0, 1.0), (1, 1.0), (2, -1.0)):
+        ids = [p.ids[way] for p in parts if len(p.ids[way])]
+        if ids:
+            S = np.concatenate([p.sums[way] for p in parts if len(p.ids[way])])
+            M += sign * cluster_meat(S, np.concatenate(ids), dim)
+    w, V = np.linalg.eigh(0.5 * (M + M.T))
+    out: FloatArray = (V * np.clip(w, 0.0, None)) @ V.T
     return out
 
 
 def two_way_meat(
     scores: FloatArray | ScoreBlocks, a: IntArray, b: IntArray, dim: int | None = None
 ) -> FloatArray:
-    """The cluster-robust meat of rows clustered two ways (Cameron, Gelbach and Miller): by ``a``
-    and by ``b``, less by both, made positive semi-definite. A depth row is correlated with the rows
-    that share its source camera's pixels and with those that share its target's. ``scores`` as
-    :func:`cluster_meat` takes them."""
-    both = a * 1_000_003 + b
-    M = cluster_meat(scores, a, dim) + cluster_meat(scores, b, dim) - cluster_meat(scores, both, dim)
-    w, V = np.linalg.eigh(0.5 * (M + M.T))
-    out: FloatArray = (V * np.clip(w, 0.0, None)) @ V.T
-    return out
+    """:func:`meat_of` the rows' scores (as :func:`cluster_meat` takes them) clustered by ``a``
+    and ``b`` (N,)."""
+    d = _blocks(scores)[2] if dim is None else dim
+    return meat_of([cluster_scores(scores, a, b, d)], d)
 
 
 def sandwich(H: FloatArray, meat: FloatArray, free: list[int]) -> list[FloatArray]:
@@ -236,6 +286,18 @@ def pair_bias(bias_deg: float, shift_px: float, noise_px: float, fx: float) -> f
     return float(np.hypot(np.radians(bias_deg), excess))
 
 
+def pair_shifts(evidence: Mapping[tuple[int, int], Any]) -> dict[tuple[int, int], float]:
+    """Each unordered pair's measured misregistration (px): the larger of its two directions'
+    sub-pixel correlation peak offsets ``shift_px`` (:class:`gmac_graph.solve.status.PairEvidence`,
+    ordered pairs), where finite."""
+    out: dict[tuple[int, int], float] = {}
+    for (i, j), e in evidence.items():
+        if np.isfinite(e.shift_px):
+            key = (min(i, j), max(i, j))
+            out[key] = max(out.get(key, 0.0), float(e.shift_px))
+    return out
+
+
 def bias_camera(pair: tuple[int, int], reference: int) -> int:
     """The camera of ``pair`` (i, j) that carries the pair's systematic error: j, or i where j is
     the reference (the gauge holds it)."""
@@ -263,4 +325,269 @@ def bias_meat(
         b = bias_rad.get((i, j), 0.0)
         G = Hp[:, 6 * cam : 6 * cam + 6] * np.array([b] * 3 + [b * depth_m[cam]] * 3)
         out += G @ G.T
+    return out
+
+
+PAIR_CODE = 100_000  # an unordered camera pair (i < j) as one integer: i * PAIR_CODE + j
+
+
+@dataclass(frozen=True)
+class Term:
+    """One data factor of the covariance with each of its rows' clusters (by the source camera's
+    pixel, ``a``, and by the target's, ``b``) and the unordered camera pair each row belongs to
+    (``pairs``, as ``i * PAIR_CODE + j``, i < j)."""
+
+    factor: Any
+    a: IntArray
+    b: IntArray
+    pairs: IntArray
+
+
+def pair_code(i: int, j: int) -> int:
+    return min(i, j) * PAIR_CODE + max(i, j)
+
+
+def row_terms(
+    rows: Rows,
+    K: list[FloatArray],
+    tile_px: Callable[[int], float],
+    key_of: Callable[[int], int],
+    kernel: str,
+    k: float,
+    weight: float = 1.0,
+    gain_of: Callable[[int], int | None] | None = None,
+    field_of: FieldOf | None = None,
+) -> list[Term]:
+    """The rows' factors (:func:`gmac_graph.measure.association.row_factors`: one per target camera,
+    or one per ordered pair where live depth-scale fields split them), each row clustered by its
+    tile (``tile_px(c)`` wide, :func:`tile_of`) in the source camera, where its point projects, and
+    in the target, where it lands."""
+    out: list[Term] = []
+    if not len(rows):
+        return out
+    names = ("source", "target", "X", "uv0", "level", "grad", "inv_sigma")
+    for j in (int(x) for x in np.unique(rows.target)):
+        sel = rows.target == j
+        sub = replace(rows, **{f: getattr(rows, f)[sel] for f in names})
+        src = sub.source.astype(np.int64)
+        X = np.asarray(sub.X, dtype=np.float64)
+        a = np.zeros(len(src), dtype=np.int64)
+        for i in (int(x) for x in np.unique(src)):
+            on = src == i
+            a[on] = tile_of(project(K[i], np.where(X[on, 2:] > 1e-6, X[on], 1.0)), i, tile_px(i))
+        b = tile_of(np.asarray(sub.uv0, dtype=np.float64), j, tile_px(j))
+        codes = np.minimum(src, j) * PAIR_CODE + np.maximum(src, j)
+        g = row_factors(sub, key_of, K, kernel, k, weight, gain_of=gain_of, field_of=field_of)
+        if g.size() == 1:  # one factor, its rows in the rows' order
+            out.append(Term(g.at(0), a, b, codes))
+            continue
+        sources = [int(x) for x in np.unique(src)]  # one factor per source, in order
+        assert g.size() == len(sources)
+        for f, i in enumerate(sources):
+            on = src == i
+            out.append(Term(g.at(f), a[on], b[on], codes[on]))
+    return out
+
+
+@dataclass
+class Linearized:
+    """A set of terms linearized (:func:`linearize_terms`): per unordered pair its information and
+    gradient over the columns it touches (``idx``, ``H_p``, ``g_p``), the rows' scores reduced per
+    cluster, and the rows. Several pool (:func:`combine`) as if their rows were one set."""
+
+    pairs: dict[int, tuple[IntArray, FloatArray, FloatArray]]
+    scores: ClusterScores | None
+    rows: int
+
+
+def _columns(pose_keys: list[int], gain_keys: list[int | None]) -> tuple[dict[int, tuple[int, int]], int]:
+    """Each variable's first column and dimension: camera c's pose at 6c, its gain at 6n + 2c."""
+    n = len(pose_keys)
+    col: dict[int, tuple[int, int]] = {int(key): (6 * c, 6) for c, key in enumerate(pose_keys)}
+    for c, key in enumerate(gain_keys):
+        if key is not None:
+            col[int(key)] = (6 * n + 2 * c, 2)
+    return col, 8 * n
+
+
+def _local(
+    factor: Any, values: gtsam.Values, col: dict[int, tuple[int, int]], known: dict[int, int]
+) -> tuple[FloatArray, IntArray, FloatArray]:
+    """The factor's whitened Jacobian over its own columns (no dense (rows, D) copy), those
+    columns, and its whitened residual."""
+    lin = factor.linearize(values)
+    A, r = lin.jacobian()
+    blocks, cols, at = [], [], 0
+    for key in (int(k) for k in lin.keys()):  # noqa: SIM118
+        if key in known:
+            at += known[key]
+            continue
+        start, dim = col[key]
+        blocks.append(A[:, at : at + dim])
+        cols.append(np.arange(start, start + dim))
+        at += dim
+    if not blocks:
+        return np.zeros((len(r), 0)), np.zeros(0, dtype=np.int64), r
+    return np.concatenate(blocks, axis=1), np.concatenate(cols), r
+
+
+def linearize_terms(
+    terms: Sequence[Term],
+    values: gtsam.Values,
+    pose_keys: list[int],
+    gain_keys: list[int | None],
+    known: dict[int, int] | None = None,
+) -> Linearized:
+    """``terms`` linearized at ``values``: camera c's pose is ``pose_keys[c]``, its depth gain
+    ``gain_keys[c]`` (None: no gain column); ``known`` (key -> dimension): variables counted as
+    known at their value (their Jacobian columns left out)."""
+    col, D = _columns(pose_keys, gain_keys)
+    skip = known or {}
+    pairs: dict[int, tuple[FloatArray, FloatArray]] = {}
+    scores: ScoreBlocks = []  # each factor's rows' scores over its own columns
+    ca: list[IntArray] = []
+    cb: list[IntArray] = []
+    for t in terms:
+        A, cols, r = _local(t.factor, values, col, skip)
+        s = A * r[:, None]
+        scores.append((s, cols))
+        ca.append(t.a)
+        cb.append(t.b)
+        cell = np.ix_(cols, cols)
+        for code in (int(x) for x in np.unique(t.pairs)):
+            on = t.pairs == code
+            sub, s_on = (A, s) if on.all() else (A[on], s[on])
+            if code not in pairs:
+                pairs[code] = (np.zeros((D, D)), np.zeros(D))
+            Hp, gp = pairs[code]
+            Hp[cell] += sub.T @ sub
+            gp[cols] += s_on.sum(axis=0)
+    compact: dict[int, tuple[IntArray, FloatArray, FloatArray]] = {}
+    for code, (Hp, gp) in pairs.items():
+        idx = np.flatnonzero(np.diag(Hp) > 0)
+        compact[code] = (idx, Hp[np.ix_(idx, idx)], gp[idx])
+    reduced = cluster_scores(scores, np.concatenate(ca), np.concatenate(cb), D) if scores else None
+    return Linearized(compact, reduced, int(sum(len(x) for x, _c in scores)))
+
+
+@dataclass
+class Covariances:
+    """What :func:`combine` gives: per camera the published 6x6 covariance ([rot, trans]; NaN
+    where the information is singular) and the 2x2 of its depth gain (None without a gain column),
+    each camera's two parts before they are combined (the data's scatter, sandwich or jackknife
+    before the scale, and the pairs' systematic error), each pair's systematic error (rad), the
+    clusters and the rows."""
+
+    cov: list[FloatArray]
+    gain_cov: list[FloatArray | None]
+    parts: dict[int, tuple[FloatArray, FloatArray]] = field(default_factory=dict)
+    pair_bias_rad: dict[tuple[int, int], float] = field(default_factory=dict)
+    clusters: int = 0
+    rows: int = 0
+
+
+def parts_stats(scatter: FloatArray, bias: FloatArray) -> dict[str, float]:
+    """The 1-sigma (largest axis) of a camera's covariance parts (:attr:`Covariances.parts`)."""
+    s_rot, s_trans = sigmas_from_cov(scatter)
+    b_rot, b_trans = sigmas_from_cov(bias)
+    return {
+        "scatter_rot_deg": s_rot,
+        "scatter_trans_mm": 1000.0 * s_trans,
+        "pair_bias_rot_deg": b_rot,
+        "pair_bias_trans_mm": 1000.0 * b_trans,
+    }
+
+
+def combine(
+    parts: Sequence[Linearized],
+    priors: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    pose_keys: list[int],
+    gain_keys: list[int | None],
+    reference: int,
+    noise: NoiseOptions,
+    fx: list[float],
+    depth_m: list[float],
+    pair_shift: dict[tuple[int, int], float] | None = None,
+    known: dict[int, int] | None = None,
+) -> Covariances:
+    """The covariance model of this module on the data of ``parts`` pooled (the batch solve's rows
+    as solved; the stream's recent batches, each linearized once) and ``priors`` linearized at
+    ``values`` (columns as :func:`linearize_terms`). ``H`` is the data's and the priors'
+    information, the meat the two-way cluster scatter of the data's scores plus the priors'
+    information; per camera the sandwich, raised to the leave-one-camera-out jackknife where that
+    is larger, times ``noise.sandwich_scale`` in sigma, plus the pairs' systematic errors
+    (``noise.pair_bias_deg`` and each pair's ``pair_shift`` beyond ``noise.shift_noise_px``, in
+    pixels of the focal ``fx`` of the camera :func:`bias_camera` picks; translation by the scene
+    depth ``depth_m`` of that camera)."""
+    n = len(pose_keys)
+    col, D = _columns(pose_keys, gain_keys)
+    per_pair: dict[tuple[int, int], tuple[FloatArray, FloatArray]] = {}
+    for part in parts:
+        for code, (idx, Hs, gs) in part.pairs.items():
+            key = (code // PAIR_CODE, code % PAIR_CODE)
+            if key not in per_pair:
+                per_pair[key] = (np.zeros((D, D)), np.zeros(D))
+            Hp, gp = per_pair[key]
+            Hp[np.ix_(idx, idx)] += Hs
+            gp[idx] += gs
+    H = sum((Hp for Hp, _gp in per_pair.values()), np.zeros((D, D)))
+    H_prior = np.zeros((D, D))
+    g_total = sum((gp for _Hp, gp in per_pair.values()), np.zeros(D))
+    for f in range(priors.size()):
+        A_p, cols_p, r_p = _local(priors.at(f), values, col, known or {})
+        H_prior[np.ix_(cols_p, cols_p)] += A_p.T @ A_p
+        g_total[cols_p] += A_p.T @ r_p
+    reduced = [p.scores for p in parts if p.scores is not None]
+    meat = H_prior + (meat_of(reduced, D) if reduced else 0.0)
+    H_all = H + H_prior
+    used = np.flatnonzero(np.diag(H_all) > 0)
+    columns = [
+        np.array(
+            [
+                *range(6 * c, 6 * c + 6),
+                *((6 * n + 2 * c, 6 * n + 2 * c + 1) if gain_keys[c] is not None else ()),
+            ]
+        )
+        for c in range(n)
+    ]
+    jack = camera_jackknife(H_all, g_total, per_pair, columns, used, reference)
+    bias = {
+        (i, j): pair_bias(
+            noise.pair_bias_deg,
+            (pair_shift or {}).get((i, j), 0.0),
+            noise.shift_noise_px,
+            fx[bias_camera((i, j), reference)],
+        )
+        for (i, j) in per_pair
+    }
+    meat_bias = bias_meat(per_pair, bias, reference, dict(enumerate(depth_m)), D)
+    out = Covariances(
+        [np.full((6, 6), np.nan) for _ in range(n)],
+        [None] * n,
+        pair_bias_rad=bias,
+        clusters=len(np.unique(np.concatenate([r.ids[0] for r in reduced]))) if reduced else 0,
+        rows=sum(p.rows for p in parts),
+    )
+    try:
+        Hi = np.linalg.inv(H_all[np.ix_(used, used)])
+    except np.linalg.LinAlgError:
+        return out
+    C = np.full((D, D), np.nan)
+    C[np.ix_(used, used)] = Hi @ meat[np.ix_(used, used)] @ Hi
+    Cb = np.full((D, D), np.nan)
+    Cb[np.ix_(used, used)] = Hi @ meat_bias[np.ix_(used, used)] @ Hi
+    for c in range(n):
+        blk = C[6 * c : 6 * c + 6, 6 * c : 6 * c + 6]
+        blk = 0.5 * (blk + blk.T)
+        Jc = jack[c]
+        if Jc is not None and np.all(np.isfinite(blk)) and np.all(np.linalg.eigvalsh(blk) > 0):
+            blk = psd_max(blk, Jc)
+        blk_bias = Cb[6 * c : 6 * c + 6, 6 * c : 6 * c + 6]
+        blk_bias = 0.5 * (blk_bias + blk_bias.T)
+        out.parts[c] = (blk, blk_bias)
+        out.cov[c] = noise.sandwich_scale**2 * blk + blk_bias
+        if gain_keys[c] is not None:
+            g = C[6 * n + 2 * c : 6 * n + 2 * c + 2, 6 * n + 2 * c : 6 * n + 2 * c + 2]
+            out.gain_cov[c] = 0.5 * (g + g.T)
     return out
