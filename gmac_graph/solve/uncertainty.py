@@ -136,7 +136,8 @@ def _cluster_sums(
         at += len(vals)
         cells.append((g[:, None] * d + cols[None, :]).ravel())
         weights.append(np.asarray(vals, dtype=np.float64).ravel())
-    S = np.bincount(np.concatenate(cells), weights=np.concatenate(weights), minlength=G * d).reshape(G, d)
+    sums = np.bincount(np.concatenate(cells), weights=np.concatenate(weights), minlength=G * d)
+    S: FloatArray = np.asarray(sums, dtype=np.float64).reshape(G, d)
     return ids.astype(np.int64), S
 
 
