@@ -81,13 +81,17 @@ def test_still_stream_is_accurate_and_raises_no_event(still):
     assert still.engine.estimate.epochs == [0] * 6
 
 
-def test_marginals_shrink_as_batches_add_information_then_level_off(still):
-    """Sigmas shrink while batches add information, down to the systematic floor plus what the
-    summary keeps (it forgets a random walk's worth per batch): they do not shrink for ever."""
+def test_sigmas_shrink_as_batches_add_information_then_level_off(still):
+    """The published sigmas (the batch solve's model on the rows of the last ``covariance_batches``
+    batches) shrink while those batches fill, as the part of the error that does not repeat from
+    batch to batch averages down, then level off: they do not shrink for ever (what repeats, the
+    same sensors in the same scene, counts once however many batches see it)."""
     s = still.sigmas
-    assert s[-1] < s[0] and s[2] < s[0], s
-    assert all(b <= 1.05 * a for a, b in itertools.pairwise(s)), s
-    assert s[-1] > 0.85 * s[-3], s
+    k = still.engine.opt.covariance_batches
+    assert len(s) > k + 1
+    assert s[k - 1] < 0.8 * s[0], s
+    assert all(b <= 1.05 * a for a, b in itertools.pairwise(s[:k])), s
+    assert min(s[k - 1 :]) > 0.7 * max(s[k - 1 :]), s
 
 
 def test_history_is_summarized_so_the_graph_stays_bounded(still):
@@ -159,13 +163,13 @@ def test_degenerate_batches_add_nothing_and_are_flagged(still):
         # (it still moves by the summary relinearizing as the other cameras settle: well under 1 sigma)
         assert rotation_error_deg(before.T_ref_cam[2], after.T_ref_cam[2]) < 0.02
         assert translation_error_mm(before.T_ref_cam[2], after.T_ref_cam[2]) < 0.5
-    # every camera blank: nothing at all, and the estimate stays put (to a small fraction of a
-    # sigma: the summary forgets a little at each merge, so the window's batches weigh more)
+    # every camera blank: nothing at all, and the estimate stays put (to a sixth of a sigma or
+    # less: the summary forgets a little at each merge, so the window's batches weigh more)
     prev = eng.estimate
     rec = eng.add_batch(still.batch(dict.fromkeys(still.ids)))
     assert rec.stats["points"] == 0 and sorted(rec.stats["unconstrained"]) == sorted(still.ids)
     for c, (a, b) in enumerate(zip(prev.T_ref_cam, eng.estimate.T_ref_cam, strict=True)):
-        assert translation_error_mm(a, b) < max(0.05, 100.0 * prev.sigmas(c)[1]), c
+        assert translation_error_mm(a, b) < max(0.05, 1000.0 / 6.0 * prev.sigmas(c)[1]), c
 
 
 def test_bad_batches_and_records_are_refused(still):

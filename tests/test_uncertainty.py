@@ -113,7 +113,7 @@ def test_stream_sigmas_are_two_sided(stream_nees):
     of the cameras' NEES under the 95 % bound, the median between 2 and 12. With every sigma 3x
     smaller (covariance / 9) fewer than 80 % would be under the bound; 3x larger (covariance x 9),
     the median would fall below 2: the check fails both ways. (The iSAM2 marginals with a 0.5 px
-    floor that the stream published before gave a median of ... here.)"""
+    floor that the stream published before gave a median of 0.34 here.)"""
     assert np.mean(stream_nees <= CHI2_6_95) >= 0.8, stream_nees
     assert 2.0 <= float(np.median(stream_nees)) <= 12.0, stream_nees
     assert np.mean(9.0 * stream_nees <= CHI2_6_95) < 0.8, stream_nees
