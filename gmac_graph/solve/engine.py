@@ -83,7 +83,13 @@ from gmac_graph.rig import PriorEstimate, RigBatch, concat_batches, sigmas_from_
 from gmac_graph.solve import status as camera_verdict
 from gmac_graph.solve.batch import TILES, solve_batch
 from gmac_graph.solve.records import BatchRecord, EngineError, camera_key
-from gmac_graph.solve.status import PairEvidence, camera_evidence, covariance_status, pair_evidence
+from gmac_graph.solve.status import (
+    PairEvidence,
+    camera_evidence,
+    covariance_status,
+    pair_evidence,
+    published_status,
+)
 from gmac_graph.solve.summary import forget
 from gmac_graph.solve.threads import tune_process
 from gmac_graph.solve.uncertainty import (
@@ -1024,7 +1030,7 @@ class Engine:
         est = self.estimate
         assert est is not None
         solve = self.opt.solve
-        return covariance_status(
+        status = covariance_status(
             est.cov,
             est.T_ref_cam,
             sorted(self._linked),
@@ -1032,6 +1038,16 @@ class Engine:
             self.camera_ids,
             solve.weak_rot_deg,
             solve.weak_trans_m,
+        )
+        # as the batch solve: weak too where the published covariance puts 2 sigma beyond the bounds
+        return published_status(
+            status,
+            est.cov,
+            est.T_ref_cam,
+            self.camera_ids,
+            solve.weak_rot_deg,
+            solve.weak_trans_m,
+            solve.weak_published_sigmas,
         )
 
     def _pair_evidence(
