@@ -152,9 +152,10 @@ def test_isolated_reference_is_named() -> None:
 
 
 def test_the_stream_publishes_a_verdict_on_every_version() -> None:
-    """Every batch's record and the engine carry ``camera_status``; on a still rig no camera is
-    inconsistent; a camera knocked 2 deg with change detection off (so the estimate keeps it where
-    it was: a wrong pose for the new data) is ``inconsistent`` on that batch, and no other camera."""
+    """Every batch's record and the engine carry ``camera_status`` (an ``ok`` camera's published
+    sigmas within the weak bounds at 2 sigma); on a still rig no camera is inconsistent; a camera
+    knocked 2 deg with change detection off (so the estimate keeps it where it was: a wrong pose
+    for the new data, a wrong basin) is ``inconsistent`` on that batch, and no other camera."""
     opts = SyntheticOptions(n_cameras=4, n_frames=1, width=320, height=240, fx=262.5, seed=11)
     stream = SyntheticStream(opts, (Knock("c2", 2, rot_deg=2.0, trans_m=0.03, seed=1),))
     scene = stream.scene()
@@ -170,6 +171,19 @@ def test_the_stream_publishes_a_verdict_on_every_version() -> None:
             rec = engine.add_batch(batch)
             assert set(rec.stats["camera_status"]) == set(ids)
             assert engine.camera_status == rec.stats["camera_status"]
+            # an ``ok`` camera's published sigmas, times weak_published_sigmas, within the weak
+            # bounds (as in the batch solve: status.published_status)
+            est, solve = engine.estimate, engine.opt.solve
+            assert est is not None
+            for c, cid in enumerate(ids):
+                if rec.stats["camera_status"][cid]["status"] == "ok":
+                    rot, trans = est.sigmas(c)
+                    k = solve.weak_published_sigmas
+                    assert k * rot <= solve.weak_rot_deg and k * trans <= solve.weak_trans_m, (
+                        cid,
+                        rot,
+                        trans,
+                    )
             statuses.append({c: s["status"] for c, s in rec.stats["camera_status"].items()})
     finally:
         stream.close()
