@@ -132,14 +132,12 @@ def _report_status(stats: dict[str, Any]) -> int:
             incomplete = True
             sys.stderr.write(f"gmac: camera {cid}: {status}: {reason or 'no data links it'}{tail}\n")
         elif status == "weak":
+            # the reason says why (the data's own 1-sigma, the published one, or images misregistered
+            # rig-wide); the direction is the one the reason's sigma belongs to
             w = st.get("weakest", {})
-            unit = "deg" if w.get("kind") == "rotation" else "m"
             axis = ", ".join(f"{a:+.2f}" for a in w.get("axis", []))
-            sys.stderr.write(
-                f"gmac: camera {cid}: weak: {w.get('kind')} about/along [{axis}] has 1-sigma "
-                f"{w.get('sigma', float('nan')):.4g} {unit} "
-                f"(information {w.get('eigenvalue', 0.0):.3g}){tail}\n"
-            )
+            where = f"; weakest: {w.get('kind')} about/along [{axis}]" if axis else ""
+            sys.stderr.write(f"gmac: camera {cid}: weak: {reason or 'poorly constrained'}{where}{tail}\n")
     for failure in stats.get("failures") or []:
         incomplete = True
         sys.stderr.write(f"gmac: the solve failed: {failure}\n")

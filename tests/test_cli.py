@@ -676,6 +676,28 @@ def test_jackknife_sigmas_cover_the_re_solves_spread(
     assert moved  # the re-solves do move the cameras: the spread is measured, not zero
 
 
+def test_a_weak_camera_is_reported_with_its_reason(capsys: pytest.CaptureFixture[str]) -> None:
+    """The stderr line of a ``weak`` camera carries the status's reason (why: the data's sigma, the
+    published sigma or images misregistered rig-wide), its weakest direction and what would help;
+    a weak camera alone exits 0, an inconsistent one 3."""
+    from gmac_graph.cli import _report_status
+
+    weak = {
+        "status": "weak",
+        "reason": "its published uncertainty: 2 sigma of its translation is 0.024 m, beyond 0.02 m",
+        "help": "more overlap",
+        "weakest": {"kind": "translation", "axis": [1.0, 0.0, 0.0], "sigma": 0.012},
+    }
+    assert _report_status({"camera_status": {"c0": {"status": "reference"}, "c1": weak}}) == 0
+    err = capsys.readouterr().err
+    assert "gmac: camera c1: weak: its published uncertainty: 2 sigma" in err, err
+    assert "weakest: translation about/along [+1.00, +0.00, +0.00]" in err
+    assert "would help: more overlap" in err
+    bad = {"status": "inconsistent", "reason": "its images are misregistered"}
+    assert _report_status({"camera_status": {"c1": weak, "c2": bad}}) == 3
+    assert "gmac: camera c2: inconsistent: its images are misregistered" in capsys.readouterr().err
+
+
 def test_records_must_be_a_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     root = write_valid(tmp_path)
     (tmp_path / "file").write_text("x")
