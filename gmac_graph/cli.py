@@ -74,9 +74,9 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         raise UsageError("--backbone-checkpoint: only with --prior vggt or --prior mapanything")
     if args.records and not args.stream:
         raise UsageError("--records: only with --stream")
-    if args.jackknife and (args.stream or rig_moves(scene, args.motion)):
-        raise UsageError("--jackknife: only for the batch solve of a still rig (not --stream, not moving)")
     moving = rig_moves(scene, args.motion)
+    if args.jackknife and (args.stream or moving):
+        raise UsageError("--jackknife: only for the batch solve of a still rig (not --stream, not moving)")
     if args.records and moving:
         raise UsageError("--records: not for a moving rig (its stream keeps no batch records)")
     if args.stream and moving:

@@ -19,7 +19,7 @@ from gmac_graph.priors import PRIOR_KINDS, PriorEstimate, make_prior, to_metric
 from gmac_graph.rig import RigBatch, batch_from_scene, sigmas_from_cov, view_intrinsics
 from gmac_graph.solve.batch import SolveResult, solve_batch
 from gmac_graph.solve.status import published_status
-from gmac_graph.solve.uncertainty import psd_max
+from gmac_graph.solve.uncertainty import jackknife_covariance, psd_max
 
 if TYPE_CHECKING:  # the stream engine is loaded only by the stream (gmac calibrate --stream)
     from gmac_graph.solve.engine import EngineOptions
@@ -140,13 +140,7 @@ def resolve_jackknife(
                 P0 = pose_from_matrix(calib.cameras[c].T_ref_cam)
                 P1 = pose_from_matrix(sub.cameras[c].T_ref_cam)
                 moved[c].append(np.asarray(gtsam.Pose3.Logmap(P0.between(P1))))
-    out: dict[str, np.ndarray] = {}
-    for c, xs in moved.items():
-        if len(xs) >= 2:
-            X = np.array(xs)
-            Xc = X - X.mean(axis=0)
-            out[c] = (len(xs) - 1) / len(xs) * Xc.T @ Xc
-    return out
+    return {c: jackknife_covariance(xs) for c, xs in moved.items() if len(xs) >= 2}
 
 
 def apply_jackknife(scene: Scene, calib: Calibration, jack: dict[str, np.ndarray], opt: SolveOptions) -> None:

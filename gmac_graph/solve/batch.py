@@ -59,6 +59,7 @@ from gmac_graph.measure.association import (
     select_pairs,
 )
 from gmac_graph.measure.features import KeypointPair, match_keypoints
+from gmac_graph.measure.pair_graph import reachable
 from gmac_graph.measure.planes import clean_surface, fit_planes
 from gmac_graph.options import KEYPOINT_ALIGN, SolveOptions, Stage
 from gmac_graph.rig import RigBatch, pose_key
@@ -68,7 +69,6 @@ from gmac_graph.solve.status import (
     is_inconsistent,
     pair_evidence,
     published_status,
-    reachable,
     verdict,
 )
 from gmac_graph.solve.threads import tune_process

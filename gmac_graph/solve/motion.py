@@ -317,6 +317,20 @@ def _depth_median(assoc: Association, W: list[FloatArray]) -> float | None:
 # what the data observes
 
 
+def with_floor(
+    covs: list[FloatArray], sources: list[Any], reference: int, relative: float
+) -> list[FloatArray]:
+    """Each non-reference camera's finite covariance plus the systematic floor
+    (:func:`~gmac_graph.solve.uncertainty.systematic_floor`) at the median depth of its view's
+    source points ``sources[c]`` (2 m without any)."""
+    out = list(covs)
+    for c, s in enumerate(sources):
+        depth = float(np.median(s.X[:, 2])) if s is not None and len(s.X) else 2.0
+        if c != reference and np.all(np.isfinite(out[c])):
+            out[c] = out[c] + systematic_floor(depth, relative)
+    return out
+
+
 def motion_kind(X: list[FloatArray], min_rot_deg: float = 1.0, min_trans_m: float = 0.02) -> dict[str, Any]:
     """How the rig moved over ``X`` (``T_rig0_rigt`` per step): ``still``, ``translation only``
     (with its direction when it is one line), ``rotation about one axis`` (with the axis, in the
@@ -706,11 +720,9 @@ def solve_motion(
         covs = [np.asarray(marg.marginalCovariance(pose_key(c))) for c in range(n)]
     except RuntimeError:
         covs = [np.full((6, 6), np.nan) for _ in range(n)]
-    for c in range(n):
-        s = measured.sources[views.view(0, c)]
-        depth = float(np.median(s.X[:, 2])) if s is not None and len(s.X) else 2.0
-        if c != ref and np.all(np.isfinite(covs[c])):
-            covs[c] = covs[c] + systematic_floor(depth, so.noise.systematic_relative)
+    covs = with_floor(
+        covs, [measured.sources[views.view(0, c)] for c in range(n)], ref, so.noise.systematic_relative
+    )
     timing["status"] = time.perf_counter() - t_s
     after = _depth_median(assoc, W)
     if not len(rows_of(assoc, "depth")):

@@ -63,9 +63,9 @@ from gmac_graph.solve.motion import (
     select_view_pairs,
     solve_motion_checked,
     view_batch,
+    with_floor,
 )
 from gmac_graph.solve.status import PairEvidence, camera_evidence, pair_evidence, verdict
-from gmac_graph.solve.uncertainty import systematic_floor
 
 
 @dataclass(frozen=True)
@@ -495,15 +495,11 @@ class MotionStream:
             covs = [np.asarray(marg.marginalCovariance(pose_key(c))) for c in range(self.n)]
         except RuntimeError:
             return [np.full((6, 6), np.nan) for _ in range(self.n)]
-        so = self.opt.motion.solve
-        if self._window:
-            m = self._measured[self._window[-1][0]]
-            for c in range(self.n):
-                s = m.sources[c]
-                depth = float(np.median(s.X[:, 2])) if s is not None and len(s.X) else 2.0
-                if c != self.reference and np.all(np.isfinite(covs[c])):
-                    covs[c] = covs[c] + systematic_floor(depth, so.noise.systematic_relative)
-        return covs
+        if not self._window:
+            return covs
+        sources = self._measured[self._window[-1][0]].sources
+        relative = self.opt.motion.solve.noise.systematic_relative
+        return with_floor(covs, [sources[c] for c in range(self.n)], self.reference, relative)
 
     def result(self) -> MotionResult:
         """The stream so far as a :class:`~gmac_graph.solve.motion.MotionResult`: the published

@@ -256,15 +256,15 @@ def camera_jackknife(
         for c in range(n):
             if c not in (d, reference) and c in linked:
                 moved[c].append(full[columns[c][:6]])
-    out: list[FloatArray | None] = []
-    for c in range(n):
-        m = len(moved[c])
-        if m < 2:
-            out.append(None)
-            continue
-        X = np.array(moved[c])
-        Xc = X - X.mean(axis=0)
-        out.append((m - 1) / m * Xc.T @ Xc)
+    return [jackknife_covariance(moved[c]) if len(moved[c]) >= 2 else None for c in range(n)]
+
+
+def jackknife_covariance(moves: Sequence[FloatArray]) -> FloatArray:
+    """The jackknife covariance ``(m - 1) / m sum (x_d - mean)(x_d - mean)^T`` of an estimate over
+    its ``m`` (>= 2) deletions ``moves`` (each the estimate without one cluster)."""
+    X = np.array(moves)
+    Xc = X - X.mean(axis=0)
+    out: FloatArray = (len(X) - 1) / len(X) * Xc.T @ Xc
     return out
 
 
