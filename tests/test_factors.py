@@ -147,3 +147,26 @@ def test_jacobians_only_when_asked():
     r2, J_s2, _J_t2 = photo_residual([P[0]], P[1], m, True)
     assert J_s is None and J_t is None and J_s2 is not None and J_s2.shape == (20, 6)
     np.testing.assert_array_equal(r, r2)
+
+
+def test_a_factor_evaluated_again_at_the_same_values_answers_the_same_and_elsewhere_afresh():
+    """A factor's callback remembers its last evaluation (iSAM2 relinearizes at unchanged values):
+    at the same values again it gives the same residual and Jacobians, at other values (another
+    linearization point, or a Jacobian-free error in between) what a fresh factor gives there."""
+    m = photo_measurement(60, 2)
+    f = photo_factor(0, [1, 2], m, robust_unit(60, "none", 1.0))
+
+    def at(ps: list[gtsam.Pose3]) -> gtsam.Values:
+        v = gtsam.Values()
+        for k, p in enumerate(ps):
+            v.insert(k, p)
+        return v
+
+    a, b = at(poses(3, seed=3)), at(poses(3, seed=4))
+    for values in (a, a, b, a, b, b):
+        fresh = photo_factor(0, [1, 2], m, robust_unit(60, "none", 1.0))
+        assert f.error(values) == fresh.error(values)  # a Jacobian-free call in between
+        got, want = f.linearize(values), fresh.linearize(values)
+        assert np.array_equal(got.jacobian()[0], want.jacobian()[0])
+        assert np.array_equal(got.jacobian()[1], want.jacobian()[1])
+    assert not np.allclose(f.linearize(a).jacobian()[1], f.linearize(b).jacobian()[1])

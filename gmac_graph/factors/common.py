@@ -173,22 +173,77 @@ def grouped_points(
     return Rn, p_j
 
 
+class LastEvaluation:
+    """One factor's last callback: the values of its variables and what it returned there.
+
+    GTSAM's iSAM2 linearizes every factor of the graph again whenever an update's affected
+    variables cover most of them (its batch step, ``recalculateBatch``: above 65 % of the
+    variables), at the linearization point, which moves only for the variables it relinearizes.
+    The stream's summary touches every camera, so every update took that step: each new factor
+    was linearized twice and the window's older ones once more, at unchanged values (18 plane
+    and 18 photometric callbacks per 6-camera batch instead of 6 and 6). A callback at the same
+    values as the last one returns what it returned then (the same arrays: bitwise the same)."""
+
+    __slots__ = ("H", "at", "r")
+
+    def __init__(self) -> None:
+        self.at: bytes | None = None
+        self.r: FloatArray | None = None
+        self.H: list[FloatArray] | None = None
+
+    def recall(self, at: bytes, H: Any) -> FloatArray | None:
+        """The residual (and, when ``H`` asks for them, the Jacobians written into it) of the last
+        evaluation where it was at ``at`` (and had Jacobians); None otherwise."""
+        if at != self.at or self.r is None or (H is not None and self.H is None):
+            return None
+        if H is not None:
+            assert self.H is not None
+            for k, block in enumerate(self.H):
+                H[k] = block
+        return self.r
+
+    def keep(self, at: bytes, r: FloatArray, blocks: list[FloatArray] | None, H: Any) -> FloatArray:
+        """Remember this evaluation (``blocks``: its Jacobians, None when none were asked for; a
+        Jacobian-free one keeps those of the last where it was at the same values) and write the
+        Jacobians into ``H``; returns ``r``."""
+        if blocks is not None:
+            for k, block in enumerate(blocks):
+                H[k] = block
+        same = at == self.at
+        self.H = blocks if blocks is not None else (self.H if same else None)
+        self.at, self.r = at, r
+        return r
+
+
+def values_at(*arrays: FloatArray) -> bytes:
+    """The values a callback reads, as one key for :class:`LastEvaluation`."""
+    return b"".join(np.ascontiguousarray(a, dtype=np.float64).tobytes() for a in arrays)
+
+
 def _grouped_error(
     residual: GroupedResidualFn,
     key_j: int,
     source_keys: list[int],
     m: GroupedMeasurement,
     blocks: Blocks,
+    last: LastEvaluation,
     this: gtsam.CustomFactor,
     values: gtsam.Values,
     H: list[FloatArray] | None,
 ) -> FloatArray:
     sources = [pose_parts(values, k) for k in source_keys]
-    r, J_s, J_t = residual(sources, pose_parts(values, key_j), m, H is not None)
+    target = pose_parts(values, key_j)
+    at = values_at(*target, *(x for pose in sources for x in pose))
+    known = last.recall(at, H)
+    if known is not None:
+        return known
+    r, J_s, J_t = residual(sources, target, m, H is not None)
+    out: list[FloatArray] | None = None
     if H is not None:
         assert J_s is not None and J_t is not None
-        fill_blocks(H, J_t, J_s, blocks)
-    return r
+        out = [J_t] * (len(source_keys) + 1)
+        fill_blocks(out, J_t, J_s, blocks)
+    return last.keep(at, r, out, H)
 
 
 def grouped_factor(
@@ -204,5 +259,7 @@ def grouped_factor(
         raise ValueError("grouped factor: the target and source keys must be distinct")
     blocks = source_blocks(np.asarray(m.source), len(source_keys))
     return gtsam.CustomFactor(
-        noise, [key_j, *source_keys], partial(_grouped_error, residual, key_j, list(source_keys), m, blocks)
+        noise,
+        [key_j, *source_keys],
+        partial(_grouped_error, residual, key_j, list(source_keys), m, blocks, LastEvaluation()),
     )

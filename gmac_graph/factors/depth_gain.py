@@ -48,7 +48,14 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
-from gmac_graph.factors.common import Blocks, fill_blocks, pose_parts, source_blocks
+from gmac_graph.factors.common import (
+    Blocks,
+    LastEvaluation,
+    fill_blocks,
+    pose_parts,
+    source_blocks,
+    values_at,
+)
 from gmac_graph.factors.photo import PhotoMeasurement, photo_residual
 from gmac_graph.factors.plane import PlaneMeasurement, plane_residual_parts
 from gmac_graph.options import NoiseOptions
@@ -239,47 +246,59 @@ def _gained_error(
     m: PlaneMeasurement | PhotoMeasurement,
     blocks: Blocks,
     fields: FieldRows | None,
+    last: LastEvaluation,
     this: gtsam.CustomFactor,
     values: gtsam.Values,
     H: list[FloatArray] | None,
 ) -> FloatArray:
     sources = [pose_parts(values, k) for k in source_keys]
+    target = pose_parts(values, key_j)
     unit = np.array([1.0, 0.0])
     gains = np.stack(
         [unit if k is None else np.asarray(values.atVector(k), dtype=np.float64) for k in gain_src_keys]
     )
     g_t = unit if gain_tgt_key is None else np.asarray(values.atVector(gain_tgt_key), dtype=np.float64)
     dg_src = dg_tgt = None
+    at = b""
     if fields is not None:
         dg_src, dg_tgt = fields.deltas(values, m.source)
-    r, J_s, J_t, J_gs, J_gt = gained_residual(
-        sources, pose_parts(values, key_j), gains, g_t, m, H is not None, dg_src, dg_tgt
-    )
-    if H is not None:
-        assert J_s is not None and J_t is not None and J_gs is not None
-        fill_blocks(H, J_t, J_s, blocks)
-        slot = 1 + len(source_keys)
-        for rows, k in zip(blocks, gain_src_keys, strict=True):
-            if k is not None:  # the source's own rows, zeros elsewhere
-                block = np.zeros_like(J_gs)
-                block[rows] = J_gs[rows]
-                H[slot] = block
-                slot += 1
-        if gain_tgt_key is not None:
-            assert J_gt is not None
-            H[slot] = J_gt
+    else:  # (with fields, every callback is evaluated: the solve's fields move at every step)
+        at = values_at(*target, *(x for pose in sources for x in pose), gains, g_t)
+        known = last.recall(at, H)
+        if known is not None:
+            return known
+    r, J_s, J_t, J_gs, J_gt = gained_residual(sources, target, gains, g_t, m, H is not None, dg_src, dg_tgt)
+    if H is None:
+        return r if fields is not None else last.keep(at, r, None, None)
+    assert J_s is not None and J_t is not None and J_gs is not None
+    out: list[FloatArray] = [J_t] * len(H)
+    fill_blocks(out, J_t, J_s, blocks)
+    slot = 1 + len(source_keys)
+    for rows, k in zip(blocks, gain_src_keys, strict=True):
+        if k is not None:  # the source's own rows, zeros elsewhere
+            block = np.zeros_like(J_gs)
+            block[rows] = J_gs[rows]
+            out[slot] = block
             slot += 1
-        if fields is not None:
-            for rows, k in zip(blocks, fields.src_keys, strict=True):
-                if k is not None:  # the source's own rows, zeros elsewhere
-                    block = np.zeros_like(fields.B_src)
-                    block[rows] = J_gs[rows, :1] * fields.B_src[rows]
-                    H[slot] = block
-                    slot += 1
-            if fields.tgt_key is not None:
-                assert J_gt is not None and fields.B_tgt is not None
-                H[slot] = J_gt[:, :1] * fields.B_tgt
-    return r
+    if gain_tgt_key is not None:
+        assert J_gt is not None
+        out[slot] = J_gt
+        slot += 1
+    if fields is not None:
+        for rows, k in zip(blocks, fields.src_keys, strict=True):
+            if k is not None:  # the source's own rows, zeros elsewhere
+                block = np.zeros_like(fields.B_src)
+                block[rows] = J_gs[rows, :1] * fields.B_src[rows]
+                out[slot] = block
+                slot += 1
+        if fields.tgt_key is not None:
+            assert J_gt is not None and fields.B_tgt is not None
+            out[slot] = J_gt[:, :1] * fields.B_tgt
+    if fields is not None:
+        for k, block in enumerate(out):
+            H[k] = block
+        return r
+    return last.keep(at, r, out, H)
 
 
 def gained_factor(
@@ -308,7 +327,15 @@ def gained_factor(
         raise ValueError("gained factor: the pose, gain and field keys must be distinct")
     blocks = source_blocks(np.asarray(m.source), len(source_keys))  # once, not per linearization
     fn = partial(
-        _gained_error, key_j, list(source_keys), list(gain_src_keys), gain_tgt_key, m, blocks, fields
+        _gained_error,
+        key_j,
+        list(source_keys),
+        list(gain_src_keys),
+        gain_tgt_key,
+        m,
+        blocks,
+        fields,
+        LastEvaluation(),
     )
     return gtsam.CustomFactor(noise, keys, fn)
 
