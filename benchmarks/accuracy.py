@@ -767,10 +767,14 @@ class MotionRow:
     judged: list[str] = field(default_factory=list)
     escaped: list[str] = field(default_factory=list)  # per seed: what the escape did ("-": none)
     escape_cpu_s: list[float] = field(default_factory=list)
+    cameras: int = 0  # non-reference cameras over all seeds
+    start_out: list[str] = field(default_factory=list)  # "seed cam rot/trans" of starts out of bound
 
 
 # a camera's result is "right" within the worst-camera bound
 RIGHT_DEG, RIGHT_MM = 0.2, 6.0
+# the bound on each camera's start (before refinement) from no priors
+START_DEG, START_MM = 1.0, 30.0
 
 
 def _errors_of(scene: Scene, poses: dict[str, FloatArray]) -> FloatArray:
@@ -809,10 +813,14 @@ def run_motion(seeds: Sequence[int], cases: Sequence[MotionCase] = MOTION_CASES)
             init = st["initialization"]["T_ref_cam"]
             row.start.append(_errors_of(scene, {c: np.array(T) for c, T in init.items()}))
             row.final.append(_errors_of(scene, calib.poses()))
+            others = [c for c in scene.camera_ids if c != scene.reference]
+            row.cameras += len(others)
+            for cid, (rot, trans) in zip(others, row.start[-1], strict=True):
+                if rot > START_DEG or trans > START_MM:
+                    row.start_out.append(f"{seed} {cid} {rot:.2f}/{trans:.1f}")
             status = st["camera_status"]
             flagged = {c for c, s in status.items() if s["status"] in ("unconstrained", "inconsistent")}
             row.exits.append(3 if flagged or st["failures"] else 0)
-            others = [c for c in scene.camera_ids if c != scene.reference]
             for cid, (rot, trans) in zip(others, row.final[-1], strict=True):
                 right = rot <= RIGHT_DEG and trans <= RIGHT_MM
                 row.judged.append(("right" if right else "wrong") + ("-flagged" if cid in flagged else "-ok"))
@@ -848,6 +856,7 @@ def motion_table(rows: Sequence[MotionRow], markdown: bool) -> str:
         "case",
         "start rot (deg)",
         "start trans (mm)",
+        f"start out of {START_DEG:g} deg / {START_MM:g} mm (seed cam deg/mm)",
         "rot (deg)",
         "worst rot (deg)",
         "trans (mm)",
@@ -873,6 +882,7 @@ def motion_table(rows: Sequence[MotionRow], markdown: bool) -> str:
                 r.case.name,
                 _num(float(start[0]), 3),
                 _num(float(start[1]), 1),
+                f"{len(r.start_out)} of {r.cameras}" + (": " + "; ".join(r.start_out) if r.start_out else ""),
                 _num(float(mean[0]), 3),
                 _num(float(worst[0]), 3),
                 _num(float(mean[1]), 2),

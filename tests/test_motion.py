@@ -17,7 +17,7 @@ from gmac_graph.factors.photo import PhotoMeasurement
 from gmac_graph.factors.plane import PlaneMeasurement
 from gmac_graph.geometry import FloatArray, invert, matrix_from_pose, rotation_error_deg, translation_error_mm
 from gmac_graph.io.scene import SceneError, load_scene, write_scene
-from gmac_graph.measure.odometry import hand_eye
+from gmac_graph.measure.odometry import _motion_factor, hand_eye, rig_hand_eye
 from gmac_graph.options import SolveOptions
 from gmac_graph.pipeline import calibrate_scene
 from gmac_graph.pipeline_motion import rig_moves
@@ -25,6 +25,7 @@ from gmac_graph.rig import RigBatch, batch_from_scene, pose_key
 from gmac_graph.solve.motion import (
     Views,
     camera_trajectory,
+    initialize_motion,
     motion_evidence,
     motion_kind,
     rig_key,
@@ -221,6 +222,16 @@ def test_rig_row_factor_jacobians_against_central_differences(kind: str) -> None
     assert all(np.abs(j).max() > 0 for j in J)  # every variable moves the residual
 
 
+def test_motion_factor_jacobians_against_central_differences() -> None:
+    rng = np.random.default_rng(11)
+    keys = [int(gtsam.symbol("x", 1)), int(gtsam.symbol("x", 2)), int(gtsam.symbol("e", 1))]
+    B = _random_pose(rng, 0.2, 0.3)
+    factor = _motion_factor(*keys, B, gtsam.noiseModel.Unit.Create(6))
+    poses = [_random_pose(rng, 0.3, 0.5) for _ in keys]
+    J = check_factor_jacobians(factor, keys, poses, rtol=1e-4, atol=1e-5)
+    assert all(np.abs(j).max() > 0 for j in J)
+
+
 # --------------------------------------------------------------------------------------------
 # motion classes and hand-eye on exact motions
 
@@ -267,6 +278,57 @@ def test_hand_eye_recovers_extrinsics_from_exact_motion(seed: int) -> None:
     with pytest.raises(ValueError, match="did not rotate"):
         line = _moving_setup(dataclasses.replace(opts, path="line"))[1]
         hand_eye(line, [invert(E) @ Xt @ E for Xt in line])
+
+
+def _noisy(P: list[FloatArray], rng: np.random.Generator, rot_deg: float, trans_m: float) -> list[FloatArray]:
+    """``P`` (poses relative to step 0) with every step's motion perturbed: odometry noise."""
+    out = [np.eye(4)]
+    for t in range(1, len(P)):
+        D = invert(P[t - 1]) @ P[t]
+        N = matrix_from_pose(_random_pose(rng, np.radians(rot_deg), trans_m))
+        out.append(out[-1] @ D @ N)
+    return out
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_rig_hand_eye_outvotes_a_poor_step_of_one_camera(seed: int) -> None:
+    """The joint hand-eye of every camera's odometry (the rig path free) against the per-camera one
+    (the rig path from the reference's odometry alone): planar motion of the benchmark's path,
+    every camera's odometry 0.05 deg / 2 mm off per step, one step of camera 2 1 deg / 60 mm off
+    and one of the reference 0.5 deg / 30 mm off. Camera 2's per-camera hand-eye is off by more
+    than the start bound (1 deg / 30 mm across the axis; measured 1.4-18 deg / 42-232 mm); the
+    joint one places every camera within 2 deg / 30 mm (the rotation about the axis rests on the
+    translations, 0.2-1.9 deg off at this noise on seeds 0-5) and names the poor steps."""
+    rng = np.random.default_rng(100 + seed)
+    opts = MotionOptions(seed=seed, n_steps=10, width=160, height=120)
+    _, X_true, T_body_cam, _ = _moving_setup(opts)
+    E_true = [invert(T_body_cam[0]) @ T for T in T_body_cam]
+    P = [_noisy([invert(E) @ Xt @ E for Xt in X_true], rng, 0.05, 0.002) for E in E_true]
+    for c, t, rot, trans in ((2, 4, 1.0, 0.06), (0, 7, 0.5, 0.03)):
+        steps = [invert(P[c][k - 1]) @ P[c][k] for k in range(1, len(P[c]))]
+        bad = gtsam.Pose3(gtsam.Rot3.Yaw(np.radians(rot)), np.array([trans, 0.0, 0.0]))
+        steps[t - 1] = steps[t - 1] @ matrix_from_pose(bad)
+        P[c] = [np.eye(4)]
+        for D in steps:
+            P[c].append(P[c][-1] @ D)
+    alone = {c: hand_eye(P[0], P[c]) for c in (1, 2, 3)}
+    joint = rig_hand_eye(dict(enumerate(P)), 0, {c: he.T_ref_cam for c, he in alone.items()})
+
+    def across(E: FloatArray, c: int) -> tuple[float, float]:
+        k = alone[c].planar_axis
+        assert k is not None
+        d = E[:3, 3] - E_true[c][:3, 3]
+        return rotation_error_deg(E_true[c], E), 1e3 * float(np.linalg.norm(d - (d @ k) * k))
+
+    before = across(alone[2].T_ref_cam, 2)
+    assert before[0] > 1.0 or before[1] > 30.0, before
+    for c in (1, 2, 3):
+        rot, trans = across(joint.T_ref_cam[c], c)
+        assert rot < 2.0 and trans < 30.0, (c, rot, trans, before)
+    assert 4 in joint.stats["2"]["downweighted_steps"]
+    assert 7 in joint.stats["0"]["downweighted_steps"]
+    path = max(translation_error_mm(a, b) for a, b in zip(X_true, joint.T_rig0_rigt, strict=True))
+    assert path < 30.0, path
 
 
 # --------------------------------------------------------------------------------------------
@@ -377,6 +439,23 @@ def test_still_rig_with_overlap_calibrates_as_today(tmp_path: Path) -> None:
     again = calibrate_scene(loaded, SolveOptions(), "scene")
     for cid, est in again.cameras.items():
         assert np.array_equal(np.array(doc["cameras"][cid]["T_ref_cam"]), est.T_ref_cam)
+
+
+def test_start_from_motion_places_the_camera_of_poor_odometry() -> None:
+    """Seed 102 of the benchmark (320x240), no priors: c2's own odometry is poor (one step about
+    1 deg / 50 mm off after its refinement) and no keypoint pair across time registered from its
+    per-camera hand-eye start, which was 7.8 deg / 135 mm off and ended 239 mm off. The joint
+    hand-eye (the rig path from all four cameras' odometry, the poor step outvoted) starts every
+    camera within the issue's start bound of 1 deg / 30 mm (measured: c1 0.35 deg / 17 mm, c2
+    0.31 deg / 8 mm, c3 0.16 deg / 6 mm)."""
+    rig = make_moving_rig(MotionOptions(seed=102, width=320, height=240))
+    steps = _steps_of(rig)
+    E, X, stats = initialize_motion(steps)
+    err = _errors(rig, E)
+    assert err[:, 0].max() < 1.0 and err[:, 1].max() < 30.0, (err, stats["hand_eye"])
+    path = max(translation_error_mm(a, b) for a, b in zip(rig.T_world_rig, X, strict=True))
+    assert path < 30.0, path
+    assert set(stats["rig_hand_eye"]) == set(rig.scene.camera_ids)
 
 
 # --------------------------------------------------------------------------------------------

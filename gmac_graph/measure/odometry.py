@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
+import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
@@ -253,3 +254,135 @@ def rotate_axis(T: FloatArray, axis: FloatArray, offset: float) -> FloatArray:
     out = T.copy()
     out[:3, 3] = T[:3, 3] + offset * np.asarray(axis)
     return out
+
+
+@dataclass
+class RigHandEye:
+    """The joint hand-eye of a rig: every camera's extrinsics and the rig path from all the
+    cameras' odometry at once (:func:`rig_hand_eye`)."""
+
+    T_ref_cam: dict[int, FloatArray]
+    T_rig0_rigt: list[FloatArray]
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+def _motion_factor(key_a: int, key_b: int, key_e: int, B: gtsam.Pose3, noise: Any) -> gtsam.CustomFactor:
+    """``Log(B^-1 (X_a E)^-1 (X_b E))``: camera motion ``B`` measured between two steps against
+    the rig poses ``X_a``, ``X_b`` and the extrinsics ``E``."""
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[FloatArray] | None) -> FloatArray:
+        Xa, Xb, E = values.atPose3(key_a), values.atPose3(key_b), values.atPose3(key_e)
+        if H is None:
+            return np.asarray(gtsam.Pose3.Logmap(B.between(Xa.compose(E).between(Xb.compose(E)))))
+        Ja_x, Ja_e, Jb_x, Jb_e = (np.zeros((6, 6), order="F") for _ in range(4))
+        Va, Vb = Xa.compose(E, Ja_x, Ja_e), Xb.compose(E, Jb_x, Jb_e)
+        Jd_a, Jd_b = np.zeros((6, 6), order="F"), np.zeros((6, 6), order="F")
+        D = Va.between(Vb, Jd_a, Jd_b)
+        J_log = np.zeros((6, 6), order="F")
+        r = np.asarray(gtsam.Pose3.Logmap(B.between(D), J_log))  # B.between(D)'s Jacobian in D: I
+        H[0] = J_log @ Jd_a @ Ja_x
+        H[1] = J_log @ Jd_b @ Jb_x
+        H[2] = J_log @ (Jd_a @ Ja_e + Jd_b @ Jb_e)
+        return r
+
+    return gtsam.CustomFactor(noise, [key_a, key_b, key_e], error)
+
+
+def rig_hand_eye(
+    trajectories: dict[int, list[FloatArray]],
+    reference: int,
+    E_start: dict[int, FloatArray],
+    sigma_rot_deg: float = 0.1,
+    sigma_trans_m: float = 0.005,
+    rounds: int = 3,
+    prior_sigmas: tuple[float, float] = (30.0, 1.0),
+) -> RigHandEye:
+    """Every camera's extrinsics ``T_ref_cam`` and the rig path ``T_rig0_rigt`` from the cameras'
+    own motion between consecutive steps at once: per camera c and step t a factor
+    ``X_{t-1}^-1 X_t E_c = E_c B_t`` (``B_t = P_{t-1}^-1 P_t``, its odometry; the reference's
+    ``E`` is the identity), solved by Levenberg-Marquardt from ``E_start`` (the per-camera
+    :func:`hand_eye`) and the reference's odometry.
+
+    Where :func:`hand_eye` takes the rig path from the reference camera alone and weighs every
+    pair of steps alike (a poor step of one camera's odometry enters every pair it spans, about
+    half of them), here the rig path is what all the cameras' motions agree on and each step of
+    each camera is one measurement under a Cauchy kernel, so a poor step is outvoted by the
+    others' and weighed down (a Huber kernel in the first round, Cauchy after). Each camera's
+    noise is then re-estimated from its own residuals (the median rotation and translation
+    residual per axis, at least half the given sigmas) and the problem solved again (``rounds``
+    in all). A weak prior (``prior_sigmas``: deg, m) at ``E_start`` holds what the motion leaves
+    unobserved (with rotation about one axis only: the translation along it); a tighter one
+    would pull the rotation about the axis, which the motion observes weakly, to the start.
+    ``stats``: per camera (its index, a string) its sigmas and the steps down-weighted (residual
+    over 3 sigma)."""
+    n_steps = len(trajectories[reference])
+    cams = sorted(trajectories)
+    free = [c for c in cams if c != reference]
+
+    def xk(t: int) -> int:
+        return int(gtsam.symbol("x", t))
+
+    def ek(c: int) -> int:
+        return int(gtsam.symbol("e", c))
+
+    B = {
+        c: [gtsam.Pose3(invert(trajectories[c][t - 1]) @ trajectories[c][t]) for t in range(1, n_steps)]
+        for c in cams
+    }
+    values = gtsam.Values()
+    for t, T in enumerate(trajectories[reference]):
+        values.insert(xk(t), gtsam.Pose3(T))
+    for c in free:
+        values.insert(ek(c), gtsam.Pose3(E_start[c]))
+    sig = {c: (np.radians(sigma_rot_deg), sigma_trans_m) for c in cams}
+    stats: dict[str, Any] = {}
+    mest = gtsam.noiseModel.mEstimator
+    weak = gtsam.noiseModel.Diagonal.Sigmas(
+        np.array([np.radians(prior_sigmas[0])] * 3 + [prior_sigmas[1]] * 3)
+    )
+    for k in range(max(1, rounds)):
+        # the first round convex (Huber): from the reference's path, a Cauchy kernel would keep it
+        # and weigh the others' disagreeing steps down from the start; then Cauchy
+        kernel = mest.Huber.Create(1.345) if k == 0 else mest.Cauchy.Create(1.0)
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(gtsam.PriorFactorPose3(xk(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+        for c in free:
+            graph.add(gtsam.PriorFactorPose3(ek(c), gtsam.Pose3(E_start[c]), weak))
+        for c in cams:
+            base = gtsam.noiseModel.Diagonal.Sigmas(np.array([sig[c][0]] * 3 + [sig[c][1]] * 3))
+            noise = gtsam.noiseModel.Robust.Create(kernel, base)
+            for t in range(1, n_steps):
+                if c == reference:
+                    graph.add(gtsam.BetweenFactorPose3(xk(t - 1), xk(t), B[c][t - 1], noise))
+                else:
+                    graph.add(_motion_factor(xk(t - 1), xk(t), ek(c), B[c][t - 1], noise))
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(50)
+        values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        # each camera's noise from its own residuals (robust), then solve again
+        for c in cams:
+            E = np.eye(4) if c == reference else values.atPose3(ek(c)).matrix()
+            res = []
+            for t in range(1, n_steps):
+                A = invert(values.atPose3(xk(t - 1)).matrix()) @ values.atPose3(xk(t)).matrix()
+                D = invert(B[c][t - 1].matrix()) @ invert(E) @ A @ E
+                res.append((np.linalg.norm(_log_so3(D[:3, :3])), np.linalg.norm(D[:3, 3])))
+            r = np.asarray(res)
+            med = np.median(r, axis=0) / np.sqrt(3.0)  # per axis of a 3-vector
+            sig[c] = (
+                max(float(med[0]), 0.5 * np.radians(sigma_rot_deg)),
+                max(float(med[1]), 0.5 * sigma_trans_m),
+            )
+            stats[str(c)] = {
+                "sigma_deg_m": [float(np.degrees(sig[c][0])), sig[c][1]],
+                "downweighted_steps": [
+                    t + 1
+                    for t, (a, b) in enumerate(r)
+                    if a > 3 * np.sqrt(3.0) * sig[c][0] or b > 3 * np.sqrt(3.0) * sig[c][1]
+                ],
+            }
+    return RigHandEye(
+        T_ref_cam={c: values.atPose3(ek(c)).matrix() for c in free},
+        T_rig0_rigt=[values.atPose3(xk(t)).matrix() for t in range(n_steps)],
+        stats=stats,
+    )

@@ -45,7 +45,15 @@ from gmac_graph.measure.association import (
     row_factors,
     rows_of,
 )
-from gmac_graph.measure.odometry import agreement, hand_eye, pnp_step, pnp_views, rotate_axis, search_along
+from gmac_graph.measure.odometry import (
+    agreement,
+    hand_eye,
+    pnp_step,
+    pnp_views,
+    rig_hand_eye,
+    rotate_axis,
+    search_along,
+)
 from gmac_graph.measure.pair_graph import reachable
 from gmac_graph.options import SolveOptions, Stage
 from gmac_graph.rig import RigBatch, pose_key
@@ -83,6 +91,7 @@ class MotionSolveOptions:
     max_outer_per_stage: int = 4  # associations per level of the schedule (each LM runs longer)
     lm_iterations: int = 4  # LM iterations per association (0: the stage's)
     init_pnp_pairs: int = 4  # initialization: cross-time view pairs registered by keypoints per camera
+    init_rig_hand_eye: bool = True  # initialization: the joint hand-eye of all cameras' odometry
 
 
 @dataclass
@@ -933,6 +942,7 @@ def initialize_motion(
     X = trajectories[ref]
     E: list[FloatArray | None] = [np.eye(4) if c == ref else given[c] for c in range(n)]
     handeye: dict[str, Any] = {}
+    joint_stats: dict[str, Any] = {}
     axes: dict[int, FloatArray] = {}
     for c in range(n):
         if E[c] is not None:
@@ -946,6 +956,13 @@ def initialize_motion(
         }
         if he.planar_axis is not None:
             axes[c] = he.planar_axis
+    if handeye and opt.init_rig_hand_eye:
+        moved = {c: trajectories[c] for c in range(n) if trajectories[c]}
+        joint = rig_hand_eye(moved, ref, {c: E[c] for c in moved if c != ref})  # type: ignore[misc]
+        X = joint.T_rig0_rigt
+        for c, T in joint.T_ref_cam.items():
+            E[c] = T
+        joint_stats = {batch0.camera_ids[int(c)]: st for c, st in joint.stats.items()}
     todo = {c for c in range(n) if given[c] is None and c != ref}
     if todo:
         batch, views = view_batch(steps)
@@ -994,6 +1011,7 @@ def initialize_motion(
     stats = {
         "trajectories": traj_stats,
         "hand_eye": handeye,
+        "rig_hand_eye": joint_stats,
         "seconds": time.perf_counter() - t0,
         "cpu_seconds": time.process_time() - c0,
     }
