@@ -768,7 +768,8 @@ class MotionRow:
     escaped: list[str] = field(default_factory=list)  # per seed: what the escape did ("-": none)
     escape_cpu_s: list[float] = field(default_factory=list)
     cameras: int = 0  # non-reference cameras over all seeds
-    start_out: list[str] = field(default_factory=list)  # "seed cam rot/trans" of starts out of bound
+    # "seed cam rot/trans" of each start out of the bound (from no priors: the start bound)
+    start_out: list[str] = field(default_factory=list)
 
 
 # a camera's result is "right" within the worst-camera bound
@@ -816,7 +817,7 @@ def run_motion(seeds: Sequence[int], cases: Sequence[MotionCase] = MOTION_CASES)
             others = [c for c in scene.camera_ids if c != scene.reference]
             row.cameras += len(others)
             for cid, (rot, trans) in zip(others, row.start[-1], strict=True):
-                if rot > START_DEG or trans > START_MM:
+                if case.prior != "scene" and (rot > START_DEG or trans > START_MM):
                     row.start_out.append(f"{seed} {cid} {rot:.2f}/{trans:.1f}")
             status = st["camera_status"]
             flagged = {c for c, s in status.items() if s["status"] in ("unconstrained", "inconsistent")}
@@ -882,7 +883,10 @@ def motion_table(rows: Sequence[MotionRow], markdown: bool) -> str:
                 r.case.name,
                 _num(float(start[0]), 3),
                 _num(float(start[1]), 1),
-                f"{len(r.start_out)} of {r.cameras}" + (": " + "; ".join(r.start_out) if r.start_out else ""),
+                "-"  # the scene's priors: 1.1 deg / 50 mm by construction
+                if r.case.prior == "scene"
+                else f"{len(r.start_out)} of {r.cameras}"
+                + (": " + "; ".join(r.start_out) if r.start_out else ""),
                 _num(float(mean[0]), 3),
                 _num(float(worst[0]), 3),
                 _num(float(mean[1]), 2),
