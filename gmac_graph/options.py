@@ -159,8 +159,9 @@ class SolveOptions:
     weak_rot_deg: float = 0.5  # a camera whose data-only 1-sigma exceeds either bound is "weak"
     weak_trans_m: float = 0.02
     # ... and so is one whose *published* covariance (what the data cannot show included) puts this
-    # many sigmas beyond either bound: its error may well be that large
-    weak_published_sigmas: float = 2.0
+    # many sigmas beyond either bound: its error may well be that large (2.5: chosen on the sweep's
+    # seeds 3000-3099 and 4000-4099, the fewest sigmas that left no wrong camera ok on either)
+    weak_published_sigmas: float = 2.5
     # the images' verdict per camera (gmac_graph.solve.status): "inconsistent" where they disagree
     # at its pose, then a re-solve from alternative starts
     verdict: bool = True

@@ -17,8 +17,8 @@ from gmac_graph.solve.status import published_status
 from gmac_graph.solve.uncertainty import (
     camera_jackknife,
     cluster_scores,
-    design_effect,
     meat_of,
+    pair_design_effects,
     sandwich,
     systematic_floor,
     tile_of,
@@ -164,16 +164,51 @@ def test_sandwich_counts_what_residuals_scatter():
     assert t[0] == t[1] != t[2]
 
 
-def test_design_effect_sees_correlated_residuals():
+def test_pair_design_effect_sees_residuals_that_move_together():
+    """A pair's design effect: about 1 where each row's residual is its own; about the tile's row
+    count where the rows of a tile (neighbouring pixels, about the same Jacobian) share one error;
+    each pair its own, with both in one reduction."""
     rng = np.random.default_rng(0)
-    uv = np.stack([rng.uniform(0, 640, 4000), rng.uniform(0, 480, 4000)], axis=1)
-    frame = np.zeros(4000, dtype=np.int64)
-    independent = rng.standard_normal(4000)
-    assert design_effect(independent, uv, frame) < 1.5
-    # one offset shared by every point of a 32 px cell: the cell moves as one
-    cell = (uv[:, 1] // 32).astype(int) * 100 + (uv[:, 0] // 32).astype(int)
-    shared = rng.standard_normal(cell.max() + 1)[cell] + 0.3 * rng.standard_normal(4000)
-    assert design_effect(shared, uv, frame) > 5.0
+    n_rows, m = 6000, 15
+    tile = np.arange(n_rows, dtype=np.int64) // m
+    J = rng.standard_normal((n_rows // m, 6))[tile] + 0.1 * rng.standard_normal((n_rows, 6))
+    cols = np.arange(6, dtype=np.int64)
+    shared = rng.standard_normal(n_rows // m)[tile] + 0.2 * rng.standard_normal(n_rows)
+    independent = rng.standard_normal(n_rows)
+    s_shared, s_indep = J * shared[:, None], J * independent[:, None]
+    H = J.T @ J
+    compact = {1: (cols, H, np.zeros(6)), 2: (cols, H, np.zeros(6))}
+    blocks = {1: [(s_shared, cols, tile, tile + 10_000)], 2: [(s_indep, cols, tile, tile + 10_000)]}
+    deff = pair_design_effects(blocks, compact)
+    assert 0.5 * m < deff[1] < 1.5 * m, deff
+    assert 0.7 < deff[2] < 1.4, deff
+    # the pair's rows split over two factors (its two directions) give the same figure
+    half = n_rows // 2
+    split = [(s_shared[:half], cols, tile[:half], tile[:half] + 10_000),
+             (s_shared[half:], cols, tile[half:], tile[half:] + 10_000)]  # fmt: skip
+    assert pair_design_effects({1: split}, compact)[1] == pytest.approx(deff[1], rel=1e-9)
+
+
+def test_design_effect_raises_the_systematic_error_of_a_fixed_depth_pattern():
+    """On the same rig with and without the depth sensors' fixed pattern, the solve's pairs' design
+    effects (the batch solve's stats) are about 1 without it and larger with it, and so are the
+    pairs' systematic errors (the pair bias grows with the design effect's square root)."""
+    out = {}
+    for arts in ((), ("correlated",)):
+        scene = make_rig(
+            SyntheticOptions(kind="outward", n_cameras=4, fov_deg=100.0, seed=3, n_frames=2, width=320,
+                             height=240, fx=262.5, artefacts=arts, prior_rot_deg=1.1, prior_trans_m=0.05)
+        )  # fmt: skip
+        res = solve_batch(batch_from_scene(scene), [scene.priors[c] for c in scene.camera_ids])
+        unc = res.stats["uncertainty"]
+        out[arts] = (
+            np.median(list(unc["design_effect_per_pair"].values())),
+            np.median(list(unc["pair_bias_deg_per_pair"].values())),
+        )
+    (clean_deff, clean_bias), (pattern_deff, pattern_bias) = out[()], out[("correlated",)]
+    assert 0.6 < clean_deff < 1.6, out
+    assert pattern_deff > 1.5 * clean_deff, out
+    assert pattern_bias > 1.2 * clean_bias, out
 
 
 def test_variance_factor_and_floor():

@@ -556,14 +556,17 @@ def sandwich_covariances(
         "rows": res.rows,
         "sandwich_scale": noise.sandwich_scale,
         "pair_bias_deg": noise.pair_bias_deg,
-        # per camera the 1-sigma (largest axis) of each part: the data's own scatter (sandwich or
-        # jackknife, before the scale) and the pairs' systematic error
+        # per camera the 1-sigma (largest axis) of each part: the data's own scatter (the sandwich
+        # scaled, or the jackknife where larger) and the pairs' systematic error
         "parts": {
             batch.camera_ids[c]: parts_stats(S, B) for c, (S, B) in res.parts.items() if c != batch.reference
         },
         "pair_bias_deg_per_pair": {
             f"{batch.camera_ids[i]}-{batch.camera_ids[j]}": float(np.degrees(b))
             for (i, j), b in res.pair_bias_rad.items()
+        },
+        "design_effect_per_pair": {
+            f"{batch.camera_ids[i]}-{batch.camera_ids[j]}": d for (i, j), d in res.design_effect.items()
         },
     }
     return res.cov, [res.gain_cov[c] if problem.gained[c] else None for c in range(n)], stats

@@ -1225,14 +1225,15 @@ class Engine:
             "rows": res.rows,
             "clusters": res.clusters,
             "cpu_seconds": time.process_time() - t0,
-            # per camera the 1-sigma of each part (the data's scatter before the scale, the pairs'
-            # systematic error) and each pair's systematic error (deg), as the batch solve's stats
+            # per camera the 1-sigma of each part (the data's scatter, the pairs' systematic error)
+            # and each pair's systematic error (deg) and design effect, as the batch solve's stats
             "parts": {
                 self.camera_ids[c]: parts_stats(S, B)
                 for c, (S, B) in res.parts.items()
                 if c != self.reference
             },
             "pair_bias_deg": {_pair_name(*p): float(np.degrees(b)) for p, b in res.pair_bias_rad.items()},
+            "design_effect": {_pair_name(*p): d for p, d in res.design_effect.items()},
         }
         return list(covs)
 

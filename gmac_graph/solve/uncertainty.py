@@ -14,23 +14,27 @@ was 0.03 deg against errors of ~0.9 deg). The batch solve's covariance
   together over a tile, count as what they scatter; a weight (the photometric rows' 2) scales ``H``
   and ``M`` alike and adds no information; a keypoint match used in both directions is one cluster
   and counts once;
-- the sandwich (or, where larger in a direction, the linearized leave-one-camera-out jackknife
-  :func:`camera_jackknife`) times ``NoiseOptions.sandwich_scale`` in sigma: measured on the
-  sweep's rigs (``benchmarks/sweep.py``), the sandwich alone is 2-3x too small in sigma (median
-  NEES 28 where a 6-dof chi-square's is 5.3): its tiles are fewer than the error's own degrees of
-  freedom and the fit absorbs part of each tile's error;
+- the sandwich times ``NoiseOptions.sandwich_scale`` in sigma (measured on the sweep's rigs,
+  ``benchmarks/sweep.py``, the sandwich alone is 2-3x too small in sigma, median NEES 28 where a
+  6-dof chi-square's is 5.3: its tiles are fewer than the error's own degrees of freedom and the
+  fit absorbs part of each tile's error), or, where larger in a direction, the linearized
+  leave-one-camera-out jackknife :func:`camera_jackknife` as it is: the jackknife measures how
+  far the other cameras' data disagree, correlated errors included, and scaled too it made the
+  sigmas of a clean rig's far cameras 2-3x their errors (outward rigs of 100 deg lenses);
 - plus the **pairs' systematic errors** (:func:`bias_meat`), for what no residual shows (sub-pixel
   bias of the local planes and of the band-passed images, a lens or sensor model error, real
   data's depth and colour out of step): each pair is off by a relative pose of
   ``NoiseOptions.pair_bias_deg`` (and that angle times the scene depth) and by its own measured
   image misregistration beyond the measurement's noise (:func:`pair_bias`; the correlation peak's
-  sub-pixel offset of :mod:`gmac_graph.solve.status`), independently from pair to pair, carried
-  through the pair's information: a camera tied by one pair inherits that pair's error whole, a
+  sub-pixel offset of :mod:`gmac_graph.solve.status`), that times the square root of the pair's
+  measured design effect (:func:`pair_design_effects`: about 1 on a sensor's independent noise,
+  2-8 on a fixed depth pattern), independently from pair to pair, carried through the pair's
+  information: a camera tied by one pair inherits that pair's error whole, a
   chain adds them up. The earlier fixed floor per camera (a quarter pixel in every direction) made
   the sigmas of a well-tied camera too large and those of a chain's far end too small.
 
-:func:`variance_factor` and :func:`design_effect` (the earlier scalar corrections) stay for the
-stats and the tests. The cycle rows re-read the depth residuals (design.md) and stay out.
+:func:`variance_factor` (the earlier scalar correction) stays for the stats. The cycle rows
+re-read the depth residuals (design.md) and stay out.
 """
 
 from __future__ import annotations
@@ -64,30 +68,6 @@ def variance_factor(r_whitened: FloatArray) -> float:
     """The squared robust spread of whitened residuals, at least 1."""
     s = robust_sigma(r_whitened)
     return max(1.0, s * s) if np.isfinite(s) else 1.0
-
-
-def design_effect(
-    r: FloatArray, uv: FloatArray, frame: IntArray, cell_px: float = 32.0, min_per_cell: int = 3
-) -> float:
-    """How many times fewer independent samples residuals ``r`` (N,) at pixels ``uv`` (N, 2) of
-    frames ``frame`` (N,) carry than their count, from the scatter of their means over image cells
-    of ``cell_px``. Residuals are clipped at 3 robust sigmas first (outliers are the kernel's job)."""
-    s = robust_sigma(r)
-    if not np.isfinite(s) or s <= 0 or len(r) < 4 * min_per_cell:
-        return 1.0
-    rc = np.clip(r - np.median(r), -3.0 * s, 3.0 * s)
-    cells = (frame.astype(np.int64) * 100000 + (uv[:, 1] // cell_px).astype(np.int64) * 1000
-             + (uv[:, 0] // cell_px).astype(np.int64))  # fmt: skip
-    _, inv, counts = np.unique(cells, return_inverse=True, return_counts=True)
-    ok = counts >= min_per_cell
-    if ok.sum() < 4:
-        return 1.0
-    means = np.bincount(inv, weights=rc)[ok] / counts[ok]
-    var_r = float(np.var(rc))
-    if var_r <= 0:
-        return 1.0
-    deff = float(np.sum(counts[ok] * (means - rc.mean()) ** 2) / (ok.sum() - 1) / var_r)
-    return float(np.clip(deff, 1.0, float(np.mean(counts[ok]))))
 
 
 def systematic_floor(median_depth_m: float, relative: float) -> FloatArray:
@@ -228,13 +208,29 @@ def camera_jackknife(
     solution: deleting camera ``d`` takes the information and the gradient of every pair it is in
     out of the total (``H``, ``g``: data and priors, over the columns ``used``; ``pairs``: each
     pair's ``(H_p, g_p)``; ``columns[c]``: camera c's columns, its pose's 6 first) and moves the
-    others by one Gauss-Newton step ``H_(-d)^-1 g_(-d)``. The cameras' estimates over the ``m``
-    deletions of neither the camera nor the reference give ``(m - 1) / m sum (x_d - mean)^2``; None
-    with fewer than 2. Where the pairs disagree among themselves (a systematic error that differs
-    from pair to pair, real data's depth and colour out of step), the estimate moves with the
-    deletion although every pair's residuals look like noise; the sandwich cannot see that."""
+    others by one Gauss-Newton step ``delta_d = H_(-d)^-1 g_(-d)``. Camera c's covariance is the
+    weighted jackknife (after Hinkley's, the HC2 sandwich's counterpart) ``sum_d (1 - h_dc)
+    (delta_dc - mean)(delta_dc - mean)^T`` over the deletions of neither c nor the reference (the
+    mean weighted alike), ``1 - h_dc`` the share of c's information that deletion ``d`` leaves (6
+    over the trace of c's covariance without d whitened by its covariance with every camera): for
+    m deletions alike ``1 - 1/m``, the plain jackknife's ``(m - 1) / m``; a deletion that takes
+    away most of what holds c (one way round a ring) moves it far and counts little. None with
+    fewer than 2.
+    Where the pairs disagree among themselves (a systematic error that differs from pair to pair,
+    real data's depth and colour out of step), the estimate moves with the deletion although every
+    pair's residuals look like noise; the sandwich cannot see that."""
     n = len(columns)
-    moved: dict[int, list[FloatArray]] = {c: [] for c in range(n)}
+    at = {int(k): i for i, k in enumerate(used)}
+    try:
+        cov_all = np.linalg.inv(H[np.ix_(used, used)])
+    except np.linalg.LinAlgError:
+        return [None] * n
+    info: dict[int, FloatArray] = {}  # each camera's pose information with every camera present
+    for c in range(n):
+        if all(int(k) in at for k in columns[c][:6]):
+            full_pos = np.array([at[int(k)] for k in columns[c][:6]])
+            info[c] = np.linalg.inv(cov_all[np.ix_(full_pos, full_pos)])
+    moved: dict[int, list[tuple[float, FloatArray]]] = {c: [] for c in range(n)}
     for d in range(n):
         mine = [p for p in pairs if d in p]
         if d == reference or not mine:
@@ -245,18 +241,30 @@ def camera_jackknife(
             gd -= pairs[p][1]
         keep = np.setdiff1d(used, columns[d])
         try:
-            step = np.linalg.solve(Hd[np.ix_(keep, keep)], gd[keep])
+            cov_d = np.linalg.inv(Hd[np.ix_(keep, keep)])
         except np.linalg.LinAlgError:
             continue
-        full = np.zeros(H.shape[0])
-        full[keep] = step
+        step = cov_d @ gd[keep]
+        at_d = {int(k): i for i, k in enumerate(keep)}
         # a camera the deletion cuts off from the reference is held by its prior alone: its move
         # would measure the prior's pull, not the data's spread (a chain of cameras, cut anywhere)
         linked = reachable([p for p in pairs if d not in p], reference, n)
         for c in range(n):
-            if c not in (d, reference) and c in linked:
-                moved[c].append(full[columns[c][:6]])
-    return [jackknife_covariance(moved[c]) if len(moved[c]) >= 2 else None for c in range(n)]
+            if c in (d, reference) or c not in linked or c not in info:
+                continue
+            pos = np.array([at_d[int(k)] for k in columns[c][:6]])
+            kept = 6.0 / float(np.trace(info[c] @ cov_d[np.ix_(pos, pos)]))
+            moved[c].append((min(1.0, kept), step[pos]))
+    out: list[FloatArray | None] = []
+    for c in range(n):
+        if len(moved[c]) < 2:
+            out.append(None)
+            continue
+        w = np.array([x[0] for x in moved[c]])
+        X = np.array([x[1] for x in moved[c]])
+        Xc = X - (w @ X) / w.sum()  # about the moves' mean: a pull common to every deletion is not spread
+        out.append((Xc * w[:, None]).T @ Xc)
+    return out
 
 
 def jackknife_covariance(moves: Sequence[FloatArray]) -> FloatArray:
@@ -399,6 +407,7 @@ class Linearized:
     pairs: dict[int, tuple[IntArray, FloatArray, FloatArray]]
     scores: ClusterScores | None
     rows: int
+    design_effect: dict[int, float] = field(default_factory=dict)  # per pair, :func:`pair_design_effects`
 
 
 def _columns(pose_keys: list[int], gain_keys: list[int | None]) -> tuple[dict[int, tuple[int, int]], int]:
@@ -448,6 +457,7 @@ def linearize_terms(
     scores: ScoreBlocks = []  # each factor's rows' scores over its own columns
     ca: list[IntArray] = []
     cb: list[IntArray] = []
+    per_pair: dict[int, list[tuple[FloatArray, IntArray, IntArray, IntArray]]] = {}
     for t in terms:
         A, cols, r = _local(t.factor, values, col, skip)
         s = A * r[:, None]
@@ -463,26 +473,72 @@ def linearize_terms(
             Hp, gp = pairs[code]
             Hp[cell] += sub.T @ sub
             gp[cols] += s_on.sum(axis=0)
+            per_pair.setdefault(code, []).append((s_on, cols, t.a[on], t.b[on]))
     compact: dict[int, tuple[IntArray, FloatArray, FloatArray]] = {}
     for code, (Hp, gp) in pairs.items():
         idx = np.flatnonzero(np.diag(Hp) > 0)
         compact[code] = (idx, Hp[np.ix_(idx, idx)], gp[idx])
-    reduced = cluster_scores(scores, np.concatenate(ca), np.concatenate(cb), D) if scores else None
-    return Linearized(compact, reduced, int(sum(len(x) for x, _c in scores)))
+    if not scores:
+        return Linearized(compact, None, 0)
+    reduced = cluster_scores(scores, np.concatenate(ca), np.concatenate(cb), D)
+    deff = pair_design_effects(per_pair, compact)
+    return Linearized(compact, reduced, int(sum(len(x) for x, _c in scores)), deff)
+
+
+def pair_design_effects(
+    blocks: dict[int, list[tuple[FloatArray, IntArray, IntArray, IntArray]]],
+    compact: dict[int, tuple[IntArray, FloatArray, FloatArray]],
+) -> dict[int, float]:
+    """Per camera pair, how much more its estimate scatters by its rows' scores clustered two ways
+    by image tiles (as :func:`meat_of`) than with every row independent: ``tr(H_p^+ M_tiles) /
+    tr(H_p^+ M_rows)`` over the pair's columns. ``blocks[code]``: the pair's rows as blocks of
+    scores with their columns and their tiles in the source and in the target camera;
+    ``compact[code]``: the pair's columns and information. About 1 where the residuals are
+    independent pixel to pixel (a sensor's noise); several times that where the error moves
+    together over a tile (a depth sensor's fixed pattern): such an error also spans more than a
+    tile and the fit absorbs part of it, what no residual shows (:func:`combine` scales the pair's
+    systematic error by its square root)."""
+    out: dict[int, float] = {}
+    for code, parts in blocks.items():
+        idx, Hp, _g = compact[code]
+        k = len(idx)
+        S = np.zeros((sum(len(x[0]) for x in parts), k))  # the pair's scores over its own columns
+        at = 0
+        for s_rows, cols, _a, _b in parts:
+            keep = np.isin(cols, idx)  # a column without information carries no score either
+            S[at : at + len(s_rows), np.searchsorted(idx, cols[keep])] = s_rows[:, keep]
+            at += len(s_rows)
+        a = np.concatenate([x[2] for x in parts])
+        b = np.concatenate([x[3] for x in parts])
+        ia = np.unique(a, return_inverse=True)[1]
+        ib = np.unique(b, return_inverse=True)[1]
+        both = np.unique(ia * (int(ib.max()) + 1) + ib, return_inverse=True)[1]
+        M = np.zeros((k, k))
+        for way, sign in ((ia, 1.0), (ib, 1.0), (both, -1.0)):
+            G = int(way.max()) + 1
+            cells = (way[:, None] * k + np.arange(k)).ravel()
+            sums = np.bincount(cells, weights=S.ravel(), minlength=G * k).reshape(G, k)
+            M += sign * (G / max(G - 1, 1)) * sums.T @ sums
+        w, V = np.linalg.eigh(0.5 * (M + M.T))
+        Hi = np.linalg.pinv(Hp, rcond=1e-9)
+        den = float(np.trace(Hi @ (S.T @ S)))
+        out[code] = float(np.trace(Hi @ ((V * np.clip(w, 0.0, None)) @ V.T))) / den if den > 0 else 1.0
+    return out
 
 
 @dataclass
 class Covariances:
     """What :func:`combine` gives: per camera the published 6x6 covariance ([rot, trans]; NaN
     where the information is singular) and the 2x2 of its depth gain (None without a gain column),
-    each camera's two parts before they are combined (the data's scatter, sandwich or jackknife
-    before the scale, and the pairs' systematic error), each pair's systematic error (rad), the
-    clusters and the rows."""
+    each camera's two parts before they are added (the data's scatter: the sandwich scaled, or the
+    jackknife where larger; and the pairs' systematic error), each pair's systematic error (rad)
+    and design effect, the clusters and the rows."""
 
     cov: list[FloatArray]
     gain_cov: list[FloatArray | None]
     parts: dict[int, tuple[FloatArray, FloatArray]] = field(default_factory=dict)
     pair_bias_rad: dict[tuple[int, int], float] = field(default_factory=dict)
+    design_effect: dict[tuple[int, int], float] = field(default_factory=dict)
     clusters: int = 0
     rows: int = 0
 
@@ -516,11 +572,12 @@ def combine(
     as solved; the stream's recent batches, each linearized once) and ``priors`` linearized at
     ``values`` (columns as :func:`linearize_terms`). ``H`` is the data's and the priors'
     information, the meat the two-way cluster scatter of the data's scores plus the priors'
-    information; per camera the sandwich, raised to the leave-one-camera-out jackknife where that
-    is larger, times ``noise.sandwich_scale`` in sigma, plus the pairs' systematic errors
+    information; per camera the sandwich times ``noise.sandwich_scale`` in sigma, raised to the
+    leave-one-camera-out jackknife where that is larger, plus the pairs' systematic errors
     (``noise.pair_bias_deg`` and each pair's ``pair_shift`` beyond ``noise.shift_noise_px``, in
     pixels of the focal ``fx`` of the camera :func:`bias_camera` picks; translation by the scene
-    depth ``depth_m`` of that camera)."""
+    depth ``depth_m`` of that camera), each times the square root of the pair's design effect
+    (its mean over ``parts``, at least 1)."""
     n = len(pose_keys)
     col, D = _columns(pose_keys, gain_keys)
     per_pair: dict[tuple[int, int], tuple[FloatArray, FloatArray]] = {}
@@ -553,6 +610,11 @@ def combine(
         for c in range(n)
     ]
     jack = camera_jackknife(H_all, g_total, per_pair, columns, used, reference)
+    deffs: dict[tuple[int, int], list[float]] = {}
+    for part in parts:
+        for code, d in part.design_effect.items():
+            deffs.setdefault((code // PAIR_CODE, code % PAIR_CODE), []).append(d)
+    deff = {p: float(np.mean(v)) for p, v in deffs.items()}
     bias = {
         (i, j): pair_bias(
             noise.pair_bias_deg,
@@ -560,6 +622,7 @@ def combine(
             noise.shift_noise_px,
             fx[bias_camera((i, j), reference)],
         )
+        * np.sqrt(max(1.0, deff.get((i, j), 1.0)))
         for (i, j) in per_pair
     }
     meat_bias = bias_meat(per_pair, bias, reference, dict(enumerate(depth_m)), D)
@@ -567,6 +630,7 @@ def combine(
         [np.full((6, 6), np.nan) for _ in range(n)],
         [None] * n,
         pair_bias_rad=bias,
+        design_effect=deff,
         clusters=len(np.unique(np.concatenate([r.ids[0] for r in reduced]))) if reduced else 0,
         rows=sum(p.rows for p in parts),
     )
@@ -582,12 +646,13 @@ def combine(
         blk = C[6 * c : 6 * c + 6, 6 * c : 6 * c + 6]
         blk = 0.5 * (blk + blk.T)
         Jc = jack[c]
+        scaled = noise.sandwich_scale**2 * blk
         if Jc is not None and np.all(np.isfinite(blk)) and np.all(np.linalg.eigvalsh(blk) > 0):
-            blk = psd_max(blk, Jc)
+            scaled = psd_max(scaled, Jc)
         blk_bias = Cb[6 * c : 6 * c + 6, 6 * c : 6 * c + 6]
         blk_bias = 0.5 * (blk_bias + blk_bias.T)
-        out.parts[c] = (blk, blk_bias)
-        out.cov[c] = noise.sandwich_scale**2 * blk + blk_bias
+        out.parts[c] = (scaled, blk_bias)
+        out.cov[c] = scaled + blk_bias
         if gain_keys[c] is not None:
             g = C[6 * n + 2 * c : 6 * n + 2 * c + 2, 6 * n + 2 * c : 6 * n + 2 * c + 2]
             out.gain_cov[c] = 0.5 * (g + g.T)
