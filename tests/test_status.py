@@ -153,9 +153,10 @@ def test_isolated_reference_is_named() -> None:
 
 def test_the_stream_publishes_a_verdict_on_every_version() -> None:
     """Every batch's record and the engine carry ``camera_status`` (an ``ok`` camera's published
-    sigmas within the weak bounds at weak_published_sigmas); on a still rig no camera is inconsistent; a camera
-    knocked 2 deg with change detection off (so the estimate keeps it where it was: a wrong pose
-    for the new data, a wrong basin) is ``inconsistent`` on that batch, and no other camera."""
+    sigmas within the weak bounds at weak_published_sigmas); on a still rig no camera is
+    inconsistent; a camera knocked 2 deg with change detection off (so the estimate keeps it where
+    it was: a wrong pose for the new data, a wrong basin) is ``inconsistent`` on that batch, and
+    no other camera."""
     opts = SyntheticOptions(n_cameras=4, n_frames=1, width=320, height=240, fx=262.5, seed=11)
     stream = SyntheticStream(opts, (Knock("c2", 2, rot_deg=2.0, trans_m=0.03, seed=1),))
     scene = stream.scene()
