@@ -99,26 +99,51 @@ def _blocks(scores: FloatArray | ScoreBlocks) -> tuple[ScoreBlocks, int, int]:
     return scores, sum(len(v) for v, _c in scores), int(max(int(c.max()) + 1 for _v, c in scores if len(c)))
 
 
+@dataclass(frozen=True)
+class _Cells:
+    """Rows' scores laid out once for any clustering: per score value its row, its column and the
+    value, in the blocks' order (row-major within each block)."""
+
+    rows: IntArray
+    cols: IntArray
+    weights: FloatArray
+    n: int  # rows
+    d: int  # columns
+
+    @staticmethod
+    def of(scores: FloatArray | ScoreBlocks, dim: int | None = None) -> _Cells:
+        blocks, N, d = _blocks(scores)
+        d = d if dim is None else dim
+        if N == 0:
+            z = np.zeros(0, dtype=np.int64)
+            return _Cells(z, z, np.zeros(0), 0, d)
+        rows, cols, weights, at = [], [], [], 0
+        for vals, c in blocks:
+            m, k = len(vals), len(c)
+            rows.append(np.repeat(np.arange(at, at + m), k))
+            cols.append(np.tile(c, m))
+            weights.append(np.asarray(vals, dtype=np.float64).ravel())
+            at += m
+        return _Cells(np.concatenate(rows), np.concatenate(cols), np.concatenate(weights), N, d)
+
+    def sums(self, clusters: IntArray) -> tuple[IntArray, FloatArray]:
+        """The cluster ids and per cluster the sum of its rows' scores (G, d): one bincount over
+        (cluster, column) cells."""
+        if self.n == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, self.d))
+        ids, inv = np.unique(clusters, return_inverse=True)
+        G = len(ids)
+        cells = inv.reshape(-1)[self.rows] * self.d + self.cols
+        sums = np.bincount(cells, weights=self.weights, minlength=G * self.d)
+        S: FloatArray = np.asarray(sums, dtype=np.float64).reshape(G, self.d)
+        return ids.astype(np.int64), S
+
+
 def _cluster_sums(
     scores: FloatArray | ScoreBlocks, clusters: IntArray, dim: int | None = None
 ) -> tuple[IntArray, FloatArray]:
-    """The cluster ids and per cluster the sum of its rows' scores (G, d): one bincount over
-    (cluster, column) cells."""
-    blocks, N, d = _blocks(scores)
-    d = d if dim is None else dim
-    if N == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros((0, d))
-    ids, inv = np.unique(clusters, return_inverse=True)
-    G = len(ids)
-    cells, weights, at = [], [], 0
-    for vals, cols in blocks:
-        g = inv[at : at + len(vals)]
-        at += len(vals)
-        cells.append((g[:, None] * d + cols[None, :]).ravel())
-        weights.append(np.asarray(vals, dtype=np.float64).ravel())
-    sums = np.bincount(np.concatenate(cells), weights=np.concatenate(weights), minlength=G * d)
-    S: FloatArray = np.asarray(sums, dtype=np.float64).reshape(G, d)
-    return ids.astype(np.int64), S
+    """The cluster ids and per cluster the sum of its rows' scores (G, d) (:class:`_Cells`)."""
+    return _Cells.of(scores, dim).sums(clusters)
 
 
 def cluster_meat(scores: FloatArray | ScoreBlocks, clusters: IntArray, dim: int | None = None) -> FloatArray:
@@ -148,7 +173,8 @@ def cluster_scores(
     """The scores of rows (as :func:`cluster_meat` takes them) clustered by ``a`` and by ``b``
     (N,), reduced."""
     both = a * 1_000_003 + b
-    parts = [_cluster_sums(scores, c, dim) for c in (a, b, both)]
+    cells = _Cells.of(scores, dim)  # laid out once for the three clusterings
+    parts = [cells.sums(c) for c in (a, b, both)]
     return ClusterScores((parts[0][0], parts[1][0], parts[2][0]), (parts[0][1], parts[1][1], parts[2][1]))
 
 
