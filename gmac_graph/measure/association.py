@@ -89,24 +89,33 @@ def covisibility(
         if candidates is None
         else sorted(set(candidates))
     )
+    by_target: dict[int, list[int]] = {}
     for i, j in todo:
-        s = m.sources[i]
+        if m.sources[i] is not None and batch.depths[j] is not None and i != j:
+            by_target.setdefault(j, []).append(i)
+    gate = max(opts.gate_m, 0.05)
+    # one pass per target camera over every source's probe (O(n) passes, not O(n^2))
+    for j, srcs in by_target.items():
         stack = batch.depths[j]
-        if s is None or stack is None or i == j:
-            continue
-        X = s.X[:probe]
-        f = s.frame[:probe]
-        T_j_i = invert(T[j]) @ T[i]
-        p = X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
+        assert stack is not None
+        probes = [m.sources[i] for i in srcs]
+        X = np.concatenate([s.X[:probe] for s in probes if s is not None])
+        f = np.concatenate([s.frame[:probe] for s in probes if s is not None])
+        counts = np.array([min(len(s.X), probe) for s in probes if s is not None])
+        which = np.repeat(np.arange(len(srcs)), counts)
+        T_j = np.stack([invert(T[j]) @ T[i] for i in srcs])
+        p = np.einsum("nab,nb->na", T_j[which, :3, :3], X) + T_j[which, :3, 3]
         front = p[:, 2] > 0.05
         uv = np.rint(project(batch.K[j], np.where(front[:, None], p, 1.0))).astype(np.int64)
         _, H, W = stack.raw.shape
         inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
         z = np.zeros(len(X))
         z[inside] = stack.raw[f[inside], uv[inside, 1], uv[inside, 0]]
-        ok = inside & (z > 0) & (np.abs(z - p[:, 2]) < max(opts.gate_m, 0.05) + 0.02 * z)
-        out[(i, j)] = float(ok.sum()) / max(len(X), 1)
-    return out
+        ok = inside & (z > 0) & (np.abs(z - p[:, 2]) < gate + 0.02 * z)
+        hits = np.bincount(which, weights=ok, minlength=len(srcs))
+        for k, i in enumerate(srcs):
+            out[(i, j)] = float(hits[k]) / max(int(counts[k]), 1)
+    return {pair: out[pair] for pair in todo if pair in out}
 
 
 def select_pairs(cov: dict[Pair, float], n: int, opts: AssociationOptions) -> list[Pair]:

@@ -38,14 +38,16 @@ def match(a: Features, b: Features, ratio: float = 0.85) -> NDArray[np.int64]:
     (outliers left are removed geometrically by :func:`pnp_inliers`)."""
     if a.descriptors is None or b.descriptors is None or len(a.uv) < 2 or len(b.uv) < 2:
         return np.zeros((0, 2), dtype=np.int64)
-    best: dict[int, tuple[float, int]] = {}
-    for pair in cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(a.descriptors, b.descriptors, k=2):
-        if len(pair) == 2 and pair[0].distance < ratio * pair[1].distance:
-            j = pair[0].trainIdx
-            if j not in best or pair[0].distance < best[j][0]:
-                best[j] = (pair[0].distance, pair[0].queryIdx)
-    pairs = [(i, j) for j, (_d, i) in best.items()]
-    return np.array(pairs, dtype=np.int64).reshape(-1, 2)
+    # BFMatcher.knnMatch's own search (cv2.batchDistance), without a DMatch object per query
+    dist, nidx = cv2.batchDistance(a.descriptors, b.descriptors, cv2.CV_32S, normType=cv2.NORM_HAMMING, K=2)
+    q = np.flatnonzero((nidx[:, 1] >= 0) & (dist[:, 0] < ratio * dist[:, 1].astype(np.float64)))
+    j, d = nidx[q, 0].astype(np.int64), dist[q, 0]
+    # per b its nearest a (the first of equal distances), in the order the b were first reached
+    order = np.lexsort((q, d, j))
+    best = order[np.r_[True, j[order][1:] != j[order][:-1]]] if len(order) else order
+    uj, first_seen = np.unique(j, return_index=True)
+    by_first = np.argsort(first_seen)
+    return np.stack([q[best][by_first], uj[by_first]], axis=1).astype(np.int64).reshape(-1, 2)
 
 
 def pnp_inliers(
