@@ -138,9 +138,19 @@ def project(K: FloatArray, p: FloatArray) -> FloatArray:
     Precondition: p_z > 0 (callers mask the rest)."""
     z = p[..., 2]
     safe_z = np.where(np.abs(z) < 1e-9, 1e-9, z)
-    u = K[0, 0] * p[..., 0] / safe_z + K[0, 1] * p[..., 1] / safe_z + K[0, 2]
-    v = K[1, 1] * p[..., 1] / safe_z + K[1, 2]
-    return np.stack([u, v], axis=-1)
+    out = np.empty((*p.shape[:-1], 2))
+    # written into one array (no stacked temporaries: this runs in every factor callback), the
+    # same operations in the same order; a zero skew adds nothing and is left out
+    u, v = out[..., 0], out[..., 1]
+    np.multiply(K[0, 0], p[..., 0], out=u)
+    u /= safe_z
+    if K[0, 1] != 0.0:
+        u += K[0, 1] * p[..., 1] / safe_z
+    u += K[0, 2]
+    np.multiply(K[1, 1], p[..., 1], out=v)
+    v /= safe_z
+    v += K[1, 2]
+    return out
 
 
 def project_jacobian(K: FloatArray, p: FloatArray) -> FloatArray:

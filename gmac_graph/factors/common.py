@@ -38,7 +38,7 @@ def robust_unit(dim: int, kernel: str, k: float) -> gtsam.noiseModel.Base:
 def _cross_then(a: FloatArray, b: FloatArray, rest: FloatArray) -> FloatArray:
     """``[a x b, rest]`` over the last axis (broadcasting), written into one (..., 6) array: no
     stacked or concatenated temporaries (this runs in every factor callback)."""
-    shape = np.broadcast_shapes(a.shape, b.shape, rest.shape)
+    shape = a.shape if a.shape == b.shape == rest.shape else np.broadcast(a, b, rest).shape
     out = np.empty((*shape[:-1], 6))
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
