@@ -196,10 +196,12 @@ def _normal_space_order(ok: IntArray, fit: PlaneFit, fx: float, rng: np.random.G
     tilt = np.minimum((np.arccos(np.clip(nrm[:, 2], -1, 1)) / (np.pi / 2) * 4).astype(np.int64), 3)
     bins = np.where(tilt == 0, 0, tilt * 8 + az)
     order = rng.permutation(len(ok))
+    # each point's rank within its bin in the permuted order: one stable sort by bin
+    by_bin = np.argsort(bins[order], kind="stable")
+    sorted_bins = bins[order][by_bin]
+    first = np.searchsorted(sorted_bins, sorted_bins, side="left")
     rank_in_bin = np.empty(len(ok), dtype=np.int64)
-    for b in np.unique(bins):
-        members = order[bins[order] == b]
-        rank_in_bin[members] = np.arange(len(members))
+    rank_in_bin[order[by_bin]] = np.arange(len(ok)) - first
     out: IntArray = ok[np.lexsort((rng.random(len(ok)), rank_in_bin))]
     return out
 
