@@ -66,6 +66,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
+from gmac_graph.factors.depth_gain import is_gain_key
 from gmac_graph.geometry import FloatArray, pose_from_matrix, rotation_error_deg, translation_error_mm
 from gmac_graph.io.scene import Frame, Scene
 from gmac_graph.priors.features import FeaturesPrior
@@ -233,6 +234,12 @@ def full_resolve(
             values.insert(key, theta_before.atPose3(key))
         else:
             values.insert(key, pose_from_matrix(init[key]))
+    # the depth gains the factors read (one per camera, from the bootstrap on), with their priors
+    for key in (int(k) for k in graph.keyVector()):
+        if is_gain_key(key) and not values.exists(key):
+            start = theta_before.atVector(key) if theta_before.exists(key) else np.array([1.0, 0.0])
+            values.insert(key, start)
+            graph.push_back(engine.kept_prior(key))
     t1 = time.perf_counter()
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(LM_MAX_ITERATIONS)

@@ -919,6 +919,10 @@ class Engine:
             out.append((corrected_rows(rec.photo, at), noise.huber_k, self.opt.solve.photo_weight, None))
         return out
 
+    def kept_prior(self, key: int) -> gtsam.NonlinearFactor:
+        """The weak prior kept on variable ``key`` (a pose's, or a depth gain's) since it came in."""
+        return self._kept_priors[key]
+
     def factors_of(self, rec: BatchRecord) -> gtsam.NonlinearFactorGraph:
         """The batch's data factors (plane and photometric, one of each per target camera), bound
         to the record's epochs: the same rows and factors as the batch solve's."""
