@@ -261,6 +261,45 @@ def test_jackknife_skips_deletions_that_cut_a_camera_off() -> None:
     assert max(float(np.sqrt(np.linalg.eigvalsh(jack[c]).max())) for c in (1, 2, 3)) < 0.1
 
 
+def _plain_jackknife(H, g, pairs, n, c, reference=0):
+    """The unweighted jackknife ``(m - 1) / m sum (x_d - mean)^2`` of camera c (the oracle)."""
+    moves = []
+    for d in range(n):
+        if d in (c, reference):
+            continue
+        keep = np.setdiff1d(np.arange(6 * n), np.arange(6 * d, 6 * d + 6))
+        Hd, gd = H.copy(), g.copy()
+        for p, (Hp, gp) in pairs.items():
+            if d in p:
+                Hd, gd = Hd - Hp, gd - gp
+        step = np.zeros(6 * n)
+        step[keep] = np.linalg.solve(Hd[np.ix_(keep, keep)], gd[keep])
+        moves.append(step[6 * c : 6 * c + 6])
+    X = np.array(moves)
+    Xc = X - X.mean(axis=0)
+    return (len(X) - 1) / len(X) * Xc.T @ Xc
+
+
+def test_jackknife_weighs_each_deletion_by_the_information_it_leaves() -> None:
+    """On a ring of 8, deleting a neighbour of camera 3 leaves it held only the long way round: that
+    deletion moves it far and, weighted by the share of its information left, counts less than in
+    the plain jackknife; where every camera sees every other, the deletions weigh alike and the
+    weighted jackknife is the plain one to within the weights' spread."""
+    n = 8
+    columns = [np.arange(6 * c, 6 * c + 6) for c in range(n)]
+    used = np.arange(6 * n)
+    ring = [(c, (c + 1) % n) for c in range(n)]
+    H, g, pairs = _linear_pairs(n, ring, seed=4)
+    weighted = camera_jackknife(H, g, pairs, columns, used, reference=0)[3]
+    plain = _plain_jackknife(H, g, pairs, n, 3)
+    assert np.trace(weighted) < 0.8 * np.trace(plain), (np.trace(weighted), np.trace(plain))
+    complete = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    H, g, pairs = _linear_pairs(n, complete, seed=4)
+    weighted = camera_jackknife(H, g, pairs, columns, used, reference=0)[3]
+    plain = _plain_jackknife(H, g, pairs, n, 3)
+    assert 0.8 < np.trace(weighted) / np.trace(plain) < 1.25, (np.trace(weighted), np.trace(plain))
+
+
 def test_published_uncertainty_beyond_the_bounds_makes_a_camera_weak() -> None:
     """A camera ``ok`` by its data alone whose published covariance puts 2 sigma beyond the bounds
     (0.5 deg / 20 mm) is ``weak``, named with that direction; one within them stays ``ok``, and a
