@@ -12,8 +12,14 @@ and every new temporary then pays a page fault per 4 KiB page: a 6-camera solve 
 faults and 0.34-0.47 s of system time by default, 58,000 and 0.16-0.21 s with freed memory kept
 (up to 64 MiB) and arrays up to 32 MiB taken from the heap (``mallopt``; glibc only).
 
+OpenCV's own thread pool (band-passing, ORB) is held to the calling thread as well: its
+image-sized operations split across two threads cost more CPU than they save wall time on a
+shared 2-core machine (a 6-camera batch solve, five alternating pairs at load 0.7: 1.32-1.60 s
+of CPU with OpenCV's two threads, 1.26-1.42 s with one, the same poses; wall 1.21-1.46 against
+1.26-1.42 s).
+
 The batch solve and the stream engine call :func:`tune_process` once, the first time either runs;
-it sets both for the whole process. Results are the same to rounding.
+it sets all three for the whole process. Results are the same to rounding.
 """
 
 from __future__ import annotations
@@ -21,6 +27,8 @@ from __future__ import annotations
 import ctypes
 import sys
 from typing import Any
+
+import cv2
 
 _limited: Any = None  # the threadpoolctl limit once set (kept alive: it holds the setting)
 M_TRIM_THRESHOLD = -1  # glibc's mallopt parameters (malloc.h)
@@ -30,14 +38,16 @@ MMAP_THRESHOLD_BYTES = 32 << 20
 
 
 def tune_process() -> None:
-    """Limit the BLAS libraries loaded in this process (numpy's, OpenCV's) to one thread and, on
-    glibc, keep freed memory for reuse; the first call sets both, later calls do nothing."""
+    """Limit the BLAS libraries loaded in this process (numpy's, OpenCV's) and OpenCV's own
+    thread pool to one thread and, on glibc, keep freed memory for reuse; the first call sets
+    them, later calls do nothing."""
     global _limited
     if _limited is not None:
         return
     from threadpoolctl import threadpool_limits
 
     _limited = threadpool_limits(limits=1, user_api="blas")
+    cv2.setNumThreads(1)
     if sys.platform.startswith("linux"):
         try:
             libc = ctypes.CDLL(None)
