@@ -634,13 +634,19 @@ def choose_stages(
 
 
 def _gain_sigmas(
-    problem: _Problem, T: list[FloatArray], stage: Stage, priors: gtsam.NonlinearFactorGraph
+    problem: _Problem,
+    T: list[FloatArray],
+    stage: Stage,
+    priors: gtsam.NonlinearFactorGraph,
+    assoc: Association | None = None,
 ) -> tuple[FloatArray, FloatArray]:
-    """Each live gain's marginal 1-sigma at ``T`` on the depth rows of ``stage`` and each live
-    field's chi-square ``a^T C^-1 a`` against its marginal covariance (NaN elsewhere)."""
+    """Each live gain's marginal 1-sigma at ``T`` on the depth rows of ``stage`` (those of
+    ``assoc``, the association at ``T``, when given) and each live field's chi-square
+    ``a^T C^-1 a`` against its marginal covariance (NaN elsewhere)."""
     out = np.full(problem.n, np.nan)
     chi2 = np.full(problem.n, np.nan)
-    assoc = problem.associate(T, replace(stage, photo="off"))
+    if assoc is None:
+        assoc = problem.associate(T, replace(stage, photo="off"))
     g, _ = problem.data_graph(T, replace(stage, photo="off"), assoc, with_cycle=False)
     g.push_back(priors)
     values = _values_of(T, problem)
@@ -994,10 +1000,17 @@ def solve_batch(
             problem.gains_active = active
             priors = problem.prior_graph()
         for it in range(stage.outer_iterations):
+            t_a, c_a = time.perf_counter(), time.process_time()
+            # a keypoint-only stage uses no association (its matches do not depend on the pose);
+            # the association depends on the poses alone (not on the gains), so the gains' test
+            # below reads its depth rows
+            assoc = problem.associate(T, stage) if stage.use_depth else NO_ASSOCIATION
+            timing["associate"] += time.perf_counter() - t_a
+            cpu["associate"] += time.process_time() - c_a
             if it == 1 and problem.gains_active and not gains_tested:
                 # after one pass at the last level, each gain's marginal says whether the data show it
                 gains_tested = True
-                sigma, chi2 = _gain_sigmas(problem, T, stage, priors)
+                sigma, chi2 = _gain_sigmas(problem, T, stage, priors, assoc)
                 if problem.hold_gains(sigma=sigma) | problem.hold_fields(chi2=chi2):
                     priors = problem.prior_graph()  # the held cameras' gains leave the graph
             if problem.gains_active and it == opt.depth_field_passes and any(problem.fielded):
@@ -1005,8 +1018,6 @@ def solve_batch(
                 priors = problem.prior_graph()
             outer += 1
             t_a, c_a = time.perf_counter(), time.process_time()
-            # a keypoint-only stage uses no association (its matches do not depend on the pose)
-            assoc = problem.associate(T, stage) if stage.use_depth else NO_ASSOCIATION
             graph, loop_info = problem.data_graph(T, stage, assoc, with_cycle=True)
             cycles_used = loop_info["cycle"]
             graph.push_back(priors)
