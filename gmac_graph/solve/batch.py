@@ -175,14 +175,16 @@ class _Problem:
     def _keypoint_pairs(self, T: list[FloatArray]) -> list[tuple[int, int]] | None:
         """Which camera pairs to match images for: all of them on small rigs; on larger ones the
         pairs that share some depth at the start (a loose overlap test, as a rough start may hide
-        part of an overlap), so that matching grows with the cameras and not with their pairs."""
+        part of an overlap), as many per camera as the association takes, so that matching grows
+        with the cameras and not with their pairs (twice as many: the same errors at 12 and 24
+        cameras, 0.4 and 1.8 s more CPU)."""
         if self.n <= 8:
             if self.moving is None:
                 return None
             return [(a, b) for a in range(self.n) for b in range(a + 1, self.n) if {a, b} & self.moving]
         loose = replace(self.assoc_opt, gate_m=0.5)
         cov = covisibility(self.batch, self.measured, T, loose)
-        per_cam = 2 * self.assoc_opt.max_pairs_per_camera
+        per_cam = self.assoc_opt.max_pairs_per_camera
         chosen: set[tuple[int, int]] = set()
         for i in range(self.n):
             ranked = sorted(((c, j) for (a, j), c in cov.items() if a == i and c > 0.01), reverse=True)
