@@ -44,6 +44,7 @@ from gmac_graph.geometry import (
     matrix_from_pose,
     pose_from_matrix,
     project,
+    relative,
     rotation_error_deg,
     translation_error_mm,
 )
@@ -60,7 +61,8 @@ from gmac_graph.measure.association import (
 )
 from gmac_graph.measure.features import KeypointPair, match_keypoints
 from gmac_graph.measure.pair_graph import reachable
-from gmac_graph.measure.planes import clean_surface, fit_planes
+from gmac_graph.measure.photometric import PhotoPoints
+from gmac_graph.measure.planes import PairCheck, clean_surface, fit_planes
 from gmac_graph.options import KEYPOINT_ALIGN, SolveOptions, Stage
 from gmac_graph.rig import RigBatch, pose_key
 from gmac_graph.solve.status import (
@@ -103,6 +105,24 @@ class SolveResult:
 
 def _parts(T: FloatArray) -> tuple[FloatArray, FloatArray]:
     return T[:3, :3], T[:3, 3]
+
+
+REUSE_PROBE = 64  # source points that test whether a pair's relative pose moved noticeably ...
+REUSE_PX = 0.05  # ... by moving one of them this many pixels in the target ...
+REUSE_M = 5e-5  # ... or this many metres along its axis
+
+
+def _unnoticed(X_i: FloatArray, T_j_i_then: FloatArray, T_j_i_now: FloatArray, K_j: FloatArray) -> bool:
+    """Whether points ``X_i`` of camera i land in camera j at ``T_j_i_now`` within ``REUSE_PX``
+    and ``REUSE_M`` of where they landed at ``T_j_i_then``: a move the association cannot notice
+    (its landing pixels are rounded to whole pixels, its planes fitted over 7x7 windows)."""
+    p0 = X_i @ T_j_i_then[:3, :3].T + T_j_i_then[:3, 3]
+    p1 = X_i @ T_j_i_now[:3, :3].T + T_j_i_now[:3, 3]
+    front = (p0[:, 2] > 0.05) & (p1[:, 2] > 0.05)
+    if not front.any():
+        return bool(np.max(np.abs(p1 - p0)) < REUSE_M)
+    d_uv = project(K_j, p1[front]) - project(K_j, p0[front])
+    return bool(np.max(np.abs(d_uv)) < REUSE_PX and np.max(np.abs(p1[:, 2] - p0[:, 2])) < REUSE_M)
 
 
 class _Problem:
@@ -162,6 +182,10 @@ class _Problem:
                 src = self.measured.sources[c]
                 if basis is not None and src is not None:
                     self.bases[c] = basis.centred_on(src.uv)
+        # per ordered pair: the gate and band, the relative pose and the rows of its last association
+        self._kept: dict[
+            tuple[int, int], tuple[tuple[float, str], FloatArray, PairCheck, PhotoPoints | None]
+        ] = {}
         self.keypoints: dict[tuple[int, int], KeypointPair] = {}
         if options.use_keypoints:
             self.keypoints = match_keypoints(
@@ -282,13 +306,38 @@ class _Problem:
         return float(np.median(s.X[:, 2])) if s is not None and len(s.X) else 2.0
 
     def associate(self, T: list[FloatArray], stage: Stage) -> Association:
+        """The association at ``T`` for ``stage``'s gate and band. A pair whose relative pose moved
+        less than the association can notice since the pair was last associated at this gate and
+        band (:func:`_unnoticed`) keeps its rows: the outer iterations' last steps and the final
+        state move most pairs by hundredths of a pixel."""
         photo = stage.photo if self.assoc_opt.photo else "off"
         a, noise = self.assoc_opt, self.opt.noise
-        if self.moving is None:
-            return associate(self.batch, self.measured, T, a, noise, stage.gate_m, photo)
         cov = covisibility(self.batch, self.measured, T, a)
-        pairs = [p for p in select_pairs(cov, self.n, a) if set(p) & self.moving]
-        out = associate(self.batch, self.measured, T, a, noise, stage.gate_m, photo, pairs=pairs)
+        pairs = [p for p in select_pairs(cov, self.n, a) if self.moving is None or set(p) & self.moving]
+        key = (stage.gate_m, photo)
+        fresh: list[tuple[int, int]] = []
+        kept: dict[tuple[int, int], tuple[PairCheck, PhotoPoints | None]] = {}
+        for i, j in pairs:
+            last = self._kept.get((i, j))
+            src = self.measured.sources[i]
+            if (
+                last is not None
+                and last[0] == key
+                and src is not None
+                and _unnoticed(src.X[:REUSE_PROBE], last[1], relative(T[i], T[j]), self.batch.K[j])
+            ):
+                kept[(i, j)] = (last[2], last[3])
+            else:
+                fresh.append((i, j))
+        out = associate(self.batch, self.measured, T, a, noise, stage.gate_m, photo, pairs=fresh)
+        for i, j in fresh:
+            if (i, j) in out.depth:
+                self._kept[(i, j)] = (key, relative(T[i], T[j]), out.depth[(i, j)], out.photo.get((i, j)))
+        for p, (chk, pp) in kept.items():
+            out.depth[p] = chk
+            if pp is not None:
+                out.photo[p] = pp
+        out.pairs = pairs
         out.overlap = cov
         return out
 
