@@ -154,3 +154,31 @@ def test_a_solve_runs_blas_on_one_thread_with_the_same_result() -> None:
     out = json.loads(r.stdout.strip().splitlines()[-1])
     assert out["untuned"] and out["threads"] and all(t == 1 for t in out["threads"]), out
     assert out["step"] < 1e-9, out
+
+
+def test_a_pair_keeps_its_rows_only_while_its_pose_moves_unnoticeably() -> None:
+    """Re-associating at the same poses keeps every pair's rows; moving one camera by 0.2 deg
+    re-associates exactly the pairs it is in (the others keep theirs), at a new gate all of them."""
+    from gmac_graph.geometry import matrix_from_pose, pose_from_matrix
+    from gmac_graph.solve.batch import _Problem
+
+    scene = make_rig(SyntheticOptions(kind="inward", seed=11, n_frames=1))
+    assert scene.ground_truth is not None
+    opt = dataclasses.replace(SolveOptions(), use_keypoints=False)
+    batch = batch_from_scene(scene, opt)
+    T = [scene.ground_truth[c] for c in scene.camera_ids]
+    problem = _Problem(batch, opt, T, None)
+    stage = opt.stages[-1]
+    first = problem.associate(T, stage)
+    again = problem.associate(T, stage)
+    assert again.pairs == first.pairs and len(first.pairs) >= 6
+    assert all(again.depth[p] is first.depth[p] for p in first.pairs)
+    turn = pose_from_matrix(np.eye(4)).expmap(np.radians([0.2, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    moved = list(T)
+    moved[2] = T[2] @ matrix_from_pose(turn)
+    after = problem.associate(moved, stage)
+    for p in after.pairs:
+        if p in first.depth:
+            assert (after.depth[p] is first.depth[p]) == (2 not in p), p
+    wider = problem.associate(T, dataclasses.replace(stage, gate_m=0.2))
+    assert not any(wider.depth[p] is first.depth[p] for p in wider.pairs if p in first.depth)

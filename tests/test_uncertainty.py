@@ -164,6 +164,25 @@ def test_sandwich_counts_what_residuals_scatter():
     assert t[0] == t[1] != t[2]
 
 
+def test_meat_of_score_blocks_is_the_meat_of_their_dense_rows():
+    """Rows that each touch a few columns (a pair's two cameras), given as blocks over their own
+    columns, give the meat of the same rows written out over every column."""
+    rng = np.random.default_rng(5)
+    dim, blocks, dense = 18, [], []
+    for cols in (np.arange(0, 12), np.arange(6, 18), np.r_[0:6, 12:18], np.arange(0, 12)):
+        vals = rng.standard_normal((300, len(cols)))
+        blocks.append((vals, cols))
+        full = np.zeros((300, dim))
+        full[:, cols] = vals
+        dense.append(full)
+    a = rng.integers(0, 40, 1200)
+    b = rng.integers(0, 25, 1200)
+    M_dense = two_way_meat(np.concatenate(dense), a, b)
+    M_blocks = two_way_meat(blocks, a, b, dim)
+    np.testing.assert_allclose(M_blocks, M_dense, rtol=1e-10, atol=1e-10 * float(np.max(np.abs(M_dense))))
+    assert float(np.max(np.abs(M_dense))) > 0.0
+
+
 def test_pair_design_effect_sees_residuals_that_move_together():
     """A pair's design effect: about 1 where each row's residual is its own; about the tile's row
     count where the rows of a tile (neighbouring pixels, about the same Jacobian) share one error;
