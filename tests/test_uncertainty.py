@@ -15,6 +15,7 @@ from gmac_graph.solve.batch import solve_batch
 from gmac_graph.solve.engine import Engine
 from gmac_graph.solve.status import published_status
 from gmac_graph.solve.uncertainty import (
+    both_clusters,
     camera_jackknife,
     cluster_scores,
     meat_of,
@@ -162,6 +163,18 @@ def test_sandwich_counts_what_residuals_scatter():
     np.testing.assert_allclose(sandwich(4.0 * Hb, 16.0 * Mb, [0, 1])[0], C1[0], rtol=1e-9)
     t = tile_of(np.array([[0.0, 0.0], [45.0, 10.0], [46.0, 10.0]]), 2, 45.7)
     assert t[0] == t[1] != t[2]
+
+
+def test_both_clusters_keep_every_cell_apart() -> None:
+    """Each (source tile, target tile) cell its own id, the same in every set of rows: tiles of
+    cameras 0 and 1 (``tile_of``) whose ids differ by the old stride 1,000,003 stay apart."""
+    a = np.array([1, 0, 1], dtype=np.int64)
+    b = np.array([1_000_000, 2_000_003, 1_000_000], dtype=np.int64)  # camera 1's and 2's tiles
+    ids = both_clusters(a, b)
+    assert ids[0] != ids[1] and ids[0] == ids[2]
+    assert np.array_equal(both_clusters(a[:1], b[:1]), ids[:1])  # pools across reductions
+    with pytest.raises(ValueError, match="tile ids"):
+        both_clusters(np.array([-1]), np.array([0]))
 
 
 def test_meat_of_score_blocks_is_the_meat_of_their_dense_rows():

@@ -167,12 +167,24 @@ class ClusterScores:
     sums: tuple[FloatArray, FloatArray, FloatArray]
 
 
+def both_clusters(a: IntArray, b: IntArray) -> IntArray:
+    """One id per (``a``, ``b``) cell, the same in every set of rows (so that reductions pool):
+    ``a * 2^32 + b`` for the tile ids of :func:`tile_of` (under 2^31 for fewer than 2,000 cameras).
+    The earlier ``a * 1_000_003 + b`` merged cells whose tile ids differ by that stride (35 of
+    2,472 cells on a 6-camera rig)."""
+    a = np.asarray(a, dtype=np.int64)
+    b = np.asarray(b, dtype=np.int64)
+    if len(a) and (int(a.min()) < 0 or int(b.min()) < 0 or int(a.max()) >= 2**31 or int(b.max()) >= 2**32):
+        raise ValueError("cluster ids: expected tile ids in [0, 2^31) and [0, 2^32)")
+    return (a << 32) | b
+
+
 def cluster_scores(
     scores: FloatArray | ScoreBlocks, a: IntArray, b: IntArray, dim: int | None = None
 ) -> ClusterScores:
     """The scores of rows (as :func:`cluster_meat` takes them) clustered by ``a`` and by ``b``
     (N,), reduced."""
-    both = a * 1_000_003 + b
+    both = both_clusters(a, b)
     cells = _Cells.of(scores, dim)  # laid out once for the three clusterings
     parts = [cells.sums(c) for c in (a, b, both)]
     return ClusterScores((parts[0][0], parts[1][0], parts[2][0]), (parts[0][1], parts[1][1], parts[2][1]))
@@ -229,6 +241,7 @@ def camera_jackknife(
     columns: list[IntArray],
     used: IntArray,
     reference: int,
+    cov_used: FloatArray | None = None,
 ) -> list[FloatArray | None]:
     """Per camera the leave-one-camera-out jackknife covariance (6x6) of its pose, linearized at the
     solution: deleting camera ``d`` takes the information and the gradient of every pair it is in
@@ -247,8 +260,8 @@ def camera_jackknife(
     pair's residuals look like noise; the sandwich cannot see that."""
     n = len(columns)
     at = {int(k): i for i, k in enumerate(used)}
-    try:
-        cov_all = np.linalg.inv(H[np.ix_(used, used)])
+    try:  # ``cov_used``: that inverse where the caller has it
+        cov_all = np.linalg.inv(H[np.ix_(used, used)]) if cov_used is None else cov_used
     except np.linalg.LinAlgError:
         return [None] * n
     info: dict[int, FloatArray] = {}  # each camera's pose information with every camera present
@@ -286,19 +299,19 @@ def camera_jackknife(
         if len(moved[c]) < 2:
             out.append(None)
             continue
-        w = np.array([x[0] for x in moved[c]])
-        X = np.array([x[1] for x in moved[c]])
-        Xc = X - (w @ X) / w.sum()  # about the moves' mean: a pull common to every deletion is not spread
-        out.append((Xc * w[:, None]).T @ Xc)
+        out.append(jackknife_covariance([x[1] for x in moved[c]], [x[0] for x in moved[c]]))
     return out
 
 
-def jackknife_covariance(moves: Sequence[FloatArray]) -> FloatArray:
-    """The jackknife covariance ``(m - 1) / m sum (x_d - mean)(x_d - mean)^T`` of an estimate over
-    its ``m`` (>= 2) deletions ``moves`` (each the estimate without one cluster)."""
+def jackknife_covariance(moves: Sequence[FloatArray], weights: Sequence[float] | None = None) -> FloatArray:
+    """The jackknife covariance ``sum_d w_d (x_d - mean)(x_d - mean)^T`` of an estimate over its
+    ``m`` (>= 2) deletions ``moves`` (each the estimate without one cluster), the mean weighted by
+    ``weights`` too (a pull common to every deletion is not spread); without weights the plain
+    jackknife's ``(m - 1) / m`` each."""
     X = np.array(moves)
-    Xc = X - X.mean(axis=0)
-    out: FloatArray = (len(X) - 1) / len(X) * Xc.T @ Xc
+    w = np.full(len(X), (len(X) - 1) / len(X)) if weights is None else np.asarray(weights, dtype=np.float64)
+    Xc = X - (w @ X) / w.sum()
+    out: FloatArray = (Xc * w[:, None]).T @ Xc
     return out
 
 
@@ -536,19 +549,10 @@ def pair_design_effects(
             at += len(s_rows)
         a = np.concatenate([x[2] for x in parts])
         b = np.concatenate([x[3] for x in parts])
-        ia = np.unique(a, return_inverse=True)[1]
-        ib = np.unique(b, return_inverse=True)[1]
-        both = np.unique(ia * (int(ib.max()) + 1) + ib, return_inverse=True)[1]
-        M = np.zeros((k, k))
-        for way, sign in ((ia, 1.0), (ib, 1.0), (both, -1.0)):
-            G = int(way.max()) + 1
-            cells = (way[:, None] * k + np.arange(k)).ravel()
-            sums = np.bincount(cells, weights=S.ravel(), minlength=G * k).reshape(G, k)
-            M += sign * (G / max(G - 1, 1)) * sums.T @ sums
-        w, V = np.linalg.eigh(0.5 * (M + M.T))
+        M_tiles = two_way_meat(S, a, b, k)
         Hi = np.linalg.pinv(Hp, rcond=1e-9)
         den = float(np.trace(Hi @ (S.T @ S)))
-        out[code] = float(np.trace(Hi @ ((V * np.clip(w, 0.0, None)) @ V.T))) / den if den > 0 else 1.0
+        out[code] = float(np.trace(Hi @ M_tiles)) / den if den > 0 else 1.0
     return out
 
 
@@ -635,7 +639,6 @@ def combine(
         )
         for c in range(n)
     ]
-    jack = camera_jackknife(H_all, g_total, per_pair, columns, used, reference)
     deffs: dict[tuple[int, int], list[float]] = {}
     for part in parts:
         for code, d in part.design_effect.items():
@@ -664,6 +667,9 @@ def combine(
         Hi = np.linalg.inv(H_all[np.ix_(used, used)])
     except np.linalg.LinAlgError:
         return out
+    jack = camera_jackknife(
+        H_all, g_total, per_pair, columns, used, reference, cov_used=np.asarray(Hi, dtype=np.float64)
+    )
     C = np.full((D, D), np.nan)
     C[np.ix_(used, used)] = Hi @ meat[np.ix_(used, used)] @ Hi
     Cb = np.full((D, D), np.nan)
