@@ -101,10 +101,12 @@ def _blocks(scores: FloatArray | ScoreBlocks) -> tuple[ScoreBlocks, int, int]:
 
 @dataclass(frozen=True)
 class _Cells:
-    """Rows' scores laid out once for any clustering: per score value its row, its column and the
-    value, in the blocks' order (row-major within each block)."""
+    """Rows' scores laid out once for any clustering: per score value its column and the value, in
+    the blocks' order (row-major within each block), and per row how many values it has (its
+    block's columns): a row's cells follow from its cluster by one ``np.repeat``, with no per-cell
+    row index kept (at 24 cameras 4 million cells: each index array 34 MB of fresh pages)."""
 
-    rows: IntArray
+    per_row: IntArray
     cols: IntArray
     weights: FloatArray
     n: int  # rows
@@ -117,14 +119,10 @@ class _Cells:
         if N == 0:
             z = np.zeros(0, dtype=np.int64)
             return _Cells(z, z, np.zeros(0), 0, d)
-        rows, cols, weights, at = [], [], [], 0
-        for vals, c in blocks:
-            m, k = len(vals), len(c)
-            rows.append(np.repeat(np.arange(at, at + m), k))
-            cols.append(np.tile(c, m))
-            weights.append(np.asarray(vals, dtype=np.float64).ravel())
-            at += m
-        return _Cells(np.concatenate(rows), np.concatenate(cols), np.concatenate(weights), N, d)
+        per_row = np.concatenate([np.full(len(vals), len(c), dtype=np.int64) for vals, c in blocks])
+        cols = np.concatenate([np.tile(c, len(vals)) for vals, c in blocks])
+        weights = np.concatenate([np.asarray(vals, dtype=np.float64).ravel() for vals, _c in blocks])
+        return _Cells(per_row, cols, weights, N, d)
 
     def sums(self, clusters: IntArray) -> tuple[IntArray, FloatArray]:
         """The cluster ids and per cluster the sum of its rows' scores (G, d): one bincount over
@@ -133,7 +131,9 @@ class _Cells:
             return np.zeros(0, dtype=np.int64), np.zeros((0, self.d))
         ids, inv = np.unique(clusters, return_inverse=True)
         G = len(ids)
-        cells = inv.reshape(-1)[self.rows] * self.d + self.cols
+        cells = np.repeat(inv.reshape(-1).astype(np.int64), self.per_row)  # written in place
+        cells *= self.d
+        cells += self.cols
         sums = np.bincount(cells, weights=self.weights, minlength=G * self.d)
         S: FloatArray = np.asarray(sums, dtype=np.float64).reshape(G, self.d)
         return ids.astype(np.int64), S
