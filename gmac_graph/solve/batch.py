@@ -741,19 +741,24 @@ def _depth_raw(rows: Any, T: list[FloatArray], gains: FloatArray | None = None) 
     """Depth residuals (metres) of plane rows at ``T`` (unwhitened), under ``gains`` ((n, 2) per
     camera [gain, offset], default none) at the plane's association point."""
     out = np.zeros(len(rows))
-    for n_src in np.unique(rows.source):
-        for n_tgt in np.unique(rows.target[rows.source == n_src]):
-            sel = (rows.source == n_src) & (rows.target == n_tgt)
-            T_j_i = invert(T[int(n_tgt)]) @ T[int(n_src)]
-            X = np.asarray(rows.X[sel], dtype=np.float64)
-            level = np.asarray(rows.level[sel], dtype=np.float64)
-            if gains is not None:
-                g_i, o_i = gains[int(n_src)]
-                g_j, o_j = gains[int(n_tgt)]
-                X = correct_points(X, np.full(len(X), g_i), np.full(len(X), o_i))
-                level = (level - o_j) / g_j
-            p = X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
-            out[sel] = p[:, 2] - level
+    if not len(rows):
+        return out
+    # each ordered pair's rows in their order, the pairs in (source, target) order: one stable sort
+    # instead of two masks over every row per pair (O(pairs x rows) at 24 cameras)
+    pair = rows.source.astype(np.int64) * 65536 + rows.target.astype(np.int64)
+    order = np.argsort(pair, kind="stable")
+    for sel in np.split(order, np.flatnonzero(np.diff(pair[order])) + 1):
+        n_src, n_tgt = int(rows.source[sel[0]]), int(rows.target[sel[0]])
+        T_j_i = invert(T[n_tgt]) @ T[n_src]
+        X = np.asarray(rows.X[sel], dtype=np.float64)
+        level = np.asarray(rows.level[sel], dtype=np.float64)
+        if gains is not None:
+            g_i, o_i = gains[n_src]
+            g_j, o_j = gains[n_tgt]
+            X = correct_points(X, np.full(len(X), g_i), np.full(len(X), o_i))
+            level = (level - o_j) / g_j
+        p = X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
+        out[sel] = p[:, 2] - level
     return out
 
 
