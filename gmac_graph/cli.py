@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 from gmac_graph.io.scene import SceneError, json_safe, load_scene, read_calibration, write_scene
-from gmac_graph.measure.metrics import depth_disagreement, pose_errors
 from gmac_graph.options import NoiseOptions, SolveOptions
 from gmac_graph.pipeline import PRIOR_SOURCES, calibrate_scene, calibrate_stream
 from gmac_graph.pipeline_motion import RIG_MOTIONS, calibrate_moving_scene, calibrate_moving_stream, rig_moves
@@ -154,6 +153,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise SceneError(f"{args.calibration}: cameras: unknown camera id(s) {', '.join(unknown)}")
     if scene.reference not in calib.cameras:
         raise SceneError(f"{args.calibration}: cameras: no entry for the reference {scene.reference!r}")
+    from gmac_graph.measure.metrics import depth_disagreement, pose_errors  # for evaluate alone
+
     est = calib.poses()
     errs = pose_errors(scene.ground_truth, est, scene.reference)
     batch = batch_from_scene(scene, SolveOptions())

@@ -354,6 +354,7 @@ def test_calibrate_loads_neither_the_engine_nor_the_network_priors_nor_the_repor
         "gmac_graph.solve.engine",
         "gmac_graph.solve.motion",  # the moving rig's solve, loaded only for a moving rig
         "gmac_graph.solve.motion_stream",
+        "gmac_graph.measure.metrics",  # gmac evaluate's
         "gmac_graph.priors.vggt",
         "gmac_graph.priors.mapanything",
     )
