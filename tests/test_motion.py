@@ -193,8 +193,11 @@ def _random_pose(rng: np.random.Generator, rot: float = 0.3, trans: float = 0.5)
     return gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(0, rot, 3)), rng.normal(0, trans, 3))
 
 
+@pytest.mark.parametrize("grouped", [False, True])
 @pytest.mark.parametrize("kind", ["depth", "photo"])
-def test_rig_row_factor_jacobians_against_central_differences(kind: str) -> None:
+def test_rig_row_factor_jacobians_against_central_differences(kind: str, grouped: bool) -> None:
+    """Rows interleaved by source (gathered by index) and grouped by source, as the association
+    lays them out (taken as slices and runs)."""
     rng = np.random.default_rng(7)
     views = Views(n_cameras=3, n_steps=3, reference=0)
     # the target (step 1, camera 0); sources share its rig pose, its camera, or neither
@@ -203,7 +206,7 @@ def test_rig_row_factor_jacobians_against_central_differences(kind: str) -> None
     K = np.array([[200.0, 0.0, 80.0], [0.0, 200.0, 60.0], [0.0, 0.0, 1.0]])
     common = dict(
         X=rng.normal(0, 0.3, (N, 3)) + np.array([0.0, 0.0, 2.0]),
-        source=np.arange(N) % 3,
+        source=np.sort(np.arange(N) % 3) if grouped else np.arange(N) % 3,
         uv0=rng.uniform(20, 140, (N, 2)),
         grad=rng.normal(0, 0.01, (N, 2)),
         inv_sigma=rng.uniform(50, 200, N),

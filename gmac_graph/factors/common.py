@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from functools import partial
+from itertools import pairwise
 from typing import Any, Protocol
 
 import gtsam
@@ -160,17 +161,52 @@ GroupedResidualFn = Callable[
 ]
 
 
+class RowRotations:
+    """Each row's ``R_j_i`` of a grouped factor, kept as one rotation per run of rows from the same
+    source (rows come grouped by source, as :func:`gmac_graph.measure.association.row_factors`
+    lays them out), not as an (N, 3, 3) gather: the callbacks apply it to (N, 3) arrays run by run."""
+
+    __slots__ = ("R", "runs")
+
+    def __init__(self, R: list[FloatArray], runs: list[tuple[int, int, int]]) -> None:
+        self.R = R  # per source, R_j_i
+        self.runs = runs  # (source, first row, end row)
+
+    def apply(self, X: FloatArray, t: list[FloatArray]) -> FloatArray:
+        """``R_j_i X + t_j_i`` of each row's point ``X`` (N, 3), ``t`` per source."""
+        out = np.empty_like(X)
+        for s, a, b in self.runs:
+            np.matmul(X[a:b], self.R[s].T, out=out[a:b])
+            out[a:b] += t[s]
+        return out
+
+    def pull(self, g: FloatArray) -> FloatArray:
+        """``g R_j_i`` of each row's row vector ``g`` (N, 3): a gradient taken back to its source."""
+        out = np.empty_like(g)
+        for s, a, b in self.runs:
+            np.matmul(g[a:b], self.R[s], out=out[a:b])
+        return out
+
+
+def source_runs(source: NDArray[np.int64]) -> list[tuple[int, int, int]]:
+    """``(source, first row, end row)`` of each run of equal entries of ``source``."""
+    if not len(source):
+        return []
+    cut = [0, *(np.flatnonzero(source[1:] != source[:-1]) + 1).tolist(), len(source)]
+    return [(int(source[a]), a, b) for a, b in pairwise(cut)]
+
+
 def grouped_points(
     sources: list[tuple[FloatArray, FloatArray]], target: tuple[FloatArray, FloatArray], m: GroupedMeasurement
-) -> tuple[FloatArray, FloatArray]:
-    """Each row's ``R_j_i`` (N, 3, 3) and its point moved into the target, ``p_j`` (N, 3), for
-    ``T_ref_*`` given as (R, t) of every source and of the target."""
+) -> tuple[RowRotations, FloatArray]:
+    """Each row's ``R_j_i`` (:class:`RowRotations`) and its point moved into the target, ``p_j``
+    (N, 3), for ``T_ref_*`` given as (R, t) of every source and of the target."""
     R_j, t_j = target
-    R_ji = np.stack([R_j.T @ R_i for R_i, _ in sources])
-    t_ji = np.stack([R_j.T @ (t_i - t_j) for _, t_i in sources])
-    Rn = R_ji[m.source]
-    p_j = np.einsum("nab,nb->na", Rn, m.X) + t_ji[m.source]
-    return Rn, p_j
+    R_jT = R_j.T
+    R_ji = [R_jT @ R_i for R_i, _ in sources]
+    t_ji = [R_jT @ (t_i - t_j) for _, t_i in sources]
+    rot = RowRotations(R_ji, source_runs(m.source))
+    return rot, rot.apply(m.X, t_ji)
 
 
 class LastEvaluation:

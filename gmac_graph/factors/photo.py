@@ -44,13 +44,13 @@ def photo_residual(
 ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
     """Whitened residuals (N,) and, when asked, (J_source (N, 6) w.r.t. each row's own source,
     J_target (N, 6)); tangents [rot, trans], right perturbation ``T_ref_c Exp(xi)``."""
-    Rn, p_j = grouped_points(sources, target, m)
+    rot, p_j = grouped_points(sources, target, m)
     uv = project(m.K_j, p_j)
     r = (m.d0 + np.einsum("nk,nk->n", m.grad, uv - m.uv0)) * m.inv_sigma
     if not want_jacobians:
         return r, None, None
     g_p = project_pullback(m.K_j, p_j, m.grad) * m.inv_sigma[:, None]
-    g_X = np.einsum("na,nab->nb", g_p, Rn)
+    g_X = rot.pull(g_p)
     return r, source_jacobian(m.X, g_X), target_jacobian(p_j, g_p)
 
 

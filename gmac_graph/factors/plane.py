@@ -59,7 +59,7 @@ def plane_residual_parts(
 ) -> tuple[FloatArray, FloatArray | None, FloatArray | None, FloatArray]:
     """:func:`plane_residual` and the plane's depth where each point lands, ``z0 + g . (pi_j(p_j)
     - uv0)`` (N,) (what the depth gains' Jacobian needs too)."""
-    Rn, p_j = grouped_points(sources, target, m)
+    rot, p_j = grouped_points(sources, target, m)
     uv = project(m.K_j, p_j)
     plane = m.z0 + np.einsum("nk,nk->n", m.grad, uv - m.uv0)
     r = (p_j[:, 2] - plane) * m.inv_sigma
@@ -68,7 +68,7 @@ def plane_residual_parts(
     g_p = -project_pullback(m.K_j, p_j, m.grad)
     g_p[:, 2] += 1.0
     g_p *= m.inv_sigma[:, None]
-    g_X = np.einsum("na,nab->nb", g_p, Rn)
+    g_X = rot.pull(g_p)
     return r, source_jacobian(m.X, g_X), target_jacobian(p_j, g_p), plane
 
 

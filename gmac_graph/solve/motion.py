@@ -67,6 +67,7 @@ from gmac_graph.solve.status import (
     pair_evidence,
     verdict,
 )
+from gmac_graph.solve.threads import tune_process
 from gmac_graph.solve.uncertainty import systematic_floor
 
 FloatArray = NDArray[np.float64]
@@ -140,13 +141,29 @@ def view_batch(steps: list[RigBatch]) -> tuple[RigBatch, Views]:
 @dataclass(frozen=True)
 class _Layout:
     """Where a rig factor's views sit: per view (the target first, then the sources) its rig pose
-    and extrinsic keys and their places among the factor's keys; per source its rows."""
+    and extrinsic keys and their places among the factor's keys; per source its rows (a slice
+    where they are contiguous, as :func:`gmac_graph.measure.association.row_factors` lays them
+    out); the factor's distinct keys."""
 
     rig: list[int]
     cam: list[int]
     rig_at: list[int]
     cam_at: list[int]
-    rows: list[NDArray[np.intp]]
+    rows: list[slice | NDArray[np.intp]]
+    keys: list[int]
+
+
+def _adjoint_of_inverse(T: FloatArray) -> FloatArray:
+    """``Ad(T^-1)`` (6, 6) of a pose matrix ``T``, tangent [rot, trans] as GTSAM's
+    ``Pose3.AdjointMap``: ``[[R^T, 0], [[-R^T t]x R^T, R^T]]``."""
+    Rt = T[:3, :3].T
+    t = -Rt @ T[:3, 3]
+    out = np.zeros((6, 6))
+    out[:3, :3] = Rt
+    out[3:, 3:] = Rt
+    skew = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    out[3:, :3] = skew @ Rt
+    return out
 
 
 def _rig_error(
@@ -157,17 +174,17 @@ def _rig_error(
     values: gtsam.Values,
     H: list[FloatArray] | None,
 ) -> FloatArray:
+    # each key's pose once (a view's rig pose and extrinsics are shared with other views)
+    T = {k: values.atPose3(k).matrix() for k in layout.keys}
     parts: list[tuple[FloatArray, FloatArray]] = []
-    adj: dict[int, FloatArray] = {}
     for rk, ck in zip(layout.rig, layout.cam, strict=True):
-        E = values.atPose3(ck)
-        W = values.atPose3(rk).compose(E)
-        parts.append((np.asarray(W.rotation().matrix()), np.asarray(W.translation())))
-        if H is not None and ck not in adj:
-            adj[ck] = np.asarray(E.inverse().AdjointMap())
+        W = T[rk] @ T[ck]  # T_0_view = X_t E_c
+        parts.append((W[:3, :3], W[:3, 3]))
     r, J_s, J_t = residual(parts[1:], parts[0], m, H is not None)
     if H is not None:
         assert J_s is not None and J_t is not None
+        # d/d xi of X_t in T_0_view = X_t Exp(xi) E_c is J Ad(E_c^-1); of E_c, J itself
+        adj = {ck: _adjoint_of_inverse(T[ck]) for ck in set(layout.cam)}
         blocks = [np.zeros((len(r), 6)) for _ in range(len(H))]
         blocks[layout.rig_at[0]] += J_t @ adj[layout.cam[0]]
         blocks[layout.cam_at[0]] += J_t
@@ -179,6 +196,13 @@ def _rig_error(
             H[a] = b
     out: FloatArray = r
     return out
+
+
+def _rows_of(source: NDArray[np.int64], n: int) -> slice | NDArray[np.intp]:
+    idx = np.flatnonzero(source == n)
+    if len(idx) and idx[-1] - idx[0] + 1 == len(idx):
+        return slice(int(idx[0]), int(idx[-1]) + 1)
+    return idx
 
 
 def rig_row_factor(
@@ -201,7 +225,8 @@ def rig_row_factor(
         cam=cam,
         rig_at=[index[k] for k in rig],
         cam_at=[index[k] for k in cam],
-        rows=[np.flatnonzero(m.source == n) for n in range(len(sources))],
+        rows=[_rows_of(m.source, n) for n in range(len(sources))],
+        keys=keys,
     )
     residual = plane_residual if kind == "depth" else photo_residual
     return gtsam.CustomFactor(noise, keys, partial(_rig_error, residual, layout, m))
@@ -608,6 +633,7 @@ def solve_motion(
     ``camera_status`` from the motion's information and ``motion`` (how the rig moved)."""
     opt = options or MotionSolveOptions()
     so = opt.solve
+    tune_process()  # one BLAS thread, as the batch solve (see threads.py)
     t0, c0 = time.perf_counter(), time.process_time()
     batch, views = view_batch(steps)
     n, T_n, ref = views.n_cameras, views.n_steps, views.reference
@@ -930,6 +956,7 @@ def initialize_motion(
     translation along it that agrees most with the cameras already placed (cross-time overlap).
     Returns ``(E, X, stats)``."""
     opt = options or MotionSolveOptions()
+    tune_process()
     t0, c0 = time.perf_counter(), time.process_time()
     batch0 = steps[0]
     n, ref = len(batch0.camera_ids), batch0.reference
