@@ -13,7 +13,12 @@ Four parts, each printed as one table (``--markdown`` for docs/benchmarks.md):
    outer iterations, and the mean and worst rotation and translation error over the runs.
 2. **The whole command**: ``gmac calibrate SCENE --prior scene --out FILE`` on the 6-camera rigs
    written to disk, as a subprocess: its wall seconds and CPU seconds (user + system of the child),
-   median over the runs.
+   median over the runs; run in this environment as it is, and again with Python's compiled
+   modules cached (``compiled``: ``PYTHONPYCACHEPREFIX`` in a temporary folder, warmed by one
+   untimed run; ``PYTHONDONTWRITEBYTECODE`` unset). An installed ``gmac`` runs from compiled
+   modules (pip compiles them at install, Python caches them on first use); a development
+   environment that sets ``PYTHONDONTWRITEBYTECODE`` compiles every one of GMAC's modules on
+   every command (0.13 s of CPU on the development machine).
 3. **The stream** (``--stream-batches``, default 200): a still inward rig of 6 cameras, one frame
    per batch, fed to the default engine (``benchmarks/incremental.py``'s harness). Per batch after
    the bootstrap, the CPU and wall seconds of ``Engine.add_batch`` (rendering is not timed): median,
@@ -113,6 +118,8 @@ class CountResult:
     runs: list[SolveRun] = field(default_factory=list)
     command_wall_s: list[float] = field(default_factory=list)
     command_cpu_s: list[float] = field(default_factory=list)
+    compiled_wall_s: list[float] = field(default_factory=list)  # the command, modules compiled once
+    compiled_cpu_s: list[float] = field(default_factory=list)
 
 
 def _rig(n: int, seed: int) -> Any:
@@ -127,14 +134,20 @@ def _gmac() -> list[str]:
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "service.cli"]
 
 
-def run_command(scene_dir: Path, out: Path) -> tuple[float, float]:
-    """``gmac calibrate scene_dir --prior scene --out out``: (wall s, CPU s of the child)."""
+def run_command(scene_dir: Path, out: Path, bytecode_cache: Path | None = None) -> tuple[float, float]:
+    """``gmac calibrate scene_dir --prior scene --out out``: (wall s, CPU s of the child); with
+    ``bytecode_cache``, the child writes and reads its compiled modules there."""
+    env = None
+    if bytecode_cache is not None:
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+        env["PYTHONPYCACHEPREFIX"] = str(bytecode_cache)
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run(
         [*_gmac(), "calibrate", str(scene_dir), "--prior", "scene", "--out", str(out)],
         check=True,
         stdout=subprocess.DEVNULL,
+        env=env,
     )
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -144,6 +157,8 @@ def run_command(scene_dir: Path, out: Path) -> tuple[float, float]:
 
 def run_count(n: int, runs: int, command: bool) -> CountResult:
     res = CountResult(n)
+    compiled_dir = tempfile.TemporaryDirectory()  # the command's compiled modules, kept over the runs
+    compiled = Path(compiled_dir.name)
     for r in range(runs):
         seed = FIRST_SEED + r
         t0 = time.perf_counter()
@@ -175,9 +190,18 @@ def run_count(n: int, runs: int, command: bool) -> CountResult:
                 scene_dir = Path(tmp) / "scene"
                 write_scene(scene, scene_dir)
                 wall, cpu = run_command(scene_dir, Path(tmp) / "calibration.json")
+                if r == 0:  # compile once, untimed
+                    run_command(scene_dir, Path(tmp) / "calibration.json", compiled)
+                wall_c, cpu_c = run_command(scene_dir, Path(tmp) / "calibration.json", compiled)
             res.command_wall_s.append(wall)
             res.command_cpu_s.append(cpu)
-            _log(f"  gmac calibrate: {cpu:.2f} s CPU / {wall:.2f} s wall")
+            res.compiled_wall_s.append(wall_c)
+            res.compiled_cpu_s.append(cpu_c)
+            _log(
+                f"  gmac calibrate: {cpu:.2f} s CPU / {wall:.2f} s wall; modules compiled: "
+                f"{cpu_c:.2f} s CPU / {wall_c:.2f} s wall"
+            )
+    compiled_dir.cleanup()
     return res
 
 
@@ -252,6 +276,7 @@ def solve_table(results: Sequence[CountResult], markdown: bool) -> str:
         "outer its",
         "command CPU (s)",
         "command wall (s)",
+        "command CPU, compiled (s)",
         "rot (deg)",
         "worst rot (deg)",
         "trans (mm)",
@@ -272,6 +297,7 @@ def solve_table(results: Sequence[CountResult], markdown: bool) -> str:
                 _num(_median([float(x.outer) for x in r.runs]), 0),
                 _num(_median(r.command_cpu_s), 2) if r.command_cpu_s else "-",
                 _num(_median(r.command_wall_s), 2) if r.command_wall_s else "-",
+                _num(_median(r.compiled_cpu_s), 2) if r.compiled_cpu_s else "-",
                 _num(float(np.mean([x.rot_deg for x in r.runs])), 3),
                 _num(max(x.worst_rot_deg for x in r.runs), 3),
                 _num(float(np.mean([x.trans_mm for x in r.runs])), 2),
@@ -333,6 +359,12 @@ def targets_table(
         if by_n[6].command_cpu_s:
             add("6 cameras: gmac calibrate CPU s", _median(by_n[6].command_cpu_s), TARGET_COMMAND_6_S)
             add("6 cameras: gmac calibrate wall s", _median(by_n[6].command_wall_s), TARGET_COMMAND_6_S)
+        if by_n[6].compiled_cpu_s:
+            add(
+                "6 cameras: gmac calibrate CPU s, modules compiled",
+                _median(by_n[6].compiled_cpu_s),
+                TARGET_COMMAND_6_S,
+            )
     for n, limit in TARGET_SOLVE_S.items():
         if n in by_n:
             add(f"{n} cameras: solve CPU s (median)", _median([x.cpu_s for x in by_n[n].runs]), limit)
