@@ -828,7 +828,8 @@ def solve_motion_checked(
 ) -> MotionResult:
     """:func:`solve_motion`, then, where the images find cameras ``inconsistent`` (a wrong basin:
     one camera's poor start drags the rig, the others' cross-time pairs still agreeing), an
-    escape: the rig solved without them from the start (the others' extrinsics and the rig path;
+    escape: the rig solved without them from the first solve's result (the others' extrinsics and
+    the rig path: their start is the first solve's, a few outer iterations from its end;
     a camera found inconsistent there joins them, and the rest is solved again), then they are
     re-solved with the others held there, from their solved extrinsics and then from their
     start; the first result whose every camera the images agree with is kept, else the first
@@ -849,7 +850,7 @@ def solve_motion_checked(
     while True:
         keep = [c for c in range(n) if c not in bad]
         try:
-            rest = solve_motion(_cameras(steps, keep), [E_init[c] for c in keep], X_init, opt)
+            rest = solve_motion(_cameras(steps, keep), [res.T_ref_cam[c] for c in keep], res.T_world_rig, opt)
         except (RuntimeError, ValueError) as exc:
             tries.append({"without": [ids[c] for c in bad], "failed": str(exc).splitlines()[0]})
             rest = None
