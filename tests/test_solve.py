@@ -182,3 +182,38 @@ def test_a_pair_keeps_its_rows_only_while_its_pose_moves_unnoticeably() -> None:
             assert (after.depth[p] is first.depth[p]) == (2 not in p), p
     wider = problem.associate(T, dataclasses.replace(stage, gate_m=0.2))
     assert not any(wider.depth[p] is first.depth[p] for p in wider.pairs if p in first.depth)
+
+
+def test_a_released_band_is_let_go_and_passed_again_the_same(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``Measured.release`` drops one band's images of every camera (the other band stays), the
+    next use passes them again bitwise the same, and the batch solve frees the coarse band when
+    its coarse stages are over and the fine one after its last association (its peak memory)."""
+    from gmac_graph.solve.batch import _Problem
+
+    scene = make_rig(SyntheticOptions(kind="inward", seed=11, n_frames=1))
+    assert scene.ground_truth is not None
+    opt = dataclasses.replace(SolveOptions(), use_keypoints=False)
+    batch = batch_from_scene(scene, opt)
+    T = [scene.ground_truth[c] for c in scene.camera_ids]
+    m = _Problem(batch, opt, T, None).measured
+    fine = [m.band("fine", c) for c in range(len(T))]
+    coarse = [m.band("coarse", c) for c in range(len(T))]
+    assert all(b is not None for b in fine + coarse)
+    m.release("coarse")
+    assert all(m.band("fine", c) is fine[c] for c in range(len(T)))  # kept
+    again = [m.band("coarse", c) for c in range(len(T))]
+    for a, b in zip(coarse, again, strict=True):
+        assert a is not None and b is not None and a is not b
+        for x, y in ((a.value, b.value), (a.grad_u, b.grad_u), (a.grad_v, b.grad_v)):
+            assert x.tobytes() == y.tobytes()
+    held = []
+    real = _Problem.__init__
+
+    def spy(self, *args, **kwargs):  # the solve's problem: what its bands hold at the end
+        real(self, *args, **kwargs)
+        held.append(self.measured._bands)
+
+    monkeypatch.setattr(_Problem, "__init__", spy)
+    res = solve_batch(batch, T, dataclasses.replace(opt, schedule="coarse"))
+    assert res.stats["stages"][1].endswith("coarse") and res.stats["factors"]["photo"] > 0
+    assert len(held) == 1 and not held[0]  # neither band is held once the solve is done

@@ -53,6 +53,13 @@ class Measured:
             self._bands[key] = band_pass(imgs, sigmas) if imgs is not None and self.opts.photo else None
         return self._bands[key]
 
+    def release(self, which: str) -> None:
+        """Let go of every camera's ``which`` band-passed frames (passed again if used again): a
+        solve done with a band frees its images (value and gradients, 7.4 MB a camera at 640x480
+        x 2 frames) for what it allocates next, instead of growing into fresh pages."""
+        for key in [k for k in self._bands if k[0] == which]:
+            del self._bands[key]
+
 
 def prepare(
     batch: RigBatch, opts: AssociationOptions, noise: NoiseOptions, rng: np.random.Generator

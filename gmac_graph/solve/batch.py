@@ -902,6 +902,9 @@ def _final_state(
     ``options.verdict``, the images' evidence) and the covariances at ``T``."""
     batch, opt, n = problem.batch, problem.opt, problem.n
     assoc = problem.associate(T, last)
+    # the last association made: its photometric rows are sampled, and the verdict correlates a
+    # band of its own, so the fine band's images are let go (passed again if an escape re-solves)
+    problem.measured.release("fine")
     data, info = problem.data_graph(T, last, assoc, with_cycle=False)
     info["cycle"] = cycles_used  # in the last solve; left out of the covariance and the status
     values = _values_of(T, problem)
@@ -1051,6 +1054,8 @@ def solve_batch(
     gains_tested = False
     for stage in stages:
         T_before = list(T)
+        if stage.photo != "coarse":
+            problem.measured.release("coarse")  # (none yet, or the coarse stages are over)
         active = stage.use_depth and stage is depth_stages[-1]
         if active != problem.gains_active:  # the gains join once the poses are near (last 2 levels)
             problem.gains_active = active
