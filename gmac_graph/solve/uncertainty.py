@@ -101,12 +101,14 @@ def _blocks(scores: FloatArray | ScoreBlocks) -> tuple[ScoreBlocks, int, int]:
 
 @dataclass(frozen=True)
 class _Cells:
-    """Rows' scores laid out once for any clustering: per score value its column and the value, in
-    the blocks' order (row-major within each block), and per row how many values it has (its
-    block's columns): a row's cells follow from its cluster by one ``np.repeat``, with no per-cell
-    row index kept (at 24 cameras 4 million cells: each index array 34 MB of fresh pages)."""
+    """Rows' scores laid out once for any clustering: per nonzero score value its row, its column
+    and the value, in the blocks' order (row-major within each block). A zero adds nothing to a
+    cluster's sum (a sum that starts at +0.0 never becomes -0.0, and x + 0.0 is x), so leaving the
+    zeros out gives bitwise the same sums: a row touches its own cameras' columns of its block's
+    (at 24 cameras 1.7 of 4.2 million cells are nonzero; each array of all 4.2 million was 34 MB,
+    above what malloc keeps for reuse, so fresh pages on every call)."""
 
-    per_row: IntArray
+    rows: IntArray
     cols: IntArray
     weights: FloatArray
     n: int  # rows
@@ -119,10 +121,15 @@ class _Cells:
         if N == 0:
             z = np.zeros(0, dtype=np.int64)
             return _Cells(z, z, np.zeros(0), 0, d)
-        per_row = np.concatenate([np.full(len(vals), len(c), dtype=np.int64) for vals, c in blocks])
-        cols = np.concatenate([np.tile(c, len(vals)) for vals, c in blocks])
-        weights = np.concatenate([np.asarray(vals, dtype=np.float64).ravel() for vals, _c in blocks])
-        return _Cells(per_row, cols, weights, N, d)
+        rows, cols, weights, at = [], [], [], 0
+        for vals, c in blocks:
+            v = np.asarray(vals, dtype=np.float64)
+            r, k = np.nonzero(v)  # row-major, as the values' order
+            rows.append(r + at)
+            cols.append(np.asarray(c, dtype=np.int64)[k])
+            weights.append(v[r, k])
+            at += len(v)
+        return _Cells(np.concatenate(rows), np.concatenate(cols), np.concatenate(weights), N, d)
 
     def sums(self, clusters: IntArray) -> tuple[IntArray, FloatArray]:
         """The cluster ids and per cluster the sum of its rows' scores (G, d): one bincount over
@@ -131,7 +138,7 @@ class _Cells:
             return np.zeros(0, dtype=np.int64), np.zeros((0, self.d))
         ids, inv = np.unique(clusters, return_inverse=True)
         G = len(ids)
-        cells = np.repeat(inv.reshape(-1).astype(np.int64), self.per_row)  # written in place
+        cells = inv.reshape(-1).astype(np.int64)[self.rows]  # written in place
         cells *= self.d
         cells += self.cols
         sums = np.bincount(cells, weights=self.weights, minlength=G * self.d)
