@@ -639,3 +639,69 @@ def test_stream_straight_line_names_the_unobserved_directions() -> None:
         assert len(rot) == 1 and abs(float(rot[0] @ travel)) > 0.98
         assert "translation only" in st["reason"] and "turn the rig" in st["advice"]
         assert translation_error_mm(rig.scene.priors[cid], out[-1].T_ref_cam[n]) < 5.0
+
+
+def test_depth_agreement_counts_each_pair_as_alone_and_falls_off_a_moved_view() -> None:
+    """The vectorized count of many view pairs (different targets, one without a source) equals
+    each pair counted alone; at the truth the overlapping pairs agree on many points, and moving one
+    view 10 cm along its axis takes them off (only its own pairs)."""
+    from gmac_graph.measure.association import prepare
+    from gmac_graph.measure.odometry import DepthAgreement
+    from gmac_graph.solve.motion import view_batch
+
+    rig = _rig()
+    scene = rig.scene
+    steps = [batch_from_scene(scene, frames=[t]) for t in range(3)]
+    batch, views = view_batch(steps)
+    opt = SolveOptions()
+    measured = prepare(batch, opt.association, opt.noise, np.random.default_rng(0))
+    gt = scene.ground_truth
+    assert gt is not None
+    W = [
+        rig.T_world_rig[views.step(v)] @ gt[scene.camera_ids[views.cam(v)]]
+        for v in range(len(batch.camera_ids))
+    ]
+    # same camera one step apart (overlapping), and a far pair
+    pairs = [(views.view(0, c), views.view(1, c)) for c in range(views.n_cameras)]
+    pairs += [(views.view(1, 0), views.view(0, 0)), (views.view(2, 1), views.view(0, 3))]
+    alone = [int(DepthAgreement(batch, measured, [p]).counts(W, 0.03).sum()) for p in pairs]
+    together = DepthAgreement(batch, measured, pairs).counts(W, 0.03)
+    assert together.tolist() == alone
+    assert min(alone[: views.n_cameras]) > 50, alone
+    moved = list(W)
+    v = views.view(1, 2)
+    moved[v] = W[v].copy()
+    moved[v][:3, 3] += 0.1 * W[v][:3, 2]
+    after = DepthAgreement(batch, measured, pairs).counts(moved, 0.03)
+    for k, p in enumerate(pairs):
+        if v in p:
+            assert after[k] < 0.2 * together[k], (p, after[k], together[k])
+        else:
+            assert after[k] == together[k], p
+
+
+def test_feature_cache_detects_each_image_once_and_matches_as_without() -> None:
+    from gmac_graph.measure.features import FeatureCache, match_keypoints
+
+    scene = _rig().scene
+    steps = [batch_from_scene(scene, frames=[t]) for t in range(3)]
+    noise = SolveOptions().noise
+    cache = FeatureCache()
+    for t in (1, 2):
+        pair = RigBatch(
+            camera_ids=["a", "b"],
+            K=[steps[t - 1].K[0], steps[t].K[0]],
+            reference=0,
+            depths=[steps[t - 1].depths[0], steps[t].depths[0]],
+            images=[steps[t - 1].images[0], steps[t].images[0]],
+            n_frames=1,
+        )
+        plain = match_keypoints(pair, 800, 12, noise, [(0, 1)])
+        cached = match_keypoints(pair, 800, 12, noise, [(0, 1)], cache)
+        assert plain.keys() == cached.keys() and (0, 1) in plain
+        for k in plain:
+            assert np.array_equal(plain[k].X_i, cached[k].X_i) and np.array_equal(
+                plain[k].uv_j, cached[k].uv_j
+            )
+    # three captures, the middle one matched twice: detected once
+    assert len(cache._seen) == 3

@@ -33,6 +33,25 @@ def detect(image_bgr: NDArray[np.uint8], max_features: int, fast_threshold: int 
     return Features(uv=uv, descriptors=desc)
 
 
+class FeatureCache:
+    """ORB features of the images already detected, by image object, for a caller that matches the
+    same captures in several pairs (a moving rig's odometry matches each capture with the step
+    before and the step after, and again across time): each image is detected once. It holds the
+    images it has seen, so an entry cannot outlive its image."""
+
+    def __init__(self) -> None:
+        self._seen: dict[tuple[int, int], tuple[NDArray[np.uint8], Features]] = {}
+
+    def detect(self, image_bgr: NDArray[np.uint8], max_features: int) -> Features:
+        key = (id(image_bgr), max_features)
+        hit = self._seen.get(key)
+        if hit is not None and hit[0] is image_bgr:
+            return hit[1]
+        out = detect(image_bgr, max_features)
+        self._seen[key] = (image_bgr, out)
+        return out
+
+
 def match(a: Features, b: Features, ratio: float = 0.85) -> NDArray[np.int64]:
     """Index pairs (M, 2): nearest neighbours a -> b that pass Lowe's ratio test, one per b
     (outliers left are removed geometrically by :func:`pnp_inliers`)."""
@@ -99,15 +118,22 @@ def match_keypoints(
     min_matches: int,
     noise: NoiseOptions,
     pairs: list[tuple[int, int]] | None = None,
+    cache: FeatureCache | None = None,
 ) -> dict[tuple[int, int], KeypointPair]:
     """Per ordered pair (i, j): keypoints of i lifted with i's depth and their matches in j, over
     all frames, kept only where PnP-RANSAC agrees (at least ``min_matches``). Images are matched
     once per unordered pair (``pairs``, a < b; default all) and frame; both directions share the
-    geometric check."""
+    geometric check. Only the cameras of those pairs are detected (``cache``: features detected
+    before, kept for the next call)."""
     n = len(batch.camera_ids)
-    feats = [None if ims is None else [detect(im, max_keypoints) for im in ims] for ims in batch.images]
-    lifted: dict[tuple[int, int], tuple[list[FloatArray], list[FloatArray]]] = {}
     todo = pairs if pairs is not None else [(a, b) for a in range(n) for b in range(a + 1, n)]
+    find = cache.detect if cache is not None else detect
+    wanted = {c for p in todo for c in p}
+    feats = [
+        None if ims is None or c not in wanted else [find(im, max_keypoints) for im in ims]
+        for c, ims in enumerate(batch.images)
+    ]
+    lifted: dict[tuple[int, int], tuple[list[FloatArray], list[FloatArray]]] = {}
     for a, b in todo:
         fa, fb = feats[a], feats[b]
         if fa is None or fb is None:

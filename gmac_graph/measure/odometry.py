@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from gmac_graph.geometry import invert, skew
 from gmac_graph.measure.association import Measured
-from gmac_graph.measure.features import match_keypoints
+from gmac_graph.measure.features import FeatureCache, match_keypoints
 from gmac_graph.options import NoiseOptions
 from gmac_graph.rig import RigBatch
 
@@ -46,20 +46,31 @@ def _exp_so3(w: object) -> FloatArray:
 
 
 def pnp_step(
-    a: RigBatch, b: RigBatch, cam: int, noise: NoiseOptions, max_keypoints: int = 800
+    a: RigBatch,
+    b: RigBatch,
+    cam: int,
+    noise: NoiseOptions,
+    max_keypoints: int = 800,
+    cache: FeatureCache | None = None,
 ) -> FloatArray | None:
     """Camera ``cam``'s pose at ``b`` in its own frame at ``a`` (``T_a_b``) from keypoints matched
     between the two captures and PnP-RANSAC, or None with too few consistent matches (tried again
-    with more keypoints)."""
+    with more keypoints). ``cache``: features detected before (:class:`FeatureCache`)."""
     for k in (max_keypoints, 3 * max_keypoints):
-        out = pnp_views(a, cam, b, cam, noise, k)
+        out = pnp_views(a, cam, b, cam, noise, k, cache)
         if out is not None:
             return out[0]
     return None
 
 
 def pnp_views(
-    a: RigBatch, cam_a: int, b: RigBatch, cam_b: int, noise: NoiseOptions, max_keypoints: int = 800
+    a: RigBatch,
+    cam_a: int,
+    b: RigBatch,
+    cam_b: int,
+    noise: NoiseOptions,
+    max_keypoints: int = 800,
+    cache: FeatureCache | None = None,
 ) -> tuple[FloatArray, int] | None:
     """The pose of view (``b``, ``cam_b``) in the frame of view (``a``, ``cam_a``) (``T_a_b``) from
     keypoints of a lifted with its depth, matched in b, PnP-RANSAC then refined on the inliers;
@@ -72,7 +83,7 @@ def pnp_views(
         images=[a.images[cam_a], b.images[cam_b]],
         n_frames=1,
     )
-    kp = match_keypoints(pair, max_keypoints, 12, noise, [(0, 1)]).get((0, 1))
+    kp = match_keypoints(pair, max_keypoints, 12, noise, [(0, 1)], cache).get((0, 1))
     if kp is None or len(kp.X_i) < 12:
         return None
     cam = cam_b
@@ -195,35 +206,69 @@ def _align(a: FloatArray, b: FloatArray) -> FloatArray:
     return out
 
 
-def agreement(
-    batch: RigBatch,
-    m: Measured,
-    W: list[FloatArray],
-    pairs: list[tuple[int, int]],
-    tol_m: float,
-    probe: int = 200,
-) -> int:
+class DepthAgreement:
     """How many of a probe of each source view's sampled points land on the target view's depth
-    within ``tol_m`` at view poses ``W``, summed over ``pairs``."""
-    total = 0
-    for i, j in pairs:
-        s, stack = m.sources[i], batch.depths[j]
-        if s is None or stack is None:
-            continue
-        X = s.X[:probe]
-        T_j_i = invert(W[j]) @ W[i]
-        p = X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
-        front = p[:, 2] > 0.05
-        K = batch.K[j]
-        z = np.where(front, p[:, 2], 1.0)
-        u = np.rint(K[0, 0] * p[:, 0] / z + K[0, 2]).astype(np.int64)
-        v = np.rint(K[1, 1] * p[:, 1] / z + K[1, 2]).astype(np.int64)
-        _, H, Wd = stack.raw.shape
-        inside = front & (u >= 0) & (u < Wd) & (v >= 0) & (v < H)
-        d = np.zeros(len(X))
-        d[inside] = stack.raw[0, v[inside], u[inside]]
-        total += int(np.sum(inside & (d > 0) & (np.abs(d - p[:, 2]) < tol_m)))
-    return total
+    within a tolerance, per view pair of a fixed list, at any view poses: the pairs' points,
+    intrinsics and target depths laid out once, every evaluation one vectorized pass (the offset
+    search evaluates the same pairs at dozens of poses)."""
+
+    def __init__(self, batch: RigBatch, m: Measured, pairs: list[tuple[int, int]], probe: int = 200) -> None:
+        self.pairs = list(pairs)
+        used = [
+            k
+            for k, (i, j) in enumerate(self.pairs)
+            if m.sources[i] is not None and batch.depths[j] is not None
+        ]
+        self.used = np.array(used, dtype=np.int64)
+        self.src = np.array([self.pairs[k][0] for k in used], dtype=np.int64)
+        self.tgt = np.array([self.pairs[k][1] for k in used], dtype=np.int64)
+        P = len(used)
+        self.X = np.zeros((P, probe, 3))
+        self.has = np.zeros((P, probe), dtype=bool)
+        for r, i in enumerate(self.src):
+            s = m.sources[int(i)]
+            assert s is not None
+            X = s.X[:probe]
+            self.X[r, : len(X)] = X
+            self.has[r, : len(X)] = True
+        # every target view's first frame of depth, flat, and where each starts
+        targets = sorted(set(self.tgt.tolist()))
+        start, flat, offset, shape = 0, [], {}, {}
+        for j in targets:
+            stack = batch.depths[j]
+            assert stack is not None
+            offset[j], shape[j] = start, stack.raw.shape[1:]
+            flat.append(stack.raw[0].reshape(-1))
+            start += stack.raw[0].size
+        self.depth = np.concatenate(flat) if flat else np.zeros(0)
+        self.offset = np.array([offset[int(j)] for j in self.tgt], dtype=np.int64)
+        self.H = np.array([shape[int(j)][0] for j in self.tgt], dtype=np.int64)
+        self.W = np.array([shape[int(j)][1] for j in self.tgt], dtype=np.int64)
+        K = np.array([batch.K[int(j)] for j in self.tgt]).reshape(P, 3, 3)
+        self.fx, self.fy = K[:, 0, 0, None], K[:, 1, 1, None]
+        self.cx, self.cy = K[:, 0, 2, None], K[:, 1, 2, None]
+
+    def counts(self, W: list[FloatArray], tol_m: float) -> NDArray[np.int64]:
+        """Per pair of the list (0 for a pair without points or depth), at view poses ``W``."""
+        out = np.zeros(len(self.pairs), dtype=np.int64)
+        if not len(self.used):
+            return out
+        V = np.asarray(W)
+        R_ref_j, t_ref_j = V[self.tgt, :3, :3], V[self.tgt, :3, 3]
+        R_ref_i, t_ref_i = V[self.src, :3, :3], V[self.src, :3, 3]
+        R_j_i = np.matmul(R_ref_j.transpose(0, 2, 1), R_ref_i)
+        t_j_i = np.einsum("pba,pb->pa", R_ref_j, t_ref_i - t_ref_j)
+        p = np.matmul(self.X, R_j_i.transpose(0, 2, 1)) + t_j_i[:, None, :]
+        front = p[..., 2] > 0.05
+        z = np.where(front, p[..., 2], 1.0)
+        u = np.rint(self.fx * p[..., 0] / z + self.cx).astype(np.int64)
+        v = np.rint(self.fy * p[..., 1] / z + self.cy).astype(np.int64)
+        inside = self.has & front & (u >= 0) & (u < self.W[:, None]) & (v >= 0) & (v < self.H[:, None])
+        d = np.zeros(p.shape[:2])
+        d[inside] = self.depth[(self.offset[:, None] + v * self.W[:, None] + u)[inside]]
+        ok = inside & (d > 0) & (np.abs(d - p[..., 2]) < tol_m)
+        out[self.used] = ok.sum(axis=1)
+        return out
 
 
 def search_along(
@@ -238,12 +283,13 @@ def search_along(
     """The offset along ``axis`` (metres, in ``[-span_m, span_m]``) at which ``pairs`` of views
     agree most; ``poses(offset)`` gives the view poses. Coarse, then at a quarter of the step."""
     best = (0.0, -1)
+    probe = DepthAgreement(batch, m, pairs)
     for grid, tol in ((np.arange(-span_m, span_m + 1e-9, step_m), 0.03), (None, 0.015)):
         if grid is None:
             grid = best[0] + np.arange(-step_m, step_m + 1e-9, step_m / 4.0)
             best = (best[0], -1)
         for h in grid:
-            score = agreement(batch, m, poses(float(h)), pairs, tol)
+            score = int(probe.counts(poses(float(h)), tol).sum())
             if score > best[1]:
                 best = (float(h), score)
     return best

@@ -45,8 +45,9 @@ from gmac_graph.measure.association import (
     row_factors,
     rows_of,
 )
+from gmac_graph.measure.features import FeatureCache
 from gmac_graph.measure.odometry import (
-    agreement,
+    DepthAgreement,
     hand_eye,
     pnp_step,
     pnp_views,
@@ -929,15 +930,19 @@ def _one_camera(steps: list[RigBatch], c: int) -> list[RigBatch]:
 
 
 def camera_trajectory(
-    steps: list[RigBatch], c: int, options: MotionSolveOptions | None = None
+    steps: list[RigBatch],
+    c: int,
+    options: MotionSolveOptions | None = None,
+    cache: FeatureCache | None = None,
 ) -> tuple[list[FloatArray], dict[str, Any]]:
     """Camera ``c``'s own poses ``T_c0_ct`` over the steps: PnP between consecutive steps,
-    chained, then refined by the depth + photometric alignment of all its steps together."""
+    chained, then refined by the depth + photometric alignment of all its steps together
+    (``cache``: the captures' features, detected once for the initialization)."""
     opt = options or MotionSolveOptions()
     P = [np.eye(4)]
     failed = []
     for t in range(1, len(steps)):
-        D = pnp_step(steps[t - 1], steps[t], c, opt.solve.noise)
+        D = pnp_step(steps[t - 1], steps[t], c, opt.solve.noise, cache=cache)
         if D is None:
             failed.append(t)
             D = np.eye(4) if len(P) < 2 else invert(P[-2]) @ P[-1]  # keep the last step's motion
@@ -963,8 +968,9 @@ def initialize_motion(
     n, ref = len(batch0.camera_ids), batch0.reference
     given = E_given or [None] * n
     trajectories, traj_stats = [], {}
+    cache = FeatureCache()  # each capture's keypoints, for the odometry and the matches across time
     for c in range(n):
-        P, st = camera_trajectory(steps, c, opt) if given[c] is None or c == ref else ([], {})
+        P, st = camera_trajectory(steps, c, opt, cache) if given[c] is None or c == ref else ([], {})
         trajectories.append(P)
         traj_stats[batch0.camera_ids[c]] = st
     X = trajectories[ref]
@@ -1015,8 +1021,11 @@ def initialize_motion(
                 if c in axes:  # planar motion: first the offset along the axis that agrees most
                     h, _ = search_along(batch, measured, poses, axes[c], pairs + [(b, a) for a, b in pairs])
                 W = poses(h)
+                # each pair's points both ways: one pass over the pairs and their reverses
+                both_ways = DepthAgreement(batch, measured, pairs + [p[::-1] for p in pairs]).counts(W, 0.3)
                 scored = sorted(
-                    ((agreement(batch, measured, W, [p, p[::-1]], 0.3), p) for p in pairs), reverse=True
+                    ((int(both_ways[k] + both_ways[k + len(pairs)]), p) for k, p in enumerate(pairs)),
+                    reverse=True,
                 )
                 score = float(scored[0][0]) if scored else 0.0
                 if best is None or score > best[1]:
@@ -1033,7 +1042,7 @@ def initialize_motion(
             c, _score, cand = best
             known = [e if e is not None else np.eye(4) for e in E]
             info_c = handeye[batch0.camera_ids[c]]
-            E[c] = _place_across_time(steps, batch, measured, views, X, known, c, cand, opt, info_c)
+            E[c] = _place_across_time(steps, batch, measured, views, X, known, c, cand, opt, info_c, cache)
             placed.add(c)
             todo.discard(c)
     stats = {
@@ -1057,6 +1066,7 @@ def _place_across_time(
     candidates: list[tuple[int, int]],
     opt: MotionSolveOptions,
     info: dict[str, Any],
+    cache: FeatureCache | None = None,
 ) -> FloatArray:
     """Camera ``c``'s extrinsics from keypoints matched across time: for the best-overlapping
     candidate view pairs (a view of a placed camera d at step u, a view of c at step t) PnP gives
@@ -1068,17 +1078,15 @@ def _place_across_time(
     source: dict[int, tuple[int, int]] = {}
     for a, b in candidates:
         d, u, t = views.cam(a), views.step(a), views.step(b)
-        out = pnp_views(steps[u], d, steps[t], c, opt.solve.noise)
+        out = pnp_views(steps[u], d, steps[t], c, opt.solve.noise, cache=cache)
         if out is not None:
             T_a_b, inliers = out
             found.append((invert(X[t]) @ X[u] @ E[d] @ T_a_b, inliers))
             source[id(found[-1][0])] = (a, b)
-    both = candidates + [(b, a) for a, b in candidates]
+    both = DepthAgreement(batch, measured, candidates + [(b, a) for a, b in candidates])
 
     def score(Ec: FloatArray) -> int:
-        return agreement(
-            batch, measured, views.poses(X, [Ec if k == c else E[k] for k in range(len(E))]), both, 0.03
-        )
+        return int(both.counts(views.poses(X, [Ec if k == c else E[k] for k in range(len(E))]), 0.03).sum())
 
     scored = sorted(((score(T), k, T) for T, k in found), key=lambda x: (-x[0], -x[1]))
     own = score(E[c])
