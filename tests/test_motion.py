@@ -461,6 +461,19 @@ def test_start_from_motion_places_the_camera_of_poor_odometry() -> None:
     assert set(stats["rig_hand_eye"]) == set(rig.scene.camera_ids)
 
 
+def test_start_from_motion_refines_the_keypoint_estimate_beside_a_hand_eye_just_ahead() -> None:
+    """Held-out seed 141 (320x240), no priors: c1's hand-eye agrees on a few more points (1,016)
+    than its best keypoint estimate across time (937) but is 1.38 deg off, and its refinement on
+    the first candidate pair does not improve it. The keypoint estimate refined on its own pair
+    beside it agrees more and is kept: every camera starts within 1 deg / 30 mm (measured: c1 0.66
+    deg / 13.1 mm)."""
+    rig = make_moving_rig(MotionOptions(seed=141, width=320, height=240))
+    E, _X, stats = initialize_motion(_steps_of(rig))
+    err = _errors(rig, E)
+    assert err[:, 0].max() < 1.0 and err[:, 1].max() < 30.0, (err, stats["hand_eye"])
+    assert stats["hand_eye"]["c1"]["placed_by"].startswith("keypoints across time"), stats["hand_eye"]["c1"]
+
+
 # --------------------------------------------------------------------------------------------
 # the images' verdict across time (a wrong basin named, and left)
 

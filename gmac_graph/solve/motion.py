@@ -1093,13 +1093,25 @@ def _place_across_time(
     info["cross_time_pnp"] = [[k, sc] for sc, k, _ in scored]
     info["hand_eye_agreeing_points"] = own
     if not scored or scored[0][0] <= own:
+        # the hand-eye agrees most; refined on the first candidate pair, and the best keypoint
+        # estimate refined on its own pair beside it: the one that agrees most after its
+        # refinement is kept (a hand-eye a little ahead before refinement can be a degree off)
+        best, best_score = E[c], own
         info["placed_by"] = "hand-eye"
         if candidates:
             refined = _refine_pair(steps, views, X, E, c, candidates[0], E[c], opt)
-            if refined is not None and score(refined) > own:
+            sc = score(refined) if refined is not None else -1
+            if refined is not None and sc > best_score:
+                best, best_score = refined, sc
                 info["placed_by"] = "hand-eye, refined by the depth + photometric alignment"
-                return refined
-        return E[c]
+        if scored:
+            top = scored[0][2]
+            refined = _refine_pair(steps, views, X, E, c, source[id(top)], top, opt)
+            sc = score(refined) if refined is not None else -1
+            if refined is not None and sc > best_score:
+                best, best_score = refined, sc
+                info["placed_by"] = "keypoints across time, refined by the depth + photometric alignment"
+        return best
     top = scored[0][2]
     refined = _refine_pair(steps, views, X, E, c, source[id(top)], top, opt)
     if refined is not None and score(refined) >= scored[0][0]:
