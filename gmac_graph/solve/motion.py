@@ -32,10 +32,11 @@ import gtsam
 import numpy as np
 from numpy.typing import NDArray
 
+from gmac_graph.factors.common import Blocks, source_blocks
 from gmac_graph.factors.photo import PhotoMeasurement, photo_residual
 from gmac_graph.factors.plane import PlaneMeasurement, plane_residual
 from gmac_graph.factors.prior import gauge_prior_factor, pose_prior_factor
-from gmac_graph.geometry import invert, matrix_from_pose, pose_from_matrix, rotation_angle_deg
+from gmac_graph.geometry import invert, matrix_from_pose, pose_from_matrix, rotation_angle_deg, skew
 from gmac_graph.measure.association import (
     Association,
     Measured,
@@ -150,7 +151,7 @@ class _Layout:
     cam: list[int]
     rig_at: list[int]
     cam_at: list[int]
-    rows: list[slice | NDArray[np.intp]]
+    rows: Blocks
     keys: list[int]
 
 
@@ -162,8 +163,7 @@ def _adjoint_of_inverse(T: FloatArray) -> FloatArray:
     out = np.zeros((6, 6))
     out[:3, :3] = Rt
     out[3:, 3:] = Rt
-    skew = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-    out[3:, :3] = skew @ Rt
+    out[3:, :3] = skew(t) @ Rt
     return out
 
 
@@ -199,13 +199,6 @@ def _rig_error(
     return out
 
 
-def _rows_of(source: NDArray[np.int64], n: int) -> slice | NDArray[np.intp]:
-    idx = np.flatnonzero(source == n)
-    if len(idx) and idx[-1] - idx[0] + 1 == len(idx):
-        return slice(int(idx[0]), int(idx[-1]) + 1)
-    return idx
-
-
 def rig_row_factor(
     views: Views,
     kind: str,
@@ -226,7 +219,7 @@ def rig_row_factor(
         cam=cam,
         rig_at=[index[k] for k in rig],
         cam_at=[index[k] for k in cam],
-        rows=[_rows_of(m.source, n) for n in range(len(sources))],
+        rows=source_blocks(np.asarray(m.source), len(sources)),
         keys=keys,
     )
     residual = plane_residual if kind == "depth" else photo_residual
@@ -1098,19 +1091,15 @@ def _place_across_time(
         # refinement is kept (a hand-eye a little ahead before refinement can be a degree off)
         best, best_score = E[c], own
         info["placed_by"] = "hand-eye"
-        if candidates:
-            refined = _refine_pair(steps, views, X, E, c, candidates[0], E[c], opt)
-            sc = score(refined) if refined is not None else -1
-            if refined is not None and sc > best_score:
-                best, best_score = refined, sc
-                info["placed_by"] = "hand-eye, refined by the depth + photometric alignment"
+        tries = [(candidates[0], E[c], "hand-eye")] if candidates else []
         if scored:
-            top = scored[0][2]
-            refined = _refine_pair(steps, views, X, E, c, source[id(top)], top, opt)
+            tries.append((source[id(scored[0][2])], scored[0][2], "keypoints across time"))
+        for pair, start, name in tries:
+            refined = _refine_pair(steps, views, X, E, c, pair, start, opt)
             sc = score(refined) if refined is not None else -1
             if refined is not None and sc > best_score:
                 best, best_score = refined, sc
-                info["placed_by"] = "keypoints across time, refined by the depth + photometric alignment"
+                info["placed_by"] = f"{name}, refined by the depth + photometric alignment"
         return best
     top = scored[0][2]
     refined = _refine_pair(steps, views, X, E, c, source[id(top)], top, opt)

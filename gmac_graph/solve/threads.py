@@ -18,8 +18,8 @@ shared 2-core machine (a 6-camera batch solve, five alternating pairs at load 0.
 of CPU with OpenCV's two threads, 1.26-1.42 s with one, the same poses; wall 1.21-1.46 against
 1.26-1.42 s).
 
-The batch solve and the stream engine call :func:`tune_process` once, the first time either runs;
-it sets all three for the whole process. Results are the same to rounding.
+The batch solve, the stream engine and the moving-rig solve (and its initialization) call
+:func:`tune_process`; the first call sets all three for the whole process. Results are the same to rounding.
 """
 
 from __future__ import annotations
