@@ -21,6 +21,7 @@ from gmac_graph.solve.uncertainty import (
     meat_of,
     pair_design_effects,
     sandwich,
+    smooth_depth_error,
     systematic_floor,
     tile_of,
     two_way_meat,
@@ -224,7 +225,8 @@ def test_pair_design_effect_sees_residuals_that_move_together():
 def test_design_effect_raises_the_systematic_error_of_a_fixed_depth_pattern():
     """On the same rig with and without the depth sensors' fixed pattern, the solve's pairs' design
     effects (the batch solve's stats) are about 1 without it and larger with it, and so are the
-    pairs' systematic errors (the pair bias grows with the design effect's square root)."""
+    pairs' systematic errors (the pair bias grows with the design effect's square root) and each
+    camera's smooth relative depth error as its pairs' residuals show it."""
     out = {}
     for arts in ((), ("correlated",)):
         scene = make_rig(
@@ -236,11 +238,18 @@ def test_design_effect_raises_the_systematic_error_of_a_fixed_depth_pattern():
         out[arts] = (
             np.median(list(unc["design_effect_per_pair"].values())),
             np.median(list(unc["pair_bias_deg_per_pair"].values())),
+            np.median(list(unc["depth_pattern_per_camera"].values())),
         )
-    (clean_deff, clean_bias), (pattern_deff, pattern_bias) = out[()], out[("correlated",)]
+    (clean_deff, clean_bias, clean_eps), (pattern_deff, pattern_bias, pattern_eps) = (
+        out[()],
+        out[("correlated",)],
+    )
     assert 0.6 < clean_deff < 1.6, out
     assert pattern_deff > 1.5 * clean_deff, out
     assert pattern_bias > 1.2 * clean_bias, out
+    # the smooth relative depth error each camera's pairs show: the pattern's 0.3 %, of which the
+    # residuals keep a share, against about nothing without it
+    assert clean_eps < 5e-4 and pattern_eps > 3.0 * clean_eps and pattern_eps > 8e-4, out
 
 
 def test_variance_factor_and_floor():
@@ -357,3 +366,24 @@ def test_published_uncertainty_beyond_the_bounds_makes_a_camera_weak() -> None:
     assert status["c1"]["status"] == "ok"  # the input is not changed
     rot = published_status({"c1": {"status": "ok"}}, [cov(0.3, 0.001)], [np.eye(4)], ["c1"], 0.5, 0.02, 2.0)
     assert rot["c1"]["status"] == "weak" and rot["c1"]["weakest"]["kind"] == "rotation"
+
+
+def test_smooth_depth_error_sees_a_fixed_pattern_not_the_noise() -> None:
+    """Per camera, the smooth relative depth error its pairs' residuals show: rows of two cameras'
+    pairs with a common relative offset per image tile (a fixed pattern of 0.2 % per tile) on top
+    of each row's own noise (1 %) give about the pattern's share per camera; the noise alone gives
+    about 0 (its share of the tile means is taken out)."""
+    rng = np.random.default_rng(4)
+    n_rows, tiles = 8000, 40
+    cell = rng.integers(0, tiles, n_rows).astype(np.int64)
+    source = np.where(np.arange(n_rows) < n_rows // 2, 0, 1).astype(np.int64)
+    target = 1 - source
+    noise = 0.01 * rng.standard_normal(n_rows)
+    offsets = 0.002 * rng.standard_normal((2, tiles))
+    pattern = offsets[source, cell]
+    with_pattern = smooth_depth_error(source, target, cell, noise + pattern, 2)
+    without = smooth_depth_error(source, target, cell, noise, 2)
+    # each pair's tile means vary by the pattern (0.002): shared by its two cameras, 0.002 / sqrt(2)
+    for c in (0, 1):
+        assert 0.6 * 0.002 / np.sqrt(2) < with_pattern[c] < 1.5 * 0.002 / np.sqrt(2), with_pattern
+        assert without[c] < 0.4 * 0.002 / np.sqrt(2), without

@@ -82,6 +82,7 @@ from gmac_graph.solve.uncertainty import (
     pair_shifts,
     parts_stats,
     row_terms,
+    smooth_depth_error,
     tile_of,
     variance_factor,
 )
@@ -562,8 +563,10 @@ def sandwich_covariances(
         return size.get(c, default)
 
     terms: list[Term] = []
+    pattern: dict[int, float] = {}
     if opt.use_reprojection and stage.use_depth:
         rows = rows_of(assoc, "depth", normalize=opt.variance_components)
+        pattern = depth_pattern(rows, T, problem.gains, batch.K, tile_px, n)
         scales = [c.scale for c in assoc.depth.values() if c.points is not None]
         k = noise.huber_k * (1.0 if opt.variance_components or not scales else float(np.median(scales)))
         terms += row_terms(
@@ -619,6 +622,8 @@ def sandwich_covariances(
         "design_effect_per_pair": {
             f"{batch.camera_ids[i]}-{batch.camera_ids[j]}": d for (i, j), d in res.design_effect.items()
         },
+        # per camera the smooth relative depth error (a fixed pattern) its pairs' residuals show
+        "depth_pattern_per_camera": {batch.camera_ids[c]: e for c, e in pattern.items()},
     }
     return res.cov, [res.gain_cov[c] if problem.gained[c] else None for c in range(n)], stats
 
@@ -760,6 +765,28 @@ def _depth_raw(rows: Any, T: list[FloatArray], gains: FloatArray | None = None) 
         p = X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
         out[sel] = p[:, 2] - level
     return out
+
+
+def depth_pattern(
+    rows: Any,
+    T: list[FloatArray],
+    gains: FloatArray | None,
+    K: list[FloatArray],
+    tile_px: Callable[[int], float],
+    n: int,
+) -> dict[int, float]:
+    """Per camera the smooth relative depth error its depth rows' residuals at ``T`` show
+    (:func:`gmac_graph.solve.uncertainty.smooth_depth_error`, by the source camera's tiles)."""
+    if not len(rows):
+        return {c: 0.0 for c in range(n)}
+    rel = _depth_raw(rows, T, gains) / np.maximum(np.asarray(rows.level, dtype=np.float64), 1e-3)
+    src = rows.source.astype(np.int64)
+    X = np.asarray(rows.X, dtype=np.float64)
+    cell = np.zeros(len(src), dtype=np.int64)
+    for i in (int(x) for x in np.unique(src)):
+        on = src == i
+        cell[on] = tile_of(project(K[i], np.where(X[on, 2:] > 1e-6, X[on], 1.0)), i, tile_px(i))
+    return smooth_depth_error(src, rows.target.astype(np.int64), cell, rel, n)
 
 
 def term_medians(problem: _Problem, T: list[FloatArray], assoc: Association) -> dict[str, float | None]:

@@ -383,6 +383,38 @@ def bias_meat(
     return out
 
 
+def smooth_depth_error(
+    source: IntArray, target: IntArray, cell: IntArray, rel: FloatArray, n: int, min_rows: int = 12
+) -> dict[int, float]:
+    """Per camera the smooth relative depth error its pairs' residuals show (a fixed pattern):
+    per ordered pair, the variance over the source camera's image tiles ``cell`` of the mean
+    relative depth residual ``rel`` (residual over depth) less what the rows' own scatter gives the
+    means (tiles of at least ``min_rows`` rows, rows beyond 4 robust sigmas left out), that pair's
+    smooth variance shared by its two cameras; a camera's the median over its pairs, halved
+    (square root: a relative error). 0 where no pair has 4 such tiles."""
+    per: dict[int, list[float]] = {c: [] for c in range(n)}
+    code = source.astype(np.int64) * 65536 + target.astype(np.int64)
+    order = np.argsort(code, kind="stable")
+    for sel in np.split(order, np.flatnonzero(np.diff(code[order])) + 1) if len(order) else []:
+        r, t = rel[sel], cell[sel]
+        s = robust_sigma(r)
+        keep = np.abs(r - np.median(r)) <= 4.0 * s if s > 0 else np.ones(len(r), dtype=bool)
+        r, t = r[keep], t[keep]
+        _ids, inv, cnt = np.unique(t, return_inverse=True, return_counts=True)
+        sums = np.bincount(inv, weights=r)
+        sq = np.bincount(inv, weights=r * r)
+        full = cnt >= min_rows
+        if int(full.sum()) < 4:
+            continue
+        m = sums[full] / cnt[full]
+        w = np.maximum(sq[full] / cnt[full] - m * m, 0.0) * cnt[full] / (cnt[full] - 1)
+        v = max(0.0, float(np.var(m, ddof=1)) - float(np.mean(w / cnt[full])))
+        i, j = int(source[sel[0]]), int(target[sel[0]])
+        per[i].append(v)
+        per[j].append(v)
+    return {c: float(np.sqrt(0.5 * np.median(v))) if v else 0.0 for c, v in per.items()}
+
+
 PAIR_CODE = 100_000  # an unordered camera pair (i < j) as one integer: i * PAIR_CODE + j
 
 
