@@ -165,6 +165,14 @@ class SolveOptions:
     # the images' verdict per camera (gmac_graph.solve.status): "inconsistent" where they disagree
     # at its pose, then a re-solve from alternative starts
     verdict: bool = True
+    # where a camera's depth shows a smooth relative error of at least pattern_check_relative (a
+    # fixed pattern, gmac_graph.solve.uncertainty.smooth_depth_error), the scene is solved again
+    # with each camera's depth-scale field (depth_field) from the solution, and an ok camera that
+    # this moves by more than either bound is "weak": its pose depends on an error no residual shows
+    pattern_check: bool = True
+    pattern_check_relative: float = 0.001
+    pattern_check_deg: float = 0.3
+    pattern_check_m: float = 0.012
     seed: int = 0
 
     @property

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from gmac_graph.cli import _report_status, main
-from gmac_graph.geometry import perturb
+from gmac_graph.geometry import perturb, rotation_error_deg, translation_error_mm
 from gmac_graph.io.scene import Frame, Scene, write_scene
 from gmac_graph.measure.metrics import pose_errors
 from gmac_graph.measure.pair_graph import reinforce, weakest_cut
@@ -216,3 +216,28 @@ def test_weakest_cut_and_its_reinforcement() -> None:
     assert (0, 5) not in chosen  # below the overlap every pair needs
     lone = {p for i, j in tri[:3] for p in ((i, j), (j, i))}
     assert reinforce(lone, {p: 0.6 for p in lone}, 4, 0.03) == []  # camera 3 sees nobody
+
+
+def test_pattern_check_flags_the_cameras_a_fixed_pattern_moves() -> None:
+    """A forward bar of 8 with far walls (4-8 m) and each depth sensor's fixed pattern (0.3 %),
+    the trust sweep's held-out seed 6071: the pattern's rigid part is registered alike by every
+    pair (each pair's data agree with the solution, the images register), so the far cameras end
+    0.5-0.6 deg / 22-27 mm off with nothing in the residuals or the images to say so. Solved again
+    with each camera's depth-scale field, they move by more than the check's bounds: every camera
+    beyond 0.5 deg / 20 mm is not ``ok``; without the check they would all be."""
+    scene = small_rig(6071, n=8, kind="bar", n_frames=2, artefacts=("all",), prior_rot_deg=1.1,
+                      prior_trans_m=0.05)  # fmt: skip
+    priors = [scene.priors[c] for c in scene.camera_ids]
+    batch = batch_from_scene(scene)
+    gt = truth(scene)
+    res = solve_batch(batch, priors)
+    assert "pattern_check" in res.stats and res.stats["pattern_check"]["depth_pattern_max"] > 1e-3
+    errs = [
+        (rotation_error_deg(g, e), translation_error_mm(g, e)) for g, e in zip(gt, res.T_ref_cam, strict=True)
+    ]
+    wrong = [c for c in range(1, 8) if errs[c][0] > 0.5 or errs[c][1] > 20]
+    assert wrong, errs  # the case this test is about
+    status = res.stats["camera_status"]
+    assert all(status[scene.camera_ids[c]]["status"] != "ok" for c in wrong), status
+    plain = solve_batch(batch, priors, replace(SolveOptions(), pattern_check=False))
+    assert all(plain.stats["camera_status"][scene.camera_ids[c]]["status"] == "ok" for c in wrong)

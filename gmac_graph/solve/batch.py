@@ -1027,6 +1027,56 @@ def _escape(
     return T, tries
 
 
+def _pattern_check(
+    batch: RigBatch,
+    T: list[FloatArray],
+    opt: SolveOptions,
+    prior: list[FloatArray],
+    prior_scale: list[float] | None,
+    status: dict[str, dict[str, Any]],
+    cov_stats: dict[str, Any],
+) -> tuple[dict[str, dict[str, Any]], dict[str, Any] | None]:
+    """Where a camera's depth shows a smooth relative error of ``opt.pattern_check_relative`` or
+    more (``cov_stats["depth_pattern_per_camera"]``): the scene solved again from ``T`` with every
+    camera's depth-scale field (``depth_field``), the same priors; each ``ok`` camera that this
+    moves by more than ``opt.pattern_check_deg`` or ``opt.pattern_check_m`` becomes ``weak``. A
+    fixed pattern's rigid part is registered alike by every pair a camera is in (no pair disagrees,
+    no residual shows it, the images register), so neither the verdict nor the covariance sees it;
+    how far modelling the pattern moves the pose does. Returns the statuses and what was measured
+    (None where no camera's depth shows such an error)."""
+    pattern = cov_stats.get("depth_pattern_per_camera") or {}
+    if not pattern or max(pattern.values()) < opt.pattern_check_relative:
+        return status, None
+    c0 = time.process_time()
+    fields = replace(opt, verdict=False, depth_field=True, schedule="fine")
+    alt = solve_batch(batch, T, fields, T_prior=prior, prior_scale=prior_scale)
+    out = {cid: dict(st) for cid, st in status.items()}
+    moved: dict[str, dict[str, float]] = {}
+    for c, cid in enumerate(batch.camera_ids):
+        if c == batch.reference:
+            continue
+        d_deg = rotation_error_deg(T[c], alt.T_ref_cam[c])
+        d_mm = translation_error_mm(T[c], alt.T_ref_cam[c])
+        moved[cid] = {"rot_deg": d_deg, "trans_mm": d_mm}
+        entry = out.get(cid)
+        if entry is None or entry.get("status") != "ok":
+            continue
+        if d_deg > opt.pattern_check_deg or d_mm > 1000.0 * opt.pattern_check_m:
+            entry["status"] = "weak"
+            entry["reason"] = (
+                f"the depth shows a smooth relative error of up to {100 * max(pattern.values()):.2f} % "
+                f"(a fixed pattern); solved with each camera's depth-scale field the camera moves by "
+                f"{d_deg:.2f} deg / {d_mm:.1f} mm, beyond {opt.pattern_check_deg:g} deg / "
+                f"{1000 * opt.pattern_check_m:g} mm: its pose depends on an error no residual shows"
+            )
+            entry["help"] = "calibrate the depth sensors' fixed pattern, or more overlap at nearer range"
+    return out, {
+        "depth_pattern_max": max(pattern.values()),
+        "moved": moved,
+        "cpu_seconds": time.process_time() - c0,
+    }
+
+
 def solve_batch(
     batch: RigBatch,
     T_init: list[FloatArray],
@@ -1176,6 +1226,9 @@ def solve_batch(
                 final = _final_state(problem, T, last, priors, cycles_used)
     assoc, data, info, values, status = final.assoc, final.data, final.info, final.values, final.status
     covs, cov_stats = final.covs, final.cov_stats
+    pattern_check = None
+    if opt.verdict and opt.pattern_check and opt.depth_gain and not opt.depth_field:
+        status, pattern_check = _pattern_check(batch, T, opt, prior, prior_scale, status, cov_stats)
     timing["verdict"] = final.seconds_verdict
     gain_covs = final.gain_covs
     vf_depth = cov_stats["variance_factor_depth"]
@@ -1217,6 +1270,8 @@ def solve_batch(
     }
     if escape:
         stats["escape"] = escape
+    if pattern_check is not None:
+        stats["pattern_check"] = pattern_check
     if any(problem.gained) or problem.held:
         stats["depth_gain"] = {
             batch.camera_ids[c]: {
