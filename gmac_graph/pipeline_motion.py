@@ -72,7 +72,8 @@ def calibrate_moving_scene(
         T if ok and c != ref else None
         for c, (T, ok) in enumerate(zip(est.T_ref_cam, est.placed, strict=True))
     ]
-    E0, X0, init_stats = initialize_motion(steps, mopt, given)
+    # placements from the first step's images are checked against each camera's own motion
+    E0, X0, init_stats = initialize_motion(steps, mopt, given, verify_given=prior != "scene")
     res = solve_motion_checked(steps, E0, X0, mopt)
     res.stats["prior"] = prior_stats(scene, prior, est)
     # cameras the first frame's prior could not place were placed from the motion: not unplaced
@@ -110,7 +111,9 @@ def calibrate_moving_stream(
     ref = ids.index(scene.reference)
     first = batch_from_scene(scene, frames=[0])
     est = initial_estimate(scene, first, prior, checkpoint, device, sopt.motion.solve.noise)
-    stream = MotionStream(ids, ref, est.T_ref_cam, sopt, placed=list(est.placed))
+    stream = MotionStream(
+        ids, ref, est.T_ref_cam, sopt, placed=list(est.placed), verify_placed=prior != "scene"
+    )
     points, unconstrained = [], []
     for t in range(len(scene.frames)):
         step = stream.add_step(first if t == 0 else batch_from_scene(scene, frames=[t]))

@@ -17,12 +17,13 @@ from gmac_graph.factors.photo import PhotoMeasurement
 from gmac_graph.factors.plane import PlaneMeasurement
 from gmac_graph.geometry import FloatArray, invert, matrix_from_pose, rotation_error_deg, translation_error_mm
 from gmac_graph.io.scene import SceneError, load_scene, write_scene
-from gmac_graph.measure.odometry import _motion_factor, hand_eye, rig_hand_eye
+from gmac_graph.measure.odometry import Closure, _closure_factor, _motion_factor, hand_eye, rig_hand_eye
 from gmac_graph.options import SolveOptions
 from gmac_graph.pipeline import calibrate_scene
 from gmac_graph.pipeline_motion import rig_moves
 from gmac_graph.rig import RigBatch, batch_from_scene, pose_key
 from gmac_graph.solve.motion import (
+    MotionSolveOptions,
     Views,
     camera_trajectory,
     initialize_motion,
@@ -235,6 +236,36 @@ def test_motion_factor_jacobians_against_central_differences() -> None:
     assert all(np.abs(j).max() > 0 for j in J)
 
 
+def test_closure_factor_jacobians_against_central_differences() -> None:
+    rng = np.random.default_rng(12)
+    x1, x2, e1, e2 = (int(gtsam.symbol(ch, k)) for ch, k in (("x", 1), ("x", 4), ("e", 1), ("e", 2)))
+    T_ab = _random_pose(rng, 0.3, 0.4)
+    unit = gtsam.noiseModel.Unit.Create(6)
+    # both extrinsics solved
+    factor = _closure_factor((x1, e1, gtsam.Pose3()), (x2, e2, gtsam.Pose3()), T_ab, unit)
+    keys = [x1, e1, x2, e2]
+    assert list(factor.keys()) == keys
+    J = check_factor_jacobians(
+        factor, keys, [_random_pose(rng, 0.3, 0.5) for _ in keys], rtol=1e-4, atol=1e-5
+    )
+    assert all(np.abs(j).max() > 0 for j in J)
+    # the first view's extrinsics held (the reference, or a camera placed by the prior)
+    held = _random_pose(rng, 0.5, 0.3)
+    factor = _closure_factor((x1, None, held), (x2, e2, gtsam.Pose3()), T_ab, unit)
+    keys = [x1, x2, e2]
+    assert list(factor.keys()) == keys
+    poses = [_random_pose(rng, 0.3, 0.5) for _ in keys]
+    J = check_factor_jacobians(factor, keys, poses, rtol=1e-4, atol=1e-5)
+    assert all(np.abs(j).max() > 0 for j in J)
+    # at the truth the residual is zero
+    values = gtsam.Values()
+    for k, p in zip(keys, poses, strict=True):
+        values.insert(k, p)
+    exact = held.inverse().compose(poses[0].inverse()).compose(poses[1]).compose(poses[2])
+    exact_factor = _closure_factor((x1, None, held), (x2, e2, gtsam.Pose3()), exact, unit)
+    assert np.abs(np.asarray(exact_factor.unwhitenedError(values))).max() < 1e-9
+
+
 # --------------------------------------------------------------------------------------------
 # motion classes and hand-eye on exact motions
 
@@ -332,6 +363,52 @@ def test_rig_hand_eye_outvotes_a_poor_step_of_one_camera(seed: int) -> None:
     assert 7 in joint.stats["0"]["downweighted_steps"]
     path = max(translation_error_mm(a, b) for a, b in zip(X_true, joint.T_rig0_rigt, strict=True))
     assert path < 30.0, path
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_rig_hand_eye_loop_closures_tie_the_drift(seed: int) -> None:
+    """Odometry that drifts (every step of every camera 0.1 deg / 4 mm off in the same sense, as
+    a biased odometry does) leaves the joint hand-eye's rig path off by about the drift; each
+    neighbouring pair of cameras registered across time (the views of camera c at step t and of
+    camera d at step u, 3-7 steps apart, exactly) ties it: the rig path and every extrinsic end
+    closer, the translation along the rotation axis included (which the odometry alone cannot
+    see), and with no closure the result is the joint hand-eye's own."""
+    rng = np.random.default_rng(200 + seed)
+    opts = MotionOptions(seed=seed, n_steps=10, width=160, height=120)
+    _, X_true, T_body_cam, _ = _moving_setup(opts)
+    E_true = [invert(T_body_cam[0]) @ T for T in T_body_cam]
+    bias = matrix_from_pose(gtsam.Pose3(gtsam.Rot3.Yaw(np.radians(0.1)), np.array([0.004, 0.0, 0.002])))
+    P = []
+    for E in E_true:
+        exact = [invert(E) @ Xt @ E for Xt in X_true]
+        path = [np.eye(4)]
+        for t in range(1, len(exact)):
+            noise = matrix_from_pose(_random_pose(rng, np.radians(0.02), 0.001))
+            path.append(path[-1] @ invert(exact[t - 1]) @ exact[t] @ bias @ noise)
+        P.append(path)
+    start = {c: E_true[c] @ matrix_from_pose(_random_pose(rng, np.radians(0.5), 0.03)) for c in (1, 2, 3)}
+    closures = [
+        Closure(d, u, c, t, invert(X_true[u] @ E_true[d]) @ X_true[t] @ E_true[c])
+        for d, c in ((0, 1), (1, 2), (2, 3), (3, 0))
+        for u, t in ((0, 7), (2, 9), (1, 4))
+    ]
+    plain = rig_hand_eye(dict(enumerate(P)), 0, start)
+    none = rig_hand_eye(dict(enumerate(P)), 0, start, closures=[])
+    tied = rig_hand_eye(dict(enumerate(P)), 0, start, closures=closures)
+    assert tied.closures == len(closures) and plain.closures == 0
+    for c in (1, 2, 3):
+        np.testing.assert_allclose(none.T_ref_cam[c], plain.T_ref_cam[c])
+
+    def path_error(X: list[FloatArray]) -> float:
+        return max(translation_error_mm(a, b) for a, b in zip(X_true, X, strict=True))
+
+    assert path_error(plain.T_rig0_rigt) > 20.0, path_error(plain.T_rig0_rigt)
+    assert path_error(tied.T_rig0_rigt) < 0.5 * path_error(plain.T_rig0_rigt)
+    for c in (1, 2, 3):
+        assert translation_error_mm(E_true[c], tied.T_ref_cam[c]) < 10.0, c
+        assert translation_error_mm(E_true[c], tied.T_ref_cam[c]) < translation_error_mm(
+            E_true[c], plain.T_ref_cam[c]
+        )
 
 
 # --------------------------------------------------------------------------------------------
@@ -464,14 +541,55 @@ def test_start_from_motion_places_the_camera_of_poor_odometry() -> None:
 def test_start_from_motion_refines_the_keypoint_estimate_beside_a_hand_eye_just_ahead() -> None:
     """Held-out seed 141 (320x240), no priors: c1's hand-eye agrees on a few more points (1,016)
     than its best keypoint estimate across time (937) but is 1.38 deg off, and its refinement on
-    the first candidate pair does not improve it. The keypoint estimate refined on its own pair
-    beside it agrees more and is kept: every camera starts within 1 deg / 30 mm (measured: c1 0.66
-    deg / 13.1 mm)."""
+    the first candidate pair does not improve it. The keypoint estimates refined on their own pairs
+    beside it agree more and one of them is kept: every camera starts within 1 deg / 30 mm
+    (measured: c1 0.66 deg / 13.1 mm with the one best keypoint estimate refined; 0.05-0.1 deg /
+    2-8 mm since every estimate is refined and the loop closures tie the rig path)."""
     rig = make_moving_rig(MotionOptions(seed=141, width=320, height=240))
     E, _X, stats = initialize_motion(_steps_of(rig))
     err = _errors(rig, E)
     assert err[:, 0].max() < 1.0 and err[:, 1].max() < 30.0, (err, stats["hand_eye"])
     assert stats["hand_eye"]["c1"]["placed_by"].startswith("keypoints across time"), stats["hand_eye"]["c1"]
+
+
+@pytest.mark.parametrize("seed", (125, 144))
+def test_start_from_motion_closes_the_loop_of_the_ring(seed: int) -> None:
+    """Held-out seeds (320x240), no priors: each camera's cross-time alignments share the
+    odometry's drift over the steps between the two views (125: every alignment of c1 16-25 mm
+    off, placed 39 mm off), and a ring placed camera by camera accumulates it (144: c3 from c0,
+    c2 from c3, c1 from c2, 47 mm off). The alignments as loop closures, and one more closing the
+    ring (c1 with c0), tie the rig path: every camera within 1 deg / 30 mm (measured 2-11 mm)."""
+    rig = make_moving_rig(MotionOptions(seed=seed, width=320, height=240))
+    E, X, stats = initialize_motion(_steps_of(rig))
+    err = _errors(rig, E)
+    assert err[:, 0].max() < 1.0 and err[:, 1].max() < 30.0, (err, stats["loop_closure"])
+    loop = stats["loop_closure"]
+    assert loop["closures"] >= 6 and loop["closing_pairs"] >= 1, loop
+    path = max(translation_error_mm(a, b) for a, b in zip(rig.T_world_rig, X, strict=True))
+    assert path < 15.0, path
+
+
+def test_a_placement_the_motion_contradicts_is_placed_from_the_motion() -> None:
+    """A first-step prior that registered a wall to the opposite one (held-out seed 177's features
+    prior put c2, which faces away from c0, beside it looking the same way: 180 deg off) is
+    contradicted by c2's own motion (its translation residual metres, against millimetres for a
+    right placement): with ``verify_given`` it is placed from the motion instead, within the start
+    bound; without, it is kept; a right placement (c1 from the truth) is kept either way."""
+    rig = _rig(seed=1)
+    gt = rig.scene.ground_truth
+    assert gt is not None
+    steps = _steps_of(rig)
+    flipped = gt["c2"] @ matrix_from_pose(gtsam.Pose3(gtsam.Rot3.Yaw(np.pi), np.zeros(3)))
+    given = [None, gt["c1"], flipped, None]
+    E, _X, stats = initialize_motion(steps, E_given=given, verify_given=True)
+    assert list(stats["rejected_given"]) == ["c2"], stats["rejected_given"]
+    assert stats["rejected_given"]["c2"]["trans_residual_m"] > 0.3
+    err = _errors(rig, E)
+    assert err[:, 0].max() < 1.0 and err[:, 1].max() < 30.0, err
+    np.testing.assert_allclose(E[1], gt["c1"])
+    E_kept, _X, stats = initialize_motion(steps, E_given=given)
+    assert stats["rejected_given"] == {}
+    np.testing.assert_allclose(E_kept[2], flipped)
 
 
 # --------------------------------------------------------------------------------------------
@@ -514,7 +632,10 @@ def test_a_camera_started_far_off_is_named_and_brought_back(seed: int) -> None:
     benchmark): the first solve ends in a wrong basin that drags its neighbours, whose own
     cross-time pairs still agree. The images name a camera inconsistent; the escape solves the
     rig without it (and without any camera found inconsistent then), holds the rest and
-    re-solves it, and keeps that only because its images agree: every camera right and ``ok``."""
+    re-solves it, and keeps that only because its images agree: every camera right and ``ok``.
+    The batch solve's trust region (``step_scale`` 1) is what leaves the first solve in the wrong
+    basin here; with the moving-rig solve's default (3x) the first solve may already reach the
+    right one, and the result must be right either way."""
     rig = _rig(seed=seed)
     steps = _steps_of(rig)
     gt, priors = rig.scene.ground_truth, rig.scene.priors
@@ -524,7 +645,11 @@ def test_a_camera_started_far_off_is_named_and_brought_back(seed: int) -> None:
     E0[2] = _shifted(gt["c2"], 0.4, np.array([0.24, 0.0, 0.08]))
     assert translation_error_mm(gt["c2"], E0[2]) > 240.0
     X0, _ = camera_trajectory(steps, 0)
-    res = solve_motion_checked(steps, E0, X0)
+    default = solve_motion_checked(steps, E0, X0)
+    err = _errors(rig, default.T_ref_cam)
+    assert err[:, 0].max() < 0.4 and err[:, 1].max() < 10.0, err
+    assert all(default.stats["camera_status"][c]["status"] == "ok" for c in ids[1:])
+    res = solve_motion_checked(steps, E0, X0, MotionSolveOptions(step_scale=1.0))
     esc = res.stats["escape"]
     assert esc["inconsistent"] and esc["escaped"], esc
     err = _errors(rig, res.T_ref_cam)

@@ -18,6 +18,7 @@ unobserved by motion (it is returned as 0, with the axis, for a caller to resolv
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -178,18 +179,26 @@ def hand_eye(X: list[FloatArray], P: list[FloatArray], min_rot_deg: float = 2.0)
     E = np.eye(4)
     E[:3, :3] = R
     E[:3, 3] = t
-    rot_res, trans_res = [], []
-    for Ta, Tb in zip(A, B, strict=True):
-        D = invert(Ta @ E) @ (E @ Tb)
-        rot_res.append(np.degrees(np.linalg.norm(_log_so3(D[:3, :3]))))
-        trans_res.append(np.linalg.norm(D[:3, 3]))
+    rot_res, trans_res = motion_residuals(X, P, E)
     return HandEye(
         T_ref_cam=E,
         planar_axis=axis,
-        rot_residual_deg=float(np.median(rot_res)),
-        trans_residual_m=float(np.median(trans_res)),
+        rot_residual_deg=rot_res,
+        trans_residual_m=trans_res,
         stats={"motions": int(big.sum()), "singular_values": s.tolist()},
     )
+
+
+def motion_residuals(X: list[FloatArray], P: list[FloatArray], E: FloatArray) -> tuple[float, float]:
+    """How far extrinsics ``E`` are from explaining a camera's own motion ``P`` by the rig's ``X``
+    (both relative to step 0): the median over every pair of steps of ``(X_ab E)^-1 E P_ab``'s
+    rotation (deg) and translation (m)."""
+    rot_res, trans_res = [], []
+    for a, b in _pairs(len(X)):
+        D = invert(invert(X[a]) @ X[b] @ E) @ (E @ (invert(P[a]) @ P[b]))
+        rot_res.append(np.degrees(np.linalg.norm(_log_so3(D[:3, :3]))))
+        trans_res.append(np.linalg.norm(D[:3, 3]))
+    return float(np.median(rot_res)), float(np.median(trans_res))
 
 
 def _align(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -310,6 +319,7 @@ class RigHandEye:
     T_ref_cam: dict[int, FloatArray]
     T_rig0_rigt: list[FloatArray]
     stats: dict[str, Any] = field(default_factory=dict)
+    closures: int = 0  # loop closures used
 
 
 def _motion_factor(key_a: int, key_b: int, key_e: int, B: gtsam.Pose3, noise: Any) -> gtsam.CustomFactor:
@@ -334,6 +344,55 @@ def _motion_factor(key_a: int, key_b: int, key_e: int, B: gtsam.Pose3, noise: An
     return gtsam.CustomFactor(noise, [key_a, key_b, key_e], error)
 
 
+@dataclass(frozen=True)
+class Closure:
+    """Camera ``cam_b``'s view at step ``step_b`` registered in camera ``cam_a``'s view at step
+    ``step_a`` (``T_a_b``, e.g. by the cross-time alignment of the two views): a loop closure of
+    the rig path, ``(X_a E_a)^-1 X_b E_b = T_a_b``."""
+
+    cam_a: int
+    step_a: int
+    cam_b: int
+    step_b: int
+    T_a_b: FloatArray
+
+
+_View = tuple[int, int | None, gtsam.Pose3]  # a view: its rig pose's key, its extrinsics' key or ...
+# None, and then its extrinsics (held)
+
+
+def _closure_factor(a: _View, b: _View, T_a_b: gtsam.Pose3, noise: Any) -> gtsam.CustomFactor:
+    """``Log(T_a_b^-1 (X_a E_a)^-1 (X_b E_b))`` over the rig poses and the extrinsics that are
+    variables (a view whose extrinsics key is None holds its extrinsics)."""
+    keys = [k for k in (a[0], a[1], b[0], b[1]) if k is not None]
+
+    def view(values: gtsam.Values, v: _View, J: list[FloatArray] | None) -> gtsam.Pose3:
+        X = values.atPose3(v[0])
+        E = values.atPose3(v[1]) if v[1] is not None else v[2]
+        return X.compose(E) if J is None else X.compose(E, J[0], J[1])
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[FloatArray] | None) -> FloatArray:
+        if H is None:
+            return np.asarray(
+                gtsam.Pose3.Logmap(T_a_b.between(view(values, a, None).between(view(values, b, None))))
+            )
+        Ja, Jb = (
+            [np.zeros((6, 6), order="F") for _ in range(2)],
+            [np.zeros((6, 6), order="F") for _ in range(2)],
+        )
+        Va, Vb = view(values, a, Ja), view(values, b, Jb)
+        Jd_a, Jd_b, J_log = (np.zeros((6, 6), order="F") for _ in range(3))
+        D = Va.between(Vb, Jd_a, Jd_b)
+        r = np.asarray(gtsam.Pose3.Logmap(T_a_b.between(D), J_log))  # T_a_b.between(D)'s Jacobian in D: I
+        blocks = [J_log @ Jd_a @ Ja[0]] + ([J_log @ Jd_a @ Ja[1]] if a[1] is not None else [])
+        blocks += [J_log @ Jd_b @ Jb[0]] + ([J_log @ Jd_b @ Jb[1]] if b[1] is not None else [])
+        for k, J in enumerate(blocks):
+            H[k] = J
+        return r
+
+    return gtsam.CustomFactor(noise, keys, error)
+
+
 def rig_hand_eye(
     trajectories: dict[int, list[FloatArray]],
     reference: int,
@@ -342,6 +401,9 @@ def rig_hand_eye(
     sigma_trans_m: float = 0.005,
     rounds: int = 3,
     prior_sigmas: tuple[float, float] = (30.0, 1.0),
+    closures: Sequence[Closure] = (),
+    held: dict[int, FloatArray] | None = None,
+    closure_sigmas: tuple[float, float] = (0.1, 0.005),
 ) -> RigHandEye:
     """Every camera's extrinsics ``T_ref_cam`` and the rig path ``T_rig0_rigt`` from the cameras'
     own motion between consecutive steps at once: per camera c and step t a factor
@@ -359,6 +421,10 @@ def rig_hand_eye(
     in all). A weak prior (``prior_sigmas``: deg, m) at ``E_start`` holds what the motion leaves
     unobserved (with rotation about one axis only: the translation along it); a tighter one
     would pull the rotation about the axis, which the motion observes weakly, to the start.
+    ``closures`` (views of two cameras at two different steps registered to each other, under the
+    round's kernel with ``closure_sigmas``: deg, m) tie the rig path across time where the
+    odometry drifts; a closure may name a camera of ``held`` (extrinsics known, not solved) or the
+    reference, and one naming a camera neither solved nor held is left out.
     ``stats``: per camera (its index, a string) its sigmas and the steps down-weighted (residual
     over 3 sigma)."""
     n_steps = len(trajectories[reference])
@@ -382,6 +448,21 @@ def rig_hand_eye(
         values.insert(ek(c), gtsam.Pose3(E_start[c]))
     sig = {c: (np.radians(sigma_rot_deg), sigma_trans_m) for c in cams}
     stats: dict[str, Any] = {}
+    fixed = {reference: np.eye(4)} | dict(held or {})
+    for cl in closures:
+        if cl.step_a == cl.step_b or cl.cam_a == cl.cam_b:
+            raise ValueError(
+                "closures: expected two cameras at two steps, got "
+                f"{cl.cam_a}@{cl.step_a}, {cl.cam_b}@{cl.step_b}"
+            )
+    used = [cl for cl in closures if all(c in free or c in fixed for c in (cl.cam_a, cl.cam_b))]
+    closure_noise = gtsam.noiseModel.Diagonal.Sigmas(
+        np.array([np.radians(closure_sigmas[0])] * 3 + [closure_sigmas[1]] * 3)
+    )
+
+    def side(c: int, t: int) -> _View:
+        return (xk(t), ek(c), gtsam.Pose3()) if c in free else (xk(t), None, gtsam.Pose3(fixed[c]))
+
     mest = gtsam.noiseModel.mEstimator
     weak = gtsam.noiseModel.Diagonal.Sigmas(
         np.array([np.radians(prior_sigmas[0])] * 3 + [prior_sigmas[1]] * 3)
@@ -402,6 +483,13 @@ def rig_hand_eye(
                     graph.add(gtsam.BetweenFactorPose3(xk(t - 1), xk(t), B[c][t - 1], noise))
                 else:
                     graph.add(_motion_factor(xk(t - 1), xk(t), ek(c), B[c][t - 1], noise))
+        loop = gtsam.noiseModel.Robust.Create(kernel, closure_noise)
+        for cl in used:
+            graph.add(
+                _closure_factor(
+                    side(cl.cam_a, cl.step_a), side(cl.cam_b, cl.step_b), gtsam.Pose3(cl.T_a_b), loop
+                )
+            )
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(50)
         values = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
@@ -431,4 +519,5 @@ def rig_hand_eye(
         T_ref_cam={c: values.atPose3(ek(c)).matrix() for c in free},
         T_rig0_rigt=[values.atPose3(xk(t)).matrix() for t in range(n_steps)],
         stats=stats,
+        closures=len(used),
     )

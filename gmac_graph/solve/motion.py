@@ -48,8 +48,10 @@ from gmac_graph.measure.association import (
 )
 from gmac_graph.measure.features import FeatureCache
 from gmac_graph.measure.odometry import (
+    Closure,
     DepthAgreement,
     hand_eye,
+    motion_residuals,
     pnp_step,
     pnp_views,
     rig_hand_eye,
@@ -95,6 +97,9 @@ class MotionSolveOptions:
     lm_iterations: int = 4  # LM iterations per association (0: the stage's)
     init_pnp_pairs: int = 4  # initialization: cross-time view pairs registered by keypoints per camera
     init_rig_hand_eye: bool = True  # initialization: the joint hand-eye of all cameras' odometry
+    step_scale: float = 3.0  # each stage's trust region (max_step_deg, max_step_m) times this: the
+    # rig path ties every camera's pairs across time, and at the batch solve's bounds a 50 mm start
+    # took the 0.1 m level's every association (measured in docs/benchmarks.md, issue 22)
 
 
 @dataclass
@@ -693,14 +698,9 @@ def solve_motion(
             X_new = [matrix_from_pose(result.atPose3(rig_key(t))) for t in range(T_n)]
             E_new = [matrix_from_pose(result.atPose3(pose_key(c))) for c in range(n)]
             if stage.max_step_deg > 0:
-                X_new = [
-                    _limit_step(a, b, stage.max_step_deg, stage.max_step_m)
-                    for a, b in zip(X, X_new, strict=True)
-                ]
-                E_new = [
-                    _limit_step(a, b, stage.max_step_deg, stage.max_step_m)
-                    for a, b in zip(E, E_new, strict=True)
-                ]
+                bound = (opt.step_scale * stage.max_step_deg, opt.step_scale * stage.max_step_m)
+                X_new = [_limit_step(a, b, *bound) for a, b in zip(X, X_new, strict=True)]
+                E_new = [_limit_step(a, b, *bound) for a, b in zip(E, E_new, strict=True)]
             steps_px = [_step_px(a, b) for a, b in zip(X + E, X_new + E_new, strict=True)]
             X, E = X_new, E_new
             tol = stage.tolerance_scale  # the coarse levels end at a multiple of the bounds
@@ -908,6 +908,15 @@ def solve_motion_checked(
 # initialization from the cameras' own motion
 
 
+GIVEN_MOTION_BOUND = (5.0, 0.15)  # deg, m: the motion residual of a given placement that rejects it
+# (a placement 180 deg off leaves 0.3-1.5 m; priors 1.1 deg / 50 mm off about 0.03 m)
+CLOSURE_AGREEMENT = (1.0, 0.05)  # deg, m: a cross-time alignment this close to the placement kept
+# is a loop closure of the rig path (the alignments of one camera spread 10-30 mm around it)
+CLOSING_AGREEMENT = (1.0, 0.1)  # deg, m: ... and one closing a chain of placements, off by what
+# the chain accumulated
+CLOSING_MIN_POINTS = 60  # a closing view pair's probe points that agree, both ways (of 400)
+
+
 def _one_camera(steps: list[RigBatch], c: int) -> list[RigBatch]:
     return [
         RigBatch(
@@ -948,28 +957,47 @@ def initialize_motion(
     steps: list[RigBatch],
     options: MotionSolveOptions | None = None,
     E_given: list[FloatArray | None] | None = None,
+    verify_given: bool = False,
 ) -> tuple[list[FloatArray], list[FloatArray], dict[str, Any]]:
     """Initial extrinsics and rig path from the cameras' own motion: every camera's trajectory
     (:func:`camera_trajectory`), the reference's as the rig path, hand-eye for every camera that
     ``E_given`` does not place, and, where the motion was a rotation about one axis only, the
     translation along it that agrees most with the cameras already placed (cross-time overlap).
+    With ``verify_given`` (placements estimated from the first step's images), a given camera
+    whose own motion contradicts its placement by more than ``GIVEN_MOTION_BOUND`` (median over
+    the pairs of steps) is placed from the motion instead (``stats.rejected_given``).
     Returns ``(E, X, stats)``."""
     opt = options or MotionSolveOptions()
     tune_process()
     t0, c0 = time.perf_counter(), time.process_time()
     batch0 = steps[0]
     n, ref = len(batch0.camera_ids), batch0.reference
-    given = E_given or [None] * n
+    given = list(E_given or [None] * n)
     trajectories, traj_stats = [], {}
     cache = FeatureCache()  # each capture's keypoints, for the odometry and the matches across time
     for c in range(n):
-        P, st = camera_trajectory(steps, c, opt, cache) if given[c] is None or c == ref else ([], {})
+        own = given[c] is None or c == ref or verify_given
+        P, st = camera_trajectory(steps, c, opt, cache) if own else ([], {})
         trajectories.append(P)
         traj_stats[batch0.camera_ids[c]] = st
     X = trajectories[ref]
+    rejected: dict[str, Any] = {}
+    for c in range(n):
+        T_given = given[c]
+        if c == ref or T_given is None or not verify_given:
+            continue
+        rot, trans = motion_residuals(X, trajectories[c], T_given)
+        if rot > GIVEN_MOTION_BOUND[0] or trans > GIVEN_MOTION_BOUND[1]:
+            # the camera's own motion contradicts where the first step's images put it (a wall
+            # registered to the opposite one): placed from the motion instead
+            rejected[batch0.camera_ids[c]] = {"rot_residual_deg": rot, "trans_residual_m": trans}
+            given[c] = None
+        else:
+            trajectories[c] = []  # placed: the joint hand-eye leaves it out, as without the check
     E: list[FloatArray | None] = [np.eye(4) if c == ref else given[c] for c in range(n)]
     handeye: dict[str, Any] = {}
     joint_stats: dict[str, Any] = {}
+    loop_stats: dict[str, Any] = {}
     axes: dict[int, FloatArray] = {}
     for c in range(n):
         if E[c] is not None:
@@ -996,6 +1024,8 @@ def initialize_motion(
         a_opt = replace(opt.solve.effective_association, source_points=opt.source_points)
         measured = prepare(batch, a_opt, opt.solve.noise, np.random.default_rng(opt.solve.seed))
         placed = set(range(n)) - todo
+        by_motion = sorted(todo)
+        closures: list[Closure] = []
         while todo:
             best: tuple[int, float, list[tuple[int, int]]] | None = None
             for c in sorted(todo):
@@ -1035,13 +1065,34 @@ def initialize_motion(
             c, _score, cand = best
             known = [e if e is not None else np.eye(4) for e in E]
             info_c = handeye[batch0.camera_ids[c]]
-            E[c] = _place_across_time(steps, batch, measured, views, X, known, c, cand, opt, info_c, cache)
+            E[c], found = _place_across_time(
+                steps, batch, measured, views, X, known, c, cand, opt, info_c, cache
+            )
+            closures += found
             placed.add(c)
             todo.discard(c)
+        known = [e if e is not None else np.eye(4) for e in E]  # every camera placed by now
+        closing = _closing_pairs(steps, batch, measured, views, X, known, by_motion, closures, opt)
+        closures += closing
+        moved = {c: trajectories[c] for c in range(n) if trajectories[c]}
+        if closures and opt.init_rig_hand_eye and len(moved) > 1:
+            # the rig path and the placed extrinsics again, the cross-time alignments as loop
+            # closures: the odometry's drift over the steps between two views is what their
+            # placement inherits (measured: 15-35 mm on outward rigs), and the closures tie it
+            held = {c: known[c] for c in range(n) if c not in moved}
+            again = rig_hand_eye(
+                moved, ref, {c: known[c] for c in moved if c != ref}, closures=closures, held=held
+            )
+            X = again.T_rig0_rigt
+            for c, T in again.T_ref_cam.items():
+                E[c] = T
+            loop_stats = {"closures": again.closures, "closing_pairs": len(closing)}
     stats = {
         "trajectories": traj_stats,
         "hand_eye": handeye,
         "rig_hand_eye": joint_stats,
+        "loop_closure": loop_stats,
+        "rejected_given": rejected,
         "seconds": time.perf_counter() - t0,
         "cpu_seconds": time.process_time() - c0,
     }
@@ -1060,13 +1111,15 @@ def _place_across_time(
     opt: MotionSolveOptions,
     info: dict[str, Any],
     cache: FeatureCache | None = None,
-) -> FloatArray:
+) -> tuple[FloatArray, list[Closure]]:
     """Camera ``c``'s extrinsics from keypoints matched across time: for the best-overlapping
     candidate view pairs (a view of a placed camera d at step u, a view of c at step t) PnP gives
-    c's view in the other's frame, so ``E_c = X_t^-1 X_u E_d T``. Each estimate, and the hand-eye
-    one, is scored by how many points of c's views land on the placed cameras' depth within 3 cm
-    across the candidate pairs; the best one is kept, averaged with those that agree with it
-    (2 deg, 5 cm). A wrong match set (repeated texture, a far pair) scores low and is left out."""
+    c's view in the other's frame, so ``E_c = X_t^-1 X_u E_d T``. The hand-eye estimate (on the
+    first candidate pair) and the keypoint estimates that agree most are each aligned by the
+    depth + photometric solve on their own pair, and the aligned one on which most points of c's
+    views land on the placed cameras' depth within 3 cm across the candidate pairs is kept (where
+    no alignment converges, the estimate that agrees most as it is). Returns it with the
+    alignments that agree with it (``CLOSURE_AGREEMENT``) as loop closures of the rig path."""
     found: list[tuple[FloatArray, int]] = []
     source: dict[int, tuple[int, int]] = {}
     for a, b in candidates:
@@ -1085,43 +1138,95 @@ def _place_across_time(
     own = score(E[c])
     info["cross_time_pnp"] = [[k, sc] for sc, k, _ in scored]
     info["hand_eye_agreeing_points"] = own
+    # every estimate (the hand-eye on the pair that agrees most with it, each keypoint estimate on
+    # its own pair) refined by the depth + photometric alignment, and the one that agrees most
+    # after its refinement kept: a keypoint estimate from a far pair can be 100 mm off and still
+    # land within a few centimetres once aligned, where its raw score put it behind a closer one
+    tries = [(candidates[0], E[c], "hand-eye")] if candidates else []
+    tries += [(source[id(T)], T, "keypoints across time") for _, _, T in scored[: opt.init_pnp_pairs]]
+    done: dict[tuple[int, int], tuple[int, FloatArray]] = {}  # each pair's best alignment
+    best, best_score, best_name = E[c], -1, ""
+    for pair, start, name in tries:
+        refined = _refine_pair(steps, views, X, E, c, pair, start, opt)
+        if refined is None:
+            continue
+        sc = score(refined)
+        if pair not in done or sc > done[pair][0]:
+            done[pair] = (sc, refined)
+        if sc > best_score:
+            best, best_score, best_name = refined, sc, name
+    if best_score >= 0:
+        info["placed_by"] = f"{best_name}, refined by the depth + photometric alignment"
+        # the alignments that agree with the one kept: loop closures of the rig path
+        closures = [
+            Closure(
+                views.cam(a),
+                views.step(a),
+                c,
+                views.step(b),
+                invert(X[views.step(a)] @ E[views.cam(a)]) @ X[views.step(b)] @ T,
+            )
+            for (a, b), (_, T) in done.items()
+            if views.step(a) != views.step(b)
+            and rotation_angle_deg(best[:3, :3].T @ T[:3, :3]) < CLOSURE_AGREEMENT[0]
+            and np.linalg.norm(T[:3, 3] - best[:3, 3]) < CLOSURE_AGREEMENT[1]
+        ]
+        return best, closures
+    # no alignment converged: the estimate that agrees most as it is
     if not scored or scored[0][0] <= own:
-        # the hand-eye agrees most; refined on the first candidate pair, and the best keypoint
-        # estimate refined on its own pair beside it: the one that agrees most after its
-        # refinement is kept (a hand-eye a little ahead before refinement can be a degree off)
-        best, best_score = E[c], own
         info["placed_by"] = "hand-eye"
-        tries = [(candidates[0], E[c], "hand-eye")] if candidates else []
-        if scored:
-            tries.append((source[id(scored[0][2])], scored[0][2], "keypoints across time"))
-        for pair, start, name in tries:
-            refined = _refine_pair(steps, views, X, E, c, pair, start, opt)
-            sc = score(refined) if refined is not None else -1
-            if refined is not None and sc > best_score:
-                best, best_score = refined, sc
-                info["placed_by"] = f"{name}, refined by the depth + photometric alignment"
-        return best
-    top = scored[0][2]
-    refined = _refine_pair(steps, views, X, E, c, source[id(top)], top, opt)
-    if refined is not None and score(refined) >= scored[0][0]:
-        info["placed_by"] = "keypoints across time, refined by the depth + photometric alignment"
-        return refined
-    near = [
-        (T, k)
-        for _, k, T in scored
-        if rotation_angle_deg(top[:3, :3].T @ T[:3, :3]) < 2.0
-        and np.linalg.norm(T[:3, 3] - top[:3, 3]) < 0.05
-    ]
-    w = np.array([k for _, k in near], dtype=np.float64)
-    w /= w.sum()
-    rv = sum(wk * _rotvec(top[:3, :3].T @ T[:3, :3]) for (T, _), wk in zip(near, w, strict=True))
-    out_T = np.eye(4)
-    out_T[:3, :3] = top[:3, :3] @ _rotmat(np.asarray(rv))
-    out_T[:3, 3] = sum(wk * T[:3, 3] for (T, _), wk in zip(near, w, strict=True))
-    if score(out_T) < scored[0][0]:
-        out_T = top
-    info["placed_by"] = f"keypoints across time ({len(near)} of {len(found)} view pairs)"
-    return out_T
+        return E[c], []
+    info["placed_by"] = "keypoints across time"
+    return scored[0][2], []
+
+
+def _closing_pairs(
+    steps: list[RigBatch],
+    batch: RigBatch,
+    measured: Measured,
+    views: Views,
+    X: list[FloatArray],
+    E: list[FloatArray],
+    cameras: list[int],
+    closures: list[Closure],
+    opt: MotionSolveOptions,
+) -> list[Closure]:
+    """More loop closures once every camera is placed: each camera of ``cameras`` (placed across
+    time, each against the cameras placed before it) aligned on its best cross-time view pair with
+    every other camera it has no closure with yet (where at least ``CLOSING_MIN_POINTS`` of the
+    pair's probe points agree both ways within 30 cm), kept where the alignment lands within
+    ``CLOSING_AGREEMENT`` of its placement. A ring placed camera by camera is a chain until its
+    last camera is tied to the first: what the chain accumulated (measured: 47 mm at its end,
+    held-out seed 144) is what this closure shows."""
+    linked = {(cl.cam_a, cl.cam_b) for cl in closures} | {(cl.cam_b, cl.cam_a) for cl in closures}
+    out: list[Closure] = []
+    W = views.poses(X, E)
+    for c in cameras:
+        for d in range(views.n_cameras):
+            if d == c or (d, c) in linked:
+                continue
+            pairs = [
+                (views.view(u, d), views.view(t, c))
+                for t in range(views.n_steps)
+                for u in range(views.n_steps)
+                if u != t
+            ]
+            both = DepthAgreement(batch, measured, pairs + [p[::-1] for p in pairs]).counts(W, 0.3)
+            k = int(np.argmax(both[: len(pairs)] + both[len(pairs) :]))
+            if both[k] + both[k + len(pairs)] < CLOSING_MIN_POINTS:
+                continue
+            a, b = pairs[k]
+            refined = _refine_pair(steps, views, X, E, c, (a, b), E[c], opt)
+            if (
+                refined is None
+                or rotation_angle_deg(E[c][:3, :3].T @ refined[:3, :3]) > CLOSING_AGREEMENT[0]
+                or np.linalg.norm(refined[:3, 3] - E[c][:3, 3]) > CLOSING_AGREEMENT[1]
+            ):
+                continue
+            u, t = views.step(a), views.step(b)
+            out.append(Closure(d, u, c, t, invert(X[u] @ E[d]) @ X[t] @ refined))
+            linked |= {(c, d), (d, c)}
+    return out
 
 
 def _refine_pair(

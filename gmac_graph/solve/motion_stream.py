@@ -128,7 +128,9 @@ class MotionStream:
     """A moving rig's extrinsics kept current one step at a time (see the module docstring).
 
     ``E_init``: the start ``T_ref_cam`` per camera; ``placed``: which of them the prior placed
-    (the others start from the cameras' own motion at the bootstrap); default all."""
+    (the others start from the cameras' own motion at the bootstrap); default all;
+    ``verify_placed``: the placements came from the first step's images, so the bootstrap checks
+    them against each camera's own motion (``initialize_motion``'s ``verify_given``)."""
 
     def __init__(
         self,
@@ -137,8 +139,10 @@ class MotionStream:
         E_init: list[FloatArray],
         options: MotionStreamOptions | None = None,
         placed: list[bool] | None = None,
+        verify_placed: bool = False,
     ) -> None:
         self.opt = options or MotionStreamOptions()
+        self.verify_placed = verify_placed
         self.ids = list(camera_ids)
         self.n = len(camera_ids)
         self.reference = reference
@@ -230,7 +234,7 @@ class MotionStream:
         so = mo.solve
         ref = self.reference
         given = [self.E_init[c] if self.placed[c] and c != ref else None for c in range(self.n)]
-        E0, X0, init_stats = initialize_motion(steps, mo, given)
+        E0, X0, init_stats = initialize_motion(steps, mo, given, verify_given=self.verify_placed)
         res = solve_motion_checked(steps, E0, X0, mo)
         self.E_start = [invert(E0[ref]) @ E for E in E0]
         self.E = list(res.T_ref_cam)
