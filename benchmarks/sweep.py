@@ -271,6 +271,7 @@ def run_rig(spec: dict[str, Any], options: SolveOptions | None = None) -> dict[s
                 "cov": None if cov is None else np.asarray(cov).tolist(),
                 "fx": float(scene.cameras[c].K[0][0]),
                 "parts": ((calib.stats.get("uncertainty") or {}).get("parts") or {}).get(cid),
+                "pattern_moved": ((calib.stats.get("pattern_check") or {}).get("moved") or {}).get(cid),
                 "depth_pattern": (
                     (calib.stats.get("uncertainty") or {}).get("depth_pattern_per_camera") or {}
                 ).get(cid),

@@ -168,11 +168,12 @@ class SolveOptions:
     # where a camera's depth shows a smooth relative error of at least pattern_check_relative (a
     # fixed pattern, gmac_graph.solve.uncertainty.smooth_depth_error), the scene is solved again
     # with each camera's depth-scale field (depth_field) from the solution, and an ok camera that
-    # this moves by more than either bound is "weak": its pose depends on an error no residual shows
+    # this moves by more than either bound (half of what makes a camera wrong, 0.5 deg / 20 mm) is
+    # "weak": its pose depends on an error no residual shows
     pattern_check: bool = True
     pattern_check_relative: float = 0.001
-    pattern_check_deg: float = 0.3
-    pattern_check_m: float = 0.012
+    pattern_check_deg: float = 0.25
+    pattern_check_m: float = 0.010
     seed: int = 0
 
     @property
