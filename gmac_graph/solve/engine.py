@@ -285,7 +285,10 @@ class Engine:
         if self.version == 0:
             relocalise = self.relocalise
             alternatives = None if relocalise is None else (lambda: [relocalise(batch).T_ref_cam])
-            boot = solve_batch(batch, self.T_prior, self.opt.solve, alternatives=alternatives)
+            # the bootstrap's poses and gains start the stream (its statuses are the stream's own:
+            # no pattern check, whose second solve would change neither)
+            boot_opt = replace(self.opt.solve, pattern_check=False)
+            boot = solve_batch(batch, self.T_prior, boot_opt, alternatives=alternatives)
             T = [np.asarray(x) for x in boot.T_ref_cam]
             new_values = [(c, 0, T[c]) for c in range(self.n)]
             priors = [("gauge", self.reference, 0, np.eye(4), 1.0)]

@@ -1253,7 +1253,8 @@ def _refine_pair(
     )
     T_a_b = invert(X[u] @ E[d]) @ X[t] @ top
     try:
-        res = solve_batch(pair, [np.eye(4), T_a_b], opt.solve)
+        # its pose alone is used: no pattern check (a second solve that changes no pose)
+        res = solve_batch(pair, [np.eye(4), T_a_b], replace(opt.solve, pattern_check=False))
     except (RuntimeError, ValueError):
         return None
     if res.stats["failures"]:
