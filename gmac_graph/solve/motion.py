@@ -941,6 +941,16 @@ def camera_trajectory(
     chained, then refined by the depth + photometric alignment of all its steps together
     (``cache``: the captures' features, detected once for the initialization)."""
     opt = options or MotionSolveOptions()
+    P, failed = pnp_chain(steps, c, opt, cache)
+    res = solve_motion(_one_camera(steps, c), [np.eye(4)], P, opt)
+    return res.T_world_rig, {"pnp_failed_steps": failed, "seconds": res.stats["seconds"]}
+
+
+def pnp_chain(
+    steps: list[RigBatch], c: int, opt: MotionSolveOptions, cache: FeatureCache | None = None
+) -> tuple[list[FloatArray], list[int]]:
+    """Camera ``c``'s poses ``T_c0_ct`` by PnP between consecutive steps, chained (a failed step
+    keeps the last step's motion), and the steps that failed."""
     P = [np.eye(4)]
     failed = []
     for t in range(1, len(steps)):
@@ -949,8 +959,7 @@ def camera_trajectory(
             failed.append(t)
             D = np.eye(4) if len(P) < 2 else invert(P[-2]) @ P[-1]  # keep the last step's motion
         P.append(P[-1] @ D)
-    res = solve_motion(_one_camera(steps, c), [np.eye(4)], P, opt)
-    return res.T_world_rig, {"pnp_failed_steps": failed, "seconds": res.stats["seconds"]}
+    return P, failed
 
 
 def initialize_motion(
@@ -1011,6 +1020,15 @@ def initialize_motion(
         }
         if he.planar_axis is not None:
             axes[c] = he.planar_axis
+    if not handeye and opt.init_rig_hand_eye and n > 1:
+        # every camera given: the rig path from all the cameras' motion all the same, the others'
+        # PnP chains beside the reference's refined trajectory, the given extrinsics the start
+        # (and kept): one poor step of the reference's odometry is outvoted (measured: seed 107's
+        # step 4, 0.58 deg / 36 mm, left the rig solve in a wrong basin from 1.1 deg / 50 mm priors)
+        chains = {c: trajectories[c] or pnp_chain(steps, c, opt, cache)[0] for c in range(n)}
+        joint = rig_hand_eye(chains, ref, {c: E[c] for c in range(n) if c != ref})  # type: ignore[misc]
+        X = joint.T_rig0_rigt
+        joint_stats = {batch0.camera_ids[int(c)]: st for c, st in joint.stats.items()}
     if handeye and opt.init_rig_hand_eye:
         moved = {c: trajectories[c] for c in range(n) if trajectories[c]}
         joint = rig_hand_eye(moved, ref, {c: E[c] for c in moved if c != ref})  # type: ignore[misc]
