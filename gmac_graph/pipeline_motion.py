@@ -4,7 +4,8 @@
 The chosen prior runs on the first frame; cameras it places start there, the others from the
 cameras' own motion (odometry, hand-eye, keypoints across time:
 :func:`gmac_graph.solve.motion.initialize_motion`); the rig path starts from what every camera's
-own odometry agrees on (the joint hand-eye). The calibration is the extrinsics; ``stats.rig_path`` holds ``T_rig0_rigt`` per frame.
+own odometry agrees on (the joint hand-eye). The calibration is the extrinsics; ``stats.rig_path``
+holds ``T_rig0_rigt`` per frame.
 """
 
 from __future__ import annotations
