@@ -969,9 +969,13 @@ def initialize_motion(
     verify_given: bool = False,
 ) -> tuple[list[FloatArray], list[FloatArray], dict[str, Any]]:
     """Initial extrinsics and rig path from the cameras' own motion: every camera's trajectory
-    (:func:`camera_trajectory`), the reference's as the rig path, hand-eye for every camera that
-    ``E_given`` does not place, and, where the motion was a rotation about one axis only, the
-    translation along it that agrees most with the cameras already placed (cross-time overlap).
+    (:func:`camera_trajectory`), hand-eye for every camera that ``E_given`` does not place, then
+    the joint hand-eye of every camera's odometry for the extrinsics and the rig path (where every
+    camera is given: the others' PnP chains, for the rig path alone); where the motion was a
+    rotation about one axis only, the translation along it that agrees most with the cameras
+    already placed (cross-time overlap); each such camera placed across time
+    (:func:`_place_across_time`) and the joint hand-eye solved again with the alignments as loop
+    closures (:func:`_closing_pairs` closes the ring).
     With ``verify_given`` (placements estimated from the first step's images), a given camera
     whose own motion contradicts its placement by more than ``GIVEN_MOTION_BOUND`` (median over
     the pairs of steps) is placed from the motion instead (``stats.rejected_given``).
@@ -1291,11 +1295,3 @@ def _facing_pairs(W: list[FloatArray], pairs: list[tuple[int, int]]) -> list[tup
         return ang + 10.0 * float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
 
     return sorted(pairs, key=cost)
-
-
-def _rotvec(R: FloatArray) -> FloatArray:
-    return np.asarray(gtsam.Rot3.Logmap(gtsam.Rot3(R)))
-
-
-def _rotmat(w: FloatArray) -> FloatArray:
-    return np.asarray(gtsam.Rot3.Expmap(w).matrix())
