@@ -83,6 +83,7 @@ from gmac_graph.solve.uncertainty import (
     parts_stats,
     row_terms,
     smooth_depth_error,
+    source_tiles,
     tile_of,
     variance_factor,
 )
@@ -781,11 +782,7 @@ def depth_pattern(
         return {c: 0.0 for c in range(n)}
     rel = _depth_raw(rows, T, gains) / np.maximum(np.asarray(rows.level, dtype=np.float64), 1e-3)
     src = rows.source.astype(np.int64)
-    X = np.asarray(rows.X, dtype=np.float64)
-    cell = np.zeros(len(src), dtype=np.int64)
-    for i in (int(x) for x in np.unique(src)):
-        on = src == i
-        cell[on] = tile_of(project(K[i], np.where(X[on, 2:] > 1e-6, X[on], 1.0)), i, tile_px(i))
+    cell = source_tiles(src, np.asarray(rows.X, dtype=np.float64), K, tile_px)
     return smooth_depth_error(src, rows.target.astype(np.int64), cell, rel, n)
 
 

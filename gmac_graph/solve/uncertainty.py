@@ -85,6 +85,18 @@ def tile_of(uv: FloatArray, camera: int, size_px: float) -> IntArray:
     return np.asarray((camera * 1000 + t[:, 1]) * 1000 + t[:, 0], dtype=np.int64)
 
 
+def source_tiles(
+    source: IntArray, X: FloatArray, K: Sequence[FloatArray], tile_px: Callable[[int], float]
+) -> IntArray:
+    """Each row's tile (:func:`tile_of`) in its source camera ``source[n]``, where its point
+    ``X[n]`` (the source's frame) projects."""
+    out = np.zeros(len(source), dtype=np.int64)
+    for i in (int(x) for x in np.unique(source)):
+        on = source == i
+        out[on] = tile_of(project(K[i], np.where(X[on, 2:] > 1e-6, X[on], 1.0)), i, tile_px(i))
+    return out
+
+
 ScoreBlocks = list[tuple[FloatArray, IntArray]]  # rows' scores by block: (values (m, k), columns (k,))
 
 
@@ -457,11 +469,7 @@ def row_terms(
         sel = rows.target == j
         sub = replace(rows, **{f: getattr(rows, f)[sel] for f in names})
         src = sub.source.astype(np.int64)
-        X = np.asarray(sub.X, dtype=np.float64)
-        a = np.zeros(len(src), dtype=np.int64)
-        for i in (int(x) for x in np.unique(src)):
-            on = src == i
-            a[on] = tile_of(project(K[i], np.where(X[on, 2:] > 1e-6, X[on], 1.0)), i, tile_px(i))
+        a = source_tiles(src, np.asarray(sub.X, dtype=np.float64), K, tile_px)
         b = tile_of(np.asarray(sub.uv0, dtype=np.float64), j, tile_px(j))
         codes = np.minimum(src, j) * PAIR_CODE + np.maximum(src, j)
         g = row_factors(sub, key_of, K, kernel, k, weight, gain_of=gain_of, field_of=field_of)
