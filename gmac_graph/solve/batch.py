@@ -78,6 +78,7 @@ from gmac_graph.solve.uncertainty import (
     Term,
     combine,
     linearize_terms,
+    ordered_pairs,
     pair_code,
     pair_shifts,
     parts_stats,
@@ -747,13 +748,8 @@ def _depth_raw(rows: Any, T: list[FloatArray], gains: FloatArray | None = None) 
     """Depth residuals (metres) of plane rows at ``T`` (unwhitened), under ``gains`` ((n, 2) per
     camera [gain, offset], default none) at the plane's association point."""
     out = np.zeros(len(rows))
-    if not len(rows):
-        return out
-    # each ordered pair's rows in their order, the pairs in (source, target) order: one stable sort
-    # instead of two masks over every row per pair (O(pairs x rows) at 24 cameras)
-    pair = rows.source.astype(np.int64) * 65536 + rows.target.astype(np.int64)
-    order = np.argsort(pair, kind="stable")
-    for sel in np.split(order, np.flatnonzero(np.diff(pair[order])) + 1):
+    # each ordered pair's rows at once (two masks over every row per pair were O(pairs x rows))
+    for sel in ordered_pairs(rows.source, rows.target):
         n_src, n_tgt = int(rows.source[sel[0]]), int(rows.target[sel[0]])
         T_j_i = invert(T[n_tgt]) @ T[n_src]
         X = np.asarray(rows.X[sel], dtype=np.float64)

@@ -97,6 +97,16 @@ def source_tiles(
     return out
 
 
+def ordered_pairs(source: IntArray, target: IntArray) -> list[IntArray]:
+    """The rows of each ordered pair (source, target), each in the rows' order, the pairs in
+    (source, target) order: one stable sort instead of a mask over every row per pair."""
+    if not len(source):
+        return []
+    code = source.astype(np.int64) * 65536 + target.astype(np.int64)
+    order = np.argsort(code, kind="stable")
+    return np.split(order, np.flatnonzero(np.diff(code[order])) + 1)
+
+
 ScoreBlocks = list[tuple[FloatArray, IntArray]]  # rows' scores by block: (values (m, k), columns (k,))
 
 
@@ -405,9 +415,7 @@ def smooth_depth_error(
     smooth variance shared by its two cameras; a camera's the median over its pairs, halved
     (square root: a relative error). 0 where no pair has 4 such tiles."""
     per: dict[int, list[float]] = {c: [] for c in range(n)}
-    code = source.astype(np.int64) * 65536 + target.astype(np.int64)
-    order = np.argsort(code, kind="stable")
-    for sel in np.split(order, np.flatnonzero(np.diff(code[order])) + 1) if len(order) else []:
+    for sel in ordered_pairs(source, target):
         r, t = rel[sel], cell[sel]
         s = robust_sigma(r)
         keep = np.abs(r - np.median(r)) <= 4.0 * s if s > 0 else np.ones(len(r), dtype=bool)
