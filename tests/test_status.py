@@ -241,3 +241,62 @@ def test_pattern_check_flags_the_cameras_a_fixed_pattern_moves() -> None:
     assert all(status[scene.camera_ids[c]]["status"] != "ok" for c in wrong), status
     plain = solve_batch(batch, priors, replace(SolveOptions(), pattern_check=False))
     assert all(plain.stats["camera_status"][scene.camera_ids[c]]["status"] == "ok" for c in wrong)
+
+
+def _pattern_stream(pattern_check: bool, batches: int) -> tuple[Engine, list[Any], list[str]]:
+    """The stream sweep's held-out rig 5019 (an outward ring of 6 with 100 deg lenses and every
+    artefact, the sensors' fixed pattern among them), ``batches`` one-frame batches."""
+    opts = SyntheticOptions(kind="outward", n_cameras=6, n_frames=1, width=320, height=240, fx=262.5,
+                            seed=5019, artefacts=("all",), prior_rot_deg=1.1, prior_trans_m=0.05,
+                            fov_deg=100.0)  # fmt: skip
+    stream = SyntheticStream(opts)
+    scene = stream.scene()
+    assert scene.priors is not None
+    ids = scene.camera_ids
+    K = [c.K for c in scene.cameras]
+    ref = ids.index(scene.reference)
+    engine = Engine(ids, K, ref, [scene.priors[c] for c in ids],
+                    EngineOptions(solve=SolveOptions(pattern_check=pattern_check)))  # fmt: skip
+    records = []
+    try:
+        for k in range(batches):
+            frame, _gt = stream.batch(k)
+            depths, images = [frame.depths.get(c) for c in ids], [frame.images.get(c) for c in ids]
+            batch = rig_batch(ids, K, ref, depths, images)
+            records.append(engine.add_batch(batch))
+    finally:
+        stream.close()
+    return engine, records, ids
+
+
+def test_stream_keeps_the_bootstraps_pattern_check() -> None:
+    """The stream's bootstrap runs the batch solve's pattern check: the cameras that solving with
+    each depth-scale field moves beyond the bounds (on this rig the whole ring is turned by the
+    pattern, two cameras 0.5 deg off, all of them ``ok`` by the images and the covariance) are
+    ``weak`` on every version after it, with the pattern as the reason, and stay so in an engine
+    rebuilt from the stored records; without the check the same cameras are ``ok``."""
+    engine, records, ids = _pattern_stream(True, 3)
+    found = records[0].stats["pattern_check"]
+    assert found["depth_pattern_max"] > 1e-3
+    opt = SolveOptions()
+    flagged = {
+        cid for cid, m in found["moved"].items()
+        if m["rot_deg"] > opt.pattern_check_deg or m["trans_mm"] > 1000 * opt.pattern_check_m
+    }  # fmt: skip
+    assert flagged, found
+    for rec in records:
+        for cid in flagged:
+            assert rec.stats["camera_status"][cid]["status"] != "ok", (rec.index, cid)
+    plain, _, _ = _pattern_stream(False, 3)
+    only = [cid for cid in flagged if plain.camera_status[cid]["status"] == "ok"]
+    assert only, plain.camera_status  # what the check adds: cameras nothing else flags
+    for cid in only:
+        st = engine.camera_status[cid]
+        assert st["status"] == "weak" and "fixed pattern" in st["reason"], st
+    rebuilt = Engine.replay(ids, engine.K, engine.reference, engine.T_prior, records, engine.opt)
+    assert {cid: rebuilt.camera_status[cid]["status"] for cid in flagged} == {
+        cid: engine.camera_status[cid]["status"] for cid in flagged
+    }
+    # and the next verdict of each (no images' evidence): the check's weak cameras alike
+    again, live = rebuilt._verdict({}), engine._verdict({})
+    assert [again[cid]["reason"] for cid in only] == [live[cid]["reason"] for cid in only]

@@ -1051,23 +1051,34 @@ def _pattern_check(
         d_deg = rotation_error_deg(T[c], alt.T_ref_cam[c])
         d_mm = translation_error_mm(T[c], alt.T_ref_cam[c])
         moved[cid] = {"rot_deg": d_deg, "trans_mm": d_mm}
+    found = {"depth_pattern_max": max(pattern.values()), "moved": moved}
+    for cid, weak in pattern_weak(found, opt).items():
         entry = out.get(cid)
-        if entry is None or entry.get("status") != "ok":
-            continue
+        if entry is not None and entry.get("status") == "ok":
+            entry.update(weak)
+    return out, {**found, "cpu_seconds": time.process_time() - c0}
+
+
+def pattern_weak(found: dict[str, Any], opt: SolveOptions) -> dict[str, dict[str, str]]:
+    """Per camera that the pattern check (``found``: its ``depth_pattern_max`` and per camera
+    ``moved``) moved beyond ``opt.pattern_check_deg`` or ``opt.pattern_check_m``: the ``weak``
+    status, its reason and what would help (the batch solve's and the stream's alike)."""
+    out: dict[str, dict[str, str]] = {}
+    for cid, m in (found.get("moved") or {}).items():
+        d_deg, d_mm = float(m["rot_deg"]), float(m["trans_mm"])
         if d_deg > opt.pattern_check_deg or d_mm > 1000.0 * opt.pattern_check_m:
-            entry["status"] = "weak"
-            entry["reason"] = (
-                f"the depth shows a smooth relative error of up to {100 * max(pattern.values()):.2f} % "
-                f"(a fixed pattern); solved with each camera's depth-scale field the camera moves by "
-                f"{d_deg:.2f} deg / {d_mm:.1f} mm, beyond {opt.pattern_check_deg:g} deg / "
-                f"{1000 * opt.pattern_check_m:g} mm: its pose depends on an error no residual shows"
-            )
-            entry["help"] = "calibrate the depth sensors' fixed pattern, or more overlap at nearer range"
-    return out, {
-        "depth_pattern_max": max(pattern.values()),
-        "moved": moved,
-        "cpu_seconds": time.process_time() - c0,
-    }
+            out[cid] = {
+                "status": "weak",
+                "reason": (
+                    f"the depth shows a smooth relative error of up to "
+                    f"{100 * float(found['depth_pattern_max']):.2f} % (a fixed pattern); solved with "
+                    f"each camera's depth-scale field the camera moves by {d_deg:.2f} deg / {d_mm:.1f} mm, "
+                    f"beyond {opt.pattern_check_deg:g} deg / {1000 * opt.pattern_check_m:g} mm: its pose "
+                    f"depends on an error no residual shows"
+                ),
+                "help": "calibrate the depth sensors' fixed pattern, or more overlap at nearer range",
+            }
+    return out
 
 
 def solve_batch(

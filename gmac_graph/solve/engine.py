@@ -81,7 +81,7 @@ from gmac_graph.measure.planes import NormalEquations, PairCheck, StepTerm, pair
 from gmac_graph.options import KEYPOINT_ALIGN, AssociationOptions, SolveOptions
 from gmac_graph.rig import PriorEstimate, RigBatch, concat_batches, sigmas_from_cov
 from gmac_graph.solve import status as camera_verdict
-from gmac_graph.solve.batch import TILES, solve_batch
+from gmac_graph.solve.batch import TILES, pattern_weak, solve_batch
 from gmac_graph.solve.records import BatchRecord, EngineError, camera_key
 from gmac_graph.solve.status import (
     PairEvidence,
@@ -257,6 +257,8 @@ class Engine:
         self._linked: set[tuple[int, int]] = set()  # camera pairs that any batch's data linked
         # per camera its status on the published estimate (gmac_graph.solve.status)
         self.camera_status: dict[str, dict[str, Any]] = {}
+        # the cameras that the bootstrap's pattern check found weak (batch.pattern_weak)
+        self._pattern_weak: dict[str, dict[str, str]] = {}
 
     # ----- live path -----------------------------------------------------------------------------
 
@@ -285,10 +287,12 @@ class Engine:
         if self.version == 0:
             relocalise = self.relocalise
             alternatives = None if relocalise is None else (lambda: [relocalise(batch).T_ref_cam])
-            # the bootstrap's poses and gains start the stream (its statuses are the stream's own:
-            # no pattern check, whose second solve would change neither)
-            boot_opt = replace(self.opt.solve, pattern_check=False)
-            boot = solve_batch(batch, self.T_prior, boot_opt, alternatives=alternatives)
+            # the bootstrap's poses and gains start the stream; its pattern check (the batch
+            # solve's) is the stream's too: a camera it moves beyond the bounds stays weak
+            boot = solve_batch(batch, self.T_prior, self.opt.solve, alternatives=alternatives)
+            if boot.stats.get("pattern_check") is not None:
+                found = boot.stats["pattern_check"]
+                stats["pattern_check"] = {k: found[k] for k in ("depth_pattern_max", "moved")}
             T = [np.asarray(x) for x in boot.T_ref_cam]
             new_values = [(c, 0, T[c]) for c in range(self.n)]
             priors = [("gauge", self.reference, 0, np.eye(4), 1.0)]
@@ -975,6 +979,8 @@ class Engine:
         values = gtsam.Values()
         for c, e, T in rec.new_values:
             values.insert(camera_key(c, e), pose_from_matrix(T))
+        if rec.index == 0:
+            self._pattern_weak = pattern_weak(rec.stats.get("pattern_check") or {}, self.opt.solve)
         if rec.index == 0 and self.opt.solve.depth_gain:
             # every camera's depth gain and offset, once, with its weak prior (the reference's held:
             # the gauge, see factors/depth_gain.py; so are gains the bootstrap did not see)
@@ -1082,9 +1088,15 @@ class Engine:
         """Each camera's status on the published estimate: its covariance's, with the pairs'
         evidence ``pairs`` (at that estimate) folded per camera."""
         evidence = camera_evidence(pairs, self.n, self.camera_ids, self.reference)
-        return camera_verdict.verdict(
+        out = camera_verdict.verdict(
             self._covariance_status(), evidence, self.camera_ids, self.reference, sorted(self._linked)
         )
+        for cid, weak in self._pattern_weak.items():
+            # the bootstrap's pattern check, while the camera sits where it was checked
+            c = self.camera_ids.index(cid)
+            if self.epochs[c] == 0 and out.get(cid, {}).get("status") == "ok":
+                out[cid] = {**out[cid], **weak}
+        return out
 
     def _remember_pairs(self, stats: dict[str, Any]) -> None:
         """Each pair's inlier share and covisibility in this batch, for the collapse test."""
