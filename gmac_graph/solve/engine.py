@@ -64,6 +64,7 @@ from gmac_graph.geometry import (
     invert,
     matrix_from_pose,
     pose_from_matrix,
+    relative,
     rotation_error_deg,
     translation_error_mm,
 )
@@ -161,6 +162,14 @@ class EngineOptions:
     # ... recomputed every this many batches (and on every batch that moved a camera or changed
     # the cameras with rows); in between a camera keeps its last covariance
     covariance_every: int = 1
+    # each pair's image evidence (the verdict's, and the covariance's misregistration) is measured
+    # again at least every this many batches: a batch measures its share of the pairs whose
+    # evidence is the oldest, and at once every pair new to the association, with a camera flagged
+    # in this batch or on a new epoch, or whose relative pose moved by more than evidence_rot_deg /
+    # evidence_trans_m since its evidence; the others keep their last (docs/method.md)
+    evidence_every: int = 3
+    evidence_rot_deg: float = 0.02
+    evidence_trans_m: float = 0.0005
     seed: int = 0
 
 
@@ -245,7 +254,12 @@ class Engine:
         self._covs: list[FloatArray] = []
         self._cov_epochs: list[int] = []
         self._cov_cameras: frozenset[int] = frozenset()
+        self._cov_batch = -1  # the batch the covariances were last computed at
         self.cov_stats: dict[str, Any] = {}
+        # the pairs' image evidence as last measured: per ordered pair, and per unordered pair the
+        # batch it was measured at, its cameras' epochs and their relative pose then
+        self._evidence: dict[tuple[int, int], PairEvidence] = {}
+        self._evidence_at: dict[tuple[int, int], tuple[int, tuple[int, int], FloatArray]] = {}
         self._steps: dict[int, FloatArray] = {}  # a flagged camera's move-test step
         self._schedule = ""  # the last re-solve's schedule (for its stats)
         self._shares: dict[tuple[int, int], deque[float]] = {}  # usual inlier share per pair
@@ -370,13 +384,14 @@ class Engine:
         t_apply = time.perf_counter()
         evidence: dict[tuple[int, int], PairEvidence] = {}
         seconds_evidence = 0.0
+        urgent = {self.camera_ids.index(cid) for cid in stats.get("flagged", {})}
 
         def shifts(T_ref_cam: list[FloatArray]) -> dict[str, float]:
             """The pairs' images at the updated estimate (the verdict's evidence): each unordered
             pair's sub-pixel misregistration, for the covariance's systematic error."""
             nonlocal seconds_evidence
             t_e = time.perf_counter()
-            evidence.update(self._pair_evidence(batch, assoc, measured, T_ref_cam))
+            evidence.update(self._pair_evidence(batch, assoc, measured, T_ref_cam, urgent, record.stats))
             seconds_evidence = time.perf_counter() - t_e
             return {_pair_name(i, j): v for (i, j), v in pair_shifts(evidence).items()}
 
@@ -1064,25 +1079,70 @@ class Engine:
         )
 
     def _pair_evidence(
-        self, batch: RigBatch, assoc: Association, measured: Measured, T_ref_cam: list[FloatArray]
+        self,
+        batch: RigBatch,
+        assoc: Association,
+        measured: Measured,
+        T_ref_cam: list[FloatArray],
+        urgent: set[int] | None = None,
+        stats: dict[str, Any] | None = None,
     ) -> dict[tuple[int, int], PairEvidence]:
-        """This batch's images as evidence at ``T_ref_cam`` (gmac_graph.solve.status, as in the
-        batch solve): the pairs this batch was associated on (the stream's bounded pairs per
-        camera), sparser pixels than the batch solve's, so that a batch's cost stays small."""
-        pairs = {(min(i, j), max(i, j)) for (i, j), chk in assoc.depth.items() if chk.points is not None}
-        width = max((d.raw.shape[2] for d in batch.depths if d is not None), default=320)
-        stride = max(8, width // 40)  # about 40 x 30 pixels a frame, whatever the resolution
-        return pair_evidence(
-            batch.K,
-            batch.depths,
-            batch.images,
-            T_ref_cam,
-            stride,
-            bands=[measured.band("fine", c) for c in range(self.n)],  # the association's own
-            only=pairs,
-            max_pixels=300,
-            raw_depth=True,
+        """The images' evidence at ``T_ref_cam`` (gmac_graph.solve.status, as in the batch solve) on
+        the pairs this batch was associated on (the stream's bounded pairs per camera), sparser
+        pixels than the batch solve's, so that a batch's cost stays small. Measured on this batch
+        for the pairs due (``evidence_every``: the oldest share, and every pair new, with a camera
+        in ``urgent`` or on a new epoch, or moved since its evidence); the others keep their
+        last. ``stats["evidence_at"]``: per pair the batch its evidence is from."""
+        pairs = sorted(
+            {(min(i, j), max(i, j)) for (i, j), chk in assoc.depth.items() if chk.points is not None}
         )
+        now = self.version - 1  # the batch being published
+        every = max(1, self.opt.evidence_every)
+        urgent = urgent or set()
+        rel = {p: relative(T_ref_cam[p[0]], T_ref_cam[p[1]]) for p in pairs}
+
+        def due(p: tuple[int, int]) -> bool:
+            at = self._evidence_at.get(p)
+            if at is None or p[0] in urgent or p[1] in urgent or now - at[0] >= every:
+                return True
+            if at[1] != (self.epochs[p[0]], self.epochs[p[1]]):
+                return True
+            return (
+                rotation_error_deg(at[2], rel[p]) > self.opt.evidence_rot_deg
+                or translation_error_mm(at[2], rel[p]) > 1000.0 * self.opt.evidence_trans_m
+            )
+
+        todo = {p for p in pairs if due(p)}
+        # the rotation: this batch's share of the pairs, the oldest evidence first
+        stale = sorted((p for p in pairs if p not in todo), key=lambda p: (self._evidence_at[p][0], p))
+        todo |= set(stale[: max(0, -(-len(pairs) // every) - len(todo))])
+        if todo:
+            width = max((d.raw.shape[2] for d in batch.depths if d is not None), default=320)
+            stride = max(8, width // 40)  # about 40 x 30 pixels a frame, whatever the resolution
+            fresh = pair_evidence(
+                batch.K,
+                batch.depths,
+                batch.images,
+                T_ref_cam,
+                stride,
+                bands=[measured.band("fine", c) for c in range(self.n)],  # the association's own
+                only=todo,
+                max_pixels=300,
+                raw_depth=True,
+            )
+            for i, j in todo:
+                self._evidence.pop((i, j), None)
+                self._evidence.pop((j, i), None)
+                self._evidence_at[(i, j)] = (now, (self.epochs[i], self.epochs[j]), rel[(i, j)])
+            self._evidence.update(fresh)
+        if stats is not None:
+            stats["evidence_at"] = {_pair_name(*p): self._evidence_at[p][0] for p in pairs}
+        keep = set(pairs)
+        return {
+            (i, j): self._evidence[(i, j)]
+            for i, j in sorted(self._evidence)
+            if (min(i, j), max(i, j)) in keep
+        }
 
     def _verdict(self, pairs: dict[tuple[int, int], PairEvidence]) -> dict[str, dict[str, Any]]:
         """Each camera's status on the published estimate: its covariance's, with the pairs'
@@ -1212,6 +1272,7 @@ class Engine:
         )
         if not due:
             rec.stats["covariance"] = "kept"
+            rec.stats["covariance_batch"] = self._cov_batch
             return list(self._covs)
         priors = gtsam.NonlinearFactorGraph()
         for key in [*pose_keys, *gain_keys]:
@@ -1239,6 +1300,7 @@ class Engine:
                 if c not in cams and c != self.reference and self._cov_epochs[c] == self.epochs[c]:
                     covs[c] = self._covs[c]
         self._covs, self._cov_epochs, self._cov_cameras = covs, list(self.epochs), cams
+        self._cov_batch = rec.stats["covariance_batch"] = rec.index  # the batch it is computed at
         rec.stats["covariance"] = {
             "batches": len(pool),
             "rows": res.rows,

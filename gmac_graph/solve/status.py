@@ -94,7 +94,7 @@ def pair_evidence(
     out: dict[tuple[int, int], PairEvidence] = {}
     for i in range(n):
         si, bi = depths[i], vals[i]
-        if si is None or bi is None:
+        if si is None or bi is None or (only is not None and not any(i in p for p in only)):
             continue
         F, H, W = si.raw.shape
         rows, cols = np.mgrid[stride // 2 : H : stride, stride // 2 : W : stride]
