@@ -160,8 +160,9 @@ class EngineOptions:
     # from batch to batch counts once, one that does not averages down), at the current estimate
     covariance_batches: int = 4
     # ... recomputed every this many batches (and on every batch that moved a camera or changed
-    # the cameras with rows); in between a camera keeps its last covariance
-    covariance_every: int = 1
+    # the cameras with rows); in between a camera keeps its last covariance (each batch's rows
+    # are still linearized when it is folded in, so the pool is always the latest batches)
+    covariance_every: int = 4
     # each pair's image evidence (the verdict's, and the covariance's misregistration) is measured
     # again at least every this many batches: a batch measures its share of the pairs whose
     # evidence is the oldest, and at once every pair new to the association, with a camera flagged
