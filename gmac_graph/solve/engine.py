@@ -159,10 +159,11 @@ class EngineOptions:
     # of the last this many batches pooled (the same tiles in every batch: an error that repeats
     # from batch to batch counts once, one that does not averages down), at the current estimate
     covariance_batches: int = 4
-    # ... recomputed every this many batches (and on every batch that moved a camera or changed
-    # the cameras with rows); in between a camera keeps its last covariance (each batch's rows
-    # are still linearized when it is folded in, so the pool is always the latest batches)
-    covariance_every: int = 4
+    # ... recomputed every this many batches from the covariance_batches batches up to it (the
+    # only ones linearized: each when folded in), on each of an epoch's first covariance_batches
+    # batches and on every batch that moved a camera or changed the cameras with rows; in
+    # between a camera keeps its last covariance (docs/method.md)
+    covariance_every: int = 12
     # each pair's image evidence (the verdict's, and the covariance's misregistration) is measured
     # again at least every this many batches: a batch measures its share of the pairs whose
     # evidence is the oldest, and at once every pair new to the association, with a camera flagged
@@ -256,6 +257,8 @@ class Engine:
         self._cov_epochs: list[int] = []
         self._cov_cameras: frozenset[int] = frozenset()
         self._cov_batch = -1  # the batch the covariances were last computed at
+        self._run_epochs: list[int] = []  # the epochs of the latest records, and how many in a row
+        self._run = 0
         self.cov_stats: dict[str, Any] = {}
         # the pairs' image evidence as last measured: per ordered pair, and per unordered pair the
         # batch it was measured at, its cameras' epochs and their relative pose then
@@ -1260,7 +1263,15 @@ class Engine:
         gain_keys: list[int | None] = [
             gain_key(c) if self.opt.solve.depth_gain else None for c in range(self.n)
         ]
-        if rec.index not in self._cov_parts and any(r is rec for r in pool):
+        m, every_k = max(1, self.opt.covariance_batches), max(1, self.opt.covariance_every)
+        if list(rec.epochs) != self._run_epochs:  # a new epoch: its first batches fill the pool
+            self._run_epochs, self._run = list(rec.epochs), 0
+        self._run += 1
+        filling = self._run <= m
+        # a record is linearized only where a refresh will pool it: while the pool fills, and the
+        # covariance_batches records up to each refresh (so that every refresh pools the latest)
+        soon = (-self.version) % every_k < m
+        if rec.index not in self._cov_parts and any(r is rec for r in pool) and (filling or soon):
             self._cov_parts[rec.index] = linearize_terms(self._terms_of(rec), theta, pose_keys, gain_keys)
         every = [np.concatenate([r.source, r.target]).astype(np.int64) for r in pool]
         every += [np.concatenate([r.photo.source, r.photo.target]).astype(np.int64) for r in pool if r.photo]
@@ -1269,7 +1280,8 @@ class Engine:
             not self._covs
             or self._cov_epochs != list(self.epochs)
             or cams != self._cov_cameras
-            or self.version % max(1, self.opt.covariance_every) == 0
+            or filling
+            or self.version % every_k == 0
         )
         if not due:
             rec.stats["covariance"] = "kept"
