@@ -165,6 +165,9 @@ class SolveOptions:
     # the images' verdict per camera (gmac_graph.solve.status): "inconsistent" where they disagree
     # at its pose, then a re-solve from alternative starts
     verdict: bool = True
+    # where the images say the whole rig is misregistered after the coarse-to-fine schedule, the
+    # scene is solved again from its start with the last level only, kept where it registers better
+    fine_restart: bool = True
     # where a camera's depth shows a smooth relative error of at least pattern_check_relative (a
     # fixed pattern, gmac_graph.solve.uncertainty.smooth_depth_error), the scene is solved again
     # with each camera's depth-scale field (depth_field) from the solution, and an ok camera that

@@ -300,3 +300,40 @@ def test_stream_keeps_the_bootstraps_pattern_check() -> None:
     # and the next verdict of each (no images' evidence): the check's weak cameras alike
     again, live = rebuilt._verdict({}), engine._verdict({})
     assert [again[cid]["reason"] for cid in only] == [live[cid]["reason"] for cid in only]
+
+
+def test_a_rig_misregistered_throughout_is_solved_again_at_the_last_level() -> None:
+    """An inward rig of 5 with 60 deg between cameras, one frame at 320x240 (the stream sweep's
+    held-out rig 9124, its first batch): from priors 1.1 deg / 50 mm off the wide gate's
+    associations carry the whole rig off together (cameras 1-5 deg / 140-260 mm), where the
+    images see every pair misregistered and no camera alone to blame (every camera `weak`, exit
+    0). Solved again from the start with the last level only, the images register the rig
+    better: every camera is then right (within 0.2 deg / 8 mm) or named `unconstrained` (its
+    overlap too small to place it)."""
+    opts = SyntheticOptions(kind="inward", n_cameras=5, n_frames=1, width=320, height=240, fx=262.5,
+                            seed=9124, prior_rot_deg=1.1, prior_trans_m=0.05, spacing_deg=60.0)  # fmt: skip
+    stream = SyntheticStream(opts)
+    try:
+        scene = stream.scene()
+        frame, gt = stream.batch(0)
+    finally:
+        stream.close()
+    ids = scene.camera_ids
+    batch = rig_batch(ids, [c.K for c in scene.cameras], ids.index(scene.reference),
+                      [frame.depths.get(c) for c in ids], [frame.images.get(c) for c in ids])  # fmt: skip
+    assert scene.priors is not None
+    priors = [scene.priors[c] for c in ids]
+
+    def errors(T: list[np.ndarray]) -> list[tuple[float, float]]:
+        pairs = zip(ids, T, strict=True)
+        return [(rotation_error_deg(gt[c], Tk), translation_error_mm(gt[c], Tk)) for c, Tk in pairs]
+
+    plain = solve_batch(batch, priors, SolveOptions(fine_restart=False, pattern_check=False))
+    off = [k for k, (r, t) in enumerate(errors(plain.T_ref_cam)) if r > 0.5 or t > 20]
+    assert len(off) >= 3 and all(plain.stats["camera_status"][ids[k]]["status"] == "weak" for k in off)
+    res = solve_batch(batch, priors, SolveOptions(pattern_check=False))
+    restart = res.stats["fine_restart"]
+    assert restart["taken"] and restart["rig_offset_px_after"] < restart["rig_offset_px_before"], restart
+    for k, (r, t) in enumerate(errors(res.T_ref_cam)):
+        st = res.stats["camera_status"][ids[k]]["status"]
+        assert (r <= 0.2 and t <= 8) or st in ("unconstrained", "inconsistent"), (ids[k], r, t, st)

@@ -961,6 +961,36 @@ def _final_state(
 HELD_PRIOR_SCALE = 0.01  # prior sigma scale of the cameras held at their solution in an escape
 
 
+def _confounded(evidence: dict[int, dict[str, Any]] | None) -> bool:
+    """The images say the whole rig is misregistered (no camera alone explains it)."""
+    return bool(evidence) and any(bool(e.get("confounded")) for e in (evidence or {}).values())
+
+
+def _fine_restart(
+    batch: RigBatch,
+    T_start: list[FloatArray],
+    opt: SolveOptions,
+    prior: list[FloatArray],
+    prior_scale: list[float] | None,
+    evidence: dict[int, dict[str, Any]] | None,
+) -> tuple[list[FloatArray] | None, dict[str, Any]]:
+    """Where the coarse-to-fine solve left the whole rig misregistered (a wide gate's associations
+    on a rig with little overlap can carry every camera off together, where no camera alone is
+    to blame): the scene solved again from its start with the last level only. Its poses are
+    returned where its images register the rig better (a smaller rig offset, not confounded),
+    else None; and what the try gave."""
+    n, ids = len(T_start), batch.camera_ids
+    fine = replace(opt, verdict=False, schedule="fine")
+    res = solve_batch(batch, T_start, fine, T_prior=prior, prior_scale=prior_scale)
+    pairs = pair_evidence(batch.K, batch.depths, batch.images, res.T_ref_cam)
+    ev = camera_evidence(pairs, n, ids, batch.reference)
+    before = float(next(iter((evidence or {}).values()), {}).get("rig_offset_px", float("nan")))
+    after = float(next(iter(ev.values()), {}).get("rig_offset_px", float("nan")))
+    better = not _confounded(ev) and np.isfinite(after) and (not np.isfinite(before) or after < before)
+    info = {"rig_offset_px_before": before, "rig_offset_px_after": after, "taken": better}
+    return (list(res.T_ref_cam) if better else None), info
+
+
 def _escape(
     batch: RigBatch,
     T: list[FloatArray],
@@ -1228,6 +1258,12 @@ def solve_batch(
             if T_esc is not T:
                 T = T_esc
                 final = _final_state(problem, T, last, priors, cycles_used)
+    restart: dict[str, Any] | None = None
+    if opt.verdict and opt.fine_restart and len(stages) > 1 and _confounded(final.evidence):
+        T_fine, restart = _fine_restart(batch, T_start, opt, prior, prior_scale, final.evidence)
+        if T_fine is not None:
+            T = T_fine
+            final = _final_state(problem, T, last, priors, cycles_used)
     assoc, data, info, values, status = final.assoc, final.data, final.info, final.values, final.status
     covs, cov_stats = final.covs, final.cov_stats
     pattern_check = None
@@ -1274,6 +1310,8 @@ def solve_batch(
     }
     if escape:
         stats["escape"] = escape
+    if restart is not None:
+        stats["fine_restart"] = restart
     if pattern_check is not None:
         stats["pattern_check"] = pattern_check
     if any(problem.gained) or problem.held:
