@@ -165,9 +165,13 @@ class SolveOptions:
     # the images' verdict per camera (gmac_graph.solve.status): "inconsistent" where they disagree
     # at its pose, then a re-solve from alternative starts
     verdict: bool = True
-    # where the images say the whole rig is misregistered after the coarse-to-fine schedule, the
-    # scene is solved again from its start with the last level only, kept where it registers better
+    # where the images say the whole rig is misregistered after the coarse-to-fine schedule and
+    # some camera moved more than fine_restart_m from its start (three times a usual prior's error:
+    # the wide gate carried the rig off; TUM's segments, misregistered by their depth-to-colour
+    # registration, move 51-72 mm, the carried-off rigs 184-288 mm), the scene is solved again
+    # from its start with the last level only, kept where it registers better
     fine_restart: bool = True
+    fine_restart_m: float = 0.15
     # where a camera's depth shows a smooth relative error of at least pattern_check_relative (a
     # fixed pattern, gmac_graph.solve.uncertainty.smooth_depth_error), the scene is solved again
     # with each camera's depth-scale field (depth_field) from the solution, and an ok camera that

@@ -1259,7 +1259,9 @@ def solve_batch(
                 T = T_esc
                 final = _final_state(problem, T, last, priors, cycles_used)
     restart: dict[str, Any] | None = None
-    if opt.verdict and opt.fine_restart and len(stages) > 1 and _confounded(final.evidence):
+    moved_mm = max(translation_error_mm(a, b) for a, b in zip(T_start, T, strict=True))
+    carried = moved_mm > 1000.0 * opt.fine_restart_m  # from its start, by the coarse-to-fine solve
+    if opt.verdict and opt.fine_restart and carried and len(stages) > 1 and _confounded(final.evidence):
         T_fine, restart = _fine_restart(batch, T_start, opt, prior, prior_scale, final.evidence)
         if T_fine is not None:
             T = T_fine
