@@ -14,7 +14,7 @@ pixels. A coarse band serves early (the pose still several pixels off), a fine o
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -31,44 +31,30 @@ BAND_FINE: tuple[float, float] = (1.0, 4.0)
 BAND_COARSE: tuple[float, float] = (2.0, 8.0)
 
 
-@dataclass
+@dataclass(frozen=True)
 class BandImages:
-    """One camera's band-passed frames (F, H, W) float32 and their central-difference gradients
-    (zero on the image border), made from the frames on first use: the association samples them
-    at its points (:func:`sample_band`, from the frames alone) and never needs them whole."""
+    """One camera's band-passed frames and their gradients, each (F, H, W) float32."""
 
     value: F32Array
-    _grads: tuple[F32Array, F32Array] | None = field(default=None, repr=False, compare=False)
-
-    @property
-    def grad_u(self) -> F32Array:
-        return self._gradients()[0]
-
-    @property
-    def grad_v(self) -> F32Array:
-        return self._gradients()[1]
-
-    def _gradients(self) -> tuple[F32Array, F32Array]:
-        if self._grads is None:
-            value = self.value
-            grad_u = np.empty_like(value)
-            grad_v = np.empty_like(value)
-            # written in place: image-sized temporaries cost more than the arithmetic
-            grad_u[:, :, 0] = grad_u[:, :, -1] = 0.0
-            grad_v[:, 0, :] = grad_v[:, -1, :] = 0.0
-            inner_u, inner_v = grad_u[:, :, 1:-1], grad_v[:, 1:-1, :]
-            np.subtract(value[:, :, 2:], value[:, :, :-2], out=inner_u)
-            np.subtract(value[:, 2:, :], value[:, :-2, :], out=inner_v)
-            inner_u *= 0.5
-            inner_v *= 0.5
-            self._grads = (grad_u, grad_v)
-        return self._grads
+    grad_u: F32Array
+    grad_v: F32Array
 
 
 def band_pass(images: list[NDArray[np.uint8]], band: tuple[float, float] = BAND_FINE) -> BandImages:
     """Difference of Gaussians (sigmas ``band`` in pixels) of each BGR (or grey) image, divided by
-    its robust spread (1.4826 MAD), with central-difference gradients (made on first use)."""
-    return BandImages(value=band_values(images, band))
+    its robust spread (1.4826 MAD), with central-difference gradients."""
+    value = band_values(images, band)
+    grad_u = np.empty_like(value)
+    grad_v = np.empty_like(value)
+    # written in place: image-sized temporaries cost more than the arithmetic
+    grad_u[:, :, 0] = grad_u[:, :, -1] = 0.0
+    grad_v[:, 0, :] = grad_v[:, -1, :] = 0.0
+    inner_u, inner_v = grad_u[:, :, 1:-1], grad_v[:, 1:-1, :]
+    np.subtract(value[:, :, 2:], value[:, :, :-2], out=inner_u)
+    np.subtract(value[:, 2:, :], value[:, :-2, :], out=inner_v)
+    inner_u *= 0.5
+    inner_v *= 0.5
+    return BandImages(value=value, grad_u=grad_u, grad_v=grad_v)
 
 
 def band_values(images: list[NDArray[np.uint8]], band: tuple[float, float] = BAND_FINE) -> F32Array:
@@ -125,41 +111,6 @@ def bilinear_many(imgs: tuple[F32Array, ...], frame: IntArray, uv: FloatArray) -
         a, b, c, d = (flat[base + k].astype(np.float64) for k in (0, 1, W, W + 1))
         out.append((a * (1 - du) + b * du) * (1 - dv) + (c * (1 - du) + d * du) * dv)
     return out
-
-
-_PATCH = np.arange(-1, 3)
-_CORNER = np.arange(2)
-
-
-def sample_band(
-    band: BandImages, frame: IntArray, uv: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """``band``'s value and gradients sampled bilinearly at ``uv`` (N, 2) as :func:`bilinear_many`
-    samples them, the gradients at the four corners from the value's neighbours (float32, as
-    :class:`BandImages` makes them: bitwise the same) without the whole gradient images."""
-    img = band.value
-    _, H, W = img.shape
-    u = np.clip(uv[:, 0], 0.0, W - 1.001)
-    v = np.clip(uv[:, 1], 0.0, H - 1.001)
-    u0 = np.floor(u).astype(np.int64)
-    v0 = np.floor(v).astype(np.int64)
-    du, dv = (u - u0)[:, None], (v - v0)[:, None]
-    # the 4 x 4 pixels about each cell (rows v0 - 1 .. v0 + 2, columns u0 - 1 .. u0 + 2), one gather
-    base = (frame * H + v0) * W + u0
-    offs = (_PATCH[:, None] * W + _PATCH[None, :]).reshape(-1)
-    flat = img.reshape(-1)
-    P = flat[np.clip(base[:, None] + offs[None, :], 0, len(flat) - 1)].reshape(-1, 4, 4)
-    half = np.float32(0.5)
-    zero = np.float32(0.0)
-    cu = u0[:, None, None] + _CORNER[None, None, :]  # the corners' columns (N, 1, 2), rows (N, 2, 1)
-    cv = v0[:, None, None] + _CORNER[None, :, None]
-    g_u = np.where((cu > 0) & (cu < W - 1), (P[:, 1:3, 2:4] - P[:, 1:3, 0:2]) * half, zero)
-    g_v = np.where((cv > 0) & (cv < H - 1), (P[:, 2:4, 1:3] - P[:, 0:2, 1:3]) * half, zero)
-    # (N, 3, 2, 2): value, gradient along u, along v at the corners, widened after the gather
-    C = np.stack([P[:, 1:3, 1:3], g_u, g_v], axis=1).astype(np.float64)
-    a, b, c, d = C[:, :, 0, 0], C[:, :, 0, 1], C[:, :, 1, 0], C[:, :, 1, 1]
-    out = (a * (1 - du) + b * du) * (1 - dv) + (c * (1 - du) + d * du) * dv
-    return out[:, 0], out[:, 1], out[:, 2]
 
 
 def _median(x: FloatArray) -> float:
@@ -232,7 +183,7 @@ def associate_photo(
     c_i = bilinear(band_i.value, frame, uv_i)
     p = pts.X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
     uv0 = project(K_j, p)
-    i0, g_u, g_v = sample_band(band_j, frame, uv0)
+    i0, g_u, g_v = bilinear_many((band_j.value, band_j.grad_u, band_j.grad_v), frame, uv0)
     grad = np.stack([g_u, g_v], axis=1)
     # the pair's gain and offset (i ~ gain * j + offset), from the central 80 % of the points
     gain, offset = 1.0, 0.0
