@@ -961,6 +961,13 @@ def _final_state(
 HELD_PRIOR_SCALE = 0.01  # prior sigma scale of the cameras held at their solution in an escape
 
 
+def _images_evidence(batch: RigBatch, T: list[FloatArray]) -> dict[int, dict[str, Any]]:
+    """Each camera's image evidence (:func:`camera_evidence`) over every pair at ``T``: how an
+    alternative solve's result is judged."""
+    pairs = pair_evidence(batch.K, batch.depths, batch.images, T)
+    return camera_evidence(pairs, len(T), batch.camera_ids, batch.reference)
+
+
 def _confounded(evidence: dict[int, dict[str, Any]] | None) -> bool:
     """The images say the whole rig is misregistered (no camera alone explains it)."""
     return bool(evidence) and any(bool(e.get("confounded")) for e in (evidence or {}).values())
@@ -979,11 +986,9 @@ def _fine_restart(
     to blame): the scene solved again from its start with the last level only. Its poses are
     returned where its images register the rig better (a smaller rig offset, not confounded),
     else None; and what the try gave."""
-    n, ids = len(T_start), batch.camera_ids
     fine = replace(opt, verdict=False, schedule="fine")
     res = solve_batch(batch, T_start, fine, T_prior=prior, prior_scale=prior_scale)
-    pairs = pair_evidence(batch.K, batch.depths, batch.images, res.T_ref_cam)
-    ev = camera_evidence(pairs, n, ids, batch.reference)
+    ev = _images_evidence(batch, res.T_ref_cam)
     before = float(next(iter((evidence or {}).values()), {}).get("rig_offset_px", float("nan")))
     after = float(next(iter(ev.values()), {}).get("rig_offset_px", float("nan")))
     better = not _confounded(ev) and np.isfinite(after) and (not np.isfinite(before) or after < before)
@@ -1031,9 +1036,7 @@ def _escape(
             tries.append({"start": name, "skipped": "the same as the solution"})
             continue
         res = solve_batch(batch, T0, inner, T_prior=T_hold, prior_scale=scale)
-        ev = camera_evidence(
-            pair_evidence(batch.K, batch.depths, batch.images, res.T_ref_cam), n, ids, batch.reference
-        )
+        ev = _images_evidence(batch, res.T_ref_cam)
         ok = not any(is_inconsistent(ev[c]) for c in range(n) if c != batch.reference)
         tries.append(
             {

@@ -1181,17 +1181,10 @@ def _place_across_time(
         info["placed_by"] = f"{best_name}, refined by the depth + photometric alignment"
         # the alignments that agree with the one kept: loop closures of the rig path
         closures = [
-            Closure(
-                views.cam(a),
-                views.step(a),
-                c,
-                views.step(b),
-                invert(X[views.step(a)] @ E[views.cam(a)]) @ X[views.step(b)] @ T,
-            )
-            for (a, b), (_, T) in done.items()
-            if views.step(a) != views.step(b)
-            and rotation_angle_deg(best[:3, :3].T @ T[:3, :3]) < CLOSURE_AGREEMENT[0]
-            and np.linalg.norm(T[:3, 3] - best[:3, 3]) < CLOSURE_AGREEMENT[1]
+            _closure(views, X, E, c, pair, T)
+            for pair, (_, T) in done.items()
+            if views.step(pair[0]) != views.step(pair[1])
+            and all(x < bound for x, bound in zip(_apart(best, T), CLOSURE_AGREEMENT, strict=True))
         ]
         return best, closures
     # no alignment converged: the estimate that agrees most as it is
@@ -1200,6 +1193,21 @@ def _place_across_time(
         return E[c], []
     info["placed_by"] = "keypoints across time"
     return scored[0][2], []
+
+
+def _apart(T_a: FloatArray, T_b: FloatArray) -> tuple[float, float]:
+    """Rotation (deg) and translation (m) between two extrinsics of one camera."""
+    return rotation_angle_deg(T_a[:3, :3].T @ T_b[:3, :3]), float(np.linalg.norm(T_b[:3, 3] - T_a[:3, 3]))
+
+
+def _closure(
+    views: Views, X: list[FloatArray], E: list[FloatArray], c: int, pair: tuple[int, int], T: FloatArray
+) -> Closure:
+    """The loop closure of camera ``c``'s extrinsics ``T`` aligned on the cross-time view pair
+    ``pair`` (another camera's view ``a``, one of ``c``'s ``b``): ``b`` registered in ``a``."""
+    a, b = pair
+    d, u, t = views.cam(a), views.step(a), views.step(b)
+    return Closure(d, u, c, t, invert(X[u] @ E[d]) @ X[t] @ T)
 
 
 def _closing_pairs(
@@ -1239,14 +1247,11 @@ def _closing_pairs(
                 continue
             a, b = pairs[k]
             refined = _refine_pair(steps, views, X, E, c, (a, b), E[c], opt)
-            if (
-                refined is None
-                or rotation_angle_deg(E[c][:3, :3].T @ refined[:3, :3]) > CLOSING_AGREEMENT[0]
-                or np.linalg.norm(refined[:3, 3] - E[c][:3, 3]) > CLOSING_AGREEMENT[1]
+            if refined is None or any(
+                x > bound for x, bound in zip(_apart(E[c], refined), CLOSING_AGREEMENT, strict=True)
             ):
                 continue
-            u, t = views.step(a), views.step(b)
-            out.append(Closure(d, u, c, t, invert(X[u] @ E[d]) @ X[t] @ refined))
+            out.append(_closure(views, X, E, c, (a, b), refined))
             linked |= {(c, d), (d, c)}
     return out
 
