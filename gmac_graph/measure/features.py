@@ -29,7 +29,9 @@ def detect(image_bgr: NDArray[np.uint8], max_features: int, fast_threshold: int 
     gray = cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY) if image_bgr.ndim == 3 else image_bgr
     orb = cv2.ORB_create(nfeatures=max_features, fastThreshold=fast_threshold)  # type: ignore[attr-defined]
     kps, desc = orb.detectAndCompute(gray, None)
-    uv = np.array([k.pt for k in kps], dtype=np.float64).reshape(-1, 2)
+    # the keypoints' float32 positions in one call (not a Python loop over 600 KeyPoint objects)
+    pts = cv2.KeyPoint_convert(kps) if kps else np.zeros((0, 2))  # type: ignore[attr-defined]
+    uv = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
     return Features(uv=uv, descriptors=desc)
 
 

@@ -105,11 +105,13 @@ def bilinear_many(imgs: tuple[F32Array, ...], frame: IntArray, uv: FloatArray) -
     v0 = np.floor(v).astype(np.int64)
     du, dv = u - u0, v - v0
     base = (frame * H + v0) * W + u0
+    corners = (base, base + 1, base + W, base + (W + 1))
+    ru, rv = 1 - du, 1 - dv
     out: list[FloatArray] = []
     for img in imgs:
         flat = img.reshape(-1)  # a view: gather first, then widen only the gathered values
-        a, b, c, d = (flat[base + k].astype(np.float64) for k in (0, 1, W, W + 1))
-        out.append((a * (1 - du) + b * du) * (1 - dv) + (c * (1 - du) + d * du) * dv)
+        a, b, c, d = (flat[k].astype(np.float64) for k in corners)
+        out.append((a * ru + b * du) * rv + (c * ru + d * du) * dv)
     return out
 
 

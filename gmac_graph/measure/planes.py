@@ -12,6 +12,7 @@ one clean surface all come from a least-squares plane over a small window around
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import gtsam
@@ -37,6 +38,19 @@ class PlaneFit:
     valid: BoolArray  # (N,) inside the image with enough valid pixels in the window
 
 
+@functools.cache
+def _window(radius: int, width: int) -> tuple[FloatArray, FloatArray, IntArray, float]:
+    """A (2r+1)^2 window's pixel offsets ``du``, ``dv`` (row-major over v, then u), their linear
+    offsets in an image ``width`` wide, and ``du . du`` (= ``dv . dv``): made once per shape."""
+    d = np.arange(-radius, radius + 1)
+    dv, du = (g.ravel().astype(np.float64) for g in np.meshgrid(d, d, indexing="ij"))
+    for a in (du, dv):
+        a.flags.writeable = False
+    offs = (dv * width + du).astype(np.int64)
+    offs.flags.writeable = False
+    return du, dv, offs, float(du @ du)
+
+
 def fit_planes(
     depth: FloatArray, frame: IntArray, centre: IntArray, radius: int, min_valid: float = 0.6
 ) -> PlaneFit:
@@ -45,24 +59,21 @@ def fit_planes(
     metres, 0 where invalid; a window needs ``min_valid`` of its pixels valid (scattered invalid
     pixels, as real sensors give, cost a few pixels of a window, not the window)."""
     _, H, W = depth.shape
-    d = np.arange(-radius, radius + 1)
-    dv, du = (g.ravel().astype(np.float64) for g in np.meshgrid(d, d, indexing="ij"))
-    inside = (centre[:, 0] >= radius) & (centre[:, 0] < W - radius)
-    inside &= (centre[:, 1] >= radius) & (centre[:, 1] < H - radius)
+    du, dv, offs, s2 = _window(radius, W)
+    cu, cv = centre[:, 0], centre[:, 1]
+    inside = (cu >= radius) & (cu < W - radius) & (cv >= radius) & (cv < H - radius)
     # one flat gather: the window's offsets added to each centre's linear index
-    base = (frame * H + np.clip(centre[:, 1], radius, H - 1 - radius)) * W
-    base += np.clip(centre[:, 0], radius, W - 1 - radius)
-    offs = (dv * W + du).astype(np.int64)
-    vals = depth.reshape(-1)[base[:, None] + offs[None, :]]
+    base = (frame * H + np.clip(cv, radius, H - 1 - radius)) * W
+    base += np.clip(cu, radius, W - 1 - radius)
+    vals = depth.reshape(-1).take(base[:, None] + offs)
     w = (vals > 0).astype(np.float64)
     n = w.sum(axis=1)
-    valid = inside & (n >= min_valid * len(du))
+    k = len(du)
+    valid = inside & (n >= min_valid * k)
     # full windows (the common case): 1, du and dv are orthogonal over the window, so the fit is
     # three dot products; windows with invalid pixels solve their weighted normal equations
-    k = len(du)
     coef = np.empty((len(vals), 3))
     coef[:, 0] = vals.mean(axis=1)
-    s2 = float(du @ du)
     coef[:, 1] = vals @ du / s2
     coef[:, 2] = vals @ dv / s2
     part = np.flatnonzero(valid & (n < k))
@@ -76,7 +87,11 @@ def fit_planes(
         M[:, 2, 0], M[:, 2, 1], M[:, 2, 2] = Sv, Suv, Svv
         rhs = np.stack([zp.sum(axis=1), zp @ du, zp @ dv], axis=1)
         coef[part] = np.linalg.solve(M, rhs[:, :, None])[:, :, 0]
-    res = (vals - coef[:, :1] - coef[:, 1:2] * du[None, :] - coef[:, 2:3] * dv[None, :]) * w
+    # the residual ((vals - a) - b du - c dv) w, in place: the same operations in the same order
+    res = vals - coef[:, :1]
+    res -= coef[:, 1:2] * du
+    res -= coef[:, 2:3] * dv
+    res *= w
     rms = np.sqrt(np.einsum("nk,nk->n", res, res) / np.maximum(n, 1.0))
     return PlaneFit(a=coef[:, 0], slope=coef[:, 1:], rms=rms, valid=valid)
 
