@@ -218,15 +218,18 @@ class DepthStack:
         b = v_in - r0
         flat = (frame[at] * H + r0) * W + c0
         raw = self.raw.reshape(-1)
-        d00, d01, d10, d11 = raw[flat], raw[flat + 1], raw[flat + W], raw[flat + W + 1]
+        # each corner from the map shifted by its offset: no index sums
+        d00, d01, d10, d11 = raw[flat], raw[1:][flat], raw[W:][flat], raw[W + 1 :][flat]
         lo = np.minimum(np.minimum(d00, d01), np.minimum(d10, d11))  # as jump_mask tests the cell
         hi = np.maximum(np.maximum(d00, d01), np.maximum(d10, d11))
-        bad = ~((lo > 0) & ((hi - lo) <= self.jump_abs + self.jump_rel * lo))
-        q = [np.where(bad, np.nan, x.astype(np.float32).astype(np.float64)) for x in (d00, d01, d10, d11)]
+        good = (lo > 0) & ((hi - lo) <= self.jump_abs + self.jump_rel * lo)
+        q = [x.astype(np.float32).astype(np.float64) for x in (d00, d01, d10, d11)]
         wa, wb = 1.0 - a, 1.0 - b
         val = wb * (wa * q[0] + a * q[1]) + b * (wa * q[2] + a * q[3])
         with np.errstate(invalid="ignore"):
-            ok = val > 0  # NaN compares False
+            # a cell that fails the jump test is invalid whatever its corners interpolate to (the
+            # level's table holds NaN there); NaN compares False
+            ok = good & (val > 0)
         valid = np.zeros(len(u), dtype=bool)
         valid[at] = ok
         value = np.zeros(len(u))

@@ -122,7 +122,8 @@ def pair_evidence(
                 continue  # (most pairs of a large rig) too few of i's pixels even inside j's image
             p_j = X_i @ T_j_i[:3, :3].T + T_j_i[:3, 3]
             front = p_j[:, 2] > 0.05
-            uv_j = project(K[j], np.where(front[:, None], p_j, 1.0))
+            # (the points behind j project anywhere: every use below is masked by ``front``)
+            uv_j = project(K[j], p_j)
             if raw_depth:  # the nearest pixel of the raw map: no smoothed level to build
                 _, Hj, Wj = sj.raw.shape
                 u = np.rint(uv_j[:, 0]).astype(np.int64)
@@ -184,6 +185,8 @@ def _shift_peak(
     a = a - a.mean()
     a = a / max(float(np.sqrt(a @ a)), 1e-12)
     flat = img.reshape(-1)
+    # the image from each corner of a cell on: corner k of index b is corners[k][b] (no index sums)
+    corners = (flat, flat[1:], flat[W:], flat[W + 1 :])
 
     def sampler(shift: FloatArray) -> tuple[IntArray, list[FloatArray]]:
         """Shifts (k, 2): the base index (k, N) and bilinear weights (each (k, N)) of each."""
@@ -197,7 +200,7 @@ def _shift_peak(
     def values(base: IntArray, w: list[FloatArray], off: IntArray) -> FloatArray:
         """The correlation at each whole-pixel index offset ``off`` (k,) from ``base``."""
         b = base + off[:, None]
-        X = w[0] * flat[b] + w[1] * flat[b + 1] + w[2] * flat[b + W] + w[3] * flat[b + W + 1]
+        X = w[0] * corners[0][b] + w[1] * corners[1][b] + w[2] * corners[2][b] + w[3] * corners[3][b]
         return _ncc_rows(a, X)
 
     steps = [(du, dv) for du in (-1, 0, 1) for dv in (-1, 0, 1) if du or dv]
