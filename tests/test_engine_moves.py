@@ -145,7 +145,14 @@ def test_large_knock_is_followed():
 def test_reference_knock_is_followed():
     s = Stream("bar", 7, (Knock("c0", 3, 1.0, 0.02, seed=3),))
     assert_followed(s, {"c0"}, 3)
-    assert s.engine.estimate.epochs[0] == 1
+    est = s.engine.estimate
+    assert est.epochs[0] == 1
+    # the published covariances stay those of T_ref_cam: the reference held on its new variable
+    # (which has only a weak prior), not the whole rig floating at the priors' 5 deg
+    assert est.sigmas(0)[0] < 1e-3, est.sigmas(0)
+    assert all(est.sigmas(i)[0] < 0.3 and est.sigmas(i)[1] < 0.015 for i in range(1, len(s.ids))), [
+        est.sigmas(i) for i in range(len(s.ids))
+    ]
 
 
 def test_two_cameras_knocked_at_once_are_both_followed():

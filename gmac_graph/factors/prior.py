@@ -17,6 +17,11 @@ def pose_prior_factor(
     return gtsam.PriorFactorPose3(key, T_ref_cam, gtsam.noiseModel.Diagonal.Sigmas(sig))
 
 
-def gauge_prior_factor(key: int, noise: NoiseOptions) -> gtsam.PriorFactorPose3:
-    """Pins the reference camera at the identity (without it the problem has no gauge)."""
-    return gtsam.PriorFactorPose3(key, gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, noise.gauge_sigma))
+def gauge_prior_factor(
+    key: int, noise: NoiseOptions, at: gtsam.Pose3 | None = None
+) -> gtsam.PriorFactorPose3:
+    """Pins the reference camera at the identity, or at ``at`` (without it the problem has no
+    gauge)."""
+    return gtsam.PriorFactorPose3(
+        key, gtsam.Pose3() if at is None else at, gtsam.noiseModel.Isotropic.Sigma(6, noise.gauge_sigma)
+    )

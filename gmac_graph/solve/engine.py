@@ -1288,9 +1288,16 @@ class Engine:
             rec.stats["covariance_batch"] = self._cov_batch
             return list(self._covs)
         priors = gtsam.NonlinearFactorGraph()
+        ref_key = pose_keys[self.reference]
+        moved_reference = self.epochs[self.reference] > 0
         for key in [*pose_keys, *gain_keys]:
-            if key is not None and key in self._kept_priors:
+            if key is not None and key in self._kept_priors and not (moved_reference and key == ref_key):
                 priors.add(self._kept_priors[key])
+        if moved_reference:
+            # the covariances are those of T_ref_cam: the reference held where it is. After a move
+            # of its own its variable is a new one with a weak prior (the gauge stays on its first
+            # epoch's, which no pooled row touches), so it is held here at its estimate
+            priors.add(gauge_prior_factor(ref_key, self.opt.solve.noise, theta.atPose3(ref_key)))
         shift: dict[tuple[int, int], float] = {}
         for name, v in (rec.stats.get("pair_shift") or {}).items():
             a, _, b = name.partition("-")
