@@ -38,9 +38,12 @@ class NoiseOptions:
     depth_field_sigma: float = 0.005  # weak prior on each depth-scale field coefficient (at 0)
     # the batch solve's covariance (gmac_graph.solve.uncertainty), for what no residual shows: every
     # pair's registration is off by a systematic relative pose of this angle (and this angle times
-    # the scene depth), independently from pair to pair; plus the pair's own measured image
-    # misregistration beyond what the measurement's noise gives (px) ...
-    pair_bias_deg: float = 0.024
+    # the scene depth) where its rows are independent, plus the second angle for each unit of the
+    # pair's design effect above 1 (a fixed depth pattern), in quadrature, independently from pair
+    # to pair; plus the pair's own measured image misregistration beyond what the measurement's
+    # noise gives (px) ...
+    pair_bias_floor_deg: float = 0.012
+    pair_bias_deg: float = 0.032
     shift_noise_px: float = 0.5
     # ... and the cluster-robust sandwich scaled by this factor in sigma (measured: the sandwich
     # alone is 2-3x too small in sigma on the sweep's rigs, its tiles fewer than the error's own

@@ -65,7 +65,8 @@ def test_evidence_tells_a_knocked_camera_from_the_right_ones(seed: int) -> None:
 def test_the_batch_solve_escapes_a_wrong_basin() -> None:
     """A camera started 1.5 deg / 60 mm off with the fine schedule alone ends in a wrong basin
     (0.57 deg / 37 mm off, its information sharp) that the depth accepts: without the verdict it is
-    ``ok`` (depth gains held: the scenario as measured). With it, its pairs' images correlate best
+    ``ok`` or at most ``weak`` by its published sigma (a warning: exit 0; depth gains held: the
+    scenario as measured). With it, its pairs' images correlate best
     pixels off, it is ``inconsistent``, the re-solve from its prior (its start) lands there again,
     and the one from the alternative start wins."""
     scene = small_rig(5, n=4)
@@ -81,7 +82,7 @@ def test_the_batch_solve_escapes_a_wrong_basin() -> None:
         return e.rot_deg["c2"], e.trans_mm["c2"]
 
     plain = solve_batch(b, start, SolveOptions(schedule="fine", verdict=False, depth_gain=False))
-    assert errors(plain)[0] > 0.5 and plain.stats["camera_status"]["c2"]["status"] == "ok"
+    assert errors(plain)[0] > 0.5 and plain.stats["camera_status"]["c2"]["status"] in ("ok", "weak")
     stuck = solve_batch(b, start, SolveOptions(schedule="fine", depth_gain=False))
     st = stuck.stats["camera_status"]["c2"]
     assert st["status"] == "inconsistent", st

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from gmac_graph.geometry import pose_from_matrix
+from gmac_graph.options import NoiseOptions
 from gmac_graph.rig import batch_from_scene, rig_batch
 from gmac_graph.solve.batch import solve_batch
 from gmac_graph.solve.engine import Engine
@@ -19,7 +20,10 @@ from gmac_graph.solve.uncertainty import (
     camera_jackknife,
     cluster_scores,
     meat_of,
+    pair_bias,
     pair_design_effects,
+    pair_systematic,
+    repeated_share,
     sandwich,
     smooth_depth_error,
     systematic_floor,
@@ -120,6 +124,50 @@ def test_stream_sigmas_are_two_sided(stream_nees):
     assert 2.0 <= float(np.median(stream_nees)) <= 12.0, stream_nees
     assert np.mean(9.0 * stream_nees <= CHI2_6_95) < 0.8, stream_nees
     assert float(np.median(stream_nees / 9.0)) < 2.0, stream_nees
+
+
+def test_repeated_share_tells_an_error_repeated_in_every_batch_from_an_independent_one():
+    """Four batches of rows over the same tiles: where each tile's error is the same in every batch
+    (a fixed pattern) the meat with the tiles pooled over the batches is 4x the meat with each
+    batch apart (share 1: nothing averages over more batches); where it is drawn afresh per batch
+    they are about equal (share near 0)."""
+    rng = np.random.default_rng(11)
+    m, n_rows, d, tiles = 4, 2000, 6, 50
+    a = rng.integers(0, tiles, n_rows)
+    b = rng.integers(0, tiles, n_rows)
+    J = rng.normal(size=(n_rows, d))
+    fixed = rng.normal(size=tiles)[a]
+    shares = {}
+    for name, repeated in (("fixed", True), ("fresh", False)):
+        parts = []
+        for _ in range(m):
+            r = fixed if repeated else rng.normal(size=tiles)[a]
+            parts.append(cluster_scores(J * r[:, None], a, b, d))
+        pooled = meat_of(parts, d)
+        apart = sum((meat_of([p], d) for p in parts), np.zeros((d, d)))
+        shares[name] = repeated_share(pooled, apart, m)
+    assert shares["fixed"] > 0.8, shares
+    assert shares["fresh"] < 0.25, shares
+    assert repeated_share(np.eye(d), np.full((d, d), np.nan), m) == 1.0
+
+
+def test_pair_systematic_follows_the_design_effect():
+    """A pair's systematic error is the floor where its rows are independent (design effect 1 or
+    less) and grows with the design effect beyond it; with the floor at the per-unit angle it is
+    that angle times the design effect's square root (the earlier model)."""
+    noise = NoiseOptions(pair_bias_floor_deg=0.012, pair_bias_deg=0.032)
+    fx = 500.0
+    clean = pair_systematic(noise, 0.0, fx, 0.9)
+    assert clean == pytest.approx(np.radians(0.012))
+    assert pair_systematic(noise, 0.0, fx, 1.0) == pytest.approx(clean)
+    pattern = pair_systematic(noise, 0.0, fx, 3.0)
+    assert pattern == pytest.approx(np.hypot(np.radians(0.012), np.radians(0.032) * np.sqrt(2.0)))
+    same = NoiseOptions(pair_bias_floor_deg=0.024, pair_bias_deg=0.024)
+    for deff in (1.0, 2.5, 6.0):
+        for shift in (0.0, 2.0):
+            assert pair_systematic(same, shift, fx, deff) == pytest.approx(
+                pair_bias(0.024, shift, same.shift_noise_px, fx) * np.sqrt(deff)
+            )
 
 
 def test_meat_pools_over_reductions():

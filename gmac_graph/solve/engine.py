@@ -1313,6 +1313,7 @@ class Engine:
             [float(K[0, 0]) for K in self.K],
             [self._depth.get(c, 2.0) for c in range(self.n)],
             shift,
+            integrated=self._run,
         )
         covs = list(res.cov)
         if self._covs and self._cov_epochs:
@@ -1335,6 +1336,10 @@ class Engine:
             },
             "pair_bias_deg": {_pair_name(*p): float(np.degrees(b)) for p, b in res.pair_bias_rad.items()},
             "design_effect": {_pair_name(*p): d for p, d in res.design_effect.items()},
+            # the batches the estimate integrates on these epochs, and per camera the share of its
+            # data's scatter that repeats from batch to batch (the rest averages over them)
+            "integrated": self._run,
+            "repeated": {self.camera_ids[c]: r for c, r in res.repeated.items()},
         }
         return list(covs)
 

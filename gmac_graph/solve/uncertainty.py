@@ -363,6 +363,32 @@ def pair_bias(bias_deg: float, shift_px: float, noise_px: float, fx: float) -> f
     return float(np.hypot(np.radians(bias_deg), excess))
 
 
+def pair_systematic(noise: NoiseOptions, shift_px: float, fx: float, design_effect: float) -> float:
+    """A pair's systematic relative-pose error (rad) for a pair of design effect ``design_effect``:
+    :func:`pair_bias` at ``noise.pair_bias_floor_deg`` once, plus :func:`pair_bias` at
+    ``noise.pair_bias_deg`` for each unit of design effect above 1, in quadrature."""
+    floor = pair_bias(noise.pair_bias_floor_deg, shift_px, noise.shift_noise_px, fx)
+    per_unit = pair_bias(noise.pair_bias_deg, shift_px, noise.shift_noise_px, fx)
+    return float(np.sqrt(floor**2 + per_unit**2 * (max(1.0, design_effect) - 1.0)))
+
+
+def repeated_share(pooled: FloatArray, apart: FloatArray, batches: int) -> float:
+    """How much of a camera's data scatter repeats from batch to batch, 0-1: its sandwich over
+    ``batches`` batches with each tile's scores summed over them (``pooled``, 6x6) against the same
+    with every batch's tiles apart (``apart``). An error that repeats in every batch (a sensor's
+    fixed pattern, the same scene) sums over the batches and makes the pooled ``batches`` times the
+    apart; one independent from batch to batch makes them equal: ``(tr(apart^-1 pooled) / 6 - 1) /
+    (batches - 1)``, clipped; 1 (nothing averages) where either is not positive definite."""
+    P = 0.5 * (pooled + pooled.T)
+    A = 0.5 * (apart + apart.T)
+    if batches < 2 or not (np.all(np.isfinite(P)) and np.all(np.isfinite(A))):
+        return 1.0
+    if np.linalg.eigvalsh(A)[0] <= 0 or np.linalg.eigvalsh(P)[0] <= 0:
+        return 1.0
+    ratio = float(np.trace(np.linalg.solve(A, P))) / len(P)
+    return float(np.clip((ratio - 1.0) / (batches - 1), 0.0, 1.0))
+
+
 def pair_shifts(evidence: Mapping[tuple[int, int], Any]) -> dict[tuple[int, int], float]:
     """Each unordered pair's measured misregistration (px): the larger of its two directions'
     sub-pixel correlation peak offsets ``shift_px`` (:class:`gmac_graph.solve.status.PairEvidence`,
@@ -617,7 +643,8 @@ class Covariances:
     where the information is singular) and the 2x2 of its depth gain (None without a gain column),
     each camera's two parts before they are added (the data's scatter: the sandwich scaled, or the
     jackknife where larger; and the pairs' systematic error), each pair's systematic error (rad)
-    and design effect, the clusters and the rows."""
+    and design effect, the clusters and the rows, and (with ``integrated``) per camera the share of
+    its data's scatter that repeats from batch to batch."""
 
     cov: list[FloatArray]
     gain_cov: list[FloatArray | None]
@@ -626,6 +653,7 @@ class Covariances:
     design_effect: dict[tuple[int, int], float] = field(default_factory=dict)
     clusters: int = 0
     rows: int = 0
+    repeated: dict[int, float] = field(default_factory=dict)  # per camera, :func:`repeated_share`
 
 
 def parts_stats(scatter: FloatArray, bias: FloatArray) -> dict[str, float]:
@@ -652,6 +680,7 @@ def combine(
     depth_m: list[float],
     pair_shift: dict[tuple[int, int], float] | None = None,
     known: dict[int, int] | None = None,
+    integrated: int | None = None,
 ) -> Covariances:
     """The covariance model of this module on the data of ``parts`` pooled (the batch solve's rows
     as solved; the stream's recent batches, each linearized once) and ``priors`` linearized at
@@ -662,7 +691,11 @@ def combine(
     (``noise.pair_bias_deg`` and each pair's ``pair_shift`` beyond ``noise.shift_noise_px``, in
     pixels of the focal ``fx`` of the camera :func:`bias_camera` picks; translation by the scene
     depth ``depth_m`` of that camera), each times the square root of the pair's design effect
-    (its mean over ``parts``, at least 1)."""
+    (its mean over ``parts``, at least 1). ``integrated``: the number of batches the estimate
+    integrates where that is more than ``parts`` (the stream, whose estimate holds every batch of
+    the epoch while its covariance pools the last few): per camera the data's part scales to that
+    many batches by how much of it repeats from batch to batch (:func:`repeated_share`): a
+    repeated error stays, an independent one averages down as ``len(parts) / integrated``."""
     n = len(pose_keys)
     col, D = _columns(pose_keys, gain_keys)
     per_pair: dict[tuple[int, int], tuple[FloatArray, FloatArray]] = {}
@@ -683,6 +716,10 @@ def combine(
         g_total[cols_p] += A_p.T @ r_p
     reduced = [p.scores for p in parts if p.scores is not None]
     meat = H_prior + (meat_of(reduced, D) if reduced else 0.0)
+    m = len(reduced)
+    averages = integrated is not None and m > 1 and integrated > m
+    # each batch's scores clustered on their own: what the meat would be were nothing repeated
+    meat_apart = H_prior + sum((meat_of([r], D) for r in reduced), np.zeros((D, D))) if averages else None
     H_all = H + H_prior
     used = np.flatnonzero(np.diag(H_all) > 0)
     columns = [
@@ -700,13 +737,12 @@ def combine(
             deffs.setdefault((code // PAIR_CODE, code % PAIR_CODE), []).append(d)
     deff = {p: float(np.mean(v)) for p, v in deffs.items()}
     bias = {
-        (i, j): pair_bias(
-            noise.pair_bias_deg,
+        (i, j): pair_systematic(
+            noise,
             (pair_shift or {}).get((i, j), 0.0),
-            noise.shift_noise_px,
             fx[bias_camera((i, j), reference)],
+            deff.get((i, j), 1.0),
         )
-        * np.sqrt(max(1.0, deff.get((i, j), 1.0)))
         for (i, j) in per_pair
     }
     meat_bias = bias_meat(per_pair, bias, reference, dict(enumerate(depth_m)), D)
@@ -727,6 +763,9 @@ def combine(
     )
     C = np.full((D, D), np.nan)
     C[np.ix_(used, used)] = Hi @ meat[np.ix_(used, used)] @ Hi
+    C_apart = np.full((D, D), np.nan)
+    if meat_apart is not None:
+        C_apart[np.ix_(used, used)] = Hi @ meat_apart[np.ix_(used, used)] @ Hi
     Cb = np.full((D, D), np.nan)
     Cb[np.ix_(used, used)] = Hi @ meat_bias[np.ix_(used, used)] @ Hi
     for c in range(n):
@@ -736,6 +775,10 @@ def combine(
         scaled = noise.sandwich_scale**2 * blk
         if Jc is not None and np.all(np.isfinite(blk)) and np.all(np.linalg.eigvalsh(blk) > 0):
             scaled = psd_max(scaled, Jc)
+        if averages and integrated is not None:
+            rho = repeated_share(blk, C_apart[6 * c : 6 * c + 6, 6 * c : 6 * c + 6], m)
+            scaled = (rho + (1.0 - rho) * m / integrated) * scaled
+            out.repeated[c] = rho
         blk_bias = Cb[6 * c : 6 * c + 6, 6 * c : 6 * c + 6]
         blk_bias = 0.5 * (blk_bias + blk_bias.T)
         out.parts[c] = (scaled, blk_bias)
