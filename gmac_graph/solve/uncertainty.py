@@ -24,14 +24,18 @@ was 0.03 deg against errors of ~0.9 deg). The batch solve's covariance
 - plus the **pairs' systematic errors** (:func:`bias_meat`), for what no residual shows (sub-pixel
   bias of the local planes and of the band-passed images, a lens or sensor model error, real
   data's depth and colour out of step): each pair is off by a relative pose of
-  ``NoiseOptions.pair_bias_deg`` (and that angle times the scene depth) and by its own measured
-  image misregistration beyond the measurement's noise (:func:`pair_bias`; the correlation peak's
-  sub-pixel offset of :mod:`gmac_graph.solve.status`), that times the square root of the pair's
-  measured design effect (:func:`pair_design_effects`: about 1 on a sensor's independent noise,
-  2-8 on a fixed depth pattern), independently from pair to pair, carried through the pair's
+  ``NoiseOptions.pair_bias_floor_deg`` plus ``NoiseOptions.pair_bias_deg`` for each unit of its
+  measured design effect above 1 (:func:`pair_design_effects`: about 1 on a sensor's independent
+  noise, 2-8 on a fixed depth pattern), in quadrature (and those angles times the scene depth),
+  each joined by its own measured image misregistration beyond the measurement's noise
+  (:func:`pair_bias`, :func:`pair_systematic`; the correlation peak's sub-pixel offset of
+  :mod:`gmac_graph.solve.status`), independently from pair to pair, carried through the pair's
   information: a camera tied by one pair inherits that pair's error whole, a
-  chain adds them up. The earlier fixed floor per camera (a quarter pixel in every direction) made
-  the sigmas of a well-tied camera too large and those of a chain's far end too small.
+  chain adds them up. In the stream, whose estimate integrates more batches than its
+  covariance pools, the data's part scales to them by the share that repeats from batch to
+  batch (:func:`repeated_share`). The earlier fixed floor per camera (a quarter pixel in every
+  direction) made the sigmas of a well-tied camera too large and those of a chain's far end too
+  small.
 
 :func:`variance_factor` (the earlier scalar correction) stays for the stats. The cycle rows
 re-read the depth residuals (design.md) and stay out.
