@@ -692,10 +692,11 @@ def combine(
     information, the meat the two-way cluster scatter of the data's scores plus the priors'
     information; per camera the sandwich times ``noise.sandwich_scale`` in sigma, raised to the
     leave-one-camera-out jackknife where that is larger, plus the pairs' systematic errors
-    (``noise.pair_bias_deg`` and each pair's ``pair_shift`` beyond ``noise.shift_noise_px``, in
-    pixels of the focal ``fx`` of the camera :func:`bias_camera` picks; translation by the scene
-    depth ``depth_m`` of that camera), each times the square root of the pair's design effect
-    (its mean over ``parts``, at least 1). ``integrated``: the number of batches the estimate
+    (:func:`pair_systematic`: ``noise.pair_bias_floor_deg``, ``noise.pair_bias_deg`` per unit of
+    the pair's design effect above 1 (its mean over ``parts``), and each pair's ``pair_shift``
+    beyond ``noise.shift_noise_px``, in pixels of the focal ``fx`` of the camera
+    :func:`bias_camera` picks; translation by the scene depth ``depth_m`` of that camera).
+    ``integrated``: the number of batches the estimate
     integrates where that is more than ``parts`` (the stream, whose estimate holds every batch of
     the epoch while its covariance pools the last few): per camera the data's part scales to that
     many batches by how much of it repeats from batch to batch (:func:`repeated_share`): a
