@@ -10,6 +10,7 @@ suite quick. Times are CPU seconds (``time.process_time``): the machine is share
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -41,9 +42,12 @@ class Stream:
         artefacts: tuple[str, ...] = (),
         with_prior: bool = False,
         options: EngineOptions | None = None,
+        extra: dict[str, Any] | None = None,
     ) -> None:
         size = SMALL if small else {}
-        opts = SyntheticOptions(kind=kind, seed=seed, n_frames=1, artefacts=artefacts, **size)  # type: ignore[arg-type]
+        opts = SyntheticOptions(
+            kind=kind, seed=seed, n_frames=1, artefacts=artefacts, **size, **(extra or {})
+        )  # type: ignore[arg-type]
         stream = SyntheticStream(opts, knocks)
         scene = stream.scene()
         self.ids = scene.camera_ids
@@ -175,6 +179,27 @@ def test_slow_drift_is_tracked():
     for rec in s.records:
         streak = streak + 1 if "c3" in rec.stats["suspect"] else 0
         assert streak < s.engine.opt.max_suspect_batches
+
+
+def test_the_bootstrap_refined_by_the_next_batches_is_no_move():
+    """A still inward rig of 4 cameras 60 deg apart with the sensors' fixed pattern (the stream
+    sweep's seed 9126): the one-frame bootstrap leaves the rig about 0.2 deg / 7 mm off at the
+    reference, and the next batch's move test flags the reference. Its re-solve lies within the
+    published uncertainty (the shift's chi-square against the published covariance about 6), so
+    it is the bootstrap refined, not a move: no event, no new epoch (before, a camera_moved of c0
+    at batch 1). A real knock within the first batches is still followed
+    (test_small_knock_is_confirmed_not_left_suspect: 0.25 deg / 4 mm at batch 2)."""
+    extra = {"n_cameras": 4, "spacing_deg": 60.0, "prior_rot_deg": 1.1, "prior_trans_m": 0.05}
+    s = Stream("inward", 4, seed=9126, artefacts=("correlated",), extra=extra)
+    verdicts = [
+        (rec.index, cid, r["verdict"])
+        for rec in s.records
+        for cid, r in (rec.stats.get("resolve") or {}).items()
+    ]
+    assert ("c0" in [c for _k, c, _v in verdicts]) and all(v == "refined" for _k, _c, v in verdicts), verdicts
+    assert s.engine.events == [] and s.engine.estimate.epochs == [0] * 4
+    rot, trans = s.worst(len(s.errors) - 1)
+    assert rot <= 0.3 and trans <= 10.0, (rot, trans)
 
 
 @pytest.fixture(scope="module")

@@ -131,6 +131,10 @@ class EngineOptions:
     # ... nor one whose shift is within the uncertainty of the estimate and of the re-solve
     # (chi-square of the 6-dof shift against the sum of both covariances)
     moved_chi2: float = 12.6  # (the 95 % point of chi-square with 6 dof)
+    # within this many batches of the bootstrap (its epoch), a flagged camera whose re-solve lies
+    # within the published uncertainty (the shift's chi-square against the published covariance
+    # under moved_chi2) is the one-frame bootstrap refined by the new data, not a move
+    refine_batches: int = 4
     # a flagged camera whose move-test step is below both is re-solved with the last level only
     fine_resolve_rot_deg: float = 1.0
     fine_resolve_trans_m: float = 0.03
@@ -367,7 +371,7 @@ class Engine:
                         )
                     elif verdict == "suspect":
                         suspect.append(c)
-                    else:
+                    elif verdict == "cleared":
                         cleared.append(c)
         if cleared:
             stats["cleared"] = [self.camera_ids[c] for c in cleared]
@@ -676,7 +680,15 @@ class Engine:
             j = judged[c]
             last = self._suspect_streak[c] + 1 >= self.opt.max_suspect_batches
             significant = j["shift_chi2"] / self._overconfidence(c) >= self.opt.moved_chi2
-            if j["big"] and j["agrees"] and (significant or last):
+            refined = (
+                self.epochs[c] == 0
+                and self.version <= self.opt.refine_batches
+                and j["published_chi2"] < self.opt.moved_chi2
+            )
+            if refined:
+                # the bootstrap's one frame refined: its rows stay, iSAM2 takes the new data in
+                decided[c] = "refined"
+            elif j["big"] and j["agrees"] and (significant or last):
                 decided[c] = "moved"
             elif last:
                 decided[c] = "cleared"
@@ -724,6 +736,13 @@ class Engine:
                 sigma = np.mean([self._marginals[k] for k in held], axis=0)
             sigma = np.where(np.isfinite(sigma), sigma, 0.0)
             chi2_shift = float(d @ H_c @ np.linalg.solve(np.eye(6) + sigma @ H_c, d)) if np.any(H_c) else 0.0
+            # the shift against what the estimate publishes (the reference's: the others' mean)
+            published = self._covs[c] if c < len(self._covs) else np.full((6, 6), np.nan)
+            if c == self.reference and held and self._covs:
+                published = np.mean([self._covs[k] for k in held], axis=0)
+            chi2_published = (
+                float(d @ np.linalg.solve(published, d)) if np.all(np.isfinite(published)) else float("inf")
+            )
             agree = self._step_of(normal, c, set())[0]
             still = [p for p in judged_pairs if c in p and p in collapsed_new]
             # the inlier shares of c's pairs back to their usual (a wrong pose slid along the
@@ -738,6 +757,7 @@ class Engine:
                 "rot_deg": rot,
                 "trans_mm": trans * 1000.0,
                 "shift_chi2": chi2_shift,
+                "published_chi2": chi2_published,
                 "test_after": agree,
                 "collapsed_after": [_pair_name(*p) for p in still],
                 "big": rot >= self.opt.moved_min_rot_deg or trans >= self.opt.moved_min_trans_m,
