@@ -24,11 +24,9 @@ from gmac_graph.rig import batch_from_scene, rig_batch
 from gmac_graph.solve.batch import solve_batch
 from gmac_graph.solve.engine import Engine, EngineOptions
 from gmac_graph.solve.status import (
-    BATCH_STRIDE,
     camera_evidence,
     is_inconsistent,
     isolated_reference,
-    min_pixels_at,
     pair_evidence,
     verdict,
 )
@@ -45,29 +43,21 @@ def truth(scene: Scene) -> list[np.ndarray]:
     return [inv @ scene.ground_truth[c] for c in scene.camera_ids]
 
 
-@pytest.mark.parametrize("stride", [4, BATCH_STRIDE])
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
-def test_evidence_tells_a_knocked_camera_from_the_right_ones(seed: int, stride: int) -> None:
+def test_evidence_tells_a_knocked_camera_from_the_right_ones(seed: int) -> None:
     """At the truth no camera is inconsistent; with one camera 1.5 deg / 60 mm off (a wrong basin)
-    that camera is, and no other: on every 4th pixel and on the batch solve's sparser sampling (at
-    320x240, every pair that scores on every 4th pixel scores there too)."""
+    that camera is, and no other."""
     scene = small_rig(seed, n=5, artefacts=("speckle",))
     b = batch_from_scene(scene)
     ids = scene.camera_ids
     T = truth(scene)
-
-    def evidence(T_ref_cam: list[np.ndarray]) -> dict[tuple[int, int], Any]:
-        return pair_evidence(b.K, b.depths, b.images, T_ref_cam, stride, min_pixels=min_pixels_at(stride))
-
-    scored = {p for p, e in evidence(T).items() if np.isfinite(e.peak)}
-    assert scored == {p for p, e in pair_evidence(b.K, b.depths, b.images, T).items() if np.isfinite(e.peak)}
-    at_truth = camera_evidence(evidence(T), len(ids), ids, 0)
+    at_truth = camera_evidence(pair_evidence(b.K, b.depths, b.images, T), len(ids), ids, 0)
     assert not any(is_inconsistent(e) for e in at_truth.values()), at_truth
     k = 1 + seed % (len(ids) - 1)
     rng = np.random.default_rng(seed)
     T_bad = list(T)
     T_bad[k] = perturb(T[k], 1.5, 0.06, rng)
-    knocked = camera_evidence(evidence(T_bad), len(ids), ids, 0)
+    knocked = camera_evidence(pair_evidence(b.K, b.depths, b.images, T_bad), len(ids), ids, 0)
     assert [c for c, e in knocked.items() if is_inconsistent(e)] == [k], knocked
     assert knocked[k]["agreement"] < 0.5 * at_truth[k]["agreement"]
 

@@ -66,12 +66,9 @@ from gmac_graph.measure.planes import PairCheck, clean_surface, fit_planes
 from gmac_graph.options import KEYPOINT_ALIGN, SolveOptions, Stage
 from gmac_graph.rig import RigBatch, pose_key
 from gmac_graph.solve.status import (
-    BATCH_STRIDE,
-    PairEvidence,
     camera_evidence,
     direction_status,
     is_inconsistent,
-    min_pixels_at,
     pair_evidence,
     published_status,
     verdict,
@@ -945,7 +942,7 @@ def _final_state(
         # the pairs the solve measured (associated or matched), a bounded number per camera: the
         # verdict's cost grows with the cameras, not with their pairs (552 ordered at 24 cameras)
         measured = {(min(i, j), max(i, j)) for i, j in [*info["links"], *assoc.pairs]}
-        pairs_ev = _pair_evidence(batch, T, only=measured)
+        pairs_ev = pair_evidence(batch.K, batch.depths, batch.images, T, only=measured)
         evidence = camera_evidence(pairs_ev, n, batch.camera_ids, batch.reference)
         pair_shift = pair_shifts(pairs_ev)
     status = verdict(status, evidence, batch.camera_ids, batch.reference, info["links"])
@@ -967,17 +964,8 @@ HELD_PRIOR_SCALE = 0.01  # prior sigma scale of the cameras held at their soluti
 def _images_evidence(batch: RigBatch, T: list[FloatArray]) -> dict[int, dict[str, Any]]:
     """Each camera's image evidence (:func:`camera_evidence`) over every pair at ``T``: how an
     alternative solve's result is judged."""
-    pairs = _pair_evidence(batch, T)
+    pairs = pair_evidence(batch.K, batch.depths, batch.images, T)
     return camera_evidence(pairs, len(T), batch.camera_ids, batch.reference)
-
-
-def _pair_evidence(
-    batch: RigBatch, T: list[FloatArray], only: set[tuple[int, int]] | None = None
-) -> dict[tuple[int, int], PairEvidence]:
-    """The batch solve's image evidence of its pairs (:func:`pair_evidence` on every
-    ``BATCH_STRIDE``-th pixel, a pair needing the image area of ``MIN_PIXELS`` at every 4th)."""
-    n_min = min_pixels_at(BATCH_STRIDE)
-    return pair_evidence(batch.K, batch.depths, batch.images, T, BATCH_STRIDE, only=only, min_pixels=n_min)
 
 
 def _confounded(evidence: dict[int, dict[str, Any]] | None) -> bool:

@@ -45,10 +45,7 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 BAND = (1.0, 4.0)  # px: the band-pass of the agreement (the fine photometric band)
-MIN_PIXELS = 150  # a pair scores with at least this many visible carried pixels (every 4th pixel)
-# the batch solve's verdict samples every 8th pixel of i's depth (9,600 of 640x480 x 2 frames), and
-# a pair there scores on the same image area as MIN_PIXELS at every 4th: min_pixels_at(8) = 38
-BATCH_STRIDE = 8
+MIN_PIXELS = 150  # a pair scores with at least this many visible carried pixels
 MAX_PIXELS = 2000  # ... of which at most about this many are correlated
 SEARCH_PX = 4.0  # px: the image shifts searched for the correlation's peak
 # a pair is misregistered where its correlation peaks this many pixels off ...
@@ -83,12 +80,10 @@ def pair_evidence(
     only: set[tuple[int, int]] | None = None,
     max_pixels: int = MAX_PIXELS,
     raw_depth: bool = False,
-    min_pixels: int = MIN_PIXELS,
 ) -> dict[tuple[int, int], PairEvidence]:
     """Every ordered pair with depth in i and images in both (or those of the unordered pairs
-    ``only``), at ``T_ref_cam``, on every ``stride``-th pixel of i's depth, a pair scoring with
-    at least ``min_pixels`` of them visible in j; ``raw_depth``: j's depth from its raw map's
-    nearest pixel (the stream's cheaper variant) instead of its smoothed level."""
+    ``only``), at ``T_ref_cam``; ``raw_depth``: j's depth from its raw map's nearest pixel (the
+    stream's cheaper variant) instead of its smoothed level."""
     n = len(K)
     # only the band-passed values are correlated: no gradients computed where none are given
     vals = (
@@ -123,7 +118,7 @@ def pair_evidence(
             ):
                 continue
             T_j_i = relative(T_ref_cam[i], T_ref_cam[j])
-            if not _may_overlap(K[j], sj.raw.shape, T_j_i, X_i[::PROBE], min_pixels):
+            if not _may_overlap(K[j], sj.raw.shape, T_j_i, X_i[::PROBE]):
                 continue  # (most pairs of a large rig) too few of i's pixels even inside j's image
             p_j = X_i @ T_j_i[:3, :3].T + T_j_i[:3, 3]
             front = p_j[:, 2] > 0.05
@@ -143,7 +138,7 @@ def pair_evidence(
             vis = seen & (np.abs(z_j - p_j[:, 2]) < 0.03 + 0.02 * p_j[:, 2])
             n_seen, n_vis = int(seen.sum()), int(vis.sum())
             ncc, peak, offset, shift = (float("nan"),) * 4
-            if n_vis >= min_pixels:
+            if n_vis >= MIN_PIXELS:
                 sel = np.flatnonzero(vis)[:: max(1, n_vis // max_pixels)]
                 ncc, peak, offset, shift = _shift_peak(a_all[sel], bj, frame[sel], uv_j[sel])
             if n_seen:
@@ -151,27 +146,19 @@ def pair_evidence(
     return out
 
 
-def min_pixels_at(stride: int) -> int:
-    """The visible carried pixels a pair needs on every ``stride``-th pixel: the image area of
-    ``MIN_PIXELS`` on every 4th."""
-    return -(-MIN_PIXELS * 16 // (stride * stride))
-
-
 PROBE = 16  # pair_evidence first carries every PROBE-th point into j ...
 
 
-def _may_overlap(
-    K: FloatArray, shape: tuple[int, ...], T_j_i: FloatArray, X: FloatArray, min_pixels: int = MIN_PIXELS
-) -> bool:
+def _may_overlap(K: FloatArray, shape: tuple[int, ...], T_j_i: FloatArray, X: FloatArray) -> bool:
     """... and scores the pair only where that probe ``X`` (i's points) puts enough of them in
-    front of j and inside its image (``shape`` (F, H, W)) for the pair to reach ``min_pixels``:
+    front of j and inside its image (``shape`` (F, H, W)) for the pair to reach ``MIN_PIXELS``:
     a quarter of them, PROBE times over."""
     _, H, W = shape
     p = X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
     front = p[:, 2] > 0.05
     uv = project(K, np.where(front[:, None], p, 1.0))
     inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-    return int(inside.sum()) * PROBE * 4 >= min_pixels
+    return int(inside.sum()) * PROBE * 4 >= MIN_PIXELS
 
 
 def _ncc_rows(a: FloatArray, X: FloatArray) -> FloatArray:
