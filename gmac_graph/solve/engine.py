@@ -731,15 +731,11 @@ class Engine:
             trans = translation_error_mm(T[c], T_res[c]) / 1000.0
             d = np.asarray(gtsam.Pose3.Logmap(pose_from_matrix(invert(T[c]) @ T_res[c])))
             H_c = self._information_of(normal, c, set())
-            sigma = self._marginals[c] if c < len(self._marginals) else np.zeros((6, 6))
-            if c == self.reference and held and self._marginals:  # the gauge holds it: the others'
-                sigma = np.mean([self._marginals[k] for k in held], axis=0)
+            sigma = self._own_covariance(self._marginals, c, held, np.zeros((6, 6)))
             sigma = np.where(np.isfinite(sigma), sigma, 0.0)
             chi2_shift = float(d @ H_c @ np.linalg.solve(np.eye(6) + sigma @ H_c, d)) if np.any(H_c) else 0.0
-            # the shift against what the estimate publishes (the reference's: the others' mean)
-            published = self._covs[c] if c < len(self._covs) else np.full((6, 6), np.nan)
-            if c == self.reference and held and self._covs:
-                published = np.mean([self._covs[k] for k in held], axis=0)
+            # the shift against what the estimate publishes
+            published = self._own_covariance(self._covs, c, held, np.full((6, 6), np.nan))
             chi2_published = (
                 float(d @ np.linalg.solve(published, d)) if np.all(np.isfinite(published)) else float("inf")
             )
@@ -765,6 +761,15 @@ class Engine:
                 "agrees": agree <= self._threshold(c) and not still and share >= self.opt.agree_share,
             }
         return new_assoc, out
+
+    def _own_covariance(
+        self, covs: list[FloatArray], c: int, held: list[int], missing: FloatArray
+    ) -> FloatArray:
+        """Camera ``c``'s 6x6 of ``covs`` (``missing`` where there is none); the reference's, which
+        the gauge holds, is the mean of the ``held`` cameras'."""
+        if c == self.reference and held and covs:
+            return np.asarray(np.mean([covs[k] for k in held], axis=0))
+        return covs[c] if c < len(covs) else missing
 
     def _features_start(
         self, batch: RigBatch, T: list[FloatArray], flagged: list[int]
