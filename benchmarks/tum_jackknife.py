@@ -1,5 +1,5 @@
 """TUM RGB-D fr3/cabinet (issue 18): each camera's published sigma beside the jackknife spread of
-its estimate over subsets of the rig's frames, and the sigma of ``gmac calibrate --jackknife``.
+its estimate over subsets of the rig's frames, and the covariance model's sigma without it.
 
 Each segment is a "virtual rig" whose cameras are single frames of one sequence, so the subsets
 are the rig without one of its other frames (leave-one-camera-out): for every non-reference
@@ -7,9 +7,10 @@ camera ``d`` the scene is calibrated again without it (``gmac calibrate --prior 
 remaining camera's estimate is compared with the full solve's
 (:func:`gmac_graph.pipeline.resolve_jackknife`: ``(m - 1) / m sum (x_d - mean)(x_d - mean)^T`` over
 the ``m`` deletions, in the covariance's tangent). Its spread (the largest axis, rotation in deg,
-translation in mm) stands beside the default published 1-sigma (the largest axis), and beside the
-sigma of ``--jackknife``, which raises each covariance to at least that jackknife's. Needs no
-ground truth.
+translation in mm) stands beside the covariance model's 1-sigma (``--no-jackknife``) and the
+default published 1-sigma: where the images' verdict finds the whole rig misregistered (an error
+the cameras share, as on these segments) the default raises each covariance to at least that
+jackknife's, as ``--jackknife`` does everywhere. Needs no ground truth.
 
 Usage::
 
@@ -27,7 +28,7 @@ import time
 
 from gmac_graph.io.scene import load_scene
 from gmac_graph.options import SolveOptions
-from gmac_graph.pipeline import apply_jackknife, calibrate_scene, resolve_jackknife
+from gmac_graph.pipeline import apply_jackknife, calibrate_scene, resolve_jackknife, shares_an_error
 from gmac_graph.rig import sigmas_from_cov
 from tests import data
 
@@ -40,37 +41,42 @@ def rows(segment: str) -> list[list[str]]:
     scene = load_scene(path)
     t0 = time.process_time()
     opt = SolveOptions()
-    full = calibrate_scene(scene, opt, prior="scene")
+    model = calibrate_scene(scene, opt, prior="scene", jackknife=False)
     cpu_full = time.process_time() - t0
-    jack = resolve_jackknife(scene, full, lambda sub: calibrate_scene(sub, opt, prior="scene"))
+    jack = resolve_jackknife(
+        scene, model, lambda sub: calibrate_scene(sub, opt, prior="scene", jackknife=False)
+    )
     cpu_jack = time.process_time() - t0 - cpu_full
+    # what the default publishes: the jackknife's where the images show the rig misregistered
+    default = shares_an_error(model) and len(scene.camera_ids) <= opt.jackknife_max_cameras
     print(
         f"  {segment}: solve {cpu_full:.1f} s CPU, the jackknife's {len(scene.camera_ids) - 1} re-solves "
-        f"{cpu_jack:.1f} s CPU",
+        f"{cpu_jack:.1f} s CPU; the default publishes the jackknife: {'yes' if default else 'no'}",
         file=sys.stderr,
         flush=True,
     )
-    raised = copy.deepcopy(full)
-    apply_jackknife(scene, raised, jack, opt)
+    published = copy.deepcopy(model)
+    if default:
+        apply_jackknife(scene, published, jack, opt)
     out = []
     for c, J in jack.items():
         jk_rot, jk_tr = sigmas_from_cov(J)
-        cam, up = full.cameras[c], raised.cameras[c]
-        sr, st = cam.sigma_rot_deg, 1000.0 * cam.sigma_trans_m
-        status = (full.stats.get("camera_status") or {}).get(c, {}).get("status", "?")
+        cam, pub = model.cameras[c], published.cameras[c]
+        pr, pt = pub.sigma_rot_deg, 1000.0 * pub.sigma_trans_m
+        status = (published.stats.get("camera_status") or {}).get(c, {}).get("status", "?")
         out.append(
             [
                 segment,
                 c,
                 status,
-                f"{sr:.3f}",
+                f"{cam.sigma_rot_deg:.3f}",
                 f"{jk_rot:.3f}",
-                "yes" if sr >= jk_rot else "no",
-                f"{up.sigma_rot_deg:.3f}",
-                f"{st:.1f}",
+                f"{pr:.3f}",
+                "yes" if pr >= jk_rot * (1 - 1e-9) else "no",
+                f"{1000.0 * cam.sigma_trans_m:.1f}",
                 f"{1000.0 * jk_tr:.1f}",
-                "yes" if st >= 1000.0 * jk_tr else "no",
-                f"{1000.0 * up.sigma_trans_m:.1f}",
+                f"{pt:.1f}",
+                "yes" if pt >= 1000.0 * jk_tr * (1 - 1e-9) else "no",
             ]
         )
     return out
@@ -85,14 +91,14 @@ def main(argv: list[str] | None = None) -> int:
         "segment",
         "camera",
         "status",
-        "sigma rot (deg)",
+        "model sigma rot (deg)",
         "jackknife rot (deg)",
-        "sigma >= jk",
-        "--jackknife sigma rot (deg)",
-        "sigma trans (mm)",
+        "published sigma rot (deg)",
+        "published >= jk",
+        "model sigma trans (mm)",
         "jackknife trans (mm)",
-        "sigma >= jk",
-        "--jackknife sigma trans (mm)",
+        "published sigma trans (mm)",
+        "published >= jk",
     ]
     body = [r for s in args.segments for r in rows(s)]
     if args.markdown:

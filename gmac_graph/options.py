@@ -184,6 +184,12 @@ class SolveOptions:
     pattern_check_relative: float = 0.001
     pattern_check_deg: float = 0.25
     pattern_check_m: float = 0.010
+    # where the images say the whole rig is misregistered (an error the cameras share, which the
+    # covariance model cannot see: TUM's real frames, misregistered by 1.4-2 px), the scene of a
+    # still rig of at most this many cameras is solved again without each non-reference camera in
+    # turn and every covariance raised to that jackknife's (gmac_graph.pipeline.calibrate_scene;
+    # 0: never unless asked)
+    jackknife_max_cameras: int = 12
     seed: int = 0
 
     @property

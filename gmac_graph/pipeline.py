@@ -143,6 +143,14 @@ def resolve_jackknife(
     return {c: jackknife_covariance(xs) for c, xs in moved.items() if len(xs) >= 2}
 
 
+def shares_an_error(calib: Calibration) -> bool:
+    """Whether the images' verdict found the whole rig misregistered (``confounded`` in its
+    cameras' evidence, :func:`gmac_graph.solve.status.camera_evidence`): an error the cameras
+    share, which no covariance from the residuals shows."""
+    status = calib.stats.get("camera_status") or {}
+    return any(bool((entry.get("evidence") or {}).get("confounded")) for entry in status.values())
+
+
 def apply_jackknife(scene: Scene, calib: Calibration, jack: dict[str, np.ndarray], opt: SolveOptions) -> None:
     """``calib``'s covariances raised to at least the jackknife's ``jack`` (:func:`resolve_jackknife`)
     in every direction, its sigmas and statuses again from them, and each camera's jackknife
@@ -179,20 +187,28 @@ def calibrate_scene(
     prior: str = "features",
     checkpoint: Path | None = None,
     device: str = "cpu",
-    jackknife: bool = False,
+    jackknife: bool | None = None,
 ) -> Calibration:
     """Batch-solve all of a scene's frames from the chosen prior (see :mod:`gmac_graph.priors`); a
     camera found inconsistent is re-solved from the features prior's placement too. With
     ``jackknife``, the scene is solved again without each non-reference camera in turn and every
     covariance is raised to at least that jackknife's (:func:`apply_jackknife`): one solve per
-    camera more."""
+    camera more. ``None`` (the default) does so where the images' verdict finds the whole rig
+    misregistered (:func:`shares_an_error`) and the rig has at most ``jackknife_max_cameras``
+    cameras; ``False`` never."""
     opt = options or SolveOptions()
-    if jackknife:
-        calib = calibrate_scene(scene, opt, prior, checkpoint, device)
+    if jackknife is not False:
+        calib = calibrate_scene(scene, opt, prior, checkpoint, device, jackknife=False)
+        auto = jackknife is None
+        if auto and not (shares_an_error(calib) and len(scene.camera_ids) <= opt.jackknife_max_cameras):
+            return calib
         jack = resolve_jackknife(
-            scene, calib, lambda sub: calibrate_scene(sub, opt, prior, checkpoint, device)
+            scene, calib, lambda sub: calibrate_scene(sub, opt, prior, checkpoint, device, jackknife=False)
         )
         apply_jackknife(scene, calib, jack, opt)
+        calib.stats["uncertainty"]["jackknife_why"] = (
+            "the rig's images are misregistered throughout (an error the cameras share)" if auto else "asked"
+        )
         return calib
     batch = batch_from_scene(scene, opt)
     est = initial_estimate(scene, batch, prior, checkpoint, device, opt.noise)

@@ -525,6 +525,42 @@ def test_e2e_stats(seg_a_run: dict[str, Any]) -> None:
 
 
 @needs_seg_a
+def test_e2e_a_rig_misregistered_throughout_publishes_its_jackknife(
+    seg_a_run: dict[str, Any], capsys: pytest.CaptureFixture[str]
+) -> None:
+    """TUM's frames are misregistered rig-wide (depth to colour, 1.4-2 px): the images' verdict says
+    so, and by default every covariance is raised to the leave-one-camera-out jackknife's (what the
+    residuals cannot show), reported beside each sigma; ``--no-jackknife`` publishes the model's."""
+    doc = seg_a_run["doc"]
+    stats = doc["stats"]
+    status = stats["camera_status"]
+    assert any(e.get("evidence", {}).get("confounded") for e in status.values())
+    unc = stats["uncertainty"]
+    assert "misregistered throughout" in unc["jackknife_why"]
+    spread = unc["jackknife"]
+    others = [c for c in doc["cameras"] if c != doc["reference"]]
+    assert sorted(spread) == sorted(others)
+    raised = 0.0
+    for c in others:
+        cam = doc["cameras"][c]
+        assert cam["sigma_rot_deg"] >= spread[c]["rot_deg"] * (1 - 1e-9)
+        assert 1000.0 * cam["sigma_trans_m"] >= spread[c]["trans_mm"] * (1 - 1e-9)
+        raised = max(raised, 1000.0 * cam["sigma_trans_m"] / spread[c]["sigma_trans_mm_before"])
+    assert raised > 1.5  # the jackknife is larger than the model somewhere (seg_a's f0006: 4.5x)
+    out = Path(seg_a_run["path"]).with_name("model.json")
+    assert main(["calibrate", str(SEG_A), "--prior", "scene", "--no-jackknife", "--out", str(out)]) == 0
+    capsys.readouterr()
+    model = json.loads(out.read_text())
+    assert "jackknife" not in model["stats"].get("uncertainty", {})
+    for c in others:
+        got = 1000.0 * model["cameras"][c]["sigma_trans_m"]
+        assert got == pytest.approx(spread[c]["sigma_trans_mm_before"], rel=1e-6)
+        np.testing.assert_allclose(
+            model["cameras"][c]["T_ref_cam"], doc["cameras"][c]["T_ref_cam"], atol=1e-9
+        )
+
+
+@needs_seg_a
 def test_e2e_accuracy(seg_a_run: dict[str, Any]) -> None:
     doc = seg_a_run["doc"]
     scene = load_scene(SEG_A, load_images=False)
@@ -661,6 +697,10 @@ def test_jackknife_sigmas_cover_the_re_solves_spread(
     assert main(["calibrate", str(root), "--prior", "scene", "--out", str(out_plain)]) in (0, 3)
     assert main(["calibrate", str(root), "--prior", "scene", "--jackknife", "--out", str(out_jk)]) in (0, 3)
     plain, jk = json.loads(out_plain.read_text()), json.loads(out_jk.read_text())
+    # a rig the images find registered: the default publishes the model's covariance, no re-solves
+    assert not any(e.get("evidence", {}).get("confounded") for e in plain["stats"]["camera_status"].values())
+    assert "jackknife" not in plain["stats"].get("uncertainty", {})
+    assert jk["stats"]["uncertainty"]["jackknife_why"] == "asked"
     spread = jk["stats"]["uncertainty"]["jackknife"]
     others = [c for c in scene.camera_ids if c != scene.reference]
     assert sorted(spread) == sorted(others)  # 3 deletions each leave 2 samples per camera
