@@ -36,7 +36,7 @@ association kept beside the n(n-1) ordered pairs, and the mean / worst errors.
 Usage::
 
     .venv/bin/python benchmarks/accuracy.py [--seeds N] [--rough] [--quick] [--scaling] [--motion]
-                                            [--markdown] [--only NAMES]
+                                            [--markdown] [--only NAMES] [--frames 2,4,8]
     .venv/bin/python benchmarks/accuracy.py --motion-stream [--stream-steps 200] [--seeds N]
 
 Without ``--quick``, ``--only`` or ``--scaling`` every scene and the scaling table run.
@@ -64,6 +64,13 @@ The stream table (``--motion-stream``, alone; issue 22) feeds an outward moving 
 bootstrap's CPU seconds, each later step's CPU seconds (median, p95, max, and the last 50 steps
 against the first 50: a flat cost is 1), the most variables the smoother held, and the errors at
 steps 10, 25, 50, 100 and 200.
+
+The frames table (``--frames 2,4,8``; issue 20): every synthetic scene asked for is built with each
+number of frames (the rig fixed, fresh objects in every frame; a rig's first frames are the same
+for every count) and solved with each row; the table gives per scene, frame count and row the
+mean / worst rotation and translation over the seeds' cameras and the solve's CPU seconds
+(``stats["cpu_seconds"]``, mean over seeds), after the per-scene tables. One count alone
+(``--frames 4``) runs the scenes with that many frames.
 
 Progress goes to stderr; the tables and the summary go to stdout (``--markdown`` for the README). The
 header names the machine and its load average: timings on a shared machine are noisy.
@@ -213,6 +220,7 @@ ROUGH_TRANS_M = 0.15
 SCALING_CAMERAS = (4, 8, 12, 24)
 QUICK_SCALING_CAMERAS = (4, 8)
 SCALING_FRAMES = 2
+SYNTHETIC_FRAMES = 2  # frames per synthetic rig (--frames changes it)
 
 # the summary's targets (issue 10)
 SYN_MEAN_ROT_DEG = 0.05
@@ -250,6 +258,7 @@ class Measurement:
     gain_z: float = float("nan")  # ... and the worst |error| / sigma
     sigma_trans_mm: float = float("nan")  # the published 1-sigma in translation, median over the cameras
     trans_z: float = float("nan")  # ... and the worst translation error / its camera's sigma
+    cpu_seconds: float = float("nan")  # the solve's CPU seconds (stats["cpu_seconds"])
 
 
 def _finite(vals: Sequence[float]) -> list[float]:
@@ -293,6 +302,7 @@ class SceneResult:
     n_cameras: int
     instances: int
     rows: dict[str, RowResult]
+    n_frames: int = SYNTHETIC_FRAMES
 
 
 @dataclass(frozen=True)
@@ -304,6 +314,7 @@ class SceneSpec:
     description: str
     seeds: tuple[int, ...]
     build: Callable[[int], Scene]
+    n_frames: int = SYNTHETIC_FRAMES  # synthetic: the frames per rig
 
 
 def _log(msg: str) -> None:
@@ -406,6 +417,7 @@ def score(
         gain_z=gain_z,
         sigma_trans_mm=sigma_trans_mm,
         trans_z=trans_z,
+        cpu_seconds=float(stats.get("cpu_seconds", float("nan"))),
     )
 
 
@@ -454,7 +466,13 @@ def measure_scene(scene: Scene, rows: Sequence[str], seed: int, label: str) -> d
 
 def run_scene(spec: SceneSpec, rows: Sequence[str]) -> SceneResult:
     result = SceneResult(
-        spec.name, spec.synthetic, spec.description, 0, 0, {n: RowResult(n) for n, _ in VARIANTS if n in rows}
+        spec.name,
+        spec.synthetic,
+        spec.description,
+        0,
+        0,
+        {n: RowResult(n) for n, _ in VARIANTS if n in rows},
+        spec.n_frames,
     )
     for seed in spec.seeds:
         label = f"{spec.name}[seed {seed}]" if spec.synthetic else spec.name
@@ -495,11 +513,17 @@ def _rig_options(
     )
 
 
-def synthetic_spec(variant: RigVariant, seeds: tuple[int, ...], rot_deg: float, trans_m: float) -> SceneSpec:
+def synthetic_spec(
+    variant: RigVariant,
+    seeds: tuple[int, ...],
+    rot_deg: float,
+    trans_m: float,
+    n_frames: int = SYNTHETIC_FRAMES,
+) -> SceneSpec:
     def build(seed: int) -> Scene:
-        return make_rig(_rig_options(variant, seed, rot_deg, trans_m))
+        return make_rig(_rig_options(variant, seed, rot_deg, trans_m, n_frames=n_frames))
 
-    return SceneSpec(variant.name, True, variant.description, seeds, build)
+    return SceneSpec(variant.name, True, variant.description, seeds, build, n_frames)
 
 
 def tum_spec(segment: str, path: Path) -> SceneSpec:
@@ -683,6 +707,27 @@ def rough_table(results: Sequence[SceneResult], markdown: bool) -> str:
                 *_gain_cells(f, p),
             ]
         )
+    return format_table(headers, body, markdown)
+
+
+def frames_table(results: Sequence[SceneResult], rows: Sequence[str], markdown: bool) -> str:
+    """Per synthetic scene and frame count, each solved row's mean / worst errors and CPU seconds."""
+    solved = [r for r in rows if r != "prior"]
+    headers = ["scene", "frames"]
+    for r in solved:
+        headers += [f"{r}: rot mean / worst (deg)", f"{r}: trans mean / worst (mm)", f"{r}: CPU (s)"]
+    body = []
+    for res in (r for r in results if r.synthetic):  # in run order: scene, then frame count
+        cells = [res.name, str(res.n_frames)]
+        for r in solved:
+            row = res.rows[r]
+            fail = f" ({row.failures} failed)" if row.failures else ""
+            cells += [
+                f"{_num(row.mean('rot_deg'), 3)} / {_num(row.worst('worst_rot_deg'), 3)}{fail}",
+                f"{_num(row.mean('trans_mm'), 2)} / {_num(row.worst('worst_trans_mm'), 2)}",
+                _num(row.mean("cpu_seconds"), 1),
+            ]
+        body.append(cells)
     return format_table(headers, body, markdown)
 
 
@@ -1083,15 +1128,17 @@ def summary(results: Sequence[SceneResult], scaling: Sequence[ScalingResult]) ->
         flagged = f", flagged: {full.flags()}" if full.flags() != "-" else ""
         failed = f", {full.failures} failed solve(s)" if full.failures else ""
         if res.synthetic:
-            if res.n_cameras == 6:
+            if res.n_cameras == 6 and res.n_frames == 2:
                 six_by_two += _finite([m.seconds for m in full.runs])
             mean_ok = full.mean("rot_deg") <= SYN_MEAN_ROT_DEG and full.mean("trans_mm") <= SYN_MEAN_TRANS_MM
             worst_ok = (
                 full.worst("worst_rot_deg") <= SYN_WORST_ROT_DEG
                 and full.worst("worst_trans_mm") <= SYN_WORST_TRANS_MM
             )
+            plural = "s" if res.n_frames != 1 else ""
+            frames = f" ({res.n_frames} frame{plural})" if res.n_frames != SYNTHETIC_FRAMES else ""
             lines.append(
-                f"- {res.name}: {_verdict(mean_ok and worst_ok and not full.failures)} -- mean "
+                f"- {res.name}{frames}: {_verdict(mean_ok and worst_ok and not full.failures)} -- mean "
                 f"{_num(full.mean('rot_deg'), 3)} deg / {_num(full.mean('trans_mm'), 2)} mm "
                 f"(<= {SYN_MEAN_ROT_DEG:g} / {SYN_MEAN_TRANS_MM:g}), worst camera "
                 f"{_num(full.worst('worst_rot_deg'), 3)} deg / {_num(full.worst('worst_trans_mm'), 2)} mm "
@@ -1198,6 +1245,11 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--first-seed", type=int, default=FIRST_SEED, help=f"the first synthetic seed (default {FIRST_SEED})"
     )
+    parser.add_argument(
+        "--frames",
+        default="",
+        help=f"frames per synthetic rig, comma-separated (default {SYNTHETIC_FRAMES}; several: frames table)",
+    )
     known = [v.name for v in SYNTHETIC] + list(TUM_SEGMENTS)
     parser.add_argument("--only", default="", help=f"comma-separated scene names to run ({', '.join(known)})")
     parser.add_argument(
@@ -1218,6 +1270,13 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     bad_cases = [c for c in args.motion_cases if c not in {m.name for m in MOTION_CASES}]
     if bad_cases:
         parser.error(f"--motion-cases: unknown case(s) {', '.join(bad_cases)}")
+    try:
+        args.frames = [int(s) for s in args.frames.split(",") if s.strip()] or [SYNTHETIC_FRAMES]
+    except ValueError:
+        parser.error(f"--frames: expected comma-separated whole numbers, got {args.frames!r}")
+    if min(args.frames) < 1:
+        parser.error("--frames: expected at least 1 frame")
+    args.frames = list(dict.fromkeys(args.frames))
     args.rows = [s.strip() for s in args.rows.split(",") if s.strip()]
     bad_rows = [r for r in args.rows if r not in {n for n, _ in VARIANTS}]
     if bad_rows:
@@ -1237,7 +1296,7 @@ def _wanted_scenes(args: argparse.Namespace) -> set[str]:
 
 def _print_scene(res: SceneResult, markdown: bool) -> None:
     what = (
-        f"synthetic, {res.n_cameras} cameras, {res.instances} seed(s)"
+        f"synthetic, {res.n_cameras} cameras x {res.n_frames} frames, {res.instances} seed(s)"
         if res.synthetic
         else f"{res.n_cameras} cameras"
     )
@@ -1281,7 +1340,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"\ntotal {time.perf_counter() - t0:.0f} s, load average at the end {_load_average()}")
         return 0
     notes: list[str] = []
-    specs = [synthetic_spec(v, seeds, PRIOR_ROT_DEG, PRIOR_TRANS_M) for v in SYNTHETIC if v.name in wanted]
+    specs = [
+        synthetic_spec(v, seeds, PRIOR_ROT_DEG, PRIOR_TRANS_M, n)
+        for v in SYNTHETIC
+        if v.name in wanted
+        for n in args.frames
+    ]
     for seg in TUM_SEGMENTS:
         if seg not in wanted:
             continue
@@ -1292,7 +1356,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             notes.append(f"note: {seg} skipped: {data.missing_reason(f'{TUM_DIR}/{seg}')}")
     if any(s.synthetic for s in specs):
         print(
-            f"Synthetic: 6 cameras x 2 frames, 640x480, structured-light depth noise, priors "
+            f"Synthetic: 6 cameras x {'/'.join(map(str, args.frames))} frames, 640x480, structured-light "
+            "depth noise, priors "
             f"{PRIOR_ROT_DEG} deg / {PRIOR_TRANS_M * 1000:g} mm, seeds {seeds[0]}..{seeds[-1]}; "
             "'+art': every artefact of gmac_graph.synthetic.artefacts. TUM: the scenes' own priors."
         )
@@ -1313,9 +1378,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         results.append(res)
         _print_scene(res, args.markdown)
 
+    if len(args.frames) > 1 and any(r.synthetic for r in results):
+        print()
+        print(
+            _heading(
+                f"frames (issue 20): the synthetic rigs with {', '.join(map(str, args.frames))} frames, "
+                f"seeds {seeds[0]}..{seeds[-1]}; rot / trans: mean over the non-reference cameras and "
+                f"seeds / the worst camera; CPU: the solve's CPU seconds, mean over seeds; load average "
+                f"{_load_average()}",
+                args.markdown,
+            )
+        )
+        print()
+        print(frames_table(results, rows, args.markdown))
+
     if args.rough:
         rough = [
-            run_scene(synthetic_spec(v, seeds, ROUGH_ROT_DEG, ROUGH_TRANS_M), QUICK_ROWS)
+            run_scene(synthetic_spec(v, seeds, ROUGH_ROT_DEG, ROUGH_TRANS_M, args.frames[0]), QUICK_ROWS)
             for v in SYNTHETIC
             if v.name in wanted
         ]
