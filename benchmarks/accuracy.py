@@ -69,8 +69,8 @@ The frames table (``--frames 2,4,8``; issue 20): every synthetic scene asked for
 number of frames (the rig fixed, fresh objects in every frame; a rig's first frames are the same
 for every count) and solved with each row; the table gives per scene, frame count and row the
 mean / worst rotation and translation over the seeds' cameras and the solve's CPU seconds
-(``stats["cpu_seconds"]``, mean over seeds), after the per-scene tables. One count alone
-(``--frames 4``) runs the scenes with that many frames.
+(``stats["cpu_seconds"]``, mean over seeds), after the per-scene tables (``--frames 4``: one
+count, its table too).
 
 Progress goes to stderr; the tables and the summary go to stdout (``--markdown`` for the README). The
 header names the machine and its load average: timings on a shared machine are noisy.
@@ -1378,7 +1378,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         results.append(res)
         _print_scene(res, args.markdown)
 
-    if len(args.frames) > 1 and any(r.synthetic for r in results):
+    if args.frames != [SYNTHETIC_FRAMES] and any(r.synthetic for r in results):
         print()
         print(
             _heading(
