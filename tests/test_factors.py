@@ -4,15 +4,18 @@ images agree. (The plane factor's own checks are in test_planes.py.)"""
 
 from __future__ import annotations
 
+import cv2
 import gtsam
 import numpy as np
+import pytest
 
 from gmac_graph.factors.common import robust_unit
 from gmac_graph.factors.cycle import CycleMeasurement, cycle_factor, cycle_residual
 from gmac_graph.factors.keypoints import KeypointMeasurement, keypoint_factor
 from gmac_graph.factors.photo import PhotoMeasurement, photo_factor, photo_residual
 from gmac_graph.geometry import backproject, invert, matrix_from_pose, project
-from gmac_graph.measure.photometric import band_pass, bilinear
+from gmac_graph.measure.photometric import band_pass, band_values, bilinear
+from gmac_graph.synthetic.generator import SyntheticOptions, make_rig
 from tests.manifold import check_factor_jacobians
 
 H, W = 120, 160
@@ -88,6 +91,51 @@ def test_photo_jacobians_per_key_for_one_and_several_sources():
             assert np.all(J[s + 1][m.source != s] == 0.0) and np.abs(J[s + 1][m.source == s]).sum() > 0
 
 
+@pytest.mark.parametrize("band", [(1.5, 6.0), (3.0, 12.0), (1.0, 4.0)])
+@pytest.mark.parametrize("shape", [(480, 640), (121, 161)])
+def test_band_pass_at_half_resolution_matches_the_full_resolution_blur(
+    band: tuple[float, float], shape: tuple[int, int]
+) -> None:
+    """The wide blurs of the band-pass run at half resolution (pyrDown, blur, pyrUp): on a rendered
+    room (smooth shading and texture at every scale) the band-passed image is within 0.5 % rms and
+    3 % at worst of its spread of the one from full-resolution Gaussians, over the whole image,
+    borders included (the half-resolution grid's borders lie a pixel off the image's at its right
+    and bottom: unpadded, the last rows differ by 9 % on average, up to 33 %), odd sizes
+    included."""
+    rig = make_rig(
+        SyntheticOptions(width=shape[1], height=shape[0], fx=0.8 * shape[1], n_cameras=2, n_frames=1)
+    )
+    img = rig.frames[0].images[rig.camera_ids[1]]
+    got = band_values([img], band)[0]
+    g = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32) / 255.0
+    dog = cv2.GaussianBlur(g, (0, 0), band[0]) - cv2.GaussianBlur(g, (0, 0), band[1])
+    sub = dog[::4, ::4].ravel()
+    dog /= 1.4826 * np.median(np.abs(sub - np.median(sub)))
+    err = got - dog
+    assert np.sqrt(np.mean(err**2)) < 0.005 * dog.std()
+    assert np.abs(err).max() < 0.03 * dog.std()
+
+
+def test_band_gradients_sampled_are_the_bilinear_central_differences() -> None:
+    """``BandImages.sample``'s gradients equal the bilinear interpolation of the central-difference
+    images (what the photometric rows' Jacobians read), to float32 rounding, inside the border."""
+    rng = np.random.default_rng(3)
+    img = (rng.random((60, 80, 3)) * 255).astype(np.uint8)
+    band = band_pass([img, img[::-1].copy()])
+    V = band.value.astype(np.float64)
+    gu = np.zeros_like(V)
+    gv = np.zeros_like(V)
+    gu[:, :, 1:-1] = 0.5 * (V[:, :, 2:] - V[:, :, :-2])
+    gv[:, 1:-1, :] = 0.5 * (V[:, 2:, :] - V[:, :-2, :])
+    uv = np.stack([rng.uniform(1.0, 78.0, 500), rng.uniform(1.0, 58.0, 500)], axis=1)
+    frame = rng.integers(0, 2, 500)
+    value, g_u, g_v = band.sample(frame, uv)
+    np.testing.assert_allclose(value, bilinear(band.value, frame, uv), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(g_u, bilinear(gu.astype(np.float32), frame, uv), rtol=0, atol=1e-5)
+    np.testing.assert_allclose(g_v, bilinear(gv.astype(np.float32), frame, uv), rtol=0, atol=1e-5)
+    assert np.abs(g_u).max() > 0.1 and np.abs(g_v).max() > 0.1
+
+
 def test_photo_residual_vanishes_where_the_images_agree():
     """A textured plane seen by two cameras: at the true relative pose, i's band-passed intensity
     equals j's where the point lands; a 1 px shift of camera j is seen."""
@@ -111,7 +159,8 @@ def test_photo_residual_vanishes_where_the_images_agree():
     i0 = bilinear(band_j.value, frame, uv_j)
     c_i = bilinear(band.value, frame, uv)
     c_i *= float(c_i @ i0) / float(c_i @ c_i)  # each image is normalized by its own spread: the pair's gain
-    grad = np.stack([bilinear(band_j.grad_u, frame, uv_j), bilinear(band_j.grad_v, frame, uv_j)], 1)
+    _, g_u, g_v = band_j.sample(frame, uv_j)
+    grad = np.stack([g_u, g_v], 1)
     m = PhotoMeasurement(
         X=X,
         source=np.zeros(len(uv), np.int64),

@@ -204,8 +204,7 @@ def test_a_released_band_is_let_go_and_passed_again_the_same(monkeypatch: pytest
     again = [m.band("coarse", c) for c in range(len(T))]
     for a, b in zip(coarse, again, strict=True):
         assert a is not None and b is not None and a is not b
-        for x, y in ((a.value, b.value), (a.grad_u, b.grad_u), (a.grad_v, b.grad_v)):
-            assert x.tobytes() == y.tobytes()
+        assert a.value.tobytes() == b.value.tobytes()
     held = []
     real = _Problem.__init__
 

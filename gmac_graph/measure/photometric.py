@@ -29,32 +29,33 @@ IntArray = NDArray[np.int64]
 
 BAND_FINE: tuple[float, float] = (1.0, 4.0)
 BAND_COARSE: tuple[float, float] = (2.0, 8.0)
+PYRAMID_SIGMA = 4.0  # blurs this wide or wider run at half resolution (:func:`_blur`)
 
 
 @dataclass(frozen=True)
 class BandImages:
-    """One camera's band-passed frames and their gradients, each (F, H, W) float32."""
+    """One camera's band-passed frames, (F, H, W) float32; their gradients are sampled where they
+    are needed (:meth:`sample`), not stored as images."""
 
     value: F32Array
-    grad_u: F32Array
-    grad_v: F32Array
+
+    def sample(self, frame: IntArray, uv: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The band-passed value at ``uv`` (N, 2) of ``frame`` (N,), bilinear, and its
+        central-difference gradients: half the difference of the bilinear values one pixel
+        either side, which is the bilinear interpolation of the central-difference images
+        (bilinear weights do not depend on the shift), to rounding, away from the outermost
+        pixel of the image (where the samples clamp)."""
+        n = len(uv)
+        shifts = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+        at = (uv[None, :, :] + shifts[:, None, :]).reshape(-1, 2)
+        (v,) = bilinear_many((self.value,), np.tile(frame, 5), at)
+        return v[:n], 0.5 * (v[n : 2 * n] - v[2 * n : 3 * n]), 0.5 * (v[3 * n : 4 * n] - v[4 * n :])
 
 
 def band_pass(images: list[NDArray[np.uint8]], band: tuple[float, float] = BAND_FINE) -> BandImages:
     """Difference of Gaussians (sigmas ``band`` in pixels) of each BGR (or grey) image, divided by
-    its robust spread (1.4826 MAD), with central-difference gradients."""
-    value = band_values(images, band)
-    grad_u = np.empty_like(value)
-    grad_v = np.empty_like(value)
-    # written in place: image-sized temporaries cost more than the arithmetic
-    grad_u[:, :, 0] = grad_u[:, :, -1] = 0.0
-    grad_v[:, 0, :] = grad_v[:, -1, :] = 0.0
-    inner_u, inner_v = grad_u[:, :, 1:-1], grad_v[:, 1:-1, :]
-    np.subtract(value[:, :, 2:], value[:, :, :-2], out=inner_u)
-    np.subtract(value[:, 2:, :], value[:, :-2, :], out=inner_v)
-    inner_u *= 0.5
-    inner_v *= 0.5
-    return BandImages(value=value, grad_u=grad_u, grad_v=grad_v)
+    its robust spread (1.4826 MAD), its gradients sampled on demand (:meth:`BandImages.sample`)."""
+    return BandImages(value=band_values(images, band))
 
 
 def band_values(images: list[NDArray[np.uint8]], band: tuple[float, float] = BAND_FINE) -> F32Array:
@@ -79,15 +80,25 @@ def band_values(images: list[NDArray[np.uint8]], band: tuple[float, float] = BAN
 
 
 def _blur(g: F32Array, sigma: float) -> F32Array:
-    """Gaussian blur; wide kernels run at half resolution (pyrDown carries a sigma of about 1 px)
-    and are upsampled bilinearly, a quarter of the cost for the same low-pass."""
-    if sigma <= 6.0:
+    """Gaussian blur. Wide kernels (``sigma >= PYRAMID_SIGMA``) run at half resolution: ``pyrDown``
+    (its 5-tap kernel a variance of 1 px^2), the blur at half resolution, ``pyrUp`` back onto the
+    same pixel grid (another 1 px^2), the three variances adding to ``sigma^2``; on the image
+    padded by reflection as the full-resolution blur's border is (about 3 sigma, even), so that
+    the half-resolution grid's own borders, which lie a pixel off the image's at its right and
+    bottom edges, stay outside it (unpadded, the last rows differed by 9 % of the band's spread on
+    average and the stream's errors grew by 4 % a camera). Measured on the generator's 640x480
+    images against the full-resolution blur: 0.06 % (sigma 4) to 0.01 % (sigma 12) of the band's
+    spread rms, under 0.7 % at worst, at a third to a fifth of its CPU (sigma 6: 0.46 against 1.9
+    ms)."""
+    if sigma < PYRAMID_SIGMA:
         return np.asarray(cv2.GaussianBlur(g, (0, 0), sigma), dtype=np.float32)
-    half = cv2.pyrDown(g)
-    blurred = cv2.GaussianBlur(half, (0, 0), float(np.sqrt(sigma**2 - 1.0) / 2.0))
-    return np.asarray(
-        cv2.resize(blurred, (g.shape[1], g.shape[0]), interpolation=cv2.INTER_LINEAR), dtype=np.float32
-    )
+    pad = 2 * int(np.ceil(1.5 * sigma))
+    H, W = g.shape
+    padded = cv2.copyMakeBorder(g, pad, pad, pad, pad, cv2.BORDER_REFLECT_101)
+    half = cv2.pyrDown(padded)
+    blurred = cv2.GaussianBlur(half, (0, 0), float(np.sqrt(sigma**2 - 2.0) / 2.0))
+    full = cv2.pyrUp(blurred, dstsize=(padded.shape[1], padded.shape[0]))
+    return np.ascontiguousarray(full[pad : pad + H, pad : pad + W], dtype=np.float32)
 
 
 def bilinear(img: F32Array, frame: IntArray, uv: FloatArray) -> FloatArray:
@@ -185,7 +196,7 @@ def associate_photo(
     c_i = bilinear(band_i.value, frame, uv_i)
     p = pts.X @ T_j_i[:3, :3].T + T_j_i[:3, 3]
     uv0 = project(K_j, p)
-    i0, g_u, g_v = bilinear_many((band_j.value, band_j.grad_u, band_j.grad_v), frame, uv0)
+    i0, g_u, g_v = band_j.sample(frame, uv0)
     grad = np.stack([g_u, g_v], axis=1)
     # the pair's gain and offset (i ~ gain * j + offset), from the central 80 % of the points
     gain, offset = 1.0, 0.0
