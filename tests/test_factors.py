@@ -91,12 +91,12 @@ def test_photo_jacobians_per_key_for_one_and_several_sources():
             assert np.all(J[s + 1][m.source != s] == 0.0) and np.abs(J[s + 1][m.source == s]).sum() > 0
 
 
-@pytest.mark.parametrize("band", [(1.5, 6.0), (3.0, 12.0), (1.0, 4.0)])
+@pytest.mark.parametrize("band", [(1.5, 6.0), (1.0, 4.0)])
 @pytest.mark.parametrize("shape", [(480, 640), (121, 161)])
 def test_band_pass_at_half_resolution_matches_the_full_resolution_blur(
     band: tuple[float, float], shape: tuple[int, int]
 ) -> None:
-    """The wide blurs of the band-pass run at half resolution (pyrDown, blur, pyrUp): on a rendered
+    """The fine bands' wide blurs run at half resolution (pyrDown, blur, pyrUp): on a rendered
     room (smooth shading and texture at every scale) the band-passed image is within 0.5 % rms and
     3 % at worst of its spread of the one from full-resolution Gaussians, over the whole image,
     borders included (the half-resolution grid's borders lie a pixel off the image's at its right

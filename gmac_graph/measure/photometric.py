@@ -80,18 +80,29 @@ def band_values(images: list[NDArray[np.uint8]], band: tuple[float, float] = BAN
 
 
 def _blur(g: F32Array, sigma: float) -> F32Array:
-    """Gaussian blur. Wide kernels (``sigma >= PYRAMID_SIGMA``) run at half resolution: ``pyrDown``
-    (its 5-tap kernel a variance of 1 px^2), the blur at half resolution, ``pyrUp`` back onto the
-    same pixel grid (another 1 px^2), the three variances adding to ``sigma^2``; on the image
-    padded by reflection as the full-resolution blur's border is (about 3 sigma, even), so that
-    the half-resolution grid's own borders, which lie a pixel off the image's at its right and
-    bottom edges, stay outside it (unpadded, the last rows differed by 9 % of the band's spread on
-    average and the stream's errors grew by 4 % a camera). Measured on the generator's 640x480
-    images against the full-resolution blur: 0.06 % (sigma 4) to 0.01 % (sigma 12) of the band's
-    spread rms, under 0.7 % at worst, at a third to a fifth of its CPU (sigma 6: 0.46 against 1.9
-    ms)."""
+    """Gaussian blur. From ``PYRAMID_SIGMA`` to 6 px (the fine band's wide blur, the verdict's) at
+    half resolution: ``pyrDown`` (its 5-tap kernel a variance of 1 px^2), the blur at half
+    resolution, ``pyrUp`` back onto the same pixel grid (another 1 px^2), the three variances
+    adding to ``sigma^2``, on the image padded by reflection as the full-resolution blur's border
+    is (about 3 sigma, even), so that the half-resolution grid's own borders, a pixel off the
+    image's at its right and bottom edges, stay outside it (unpadded, the last rows differed by 9 %
+    of the band's spread and the stream's errors grew by 4 % a camera). Against the
+    full-resolution blur on the generator's 640x480 images: 0.06 % (sigma 4) and 0.02 % (sigma 6)
+    of the band's spread rms, under 0.7 % anywhere, at a third to a quarter of its CPU.
+
+    Wider blurs (the coarse band's 12 px) keep their older half-resolution form, upsampled by a
+    resize whose grid is half a pixel off pyrDown's: its band is a little asymmetric (3.7 % of its
+    spread from the symmetric one), the same in every camera, and TUM's coarse stage was measured
+    with it (the symmetric form moved seg_b's solve to 9.11 mm of depth disagreement from 6.86 and
+    37.9 mm from the mocap from 34.3; docs/benchmarks.md)."""
     if sigma < PYRAMID_SIGMA:
         return np.asarray(cv2.GaussianBlur(g, (0, 0), sigma), dtype=np.float32)
+    if sigma > 6.0:
+        half = cv2.pyrDown(g)
+        blurred = cv2.GaussianBlur(half, (0, 0), float(np.sqrt(sigma**2 - 1.0) / 2.0))
+        return np.asarray(
+            cv2.resize(blurred, (g.shape[1], g.shape[0]), interpolation=cv2.INTER_LINEAR), dtype=np.float32
+        )
     pad = 2 * int(np.ceil(1.5 * sigma))
     H, W = g.shape
     padded = cv2.copyMakeBorder(g, pad, pad, pad, pad, cv2.BORDER_REFLECT_101)
