@@ -28,7 +28,7 @@ import time
 
 from gmac_graph.io.scene import load_scene
 from gmac_graph.options import SolveOptions
-from gmac_graph.pipeline import apply_jackknife, calibrate_scene, resolve_jackknife, shares_an_error
+from gmac_graph.pipeline import apply_jackknife, calibrate_scene, jackknife_by_default, resolve_jackknife
 from gmac_graph.rig import sigmas_from_cov
 from tests import data
 
@@ -48,7 +48,7 @@ def rows(segment: str) -> list[list[str]]:
     )
     cpu_jack = time.process_time() - t0 - cpu_full
     # what the default publishes: the jackknife's where the images show the rig misregistered
-    default = shares_an_error(model) and len(scene.camera_ids) <= opt.jackknife_max_cameras
+    default = jackknife_by_default(scene, model, opt)
     print(
         f"  {segment}: solve {cpu_full:.1f} s CPU, the jackknife's {len(scene.camera_ids) - 1} re-solves "
         f"{cpu_jack:.1f} s CPU; the default publishes the jackknife: {'yes' if default else 'no'}",

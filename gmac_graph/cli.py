@@ -311,7 +311,8 @@ def build_parser(extend: Callable[[Any], None] | None = None) -> argparse.Argume
         default=None,
         help="solve again without each non-reference camera in turn and raise every covariance to at "
         "least that jackknife's spread (reported beside each sigma; one solve per camera more); "
-        "default: only where the images show the whole rig misregistered (a rig of up to 12 cameras)",
+        "default: only where the images show the whole rig misregistered (a rig of up to "
+        f"{SolveOptions.jackknife_max_cameras} cameras)",
     )
     c.add_argument(
         "--lambda", dest="lambda_", type=float, default=None, help="weight of the cycle term (eq. 12)"

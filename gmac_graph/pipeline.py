@@ -151,6 +151,13 @@ def shares_an_error(calib: Calibration) -> bool:
     return any(bool((entry.get("evidence") or {}).get("confounded")) for entry in status.values())
 
 
+def jackknife_by_default(scene: Scene, calib: Calibration, opt: SolveOptions) -> bool:
+    """Whether :func:`calibrate_scene`'s default publishes the jackknife for ``calib``: the rig
+    shares an error (:func:`shares_an_error`) and has at most ``opt.jackknife_max_cameras``
+    cameras."""
+    return shares_an_error(calib) and len(scene.camera_ids) <= opt.jackknife_max_cameras
+
+
 def apply_jackknife(scene: Scene, calib: Calibration, jack: dict[str, np.ndarray], opt: SolveOptions) -> None:
     """``calib``'s covariances raised to at least the jackknife's ``jack`` (:func:`resolve_jackknife`)
     in every direction, its sigmas and statuses again from them, and each camera's jackknife
@@ -194,13 +201,12 @@ def calibrate_scene(
     ``jackknife``, the scene is solved again without each non-reference camera in turn and every
     covariance is raised to at least that jackknife's (:func:`apply_jackknife`): one solve per
     camera more. ``None`` (the default) does so where the images' verdict finds the whole rig
-    misregistered (:func:`shares_an_error`) and the rig has at most ``jackknife_max_cameras``
-    cameras; ``False`` never."""
+    misregistered and the rig is small enough (:func:`jackknife_by_default`); ``False`` never."""
     opt = options or SolveOptions()
     if jackknife is not False:
         calib = calibrate_scene(scene, opt, prior, checkpoint, device, jackknife=False)
         auto = jackknife is None
-        if auto and not (shares_an_error(calib) and len(scene.camera_ids) <= opt.jackknife_max_cameras):
+        if auto and not jackknife_by_default(scene, calib, opt):
             return calib
         jack = resolve_jackknife(
             scene, calib, lambda sub: calibrate_scene(sub, opt, prior, checkpoint, device, jackknife=False)

@@ -29,7 +29,8 @@ IntArray = NDArray[np.int64]
 
 BAND_FINE: tuple[float, float] = (1.0, 4.0)
 BAND_COARSE: tuple[float, float] = (2.0, 8.0)
-PYRAMID_SIGMA = 4.0  # blurs this wide or wider run at half resolution (:func:`_blur`)
+PYRAMID_SIGMA = 4.0  # blurs from this wide up to PYRAMID_MAX_SIGMA run on the pyramid (:func:`_blur`)
+PYRAMID_MAX_SIGMA = 6.0  # ... wider ones keep the older half-resolution form
 
 
 @dataclass(frozen=True)
@@ -80,11 +81,12 @@ def band_values(images: list[NDArray[np.uint8]], band: tuple[float, float] = BAN
 
 
 def _blur(g: F32Array, sigma: float) -> F32Array:
-    """Gaussian blur. From ``PYRAMID_SIGMA`` to 6 px (the fine band's wide blur, the verdict's) at
-    half resolution: ``pyrDown`` (its 5-tap kernel a variance of 1 px^2), the blur at half
-    resolution, ``pyrUp`` back onto the same pixel grid (another 1 px^2), the three variances
-    adding to ``sigma^2``, on the image padded by reflection as the full-resolution blur's border
-    is (about 3 sigma, even), so that the half-resolution grid's own borders, a pixel off the
+    """Gaussian blur. From ``PYRAMID_SIGMA`` to ``PYRAMID_MAX_SIGMA`` (4-6 px: the fine band's wide
+    blur, the verdict's) at half resolution: ``pyrDown`` (its 5-tap kernel a variance of 1 px^2),
+    the blur at half resolution, ``pyrUp`` back onto the same pixel grid (another 1 px^2), the
+    three variances adding to ``sigma^2``, on the image padded by reflection as the
+    full-resolution blur's border is (about 3 sigma, even), so that the half-resolution grid's own
+    borders, a pixel off the
     image's at its right and bottom edges, stay outside it (unpadded, the last rows differed by 9 %
     of the band's spread and the stream's errors grew by 4 % a camera). Against the
     full-resolution blur on the generator's 640x480 images: 0.06 % (sigma 4) and 0.02 % (sigma 6)
@@ -97,7 +99,7 @@ def _blur(g: F32Array, sigma: float) -> F32Array:
     37.9 mm from the mocap from 34.3; docs/benchmarks.md)."""
     if sigma < PYRAMID_SIGMA:
         return np.asarray(cv2.GaussianBlur(g, (0, 0), sigma), dtype=np.float32)
-    if sigma > 6.0:
+    if sigma > PYRAMID_MAX_SIGMA:
         half = cv2.pyrDown(g)
         blurred = cv2.GaussianBlur(half, (0, 0), float(np.sqrt(sigma**2 - 1.0) / 2.0))
         return np.asarray(

@@ -768,8 +768,9 @@ def combine(
     )
     C = np.full((D, D), np.nan)
     C[np.ix_(used, used)] = Hi @ meat[np.ix_(used, used)] @ Hi
-    C_apart = np.full((D, D), np.nan)
+    C_apart = None
     if meat_apart is not None:
+        C_apart = np.full((D, D), np.nan)
         C_apart[np.ix_(used, used)] = Hi @ meat_apart[np.ix_(used, used)] @ Hi
     Cb = np.full((D, D), np.nan)
     Cb[np.ix_(used, used)] = Hi @ meat_bias[np.ix_(used, used)] @ Hi
@@ -780,7 +781,7 @@ def combine(
         scaled = noise.sandwich_scale**2 * blk
         if Jc is not None and np.all(np.isfinite(blk)) and np.all(np.linalg.eigvalsh(blk) > 0):
             scaled = psd_max(scaled, Jc)
-        if averages and integrated is not None:
+        if C_apart is not None and integrated is not None:
             rho = repeated_share(blk, C_apart[6 * c : 6 * c + 6, 6 * c : 6 * c + 6], m)
             scaled = (rho + (1.0 - rho) * m / integrated) * scaled
             out.repeated[c] = rho
