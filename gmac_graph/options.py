@@ -151,6 +151,10 @@ class SolveOptions:
     max_triplets_per_camera: int = 2
     max_keypoints: int = 600
     min_keypoint_matches: int = 12
+    # threads for a solve's work that runs mostly outside the GIL (OpenCV's keypoints, matching
+    # and PnP; the images' evidence, per source camera): less wall time, the same result as one
+    # thread (docs/method.md; the stream's per-batch steps stay on one, where threads cost more)
+    workers: int = 2
     schedule: str = "auto"  # "auto" (coarse to fine, with a keypoint pre-alignment from a rough
     # start) | "fine" (the last stage only) | "coarse" (every stage, no pre-alignment)
     stages: tuple[Stage, ...] = COARSE_TO_FINE  # the schedule's levels, coarse to fine

@@ -216,3 +216,43 @@ def test_a_released_band_is_let_go_and_passed_again_the_same(monkeypatch: pytest
     res = solve_batch(batch, T, dataclasses.replace(opt, schedule="coarse"))
     assert res.stats["stages"][1].endswith("coarse") and res.stats["factors"]["photo"] > 0
     assert len(held) == 1 and not held[0]  # neither band is held once the solve is done
+
+
+def test_keypoints_matched_in_threads_are_those_of_one_thread_and_fit_the_true_poses() -> None:
+    """The keypoints' detection, matching and PnP in several threads give the same matches as in
+    one, and PnP keeps matches that the true relative pose reprojects within about its 3 px
+    threshold (plus the depth noise), in both directions."""
+    from gmac_graph.geometry import invert, project
+    from gmac_graph.measure.features import match_keypoints
+
+    scene = make_rig(SyntheticOptions(kind="bar", seed=5, n_cameras=5))
+    opt = SolveOptions()
+    batch = batch_from_scene(scene, opt)
+    args = (batch, opt.max_keypoints, opt.min_keypoint_matches, opt.noise)
+    one = match_keypoints(*args, workers=1)
+    assert len(one) >= 16  # most ordered pairs of a bar of 5
+    for workers in (2, 3):
+        many = match_keypoints(*args, workers=workers)
+        assert sorted(many) == sorted(one)
+        for key, kp in one.items():
+            assert np.array_equal(many[key].X_i, kp.X_i) and np.array_equal(many[key].uv_j, kp.uv_j), key
+    assert scene.ground_truth is not None
+    T = [scene.ground_truth[c] for c in scene.camera_ids]
+    for (i, j), kp in one.items():
+        T_j_i = invert(T[j]) @ T[i]
+        uv = project(batch.K[j], kp.X_i @ T_j_i[:3, :3].T + T_j_i[:3, 3])
+        err = np.linalg.norm(uv - kp.uv_j, axis=1)
+        assert np.median(err) < 1.5 and np.mean(err < 6.0) > 0.95, ((i, j), np.median(err))
+
+
+def test_a_solve_in_threads_is_bitwise_the_solve_in_one() -> None:
+    """``SolveOptions.workers`` runs the keypoints, the band-passes (beside the depth's
+    association) and the images' evidence in threads: the poses, covariances and statuses are
+    those of one thread, bit for bit."""
+    scene = make_rig(SyntheticOptions(kind="inward", seed=12, n_cameras=5))
+    one = calibrate_scene(scene, SolveOptions(seed=12, workers=1), prior="scene")
+    two = calibrate_scene(scene, SolveOptions(seed=12, workers=2), prior="scene")
+    for cid, est in one.cameras.items():
+        assert np.array_equal(est.T_ref_cam, two.cameras[cid].T_ref_cam), cid
+        assert np.array_equal(est.cov, two.cameras[cid].cov), cid
+    assert one.stats["camera_status"] == two.stats["camera_status"]

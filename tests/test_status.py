@@ -5,6 +5,7 @@ reference that sees nobody is named."""
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import sys
 from dataclasses import replace
@@ -60,6 +61,36 @@ def test_evidence_tells_a_knocked_camera_from_the_right_ones(seed: int) -> None:
     knocked = camera_evidence(pair_evidence(b.K, b.depths, b.images, T_bad), len(ids), ids, 0)
     assert [c for c, e in knocked.items() if is_inconsistent(e)] == [k], knocked
     assert knocked[k]["agreement"] < 0.5 * at_truth[k]["agreement"]
+
+
+def test_evidence_measured_in_threads_is_that_of_one_thread() -> None:
+    """The images' evidence with its band-passes and source cameras in threads (the solve's
+    ``workers``) is the same, value for value and in the same order, as in one thread; and
+    restricting it to some pairs (``only``) gives those pairs' evidence unchanged."""
+
+    def same(a: Any, b: Any) -> bool:  # every field equal, NaN where the other is NaN
+        return bool(np.array_equal(dataclasses.astuple(a), dataclasses.astuple(b), equal_nan=True))
+
+    scene = small_rig(7, n=5, artefacts=("speckle",))
+    b = batch_from_scene(scene)
+    T = truth(scene)
+    T[2] = perturb(T[2], 0.8, 0.03, np.random.default_rng(7))  # some pairs misregistered
+    one = pair_evidence(b.K, b.depths, b.images, T)
+    assert len(one) >= 8
+    for workers in (2, 3):
+        many = pair_evidence(b.K, b.depths, b.images, T, workers=workers)
+        assert list(many) == list(one)
+        for key, e in one.items():
+            assert dataclasses.astuple(many[key]) == pytest.approx(
+                dataclasses.astuple(e), rel=0, abs=0, nan_ok=True
+            )
+    only = {(0, 2), (1, 3)}
+    some = pair_evidence(b.K, b.depths, b.images, T, only=only, workers=2)
+    assert set(some) == {k for k in one if (min(k), max(k)) in only}
+    for key, e in some.items():
+        assert dataclasses.astuple(e) == pytest.approx(
+            dataclasses.astuple(one[key]), rel=0, abs=0, nan_ok=True
+        )
 
 
 def test_the_batch_solve_escapes_a_wrong_basin() -> None:

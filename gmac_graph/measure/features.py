@@ -4,6 +4,7 @@ estimate, so a wrong prior cannot select wrong matches)."""
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -114,6 +115,42 @@ def lift_keypoints(
     return good & (z > 0), backproject(K, uv, np.where(z > 0, z, 1.0))
 
 
+Lifted = dict[int, tuple[NDArray[np.bool_], FloatArray]]  # per camera of a pair: (good, X)
+
+
+def _pair_matches(
+    batch: RigBatch, feats: list[list[Features] | None], a: int, b: int, noise: NoiseOptions
+) -> list[tuple[dict[int, FloatArray], Lifted, NDArray[np.bool_]]]:
+    """Unordered pair (a, b): per frame with matches, the matched pixels per camera, the matches
+    lifted with each camera's depth, and which of them PnP keeps. Each frame has its own PnP: one
+    over both frames' matches would find one motion more often wrong, as a frame of few good
+    matches dilutes the other's consensus (measured: 3 of a 6-camera rig's 12 matched pairs
+    lost)."""
+    fa, fb = feats[a], feats[b]
+    if fa is None or fb is None:
+        return []
+    out = []
+    for f in range(batch.n_frames):
+        idx = match(fa[f], fb[f])
+        if len(idx) < 6:
+            continue
+        uv = {a: fa[f].uv[idx[:, 0]], b: fb[f].uv[idx[:, 1]]}
+        lift: Lifted = {}
+        for cam in (a, b):
+            stack = batch.depths[cam]
+            if stack is not None:
+                lift[cam] = lift_keypoints(stack.raw, batch.K[cam], f, uv[cam], noise)
+        if not lift:
+            continue
+        src = a if a in lift else b
+        dst = b if src == a else a
+        good_src, X_src = lift[src]
+        inl = np.zeros(len(idx), dtype=bool)
+        inl[good_src] = pnp_inliers(X_src[good_src], uv[dst][good_src], batch.K[dst])
+        out.append((uv, lift, inl))
+    return out
+
+
 def match_keypoints(
     batch: RigBatch,
     max_keypoints: int,
@@ -121,42 +158,33 @@ def match_keypoints(
     noise: NoiseOptions,
     pairs: list[tuple[int, int]] | None = None,
     cache: FeatureCache | None = None,
+    workers: int = 1,
 ) -> dict[tuple[int, int], KeypointPair]:
     """Per ordered pair (i, j): keypoints of i lifted with i's depth and their matches in j, over
     all frames, kept only where PnP-RANSAC agrees (at least ``min_matches``). Images are matched
     once per unordered pair (``pairs``, a < b; default all) and frame; both directions share the
     geometric check. Only the cameras of those pairs are detected (``cache``: features detected
-    before, kept for the next call)."""
+    before, kept for the next call).
+
+    ``workers`` > 1: the images are detected, and the pairs matched, in that many threads (ORB,
+    the descriptor search and PnP are OpenCV's and release the GIL; each task's result is
+    deterministic, PnP's RANSAC seeding its own generator per call), gathered in order: the same
+    result as one thread."""
     n = len(batch.camera_ids)
     todo = pairs if pairs is not None else [(a, b) for a in range(n) for b in range(a + 1, n)]
     find = cache.detect if cache is not None else detect
     wanted = {c for p in todo for c in p}
-    feats = [
-        None if ims is None or c not in wanted else [find(im, max_keypoints) for im in ims]
-        for c, ims in enumerate(batch.images)
-    ]
+    images = [(c, im) for c, ims in enumerate(batch.images) if ims is not None and c in wanted for im in ims]
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        found = iter(pool.map(lambda e: find(e[1], max_keypoints), images))
+        feats: list[list[Features] | None] = [
+            None if ims is None or c not in wanted else [next(found) for _ in ims]
+            for c, ims in enumerate(batch.images)
+        ]
+        matched = list(pool.map(lambda p: _pair_matches(batch, feats, p[0], p[1], noise), todo))
     lifted: dict[tuple[int, int], tuple[list[FloatArray], list[FloatArray]]] = {}
-    for a, b in todo:
-        fa, fb = feats[a], feats[b]
-        if fa is None or fb is None:
-            continue
-        for f in range(batch.n_frames):
-            idx = match(fa[f], fb[f])
-            if len(idx) < 6:
-                continue
-            uv = {a: fa[f].uv[idx[:, 0]], b: fb[f].uv[idx[:, 1]]}
-            lift: dict[int, tuple[NDArray[np.bool_], FloatArray]] = {}
-            for cam in (a, b):
-                stack = batch.depths[cam]
-                if stack is not None:
-                    lift[cam] = lift_keypoints(stack.raw, batch.K[cam], f, uv[cam], noise)
-            if not lift:
-                continue
-            src = a if a in lift else b
-            dst = b if src == a else a
-            good_src, X_src = lift[src]
-            inl = np.zeros(len(idx), dtype=bool)
-            inl[good_src] = pnp_inliers(X_src[good_src], uv[dst][good_src], batch.K[dst])
+    for (a, b), frames in zip(todo, matched, strict=True):
+        for uv, lift, inl in frames:
             for i, j in ((a, b), (b, a)):
                 if i not in lift:
                     continue

@@ -197,6 +197,7 @@ class _Problem:
                 options.min_keypoint_matches,
                 options.noise,
                 self._keypoint_pairs(T_start if T_start is not None else T_prior),
+                workers=options.workers,
             )
 
     def _keypoint_pairs(self, T: list[FloatArray]) -> list[tuple[int, int]] | None:
@@ -942,7 +943,7 @@ def _final_state(
         # the pairs the solve measured (associated or matched), a bounded number per camera: the
         # verdict's cost grows with the cameras, not with their pairs (552 ordered at 24 cameras)
         measured = {(min(i, j), max(i, j)) for i, j in [*info["links"], *assoc.pairs]}
-        pairs_ev = pair_evidence(batch.K, batch.depths, batch.images, T, only=measured)
+        pairs_ev = pair_evidence(batch.K, batch.depths, batch.images, T, only=measured, workers=opt.workers)
         evidence = camera_evidence(pairs_ev, n, batch.camera_ids, batch.reference)
         pair_shift = pair_shifts(pairs_ev)
     status = verdict(status, evidence, batch.camera_ids, batch.reference, info["links"])

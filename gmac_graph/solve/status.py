@@ -30,6 +30,7 @@ it, and which camera would serve as a reference instead (:func:`isolated_referen
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -80,69 +81,98 @@ def pair_evidence(
     only: set[tuple[int, int]] | None = None,
     max_pixels: int = MAX_PIXELS,
     raw_depth: bool = False,
+    workers: int = 1,
 ) -> dict[tuple[int, int], PairEvidence]:
     """Every ordered pair with depth in i and images in both (or those of the unordered pairs
     ``only``), at ``T_ref_cam``; ``raw_depth``: j's depth from its raw map's nearest pixel (the
-    stream's cheaper variant) instead of its smoothed level."""
+    stream's cheaper variant) instead of its smoothed level. ``workers`` > 1: the band-passes and
+    each source camera's pairs in that many threads (their array work runs outside the GIL), the
+    same result."""
     n = len(K)
-    # only the band-passed values are correlated: no gradients computed where none are given
-    vals = (
-        [None if b is None else b.value for b in bands]
-        if bands is not None
-        else [None if ims is None else band_values(ims, BAND) for ims in images]
-    )
+    wanted = [
+        i
+        for i in range(n)
+        if depths[i] is not None
+        and (images[i] is not None if bands is None else bands[i] is not None)
+        and (only is None or any(i in p for p in only))
+    ]
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        # only the band-passed values are correlated: no gradients computed where none are given
+        vals = (
+            [None if b is None else b.value for b in bands]
+            if bands is not None
+            else list(pool.map(lambda ims: None if ims is None else band_values(ims, BAND), images))
+        )
+
+        def of(i: int) -> dict[tuple[int, int], PairEvidence]:
+            return _source_evidence(K, depths, vals, T_ref_cam, i, stride, only, max_pixels, raw_depth)
+
+        per_source = list(pool.map(of, wanted))
     out: dict[tuple[int, int], PairEvidence] = {}
-    for i in range(n):
-        si, bi = depths[i], vals[i]
-        if si is None or bi is None or (only is not None and not any(i in p for p in only)):
+    for found in per_source:
+        out.update(found)
+    return out
+
+
+def _source_evidence(
+    K: list[FloatArray],
+    depths: list[DepthStack | None],
+    vals: list[NDArray[np.float32] | None],
+    T_ref_cam: list[FloatArray],
+    i: int,
+    stride: int,
+    only: set[tuple[int, int]] | None,
+    max_pixels: int,
+    raw_depth: bool,
+) -> dict[tuple[int, int], PairEvidence]:
+    """:func:`pair_evidence` of source camera ``i``'s pairs (i, j)."""
+    n = len(K)
+    out: dict[tuple[int, int], PairEvidence] = {}
+    si, bi = depths[i], vals[i]
+    if si is None or bi is None:
+        return out
+    F, H, W = si.raw.shape
+    rows, cols = np.mgrid[stride // 2 : H : stride, stride // 2 : W : stride]
+    z = si.raw[:, rows, cols].reshape(F, -1)
+    uv_all = np.stack([cols.reshape(-1), rows.reshape(-1)], axis=1).astype(np.float64)
+    frames, uvs, Xs = [], [], []
+    for f in range(F):
+        ok = z[f] > 0
+        frames.append(np.full(int(ok.sum()), f, dtype=np.int64))
+        uvs.append(uv_all[ok])
+        Xs.append(backproject(K[i], uv_all[ok], z[f][ok]))
+    frame, uv_i, X_i = np.concatenate(frames), np.concatenate(uvs), np.concatenate(Xs)
+    a_all = bilinear(bi, frame, uv_i)
+    for j in range(n):
+        sj, bj = depths[j], vals[j]
+        if j == i or sj is None or bj is None or (only is not None and (min(i, j), max(i, j)) not in only):
             continue
-        F, H, W = si.raw.shape
-        rows, cols = np.mgrid[stride // 2 : H : stride, stride // 2 : W : stride]
-        z = si.raw[:, rows, cols].reshape(F, -1)
-        uv_all = np.stack([cols.reshape(-1), rows.reshape(-1)], axis=1).astype(np.float64)
-        frames, uvs, Xs = [], [], []
-        for f in range(F):
-            ok = z[f] > 0
-            frames.append(np.full(int(ok.sum()), f, dtype=np.int64))
-            uvs.append(uv_all[ok])
-            Xs.append(backproject(K[i], uv_all[ok], z[f][ok]))
-        frame, uv_i, X_i = np.concatenate(frames), np.concatenate(uvs), np.concatenate(Xs)
-        a_all = bilinear(bi, frame, uv_i)
-        for j in range(n):
-            sj, bj = depths[j], vals[j]
-            if (
-                j == i
-                or sj is None
-                or bj is None
-                or (only is not None and (min(i, j), max(i, j)) not in only)
-            ):
-                continue
-            T_j_i = relative(T_ref_cam[i], T_ref_cam[j])
-            if not _may_overlap(K[j], sj.raw.shape, T_j_i, X_i[::PROBE]):
-                continue  # (most pairs of a large rig) too few of i's pixels even inside j's image
-            p_j = X_i @ T_j_i[:3, :3].T + T_j_i[:3, 3]
-            front = p_j[:, 2] > 0.05
-            # (the points behind j project anywhere: every use below is masked by ``front``)
-            uv_j = project(K[j], p_j)
-            if raw_depth:  # the nearest pixel of the raw map: no smoothed level to build
-                _, Hj, Wj = sj.raw.shape
-                u = np.rint(uv_j[:, 0]).astype(np.int64)
-                v = np.rint(uv_j[:, 1]).astype(np.int64)
-                inside = front & (u >= 0) & (u < Wj) & (v >= 0) & (v < Hj)
-                z_j = np.zeros(len(u))
-                z_j[inside] = sj.raw[frame[inside], v[inside], u[inside]]
-                seen = inside & (z_j > 0)
-            else:
-                smp = sj.sample_raw(frame, uv_j)  # the raw level's values, without building it
-                z_j, seen = smp.value, front & smp.valid
-            vis = seen & (np.abs(z_j - p_j[:, 2]) < 0.03 + 0.02 * p_j[:, 2])
-            n_seen, n_vis = int(seen.sum()), int(vis.sum())
-            ncc, peak, offset, shift = (float("nan"),) * 4
-            if n_vis >= MIN_PIXELS:
-                sel = np.flatnonzero(vis)[:: max(1, n_vis // max_pixels)]
-                ncc, peak, offset, shift = _shift_peak(a_all[sel], bj, frame[sel], uv_j[sel])
-            if n_seen:
-                out[(i, j)] = PairEvidence(ncc, n_vis, n_seen, n_vis / n_seen, peak, offset, shift)
+        T_j_i = relative(T_ref_cam[i], T_ref_cam[j])
+        if not _may_overlap(K[j], sj.raw.shape, T_j_i, X_i[::PROBE]):
+            continue  # (most pairs of a large rig) too few of i's pixels even inside j's image
+        p_j = X_i @ T_j_i[:3, :3].T + T_j_i[:3, 3]
+        front = p_j[:, 2] > 0.05
+        # (the points behind j project anywhere: every use below is masked by ``front``)
+        uv_j = project(K[j], p_j)
+        if raw_depth:  # the nearest pixel of the raw map: no smoothed level to build
+            _, Hj, Wj = sj.raw.shape
+            u = np.rint(uv_j[:, 0]).astype(np.int64)
+            v = np.rint(uv_j[:, 1]).astype(np.int64)
+            inside = front & (u >= 0) & (u < Wj) & (v >= 0) & (v < Hj)
+            z_j = np.zeros(len(u))
+            z_j[inside] = sj.raw[frame[inside], v[inside], u[inside]]
+            seen = inside & (z_j > 0)
+        else:
+            smp = sj.sample_raw(frame, uv_j)  # the raw level's values, without building it
+            z_j, seen = smp.value, front & smp.valid
+        vis = seen & (np.abs(z_j - p_j[:, 2]) < 0.03 + 0.02 * p_j[:, 2])
+        n_seen, n_vis = int(seen.sum()), int(vis.sum())
+        ncc, peak, offset, shift = (float("nan"),) * 4
+        if n_vis >= MIN_PIXELS:
+            sel = np.flatnonzero(vis)[:: max(1, n_vis // max_pixels)]
+            ncc, peak, offset, shift = _shift_peak(a_all[sel], bj, frame[sel], uv_j[sel])
+        if n_seen:
+            out[(i, j)] = PairEvidence(ncc, n_vis, n_seen, n_vis / n_seen, peak, offset, shift)
     return out
 
 
