@@ -31,6 +31,11 @@ Four parts, each printed as one table (``--markdown`` for docs/benchmarks.md):
 A last table compares the figures with the issue's targets. Progress goes to stderr; the tables to
 stdout. The header names the machine and its load average at the start and at the end: wall
 seconds on a shared machine are inflated by the load, the CPU seconds are the figures to read.
+It also gives the CPU seconds of a fixed reference workload at the start and at the end
+(:func:`reference_cpu_s`): on a shared VM the machine's own speed swings (the development VM ran
+the same loop in 0.31 and 0.66 s a minute apart, nothing else running), and every CPU figure with
+it. A change is measured against its parent in the same session, alternating, and the work it
+saves is counted where the swing would hide it (instructions, under ``valgrind --tool=callgrind``).
 
 Usage::
 
@@ -384,6 +389,21 @@ def _load() -> str:
         return "n/a"
 
 
+def reference_cpu_s() -> float:
+    """CPU seconds of a fixed workload (a Python loop and small array operations, like a solve's
+    mix): the machine's speed at that moment. On a shared VM it swings (the development VM: 0.31
+    to 0.66 s within a minute, nothing else running), and every CPU figure with it; the figures of
+    one run compare with each other, another run's only beside its own reference."""
+    c0 = time.process_time()
+    total = 0
+    for k in range(2_000_000):
+        total += k
+    x = np.arange(400.0)
+    for _ in range(40_000):
+        x = np.sqrt(x * x + 1.0) - 1.0
+    return time.process_time() - c0
+
+
 def header_line(argv: Sequence[str]) -> str:
     now = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
     return (
@@ -431,12 +451,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     argv_list = list(sys.argv[1:] if argv is None else argv)
     header = header_line(argv_list)
+    ref_start = reference_cpu_s()
     t0 = time.perf_counter()
     results = [run_count(n, args.runs, not args.no_command and n == 6) for n in args.camera_counts]
     stream = run_stream(args.stream_batches) if args.stream_batches > 1 else None
     knock = run_knock(args.knock_batches) if args.knock_batches > 0 else None
     print(header)
-    print(f"load average at the end {_load()}; {time.perf_counter() - t0:.0f} s in all")
+    print(
+        f"load average at the end {_load()}; {time.perf_counter() - t0:.0f} s in all; reference workload "
+        f"{ref_start:.3f} s CPU at the start, {reference_cpu_s():.3f} s at the end (the machine's speed)"
+    )
     print()
     print(
         "Batch solve: inward rig, n cameras x 2 frames at 640x480, priors 1.1 deg / 50 mm, median of the runs"
