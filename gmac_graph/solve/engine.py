@@ -1208,7 +1208,10 @@ class Engine:
                 self._overlaps.setdefault(p, deque(maxlen=m)).append(float(ov))
 
     def _summarize(self) -> tuple[gtsam.LinearContainerFactor, list[int]]:
-        """Merge the oldest windowed batch into the running summary at the current estimate.
+        """Merge the oldest windowed batch into the running summary at iSAM2's linearization point:
+        where iSAM2's own linear system stands, within ``relinearize_threshold`` of the estimate,
+        and where the batch's factors were last linearized, so that their callbacks return what
+        they returned there (:class:`gmac_graph.factors.common.LastEvaluation`).
 
         Before the merge the old summary forgets: each camera may have drifted by the random walk
         of one batch (``random_walk_*``), so its information ``H`` becomes ``(H^-1 + Q)^-1 =
@@ -1217,7 +1220,7 @@ class Engine:
         bounded (its steady state holds about ``sigma_batch / q`` batches), a slow drift is
         followed, and the marginals stop shrinking where the data stop adding."""
         graph, idx = self._window.popleft()
-        theta = self.isam.calculateEstimate()
+        theta = self.isam.getLinearizationPoint()
         lin = graph.linearize(theta)
         remove = list(idx)
         if self._summary is not None:
