@@ -89,13 +89,7 @@ def pair_evidence(
     each source camera's pairs in that many threads (their array work runs outside the GIL), the
     same result."""
     n = len(K)
-    wanted = [
-        i
-        for i in range(n)
-        if depths[i] is not None
-        and (images[i] is not None if bands is None else bands[i] is not None)
-        and (only is None or any(i in p for p in only))
-    ]
+    wanted = [i for i in range(n) if only is None or any(i in p for p in only)]
     with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
         # only the band-passed values are correlated: no gradients computed where none are given
         vals = (
