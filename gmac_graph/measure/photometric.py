@@ -49,7 +49,7 @@ class BandImages:
         n = len(uv)
         shifts = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
         at = (uv[None, :, :] + shifts[:, None, :]).reshape(-1, 2)
-        (v,) = bilinear_many((self.value,), np.tile(frame, 5), at)
+        v = bilinear(self.value, np.tile(frame, 5), at)
         return v[:n], 0.5 * (v[n : 2 * n] - v[2 * n : 3 * n]), 0.5 * (v[3 * n : 4 * n] - v[4 * n :])
 
 
@@ -116,26 +116,17 @@ def _blur(g: F32Array, sigma: float) -> F32Array:
 
 def bilinear(img: F32Array, frame: IntArray, uv: FloatArray) -> FloatArray:
     """``img[frame]`` (F, H, W) sampled bilinearly at ``uv`` (N, 2), clamped to the image."""
-    return bilinear_many((img,), frame, uv)[0]
-
-
-def bilinear_many(imgs: tuple[F32Array, ...], frame: IntArray, uv: FloatArray) -> list[FloatArray]:
-    """Each of ``imgs`` (same shape (F, H, W)) sampled bilinearly at ``uv`` (N, 2) as :func:`bilinear`
-    does, the pixel indices and weights computed once for all of them."""
-    _, H, W = imgs[0].shape
+    _, H, W = img.shape
     u = np.clip(uv[:, 0], 0.0, W - 1.001)
     v = np.clip(uv[:, 1], 0.0, H - 1.001)
     u0 = np.floor(u).astype(np.int64)
     v0 = np.floor(v).astype(np.int64)
     du, dv = u - u0, v - v0
     base = (frame * H + v0) * W + u0
-    corners = (base, base + 1, base + W, base + (W + 1))
+    flat = img.reshape(-1)  # a view: gather first, then widen only the gathered values
+    a, b, c, d = (flat[k].astype(np.float64) for k in (base, base + 1, base + W, base + (W + 1)))
     ru, rv = 1 - du, 1 - dv
-    out: list[FloatArray] = []
-    for img in imgs:
-        flat = img.reshape(-1)  # a view: gather first, then widen only the gathered values
-        a, b, c, d = (flat[k].astype(np.float64) for k in corners)
-        out.append((a * ru + b * du) * rv + (c * ru + d * du) * dv)
+    out: FloatArray = (a * ru + b * du) * rv + (c * ru + d * du) * dv
     return out
 
 
