@@ -4,7 +4,6 @@ estimate, so a wrong prior cannot select wrong matches)."""
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -12,6 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from gmac_graph.geometry import backproject
+from gmac_graph.measure.parallel import map_ordered
 from gmac_graph.measure.planes import clean_surface, fit_planes
 from gmac_graph.options import NoiseOptions
 from gmac_graph.rig import RigBatch
@@ -174,14 +174,13 @@ def match_keypoints(
     todo = pairs if pairs is not None else [(a, b) for a in range(n) for b in range(a + 1, n)]
     find = cache.detect if cache is not None else detect
     wanted = {c for p in todo for c in p}
-    images = [(c, im) for c, ims in enumerate(batch.images) if ims is not None and c in wanted for im in ims]
-    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        found = iter(pool.map(lambda e: find(e[1], max_keypoints), images))
-        feats: list[list[Features] | None] = [
-            None if ims is None or c not in wanted else [next(found) for _ in ims]
-            for c, ims in enumerate(batch.images)
-        ]
-        matched = list(pool.map(lambda p: _pair_matches(batch, feats, p[0], p[1], noise), todo))
+    images = [im for c, ims in enumerate(batch.images) if ims is not None and c in wanted for im in ims]
+    found = iter(map_ordered(lambda im: find(im, max_keypoints), images, workers))
+    feats: list[list[Features] | None] = [
+        None if ims is None or c not in wanted else [next(found) for _ in ims]
+        for c, ims in enumerate(batch.images)
+    ]
+    matched = map_ordered(lambda p: _pair_matches(batch, feats, p[0], p[1], noise), todo, workers)
     lifted: dict[tuple[int, int], tuple[list[FloatArray], list[FloatArray]]] = {}
     for (a, b), frames in zip(todo, matched, strict=True):
         for uv, lift, inl in frames:

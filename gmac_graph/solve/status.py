@@ -30,7 +30,6 @@ it, and which camera would serve as a reference instead (:func:`isolated_referen
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,6 +39,7 @@ from numpy.typing import NDArray
 from gmac_graph.geometry import backproject, project, relative
 from gmac_graph.measure.depth import DepthStack
 from gmac_graph.measure.pair_graph import components, reachable
+from gmac_graph.measure.parallel import map_ordered
 from gmac_graph.measure.photometric import BandImages, band_values, bilinear
 
 FloatArray = NDArray[np.float64]
@@ -90,20 +90,18 @@ def pair_evidence(
     same result."""
     n = len(K)
     wanted = [i for i in range(n) if only is None or any(i in p for p in only)]
-    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
-        # only the band-passed values are correlated: no gradients computed where none are given
-        vals = (
-            [None if b is None else b.value for b in bands]
-            if bands is not None
-            else list(pool.map(lambda ims: None if ims is None else band_values(ims, BAND), images))
-        )
+    # only the band-passed values are correlated: no gradients computed where none are given
+    vals = (
+        [None if b is None else b.value for b in bands]
+        if bands is not None
+        else map_ordered(lambda ims: None if ims is None else band_values(ims, BAND), images, workers)
+    )
 
-        def of(i: int) -> dict[tuple[int, int], PairEvidence]:
-            return _source_evidence(K, depths, vals, T_ref_cam, i, stride, only, max_pixels, raw_depth)
+    def of(i: int) -> dict[tuple[int, int], PairEvidence]:
+        return _source_evidence(K, depths, vals, T_ref_cam, i, stride, only, max_pixels, raw_depth)
 
-        per_source = list(pool.map(of, wanted))
     out: dict[tuple[int, int], PairEvidence] = {}
-    for found in per_source:
+    for found in map_ordered(of, wanted, workers):
         out.update(found)
     return out
 
